@@ -6,6 +6,7 @@ with PettingZoo's contract (`agents` empties when the episode ends, observations
 
 from __future__ import annotations
 
+import warnings
 from typing import Any
 
 import numpy as np
@@ -33,7 +34,13 @@ class VecParallelEnv(ParallelEnv):
         return self.vec_env.action_space(agent)
 
     def reset(self, seed: int | None = None, options: dict | None = None):
-        obs, infos = self.vec_env.reset(seed=seed, options=options)
+        # PettingZoo's convention (and its API test) lets callers pass options an env does not
+        # use; the vectorized env is strict, so unknown keys are dropped here with a warning.
+        options = dict(options or {})
+        ignored = sorted(set(options) - self.vec_env.reset_options)
+        if ignored:
+            warnings.warn(f"{self.vec_env.name} ignores reset options {ignored}; it takes {sorted(self.vec_env.reset_options)}")
+        obs, infos = self.vec_env.reset(seed=seed, options={k: v for k, v in options.items() if k not in ignored})
         self.agents = list(self.possible_agents)
         return {a: obs[a][0] for a in self.agents}, {a: _first(infos) for a in self.agents}
 

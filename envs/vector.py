@@ -42,6 +42,8 @@ class VecEnv(abc.ABC):
 
     name: str
     possible_agents: tuple[str, ...]
+    reset_options: frozenset[str] = frozenset()
+    """the keys `reset(options=...)` takes; a game raises ValueError for any other"""
     _observation_spaces: dict[str, spaces.Box]
     _action_spaces: dict[str, spaces.Space]
 
