@@ -1,0 +1,223 @@
+"""The actor-critic network every pbrl policy uses, and its categorical action distributions.
+
+`ActorCritic` follows CleanRL's `Agent` (`cleanrl/ppo.py`): two separate MLPs on the flat float32
+observation, a policy head that outputs logits and a value head that outputs V(s), orthogonal
+init made visible by `layer_init`, and the same method names (`get_value`,
+`get_action_and_value`). Actions are one categorical (`Discrete(n)`) or a product of independent
+categoricals (`MultiDiscrete(nvec)`); the joint log-probability and entropy of a product are the
+sums over its factors.
+
+The distributions are written out by hand (`log_softmax`, `gather`, `torch.multinomial`) rather
+than with `torch.distributions`: it is a few lines, it skips argument validation on the rollout hot
+path, and it lets every sample come from an explicit `torch.Generator`, so rollouts replay exactly.
+
+This module imports torch, numpy and gymnasium's spaces (to read the envs' spaces); no sockets, no
+databases.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable, Mapping
+
+import numpy as np
+import torch
+from gymnasium import spaces
+from torch import Tensor, nn
+
+# Hidden-layer nonlinearities an architecture may name. Keep the names stable: they are stored
+# in checkpoint metadata.
+ACTIVATIONS: dict[str, Callable[[], nn.Module]] = {
+    "tanh": nn.Tanh,
+    "relu": nn.ReLU,
+}
+
+_ARCHITECTURE_KEYS = ("obs_dim", "action_nvec", "hidden_sizes", "activation")
+
+
+def layer_init(layer: nn.Linear, std: float = np.sqrt(2), bias_const: float = 0.0) -> nn.Linear:
+    """Orthogonal weights with gain `std` and a constant bias, as in CleanRL (and PPO's reference code)."""
+    torch.nn.init.orthogonal_(layer.weight, std)
+    torch.nn.init.constant_(layer.bias, bias_const)
+    return layer
+
+
+def _mlp(in_dim: int, hidden_sizes: tuple[int, ...], out_dim: int, activation: str, out_std: float) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for width in hidden_sizes:
+        layers += [layer_init(nn.Linear(in_dim, width)), ACTIVATIONS[activation]()]
+        in_dim = width
+    layers.append(layer_init(nn.Linear(in_dim, out_dim), std=out_std))
+    return nn.Sequential(*layers)
+
+
+def _is_int(x: Any) -> bool:
+    return isinstance(x, (int, np.integer)) and not isinstance(x, (bool, np.bool_))
+
+
+def _check_architecture(obs_dim: Any, action_nvec: Any, hidden_sizes: Any, activation: Any) -> list[str]:
+    """Every problem with an architecture, as messages (empty when it is valid)."""
+    errors = []
+    if not _is_int(obs_dim) or obs_dim < 1:
+        errors.append(f"obs_dim must be a positive integer, got {obs_dim!r}")
+    if (
+        not isinstance(action_nvec, (tuple, list))
+        or len(action_nvec) == 0
+        or not all(_is_int(n) and n >= 1 for n in action_nvec)
+    ):
+        errors.append(f"action_nvec must be a non-empty sequence of positive integers, got {action_nvec!r}")
+    if not isinstance(hidden_sizes, (tuple, list)) or not all(_is_int(h) and h >= 1 for h in hidden_sizes):
+        errors.append(f"hidden_sizes must be a sequence of positive integers, got {hidden_sizes!r}")
+    if activation not in ACTIVATIONS:
+        errors.append(f"activation must be one of {sorted(ACTIVATIONS)}, got {activation!r}")
+    return errors
+
+
+class ActorCritic(nn.Module):
+    """Separate actor and critic MLPs over a flat observation, with (factorized) categorical actions.
+
+    `action_nvec=(n,)` is one categorical over n actions (a `Discrete(n)` space) and actions are
+    int64 of shape `(B,)`; `action_nvec=(n_1, ..., n_k)` with k > 1 is k independent categoricals
+    (a `MultiDiscrete` space) and actions are int64 of shape `(B, k)`.
+    """
+
+    def __init__(
+        self,
+        obs_dim: int,
+        action_nvec: tuple[int, ...],
+        hidden_sizes: tuple[int, ...] = (256, 256),
+        activation: str = "tanh",
+    ):
+        super().__init__()
+        errors = _check_architecture(obs_dim, action_nvec, hidden_sizes, activation)
+        if errors:
+            raise ValueError("invalid ActorCritic architecture: " + "; ".join(errors))
+        self.obs_dim = int(obs_dim)
+        self.action_nvec = tuple(int(n) for n in action_nvec)
+        self.hidden_sizes = tuple(int(h) for h in hidden_sizes)
+        self.activation = activation
+        # A single factor is a Discrete space: its actions carry no factor axis.
+        self.is_multi_discrete = len(self.action_nvec) > 1
+
+        # Separate networks, no shared trunk (CleanRL's choice and RLlib's `vf_share_layers=False`),
+        # so the value loss cannot pull the policy's features around. The small policy-head gain
+        # (0.01) starts the policy near uniform; the value head starts at unit scale.
+        self.critic = _mlp(self.obs_dim, self.hidden_sizes, 1, activation, out_std=1.0)
+        self.actor = _mlp(self.obs_dim, self.hidden_sizes, sum(self.action_nvec), activation, out_std=0.01)
+
+    # --- construction --------------------------------------------------------------------------
+
+    @classmethod
+    def from_spaces(
+        cls,
+        observation_space: spaces.Space,
+        action_space: spaces.Space,
+        hidden_sizes: tuple[int, ...] = (256, 256),
+        activation: str = "tanh",
+    ) -> "ActorCritic":
+        """Build the network for a gymnasium 1-D `Box` observation and `Discrete`/`MultiDiscrete` action.
+
+        A `MultiDiscrete` with a single factor is indistinguishable from `Discrete` here: its
+        actions come out with shape `(B,)`, so give such a game a `Discrete` space instead.
+        """
+        if not isinstance(observation_space, spaces.Box) or len(observation_space.shape) != 1:
+            raise ValueError(f"observation space must be a 1-D gymnasium Box, got {observation_space!r}")
+        if isinstance(action_space, spaces.Discrete):
+            if int(action_space.start) != 0:
+                raise ValueError(f"Discrete action space must start at 0, got {action_space!r}")
+            action_nvec: tuple[int, ...] = (int(action_space.n),)
+        elif isinstance(action_space, spaces.MultiDiscrete):
+            nvec = np.asarray(action_space.nvec)
+            if nvec.ndim != 1:
+                raise ValueError(f"MultiDiscrete action space must be 1-D, got {action_space!r}")
+            if np.any(np.asarray(getattr(action_space, "start", 0)) != 0):  # `start` is new in gymnasium 1.0
+                raise ValueError(f"MultiDiscrete action space must start at 0, got {action_space!r}")
+            action_nvec = tuple(int(n) for n in nvec)
+        else:
+            raise ValueError(f"action space must be a gymnasium Discrete or MultiDiscrete, got {action_space!r}")
+        return cls(int(observation_space.shape[0]), action_nvec, tuple(hidden_sizes), activation)
+
+    @property
+    def architecture(self) -> dict[str, Any]:
+        """What `from_architecture` needs to rebuild this network (JSON-able; stored in checkpoints)."""
+        return {
+            "obs_dim": self.obs_dim,
+            "action_nvec": list(self.action_nvec),
+            "hidden_sizes": list(self.hidden_sizes),
+            "activation": self.activation,
+        }
+
+    @classmethod
+    def from_architecture(cls, architecture: Mapping[str, Any]) -> "ActorCritic":
+        """Rebuild a (freshly initialized) network from an `architecture` dict; ValueError if malformed."""
+        if not isinstance(architecture, Mapping):
+            raise ValueError(f"architecture must be a dict, got {type(architecture).__name__}")
+        missing = [k for k in _ARCHITECTURE_KEYS if k not in architecture]
+        unknown = sorted(set(architecture) - set(_ARCHITECTURE_KEYS))
+        if missing or unknown:
+            raise ValueError(f"architecture has missing keys {missing} and unknown keys {unknown}")
+        return cls(
+            architecture["obs_dim"],
+            architecture["action_nvec"],
+            architecture["hidden_sizes"],
+            architecture["activation"],
+        )
+
+    # --- the distribution ----------------------------------------------------------------------
+
+    def _as_obs(self, obs: Tensor | np.ndarray) -> Tensor:
+        # Zero-copy for float32 arrays already on the model's device (numpy from the envs included).
+        return torch.as_tensor(obs, dtype=torch.float32, device=self.critic[0].weight.device)
+
+    def _factor_log_probs(self, obs: Tensor) -> tuple[Tensor, ...]:
+        """Normalized log-probabilities, one `(B, n_i)` tensor per action factor."""
+        logits = self.actor(obs)
+        return tuple(torch.log_softmax(l, dim=-1) for l in logits.split(self.action_nvec, dim=-1))
+
+    def _sample(self, factor_log_probs: tuple[Tensor, ...], generator: torch.Generator | None) -> Tensor:
+        # One multinomial draw per factor from the caller's generator, so rollouts replay exactly.
+        samples = [torch.multinomial(lp.exp(), 1, generator=generator) for lp in factor_log_probs]
+        action = torch.cat(samples, dim=-1)  # (B, k)
+        return action if self.is_multi_discrete else action.squeeze(-1)
+
+    def _log_prob(self, factor_log_probs: tuple[Tensor, ...], action: Tensor) -> Tensor:
+        """log pi(a|s) of a `(B,)` or `(B, k)` action: the sum of its factors' log-probabilities."""
+        action = action.long()
+        columns = action.unsqueeze(-1) if not self.is_multi_discrete else action
+        if columns.dim() != 2 or columns.shape[-1] != len(self.action_nvec):
+            expected = f"(B, {len(self.action_nvec)})" if self.is_multi_discrete else "(B,)"
+            raise ValueError(f"actions must have shape {expected}, got {tuple(action.shape)}")
+        return sum(lp.gather(-1, columns[:, i : i + 1]).squeeze(-1) for i, lp in enumerate(factor_log_probs))
+
+    @staticmethod
+    def _entropy(factor_log_probs: tuple[Tensor, ...]) -> Tensor:
+        """Entropy of the product distribution: the sum of the factors' entropies."""
+        return sum(-(lp.exp() * lp).sum(-1) for lp in factor_log_probs)
+
+    # --- CleanRL's interface -------------------------------------------------------------------
+
+    def get_value(self, obs: Tensor) -> Tensor:
+        """V(s), shape `(B,)`."""
+        return self.critic(self._as_obs(obs)).squeeze(-1)
+
+    def get_action_and_value(
+        self,
+        obs: Tensor,
+        action: Tensor | None = None,
+        generator: torch.Generator | None = None,
+    ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """(action, log pi(action|s), entropy, V(s)); samples an action from `generator` if none is given."""
+        obs = self._as_obs(obs)
+        factor_log_probs = self._factor_log_probs(obs)
+        if action is None:
+            action = self._sample(factor_log_probs, generator)
+        logprob = self._log_prob(factor_log_probs, action)
+        entropy = self._entropy(factor_log_probs)
+        return action, logprob, entropy, self.critic(obs).squeeze(-1)
+
+    @torch.no_grad()
+    def act(self, obs: Tensor | np.ndarray, generator: torch.Generator | None = None) -> tuple[Tensor, Tensor, Tensor]:
+        """Rollout step without autograd or entropy: (action, log pi(action|s), V(s))."""
+        obs = self._as_obs(obs)
+        factor_log_probs = self._factor_log_probs(obs)
+        action = self._sample(factor_log_probs, generator)
+        return action, self._log_prob(factor_log_probs, action), self.critic(obs).squeeze(-1)
