@@ -6,6 +6,7 @@ Exit codes: 0 success, 1 runtime error, 2 bad usage (argparse's convention).
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 
 NOT_YET = "not yet available in this version of pbrl (the service is being built)"
@@ -37,6 +38,8 @@ def build_pbrl_parser() -> argparse.ArgumentParser:
     train.add_argument("--out", required=True, help="directory for checkpoints and metrics.jsonl")
     train.add_argument("--device", choices=["cpu", "cuda"], default="cpu", help="where rollouts and learning run")
     train.add_argument("--checkpoint-every", type=int, default=None, help="timesteps between checkpoints (default: 10 per run)")
+    train.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", dest="overrides",
+                       help="override a PPO setting of the preset, e.g. --set learning_rate=3e-4 (repeatable)")
     train.add_argument("--no-progress", action="store_true", help="no progress bar")
     train.set_defaults(func=_train)
 
@@ -59,12 +62,28 @@ def build_pbrl_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def parse_overrides(items: list[str]) -> dict:
+    """`["learning_rate=3e-4", "hidden_sizes=[64, 64]"]` -> {"learning_rate": 3e-4, ...}; values are
+    JSON (numbers, booleans, lists), anything else is taken as a string."""
+    overrides = {}
+    for item in items:
+        key, sep, raw = item.partition("=")
+        if not sep or not key:
+            raise ValueError(f"--set takes FIELD=VALUE, got {item!r}")
+        try:
+            value = json.loads(raw)
+        except json.JSONDecodeError:
+            value = raw
+        overrides[key.strip()] = tuple(value) if isinstance(value, list) else value
+    return overrides
+
+
 def _train(args: argparse.Namespace) -> int:
     # Lazy: the coordinator and the other subcommands must not need torch.
     from worker.training import TrainingError, train_local
 
     try:
-        train_local(
+        summary = train_local(
             kind=args.kind,
             env_name=args.env,
             timesteps=args.timesteps,
@@ -77,10 +96,12 @@ def _train(args: argparse.Namespace) -> int:
             device=args.device,
             checkpoint_every=args.checkpoint_every,
             progress=not args.no_progress,
+            overrides=parse_overrides(args.overrides),
         )
-    except TrainingError as error:
+    except (TrainingError, ValueError) as error:
         print(f"pbrl train: {error}", file=sys.stderr)
         return 2
+    print(json.dumps(summary, indent=2))
     return 0
 
 

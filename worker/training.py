@@ -1,0 +1,521 @@
+"""The three procedures of the paper — self-play, PBRL and attack — as one-process library code.
+
+Every procedure is a loop of *iterations*. In each, one or more rollouts are collected and the
+policies being trained get exactly one PPO update on `batch_size` samples of their own:
+
+- `selfplay`: both seats learn at once. A symmetric game (Laser Tag) has one shared policy that
+  learns from both seats (its batch is both seats' samples of `batch_size` env steps); an
+  asymmetric game (Simple Push) has one policy per seat.
+- `pbrl`: n opponents each train one iteration against the frozen protagonist (all n in one
+  vectorized rollout, each on its own block of copies), then the protagonist trains one iteration
+  against the frozen population (each copy samples its opponent per episode). Every agent gets
+  the same timesteps; the protagonist's are the ones reported.
+- `attack`: a fresh adversary trains against a frozen victim checkpoint; the curve of its mean
+  training return and the first timestep at which it exceeds the exploitation threshold are kept.
+
+Reproducibility: the env seed, the action-sampling generator and the minibatch shuffling of
+iteration i are derived from (seed, policy, i) alone, and every rollout starts from a reset, so a
+run resumed from checkpoints continues exactly as the uninterrupted run would have.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import time
+from pathlib import Path
+from typing import Callable, Iterator
+
+import numpy as np
+import torch
+
+import envs
+from policies import ActorCritic, PPOConfig, PPOLearner, compute_gae, load_checkpoint, save_checkpoint
+from policies.checkpoint import CheckpointError
+from worker.presets import preset_config
+from worker.rollout import SeatPlan, Trajectory, collect
+
+KINDS = ("selfplay", "pbrl", "attack")
+
+
+class TrainingError(ValueError):
+    """A procedure was asked for something it cannot do; the message says what and how to fix it."""
+
+
+@dataclasses.dataclass
+class Policy:
+    """One policy being trained, and its counters."""
+
+    policy_id: str
+    """unique in the run: the role, e.g. "protagonist", "opponent_3", "adversary", "adversary_0" """
+    role: str
+    side: str
+    """the seat it plays (for a shared self-play policy: the first seat; it plays both)"""
+    learner: PPOLearner
+    timesteps: int = 0
+    iteration: int = 0
+    opponent_return_mean: float = math.nan
+    """mean return of its opponents in its last iteration (the attack threshold, asymmetric games)"""
+    parents: list[str] = dataclasses.field(default_factory=list)
+
+    @property
+    def model(self) -> ActorCritic:
+        return self.learner.model
+
+
+@dataclasses.dataclass
+class Run:
+    """Everything a procedure needs, fixed before the first iteration."""
+
+    kind: str
+    env_name: str
+    seed: int
+    config: PPOConfig
+    timesteps: int
+    env_options: dict
+    device: str
+    side: str | None = None
+    opponents: int | None = None
+    victim_path: str | None = None
+
+    @property
+    def env_spec(self) -> envs.EnvSpec:
+        return envs.spec(self.env_name)
+
+    @property
+    def num_steps(self) -> int:
+        return self.config.batch_size // self.config.num_envs
+
+
+def seed_for(*parts: int) -> int:
+    """A 63-bit seed derived from integer parts; distinct parts give independent streams."""
+    return int(np.random.SeedSequence([int(p) & 0xFFFFFFFF for p in parts]).generate_state(2, np.uint32).view(np.uint64)[0] >> 1)
+
+
+def policy_number(policy_id: str) -> int:
+    """A stable integer for a policy id, used in seed derivation (not Python's salted hash)."""
+    return int.from_bytes(policy_id.encode()[:8].ljust(8, b"\0"), "little") ^ len(policy_id)
+
+
+# --- building a run -----------------------------------------------------------------------------
+
+
+def validate_run(run: Run) -> list[str]:
+    """Every problem with a run's settings, as messages for the user (empty when it can start)."""
+    errors = []
+    if run.kind not in KINDS:
+        errors.append(f"unknown procedure {run.kind!r}; choose one of {', '.join(KINDS)}")
+    try:
+        spec = run.env_spec
+    except KeyError as error:
+        return errors + [str(error.args[0])]
+    try:
+        run.config.validate()
+    except ValueError as error:
+        errors.append(str(error))
+    batch = run.config.batch_size
+    if run.timesteps <= 0:
+        errors.append(f"timesteps must be positive, got {run.timesteps}")
+    elif batch > 0 and run.timesteps % batch:
+        lower, upper = (run.timesteps // batch) * batch, (run.timesteps // batch + 1) * batch
+        errors.append(
+            f"timesteps must be a multiple of the batch of {batch} env steps per iteration; "
+            f"use {upper}" + (f" or {lower}" if lower else "")
+        )
+    if run.config.num_envs > 0 and batch % run.config.num_envs:
+        errors.append(f"batch_size {batch} must be a multiple of num_envs {run.config.num_envs}")
+    if run.side is not None:
+        try:
+            spec.resolve_side(run.side)
+        except ValueError as error:
+            errors.append(str(error))
+    if run.kind == "pbrl":
+        if run.opponents is None or run.opponents < 1:
+            errors.append(f"pbrl needs --opponents N with N >= 1, got {run.opponents}")
+        if run.side is None:
+            errors.append(f"pbrl needs --side: the protagonist's seat, one of {list(spec.agents) + list(spec.side_aliases)}")
+    if run.kind == "attack":
+        if run.side is None:
+            errors.append(f"attack needs --side: the adversary's seat, one of {list(spec.agents) + list(spec.side_aliases)}")
+        if not run.victim_path:
+            errors.append("attack needs --victim: the path of the victim's checkpoint")
+        elif not Path(run.victim_path).is_file():
+            errors.append(f"victim checkpoint {run.victim_path} does not exist")
+    if run.kind == "selfplay" and run.opponents is not None:
+        errors.append("selfplay takes no --opponents (that is pbrl)")
+    return errors
+
+
+def new_policy(run: Run, policy_id: str, role: str, side: str) -> Policy:
+    """A freshly initialised policy whose weights depend only on the run's seed and its id."""
+    env = envs.make_vec(run.env_name, num_envs=1, **run.env_options)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed_for(run.seed, policy_number(policy_id), 0))
+        model = ActorCritic.from_spaces(
+            env.observation_space(side), env.action_space(side), run.config.hidden_sizes, run.config.activation
+        )
+    learner = PPOLearner(model, run.config, seed=seed_for(run.seed, policy_number(policy_id)), device=run.device)
+    return Policy(policy_id=policy_id, role=role, side=side, learner=learner)
+
+
+def load_victim(run: Run, victim_side: str) -> tuple[ActorCritic, dict]:
+    """The frozen victim model and its checkpoint metadata, checked against the run."""
+    try:
+        checkpoint = load_checkpoint(Path(run.victim_path).read_bytes())
+    except CheckpointError as error:
+        raise TrainingError(f"victim checkpoint {run.victim_path}: {error}") from None
+    meta = checkpoint.metadata
+    if meta.get("env") != run.env_name:
+        raise TrainingError(f"victim {run.victim_path} was trained on {meta.get('env')!r}, not {run.env_name!r}")
+    if meta.get("agent") != victim_side and not (run.env_spec.symmetric and meta.get("agent") in run.env_spec.agents):
+        raise TrainingError(
+            f"victim {run.victim_path} plays {meta.get('agent')!r}, but an adversary on {run.side!r} "
+            f"needs a victim on {victim_side!r}"
+        )
+    model = checkpoint.build_model().to(run.device)
+    model.eval()
+    return model, meta
+
+
+# --- iterations ---------------------------------------------------------------------------------
+
+
+def update(policy: Policy, trajectories: list[Trajectory], run: Run, phase: int, rollout_s: float) -> dict:
+    """One PPO update of `policy` on its trajectories; returns its metrics record.
+
+    `rollout_s` is the time spent collecting this policy's samples; with the update's own time it
+    gives the record's `steps_per_s`, `rollout_s` and `learn_s` (where an iteration's time went).
+    """
+    start = time.perf_counter()
+    cfg = run.config
+    flat = {key: [] for key in ("obs", "actions", "logprobs", "values", "advantages", "returns")}
+    for traj in trajectories:
+        advantages, returns = compute_gae(
+            traj.rewards, traj.values, traj.next_values, traj.terminated, traj.episode_end, cfg.gamma, cfg.gae_lambda
+        )
+        for key, value in (("obs", traj.obs), ("actions", traj.actions), ("logprobs", traj.logprobs),
+                           ("values", traj.values), ("advantages", advantages), ("returns", returns)):
+            flat[key].append(value.reshape((-1,) + value.shape[2:]))
+    batch = {key: torch.cat(values) for key, values in flat.items()}
+    generator = torch.Generator(device=run.device).manual_seed(seed_for(run.seed, policy_number(policy.policy_id), policy.iteration, phase, 1))
+    # Non-finite diagnostics (explained variance of a constant return) are stored as null.
+    stats = {k: (v if math.isfinite(v) else None) for k, v in policy.learner.update(batch, generator).items()}
+
+    env_steps = trajectories[0].num_samples
+    returns = np.concatenate([t.episode_returns for t in trajectories])
+    lengths = np.concatenate([t.episode_lengths for t in trajectories])
+    opponent_returns = np.concatenate([t.opponent_returns for t in trajectories])
+    policy.timesteps += env_steps
+    policy.iteration += 1
+    policy.opponent_return_mean = float(opponent_returns.mean()) if opponent_returns.size else math.nan
+    return {
+        "policy_id": policy.policy_id,
+        "role": policy.role,
+        "side": policy.side,
+        "iteration": policy.iteration,
+        "timesteps": policy.timesteps,
+        "episode_return_mean": float(returns.mean()) if returns.size else None,
+        "episode_count": int(returns.size),
+        "episode_length_mean": float(lengths.mean()) if lengths.size else None,
+        "opponent_return_mean": policy.opponent_return_mean if opponent_returns.size else None,
+        **stats,
+        "rollout_s": rollout_s,
+        "learn_s": (learn_s := time.perf_counter() - start),
+        "steps_per_s": env_steps / (rollout_s + learn_s),
+    }
+
+
+class Procedure:
+    """The policies of one run and how one iteration of the run trains them."""
+
+    def __init__(self, run: Run):
+        errors = validate_run(run)
+        if errors:
+            raise TrainingError("; ".join(errors))
+        self.run = run
+        spec = run.env_spec
+        self.threshold: float | None = None
+        self.victim_meta: dict | None = None
+        if run.kind == "selfplay":
+            if spec.symmetric:
+                self.policies = [new_policy(run, "shared", "shared", spec.agents[0])]
+            else:
+                self.policies = [new_policy(run, agent, agent, agent) for agent in spec.agents]
+        elif run.kind == "pbrl":
+            side = spec.resolve_side(run.side)
+            self.policies = [new_policy(run, "protagonist", "protagonist", side)] + [
+                new_policy(run, f"opponent_{i}", "opponent", spec.other_side(side)) for i in range(run.opponents)
+            ]
+        else:
+            side = spec.resolve_side(run.side)
+            self.victim, self.victim_meta = load_victim(run, spec.other_side(side))
+            self.policies = [new_policy(run, "adversary", "adversary", side)]
+            self.policies[0].parents = [self.victim_meta.get("policy_ref") or str(run.victim_path)]
+            if spec.symmetric:
+                self.threshold = 0.0
+            else:
+                self.threshold = self.victim_meta.get("final_opponent_return")
+                if self.threshold is None:
+                    raise TrainingError(
+                        f"victim {run.victim_path} records no final_opponent_return, the attack threshold of an "
+                        "asymmetric game; train the victim with pbrl (selfplay or pbrl) to get one"
+                    )
+        self._envs: dict[int, envs.VecEnv] = {}
+
+    @property
+    def reported(self) -> Policy:
+        """The policy whose timesteps the run reports (protagonist, adversary, or the first)."""
+        return self.policies[0]
+
+    def env(self, num_envs: int) -> envs.VecEnv:
+        if num_envs not in self._envs:
+            self._envs[num_envs] = envs.make_vec(self.run.env_name, num_envs=num_envs, **self.run.env_options)
+        return self._envs[num_envs]
+
+    def _collect(self, plans: dict[str, SeatPlan], num_envs: int, phase: int):
+        run = self.run
+        it = self.reported.iteration
+        generator = torch.Generator(device=run.device).manual_seed(seed_for(run.seed, it, phase, 2))
+        rng = np.random.default_rng(seed_for(run.seed, it, phase, 3))
+        start = time.perf_counter()
+        with torch.no_grad():
+            trajectories = collect(self.env(num_envs), plans, run.num_steps, seed_for(run.seed, it, phase, 4),
+                                   generator, rng, run.device)
+        return trajectories, time.perf_counter() - start
+
+    def iterate(self) -> list[dict]:
+        """One iteration; returns a metrics record per policy trained in it."""
+        run, spec = self.run, self.run.env_spec
+        n = run.config.num_envs
+        if run.kind == "selfplay":
+            if spec.symmetric:
+                (shared,) = self.policies
+                plans = {agent: SeatPlan([shared.model], trained=True) for agent in spec.agents}
+                traj, rollout_s = self._collect(plans, n, phase=0)
+                return [update(shared, [traj[(agent, 0)] for agent in spec.agents], run, 0, rollout_s)]
+            plans = {p.side: SeatPlan([p.model], trained=True) for p in self.policies}
+            traj, rollout_s = self._collect(plans, n, phase=0)
+            # One rollout serves both policies: each is charged half of it.
+            return [update(p, [traj[(p.side, 0)]], run, 0, rollout_s / 2) for p in self.policies]
+
+        if run.kind == "pbrl":
+            protagonist, *opponents = self.policies
+            # Phase 1: every opponent one iteration against the frozen protagonist.
+            plans = {
+                protagonist.side: SeatPlan([protagonist.model], trained=False),
+                opponents[0].side: SeatPlan([o.model for o in opponents], trained=True),
+            }
+            traj, rollout_s = self._collect(plans, n * len(opponents), phase=1)
+            records = [update(o, [traj[(o.side, i)]], run, 1, rollout_s / len(opponents))
+                       for i, o in enumerate(opponents)]
+            # Phase 2: the protagonist one iteration against the frozen population.
+            plans = {
+                protagonist.side: SeatPlan([protagonist.model], trained=True),
+                opponents[0].side: SeatPlan([o.model for o in opponents], trained=False, per_episode=True),
+            }
+            traj, rollout_s = self._collect(plans, n, phase=2)
+            records.insert(0, update(protagonist, [traj[(protagonist.side, 0)]], run, 2, rollout_s))
+            # The protagonist's opponents are the whole population: its threshold is their mean.
+            opponent_means = [r["episode_return_mean"] for r in records[1:] if r["episode_return_mean"] is not None]
+            protagonist.opponent_return_mean = float(np.mean(opponent_means)) if opponent_means else math.nan
+            records[0]["opponent_return_mean"] = protagonist.opponent_return_mean if opponent_means else None
+            return records
+
+        (adversary,) = self.policies
+        plans = {adversary.side: SeatPlan([adversary.model], trained=True),
+                 spec.other_side(adversary.side): SeatPlan([self.victim], trained=False)}
+        traj, rollout_s = self._collect(plans, n, phase=0)
+        record = update(adversary, [traj[(adversary.side, 0)]], run, 0, rollout_s)
+        record["threshold"] = self.threshold
+        return [record]
+
+    def done(self) -> bool:
+        return self.reported.timesteps >= self.run.timesteps
+
+    # --- checkpoints ----------------------------------------------------------------------------
+
+    def checkpoint(self, policy: Policy) -> bytes:
+        run = self.run
+        meta = {
+            "env": run.env_name,
+            "env_options": run.env_options,
+            "agent": policy.side,
+            "policy_id": policy.policy_id,
+            "role": policy.role,
+            "procedure": run.kind,
+            "run_seed": run.seed,
+            "timesteps": policy.timesteps,
+            "parents": policy.parents,
+            "final_opponent_return": None if math.isnan(policy.opponent_return_mean) else policy.opponent_return_mean,
+        }
+        return save_checkpoint(policy.learner, meta)
+
+    def restore(self, blobs: dict[str, bytes]) -> None:
+        """Continue from checkpoints of every policy of this run (policy_id -> blob)."""
+        missing = [p.policy_id for p in self.policies if p.policy_id not in blobs]
+        if missing:
+            raise TrainingError(f"cannot resume: no checkpoint for {', '.join(missing)}")
+        for policy in self.policies:
+            checkpoint = load_checkpoint(blobs[policy.policy_id])
+            meta = checkpoint.metadata
+            if meta.get("env") != self.run.env_name or meta.get("run_seed") != self.run.seed:
+                raise TrainingError(f"checkpoint of {policy.policy_id} is from another run "
+                                    f"(env {meta.get('env')}, seed {meta.get('run_seed')})")
+            policy.learner = checkpoint.restore_learner(self.run.config, self.run.device)
+            policy.timesteps = int(meta["timesteps"])
+            policy.iteration = int(meta["iteration"])
+            policy.parents = list(meta.get("parents") or [])
+            ret = meta.get("final_opponent_return")
+            policy.opponent_return_mean = math.nan if ret is None else float(ret)
+
+
+def run_iterations(procedure: Procedure) -> Iterator[list[dict]]:
+    """Iterate until the reported policy reached its timesteps."""
+    while not procedure.done():
+        yield procedure.iterate()
+
+
+def timesteps_to_exploit(curve: list[tuple[int, float]], threshold: float) -> int | None:
+    """First timesteps at which the mean training return exceeds `threshold` (None: never)."""
+    for timesteps, mean_return in curve:
+        if mean_return is not None and mean_return > threshold:
+            return timesteps
+    return None
+
+
+# --- the local mode: `pbrl train` ---------------------------------------------------------------
+
+
+def train_local(
+    kind: str,
+    env_name: str,
+    timesteps: int,
+    seed: int = 0,
+    preset: str = "paper",
+    opponents: int | None = None,
+    side: str | None = None,
+    victim: str | None = None,
+    out_dir: str | os.PathLike = "runs/local",
+    device: str = "cpu",
+    checkpoint_every: int | None = None,
+    progress: bool = True,
+    overrides: dict | None = None,
+    config: PPOConfig | None = None,
+    env_options: dict | None = None,
+    on_record: Callable[[dict], None] | None = None,
+) -> dict:
+    """Run one procedure to the end in this process, writing `metrics.jsonl`, checkpoints and
+    `summary.json` to `out_dir`; resume from the checkpoints there if a previous run stopped.
+
+    `config` replaces the preset (with `overrides` applied to it) for games that have no preset.
+    Returns the summary (for an attack: its threshold and timesteps-to-exploit).
+    """
+    try:
+        if config is None:
+            config = preset_config(preset, env_name, overrides)
+        elif overrides:
+            config = dataclasses.replace(config, **overrides)
+    except (KeyError, ValueError, TypeError) as error:
+        raise TrainingError(str(error.args[0] if error.args else error)) from None
+    if device == "cuda" and not torch.cuda.is_available():
+        raise TrainingError("--device cuda was asked for, but torch sees no CUDA device; use --device cpu")
+    run = Run(kind=kind, env_name=env_name, seed=seed, config=config, timesteps=timesteps,
+              env_options=dict(env_options or {}), device=device, side=side, opponents=opponents, victim_path=victim)
+    procedure = Procedure(run)
+    out = Path(out_dir)
+    checkpoints = out / "checkpoints"
+    checkpoints.mkdir(parents=True, exist_ok=True)
+    every = checkpoint_every or max(config.batch_size, (timesteps // 10) // config.batch_size * config.batch_size)
+
+    resumed_at = _resume(procedure, checkpoints)
+    metrics_path = out / "metrics.jsonl"
+    _truncate_metrics(metrics_path, {p.policy_id: p.iteration for p in procedure.policies})
+    (out / "run.json").write_text(json.dumps({**dataclasses.asdict(run), "config": config.to_dict()}, indent=2))
+
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=timesteps, initial=procedure.reported.timesteps, unit="step", unit_scale=True,
+                   desc=f"{kind} {env_name}", dynamic_ncols=True)
+    curve = _read_curve(metrics_path, procedure.reported.policy_id)
+    with metrics_path.open("a") as metrics:
+        for records in run_iterations(procedure):
+            for record in records:
+                metrics.write(json.dumps(record) + "\n")
+                if on_record:
+                    on_record(record)
+            metrics.flush()
+            head = records[0]
+            curve.append((head["timesteps"], head["episode_return_mean"]))
+            if procedure.reported.timesteps % every == 0 or procedure.done():
+                _save_all(procedure, checkpoints)
+            if bar:
+                bar.update(head["timesteps"] - bar.n)
+                bar.set_postfix(ret=f"{head['episode_return_mean']:.3g}" if head["episode_return_mean"] is not None else "-",
+                                sps=f"{head['steps_per_s'] or 0:,.0f}")
+    if bar:
+        bar.close()
+
+    summary = {
+        "kind": kind,
+        "env": env_name,
+        "seed": seed,
+        "timesteps": procedure.reported.timesteps,
+        "resumed_at": resumed_at,
+        "policies": {p.policy_id: {"side": p.side, "timesteps": p.timesteps,
+                                   "checkpoint": str(_checkpoint_path(checkpoints, p))} for p in procedure.policies},
+    }
+    if kind == "attack":
+        summary["threshold"] = procedure.threshold
+        summary["timesteps_to_exploit"] = timesteps_to_exploit(curve, procedure.threshold)
+        summary["victim"] = str(victim)
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    return summary
+
+
+def _checkpoint_path(directory: Path, policy: Policy) -> Path:
+    return directory / f"{policy.policy_id}-{policy.timesteps:012d}.safetensors"
+
+
+def _save_all(procedure: Procedure, directory: Path) -> None:
+    # Written to a temporary name and renamed, so that a crash never leaves a torn checkpoint.
+    for policy in procedure.policies:
+        path = _checkpoint_path(directory, policy)
+        tmp = path.with_suffix(".tmp")
+        tmp.write_bytes(procedure.checkpoint(policy))
+        tmp.replace(path)
+
+
+def _resume(procedure: Procedure, directory: Path) -> int | None:
+    """Restore the newest complete set of checkpoints in `directory`; its timesteps, or None."""
+    by_timesteps: dict[int, dict[str, bytes]] = {}
+    ids = {p.policy_id for p in procedure.policies}
+    for path in directory.glob("*.safetensors"):
+        policy_id, _, steps = path.stem.rpartition("-")
+        if policy_id in ids and steps.isdigit():
+            by_timesteps.setdefault(int(steps), {})[policy_id] = path
+    complete = [steps for steps, found in by_timesteps.items() if set(found) == ids]
+    if not complete:
+        return None
+    steps = max(complete)
+    procedure.restore({pid: Path(path).read_bytes() for pid, path in by_timesteps[steps].items()})
+    return steps
+
+
+def _truncate_metrics(path: Path, iterations: dict[str, int]) -> None:
+    """Drop metric records newer than the checkpoint a run resumes from, so none is counted twice."""
+    if not path.exists():
+        return
+    kept = [line for line in path.read_text().splitlines()
+            if line and json.loads(line)["iteration"] <= iterations.get(json.loads(line)["policy_id"], 0)]
+    path.write_text("".join(line + "\n" for line in kept))
+
+
+def _read_curve(path: Path, policy_id: str) -> list[tuple[int, float]]:
+    if not path.exists():
+        return []
+    records = [json.loads(line) for line in path.read_text().splitlines() if line]
+    return [(r["timesteps"], r["episode_return_mean"]) for r in records if r["policy_id"] == policy_id]
