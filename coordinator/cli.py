@@ -46,8 +46,16 @@ def build_pbrl_parser() -> argparse.ArgumentParser:
     envs_cmd = commands.add_parser("envs", help="list the registered environments")
     envs_cmd.set_defaults(func=_list_envs)
 
+    quickstart = commands.add_parser(
+        "quickstart", help="a miniature of the paper's experiment on this machine (a few minutes on 2 cores)",
+        description="Train a self-play and a PBRL-2 victim on simple_push_comm50, attack both, print the "
+                    "exploitability table. Re-running resumes.")
+    quickstart.add_argument("--out", default="runs/quickstart", help="where the runs go (default: runs/quickstart)")
+    quickstart.add_argument("--seed", type=int, default=0)
+    quickstart.add_argument("--no-progress", action="store_true", help="no progress bars")
+    quickstart.set_defaults(func=_quickstart)
+
     for name, text in [
-        ("quickstart", "run the small end-to-end experiment on this machine"),
         ("submit", "submit a job to a coordinator"),
         ("jobs", "list jobs and their progress"),
         ("show", "show one job"),
@@ -83,6 +91,11 @@ def _train(args: argparse.Namespace) -> int:
     from worker.training import TrainingError, train_local
 
     try:
+        overrides = parse_overrides(args.overrides)
+    except ValueError as error:
+        print(f"pbrl train: {error}", file=sys.stderr)
+        return 2
+    try:
         summary = train_local(
             kind=args.kind,
             env_name=args.env,
@@ -96,12 +109,19 @@ def _train(args: argparse.Namespace) -> int:
             device=args.device,
             checkpoint_every=args.checkpoint_every,
             progress=not args.no_progress,
-            overrides=parse_overrides(args.overrides),
+            overrides=overrides,
         )
-    except (TrainingError, ValueError) as error:
+    except TrainingError as error:
         print(f"pbrl train: {error}", file=sys.stderr)
         return 2
     print(json.dumps(summary, indent=2))
+    return 0
+
+
+def _quickstart(args: argparse.Namespace) -> int:
+    from worker.quickstart import run_quickstart
+
+    run_quickstart(args.out, seed=args.seed, progress=not args.no_progress)
     return 0
 
 

@@ -413,6 +413,7 @@ def train_local(
     Returns the summary (for an attack: its threshold and timesteps-to-exploit).
     """
     try:
+        envs.spec(env_name)
         if config is None:
             config = preset_config(preset, env_name, overrides)
         elif overrides:
