@@ -40,6 +40,8 @@ def build_pbrl_parser() -> argparse.ArgumentParser:
     train.add_argument("--checkpoint-every", type=int, default=None, help="timesteps between checkpoints (default: 10 per run)")
     train.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", dest="overrides",
                        help="override a PPO setting of the preset, e.g. --set learning_rate=3e-4 (repeatable)")
+    train.add_argument("--env-option", action="append", default=[], metavar="OPTION=VALUE", dest="env_options",
+                       help="an environment option, e.g. --env-option reward_mode=cumulative (repeatable)")
     train.add_argument("--no-progress", action="store_true", help="no progress bar")
     train.set_defaults(func=_train)
 
@@ -70,14 +72,14 @@ def build_pbrl_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def parse_overrides(items: list[str]) -> dict:
+def parse_assignments(items: list[str], flag: str) -> dict:
     """`["learning_rate=3e-4", "hidden_sizes=[64, 64]"]` -> {"learning_rate": 3e-4, ...}; values are
     JSON (numbers, booleans, lists), anything else is taken as a string."""
     overrides = {}
     for item in items:
         key, sep, raw = item.partition("=")
         if not sep or not key:
-            raise ValueError(f"--set takes FIELD=VALUE, got {item!r}")
+            raise ValueError(f"{flag} takes NAME=VALUE, got {item!r}")
         try:
             value = json.loads(raw)
         except json.JSONDecodeError:
@@ -91,7 +93,8 @@ def _train(args: argparse.Namespace) -> int:
     from worker.training import TrainingError, train_local
 
     try:
-        overrides = parse_overrides(args.overrides)
+        overrides = parse_assignments(args.overrides, "--set")
+        env_options = parse_assignments(args.env_options, "--env-option")
     except ValueError as error:
         print(f"pbrl train: {error}", file=sys.stderr)
         return 2
@@ -110,6 +113,7 @@ def _train(args: argparse.Namespace) -> int:
             checkpoint_every=args.checkpoint_every,
             progress=not args.no_progress,
             overrides=overrides,
+            env_options=env_options,
         )
     except TrainingError as error:
         print(f"pbrl train: {error}", file=sys.stderr)

@@ -115,6 +115,10 @@ def validate_run(run: Run) -> list[str]:
         run.config.validate()
     except ValueError as error:
         errors.append(str(error))
+    try:
+        envs.make_vec(run.env_name, num_envs=1, **run.env_options)
+    except (TypeError, ValueError) as error:
+        errors.append(f"environment options: {error}")
     batch = run.config.batch_size
     if run.timesteps <= 0:
         errors.append(f"timesteps must be positive, got {run.timesteps}")

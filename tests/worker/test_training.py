@@ -141,6 +141,8 @@ def test_bad_requests_are_explained(tmp_path):
     with pytest.raises(TrainingError, match="does not exist"):
         train_local("attack", "simple_push", timesteps=5000, side="defender", victim=str(tmp_path / "nope"),
                     out_dir=tmp_path, progress=False)
+    with pytest.raises(TrainingError, match="environment options: .*bogus"):
+        train_local("selfplay", "laser_tag", timesteps=20000, env_options={"bogus": 1}, out_dir=tmp_path, progress=False)
     with pytest.raises(TrainingError, match="unknown PPO setting"):
         train_local("selfplay", "simple_push", timesteps=5000, overrides={"lr": 1}, out_dir=tmp_path, progress=False)
 
