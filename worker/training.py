@@ -203,7 +203,8 @@ def update(policy: Policy, trajectories: list[Trajectory], run: Run, phase: int,
                            ("values", traj.values), ("advantages", advantages), ("returns", returns)):
             flat[key].append(value.reshape((-1,) + value.shape[2:]))
     batch = {key: torch.cat(values) for key, values in flat.items()}
-    generator = torch.Generator(device=run.device).manual_seed(seed_for(run.seed, policy_number(policy.policy_id), policy.iteration, phase, 1))
+    # The learner shuffles on the CPU whatever the device, so a seed shuffles alike everywhere.
+    generator = torch.Generator().manual_seed(seed_for(run.seed, policy_number(policy.policy_id), policy.iteration, phase, 1))
     # Non-finite diagnostics (explained variance of a constant return) are stored as null.
     stats = {k: (v if math.isfinite(v) else None) for k, v in policy.learner.update(batch, generator).items()}
 

@@ -27,6 +27,7 @@ def test_registry_lists_both_games():
             "simple_push_comm100"} <= set(NAMES)
 
 
+@pytest.mark.filterwarnings("ignore:.*ignores reset options")  # PettingZoo's test probes with a dummy option
 @pytest.mark.parametrize("name", NAMES)
 def test_pettingzoo_parallel_api(name):
     parallel_api_test(envs.make(name), num_cycles=1100)

@@ -1,0 +1,800 @@
+"""The wire protocol: every message that the `pbrl` CLI, the coordinator and the workers exchange,
+and the one encoder (`encode`) and the one decoder (`decode`) for them.
+
+This module owns the message types, the frame format and the limits. It imports only the standard
+library, numpy and msgpack: `worker/` imports it (and nothing else from `coordinator/`), so it
+must never import zmq, torch, sqlalchemy or any other pbrl module. Sockets are the callers'
+business; `encode` and `decode` work on lists of byte buffers, which pyzmq's `send_multipart` and
+`recv_multipart` take and give.
+
+Frame format (protocol version 1)
+---------------------------------
+A message is a list of frames, as ZeroMQ multipart carries it (a ROUTER's identity and empty
+delimiter frames are stripped by the socket code before `decode` and prepended after `encode`):
+
+    frame 0       header, one msgpack map: {"v": 1, "type": "<message class name>", "body": {...}}
+    frames 1..n   raw buffers: the content of every `bytes` and `np.ndarray` value in the body
+
+In the body, every field of the message appears under its name, with nothing missing and nothing
+extra. A value that the message declares as `bytes` is written as the placeholder
+`{"__frame__": i}`, one declared as `np.ndarray` as `{"__frame__": i, "dtype": "float32",
+"shape": [2, 3]}`, where `i` indexes the frame list (so i >= 1). Arrays travel C-ordered and
+little-endian, with a dtype from `ALLOWED_DTYPES` (never `object`), and a frame holds exactly
+`prod(shape) * itemsize` bytes. Every raw frame is referenced exactly once. The sender's arrays
+are not copied when they are already contiguous little-endian (pyzmq's `send_array` idea), and
+decoded arrays are read-only views of the received frames: copy one before changing it.
+
+Fields declared `JsonValue` (specs, results, metadata, metric records) hold JSON-like data only:
+None, bool, int, float, str, lists and maps with str keys. They end up in the database's JSON
+columns, so bytes and arrays are refused there; tuples arrive as lists.
+
+`decode` trusts nothing: it checks the sizes of all frames (`MAX_FRAME_BYTES`,
+`MAX_MESSAGE_BYTES`, `MAX_HEADER_BYTES`, `MAX_RAW_FRAMES`), the version, the type (only the
+classes in `MESSAGE_TYPES`), the exact field names, every value against its declared type, nesting
+depth (`MAX_DEPTH`), frame references, dtypes and shapes. Anything wrong raises `ProtocolError`,
+whose code (an `ErrorCode`) and message say what is wrong; a server answers it with an `Error`
+message and goes on serving. Nothing is ever unpickled. `encode` applies the same checks to what
+it sends, so that a sender's mistake shows up at the sender.
+
+Bump `PROTOCOL_VERSION` for any change to the messages or the frame format: old peers then get a
+clear `bad_version` error instead of a misread message.
+"""
+
+from __future__ import annotations
+
+import math
+import types
+import typing
+from dataclasses import dataclass, fields
+from typing import Any, Sequence, Union
+
+import msgpack
+import numpy as np
+
+PROTOCOL_VERSION = 1
+
+DEFAULT_PORT = 5555
+"""The coordinator's TCP port unless `--bind`/`--host` say otherwise."""
+
+HEARTBEAT_INTERVAL_S = 1.0
+"""Seconds between a worker's heartbeats; any message from a peer also counts as one."""
+
+HEARTBEAT_LIVENESS = 3
+"""Heartbeats a peer may miss before it is presumed dead (zguide's Paranoid Pirate)."""
+
+LEASE_TIMEOUT_S = HEARTBEAT_INTERVAL_S * HEARTBEAT_LIVENESS
+"""Seconds without a heartbeat after which a worker's leases expire."""
+
+RECONNECT_INITIAL_S = 1.0
+"""A worker's first wait before reconnecting to a silent coordinator; doubled after each failure..."""
+
+RECONNECT_MAX_S = 32.0
+"""...up to this many seconds."""
+
+MAX_FRAME_BYTES = 256 * 1024**2
+"""The largest frame accepted. Socket code should also set zmq.MAXMSGSIZE to it, so that an
+oversized frame is refused before it is buffered."""
+
+MAX_MESSAGE_BYTES = 512 * 1024**2
+"""The largest total of all frames of one message."""
+
+MAX_HEADER_BYTES = 8 * 1024**2
+"""The largest header frame. The header is parsed into Python objects, which take several times
+its size, so it is kept much smaller than a raw frame; bulk data belongs in raw frames, and query
+results larger than this must be limited by the server."""
+
+MAX_RAW_FRAMES = 4096
+"""The most raw frames (arrays and blobs) one message may carry."""
+
+MAX_DEPTH = 32
+"""The deepest nesting of lists and maps accepted in a body."""
+
+ALLOWED_DTYPES: dict[str, np.dtype] = {
+    name: np.dtype(name).newbyteorder("<")
+    for name in ("bool", "int8", "int16", "int32", "int64", "uint8", "uint16", "uint32", "uint64",
+                 "float16", "float32", "float64")
+}
+"""dtype name on the wire -> the (little-endian) dtype it stands for."""
+
+_INT_MIN, _INT_MAX = -(2**63), 2**64 - 1  # what msgpack can represent
+_SHOWN_CHARS = 80  # how much of a peer's string an error message quotes
+
+
+# --- errors -------------------------------------------------------------------------------------
+
+
+class ErrorCode:
+    """The codes of `ProtocolError` (and of the `Error` replies made from it)."""
+
+    BAD_FRAMES = "bad_frames"
+    """the frame list itself: not a list of buffers, no header, unreferenced or reused frames"""
+    TOO_LARGE = "too_large"
+    """a frame, the header or the whole message is over its limit, or too many frames"""
+    BAD_MSGPACK = "bad_msgpack"
+    """the header is not one valid msgpack object"""
+    BAD_HEADER = "bad_header"
+    """the header is not a map of exactly "v", "type" and "body" """
+    BAD_VERSION = "bad_version"
+    """the peer speaks another protocol version"""
+    UNKNOWN_TYPE = "unknown_type"
+    """the type is not one of `MESSAGE_TYPES`"""
+    BAD_FIELDS = "bad_fields"
+    """the body's field names are not exactly the message's"""
+    BAD_VALUE = "bad_value"
+    """a value does not have its declared type, or is nested too deep"""
+    BAD_ARRAY = "bad_array"
+    """an array or blob placeholder is malformed: frame index, dtype or shape"""
+
+
+class ProtocolError(ValueError):
+    """A message breaks the protocol; `code` is an `ErrorCode` value, `message` says what is wrong."""
+
+    def __init__(self, code: str, message: str):
+        # Both go to args, so that the exception survives pickling between worker processes.
+        super().__init__(code, message)
+        self.code = code
+        self.message = message
+
+    def __str__(self) -> str:
+        return f"{self.code}: {self.message}"
+
+
+def _show(value: object) -> str:
+    """A peer's value for an error message, cut short: it may be huge or hostile."""
+    text = repr(value)
+    return text if len(text) <= _SHOWN_CHARS else text[:_SHOWN_CHARS] + "..."
+
+
+def _type_name(value: object) -> str:
+    cls = type(value)
+    return cls.__name__ if cls.__module__ == "builtins" else f"{cls.__module__}.{cls.__qualname__}"
+
+
+JsonValue = Any
+"""A JSON-like value: None, bool, int, float, str, list of JsonValue, dict of str -> JsonValue."""
+
+
+# --- messages -----------------------------------------------------------------------------------
+# Direction and answer of each message are in its docstring. Every request to the coordinator is
+# answered by `Reply` or `Error` unless said otherwise. Field types are limited to what the codecs
+# below support: str, int, bool, bytes, np.ndarray, JsonValue, `X | None`, list[X], dict[str, X]
+# and fixed-length tuples (floats travel inside JsonValue; no message has a float field of its own).
+
+# Worker lifecycle (worker <-> coordinator).
+
+
+@dataclass(frozen=True, slots=True)
+class Ready:
+    """worker -> coordinator, first after (re)connecting: registers the worker and its resources."""
+
+    worker_id: str
+    """stable across reconnects of the same `worker join` process, so its leases are recognized"""
+    hostname: str
+    cores: int
+    """CPU cores the worker may use"""
+    device: str
+    """"cpu" or "cuda" """
+    procs: int
+    """learner and rollout processes the worker runs"""
+    data_endpoint: str
+    """where this worker's learners serve `WeightsRequest`s and take `TrajectoryBatch`es (e.g.
+    "tcp://10.0.0.5:5601"); the coordinator passes it on to the rollout workers it assigns"""
+
+
+@dataclass(frozen=True, slots=True)
+class Heartbeat:
+    """worker -> coordinator every `HEARTBEAT_INTERVAL_S`: alive, and still working on these leases.
+    Renews them; the coordinator answers with `TaskRevoked` for any lease it no longer honours."""
+
+    worker_id: str
+    leases: list[tuple[int, int]]
+    """(task_id, lease_epoch) of every task the worker holds"""
+
+
+@dataclass(frozen=True, slots=True)
+class Disconnect:
+    """Either way: the sender is going away (a worker stopping, a coordinator shutting down).
+    Not answered; the receiver forgets the sender's connection, leases expire as usual."""
+
+    reason: str
+
+
+# Tasks (coordinator <-> worker). Every message about a task carries the lease it was produced
+# under; the coordinator discards any whose (task_id, lease_epoch) is no longer the current lease.
+
+
+@dataclass(frozen=True, slots=True)
+class TaskAssigned:
+    """coordinator -> worker: run this task under this lease."""
+
+    task_id: int
+    lease_epoch: int
+    """fencing token: increases each time the task is leased"""
+    job_id: int
+    kind: str
+    """what to run, e.g. "learner" or "rollout" (the coordinator's task kinds)"""
+    spec: dict[str, JsonValue]
+    """everything the task needs: env, PPO settings, policy ids, checkpoint hashes, endpoints"""
+
+
+@dataclass(frozen=True, slots=True)
+class TaskRevoked:
+    """coordinator -> worker: stop this task and drop its lease (the job was cancelled, or the lease
+    expired and the task went elsewhere). Not answered; anything sent later under it is discarded."""
+
+    task_id: int
+    lease_epoch: int
+    reason: str
+
+
+@dataclass(frozen=True, slots=True)
+class TaskDone:
+    """worker -> coordinator: the task finished under this lease."""
+
+    task_id: int
+    lease_epoch: int
+    result: dict[str, JsonValue]
+
+
+@dataclass(frozen=True, slots=True)
+class TaskFailed:
+    """worker -> coordinator: the task failed under this lease."""
+
+    task_id: int
+    lease_epoch: int
+    error: str
+    """what went wrong, for people: it is stored with the task and shown by `pbrl show`"""
+    retryable: bool
+    """False when running it again would fail the same way (bad spec, NaN loss, corrupt victim)"""
+
+
+@dataclass(frozen=True, slots=True)
+class MetricsReport:
+    """worker (learner) -> coordinator: per-iteration training metrics, recorded in the database."""
+
+    task_id: int
+    lease_epoch: int
+    records: list[dict[str, JsonValue]]
+    """one map per iteration: policy_id, iteration, timesteps, episode_return_mean, losses, ..."""
+
+
+# Checkpoints (worker <-> coordinator's store).
+
+
+@dataclass(frozen=True, slots=True)
+class CheckpointUpload:
+    """worker (learner) -> coordinator: store this checkpoint blob and record it."""
+
+    task_id: int
+    lease_epoch: int
+    sha256: str
+    """hex SHA-256 of `blob`; the store checks it before writing anything"""
+    metadata: dict[str, JsonValue]
+    """policy_id, timesteps, iteration, ...: what the database records about it"""
+    blob: bytes
+    """the checkpoint, a safetensors file (see `policies.checkpoint`)"""
+
+
+@dataclass(frozen=True, slots=True)
+class CheckpointRequest:
+    """worker -> coordinator: send me this checkpoint. Answered by `CheckpointData` or `Error`."""
+
+    sha256: str
+
+
+@dataclass(frozen=True, slots=True)
+class CheckpointData:
+    """coordinator -> worker: the blob asked for; the receiver verifies its hash before use."""
+
+    sha256: str
+    blob: bytes
+
+
+# Weights and rollouts (between workers: a learner and the rollout workers serving it).
+
+
+@dataclass(frozen=True, slots=True)
+class WeightsRequest:
+    """rollout worker -> learner: send me this policy's weights. Answered by `Weights` or `Error`."""
+
+    policy_id: str
+    policy_version: int | None
+    """the version wanted, None for the newest; rollout workers ask only when told of a newer one"""
+
+
+@dataclass(frozen=True, slots=True)
+class Weights:
+    """learner -> rollout worker: one version of a policy's weights."""
+
+    policy_id: str
+    policy_version: int
+    """the learner's update count when these weights were taken"""
+    tensors: dict[str, np.ndarray]
+    """parameter name -> array, as in the model's state dict"""
+
+
+@dataclass(frozen=True, slots=True)
+class TrajectoryBatch:
+    """rollout worker -> learner: experience for one policy. Not answered; the learner drops a batch
+    whose (worker_id, sequence) it has seen, so a resent batch is never learned from twice."""
+
+    policy_id: str
+    """the policy the experience is for"""
+    policy_version: int
+    """the weights' version that acted, so the learner can tell stale experience"""
+    worker_id: str
+    sequence: int
+    """increases by one per batch a worker sends"""
+    env_steps: int
+    """the trained policy's environment steps in this batch"""
+    arrays: dict[str, np.ndarray]
+    """name -> array of shape (num_steps, num_envs, ...): obs, actions, logprobs, rewards, ..."""
+
+
+# Client requests (`pbrl` CLI -> coordinator).
+
+
+@dataclass(frozen=True, slots=True)
+class Submit:
+    """Submit a job. Answered by `Reply(ok=True, body={"job_id": id})` or `Error` naming the field."""
+
+    spec: dict[str, JsonValue]
+    """the job spec: "kind" plus the kind's fields, as `pbrl submit` resolved them"""
+
+
+@dataclass(frozen=True, slots=True)
+class Cancel:
+    """Cancel a job and its unfinished children. Answered by `Reply` or `Error`."""
+
+    job_id: int
+
+
+@dataclass(frozen=True, slots=True)
+class Query:
+    """Run a read-only SQL query. Answered by `Reply(ok=True, body={"columns": [...], "rows": [...]})`."""
+
+    sql: str
+
+
+# Generic answers.
+
+
+@dataclass(frozen=True, slots=True)
+class Reply:
+    """The answer to a request."""
+
+    ok: bool
+    body: dict[str, JsonValue]
+    """what the request returns (see each request)"""
+
+
+@dataclass(frozen=True, slots=True)
+class Error:
+    """The answer to a request that could not be served, or to a message that could not be decoded."""
+
+    code: str
+    """an `ErrorCode` value for protocol errors; the server's own codes otherwise"""
+    message: str
+    """what is wrong, for people"""
+
+
+Message = Union[
+    Ready, Heartbeat, Disconnect, TaskAssigned, TaskRevoked, TaskDone, TaskFailed, MetricsReport,
+    CheckpointUpload, CheckpointRequest, CheckpointData, WeightsRequest, Weights, TrajectoryBatch,
+    Submit, Cancel, Query, Reply, Error,
+]
+MESSAGE_TYPES: tuple[type, ...] = typing.get_args(Message)
+
+
+# --- codecs: one per declared field type ---------------------------------------------------------
+# Each codec checks a value against its type on the way out (`to_wire`, building the header body and
+# collecting raw frames) and on the way in (`from_wire`, resolving frame placeholders). `path` names
+# the value in error messages, e.g. "Weights.tensors['w']".
+
+
+class _Encoding:
+    """The raw frames of a message being encoded."""
+
+    def __init__(self) -> None:
+        self.frames: list[memoryview] = []
+        self.total_bytes = 0
+
+    def add(self, buffer: memoryview, path: str) -> int:
+        if buffer.nbytes > MAX_FRAME_BYTES:
+            raise ProtocolError(ErrorCode.TOO_LARGE,
+                                f"{path}: {buffer.nbytes} bytes, over MAX_FRAME_BYTES ({MAX_FRAME_BYTES})")
+        if len(self.frames) >= MAX_RAW_FRAMES:
+            raise ProtocolError(ErrorCode.TOO_LARGE,
+                                f"{path}: more than MAX_RAW_FRAMES ({MAX_RAW_FRAMES}) arrays and blobs")
+        self.total_bytes += buffer.nbytes
+        self.frames.append(buffer)
+        return len(self.frames)  # the header is frame 0
+
+
+class _Decoding:
+    """The raw frames of a message being decoded, and which of them the header used."""
+
+    def __init__(self, frames: list[memoryview]) -> None:
+        self.frames = frames
+        self.used: set[int] = set()
+
+    def take(self, placeholder: object, keys: frozenset[str], path: str) -> memoryview:
+        if not isinstance(placeholder, dict) or placeholder.keys() != keys:
+            raise ProtocolError(ErrorCode.BAD_ARRAY,
+                                f"{path}: expected a frame placeholder with keys {sorted(keys)}, "
+                                f"got {_show(placeholder)}")
+        index = placeholder["__frame__"]
+        if type(index) is not int or not 1 <= index < len(self.frames):
+            raise ProtocolError(ErrorCode.BAD_ARRAY,
+                                f"{path}: frame index {_show(index)} is not one of the raw frames "
+                                f"1..{len(self.frames) - 1}")
+        # A frame may back one value only: otherwise one big frame referenced many times as bytes
+        # would be copied many times over.
+        if index in self.used:
+            raise ProtocolError(ErrorCode.BAD_FRAMES, f"{path}: frame {index} is referenced twice")
+        self.used.add(index)
+        return self.frames[index]
+
+
+class _Codec:
+    def to_wire(self, value: Any, out: _Encoding, path: str, depth: int) -> Any:
+        raise NotImplementedError
+
+    def from_wire(self, value: Any, inp: _Decoding, path: str, depth: int) -> Any:
+        raise NotImplementedError
+
+
+def _mismatch(path: str, expected: str, value: object) -> ProtocolError:
+    return ProtocolError(ErrorCode.BAD_VALUE, f"{path}: expected {expected}, got {_type_name(value)} {_show(value)}")
+
+
+def _check_depth(path: str, depth: int) -> None:
+    if depth > MAX_DEPTH:
+        raise ProtocolError(ErrorCode.BAD_VALUE, f"{path}: nested deeper than MAX_DEPTH ({MAX_DEPTH})")
+
+
+def _is_int(value: object) -> bool:
+    # bool is a subclass of int, but a flag is not a count.
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+class _Str(_Codec):
+    def to_wire(self, value, out, path, depth):
+        if not isinstance(value, str):
+            raise _mismatch(path, "str", value)
+        return value
+
+    from_wire = to_wire
+
+
+class _Bool(_Codec):
+    def to_wire(self, value, out, path, depth):
+        if not isinstance(value, bool):
+            raise _mismatch(path, "bool", value)
+        return value
+
+    from_wire = to_wire
+
+
+class _Int(_Codec):
+    def to_wire(self, value, out, path, depth):
+        if not _is_int(value):
+            raise _mismatch(path, "int", value)
+        if not _INT_MIN <= value <= _INT_MAX:
+            raise ProtocolError(ErrorCode.BAD_VALUE, f"{path}: {value} is outside msgpack's integers")
+        return value
+
+    from_wire = to_wire
+
+
+class _Json(_Codec):
+    """JsonValue: checked recursively; values pass through unchanged (tuples become lists)."""
+
+    def to_wire(self, value, out, path, depth):
+        problem = _json_problem(value, depth)
+        if problem is not None:
+            where, what = problem
+            raise ProtocolError(ErrorCode.BAD_VALUE, f"{path}{where}: {what}")
+        return value
+
+    def from_wire(self, value, inp, path, depth):
+        return self.to_wire(value, None, path, depth)
+
+
+def _json_problem(value: object, depth: int) -> tuple[str, str] | None:
+    """None if `value` is JSON-like data, else (where in it, what is wrong) for the first problem.
+
+    The path is built only on the way out of a failure: query replies hold many thousand values.
+    """
+    if value is None or isinstance(value, (bool, float, str)):
+        return None
+    if _is_int(value):
+        return None if _INT_MIN <= value <= _INT_MAX else ("", f"{value} is outside msgpack's integers")
+    if depth > MAX_DEPTH and isinstance(value, (list, tuple, dict)):
+        return "", f"nested deeper than MAX_DEPTH ({MAX_DEPTH})"
+    if isinstance(value, (list, tuple)):
+        for i, item in enumerate(value):
+            problem = _json_problem(item, depth + 1)
+            if problem is not None:
+                return f"[{i}]{problem[0]}", problem[1]
+        return None
+    if isinstance(value, dict):
+        for key, item in value.items():
+            if not isinstance(key, str):
+                return " key", f"expected str, got {_type_name(key)} {_show(key)}"
+            problem = _json_problem(item, depth + 1)
+            if problem is not None:
+                return f"[{_show(key)}]{problem[0]}", problem[1]
+        return None
+    return "", (f"expected JSON-like data (None, bool, int, float, str, list, dict), "
+                f"got {_type_name(value)} {_show(value)}")
+
+
+class _Blob(_Codec):
+    """bytes: a raw frame of its own."""
+
+    _KEYS = frozenset({"__frame__"})
+
+    def to_wire(self, value, out, path, depth):
+        if not isinstance(value, bytes):
+            raise _mismatch(path, "bytes", value)
+        return {"__frame__": out.add(memoryview(value), path)}
+
+    def from_wire(self, value, inp, path, depth):
+        return bytes(inp.take(value, self._KEYS, path))
+
+
+class _Array(_Codec):
+    """np.ndarray: a raw frame of its own, described by dtype and shape."""
+
+    _KEYS = frozenset({"__frame__", "dtype", "shape"})
+
+    def to_wire(self, value, out, path, depth):
+        if not isinstance(value, np.ndarray):
+            raise _mismatch(path, "numpy.ndarray", value)
+        dtype = ALLOWED_DTYPES.get(value.dtype.name)
+        if dtype is None:
+            raise ProtocolError(ErrorCode.BAD_ARRAY,
+                                f"{path}: dtype {value.dtype} cannot travel; use one of {sorted(ALLOWED_DTYPES)}")
+        if value.ndim > MAX_DEPTH:
+            raise ProtocolError(ErrorCode.BAD_ARRAY, f"{path}: {value.ndim} dimensions, more than {MAX_DEPTH}")
+        # Both are no-ops (no copy) for the usual contiguous little-endian array.
+        wire = np.ascontiguousarray(value.astype(dtype, copy=False))
+        index = out.add(memoryview(wire.reshape(-1).view(np.uint8)), path)
+        return {"__frame__": index, "dtype": value.dtype.name, "shape": list(value.shape)}
+
+    def from_wire(self, value, inp, path, depth):
+        buffer = inp.take(value, self._KEYS, path)
+        name, shape = value["dtype"], value["shape"]
+        dtype = ALLOWED_DTYPES.get(name) if isinstance(name, str) else None
+        if dtype is None:
+            raise ProtocolError(ErrorCode.BAD_ARRAY,
+                                f"{path}: dtype {_show(name)} is not one of {sorted(ALLOWED_DTYPES)}")
+        if (not isinstance(shape, list) or len(shape) > MAX_DEPTH
+                or not all(_is_int(n) and n >= 0 for n in shape)):
+            raise ProtocolError(ErrorCode.BAD_ARRAY,
+                                f"{path}: shape {_show(shape)} is not a list of at most {MAX_DEPTH} sizes >= 0")
+        # An empty array's other sizes are not bounded by its frame; numpy refuses absurd ones.
+        if math.prod(n for n in shape if n) > MAX_FRAME_BYTES:
+            raise ProtocolError(ErrorCode.BAD_ARRAY, f"{path}: shape {_show(shape)} is too large")
+        expected = math.prod(shape) * dtype.itemsize
+        if expected != buffer.nbytes:
+            raise ProtocolError(ErrorCode.BAD_ARRAY,
+                                f"{path}: shape {shape} of {name} needs {expected} bytes, "
+                                f"its frame holds {buffer.nbytes}")
+        array = np.frombuffer(buffer, dtype=dtype).reshape(shape)
+        array.flags.writeable = False
+        return array
+
+
+class _Optional(_Codec):
+    def __init__(self, inner: _Codec):
+        self.inner = inner
+
+    def to_wire(self, value, out, path, depth):
+        return None if value is None else self.inner.to_wire(value, out, path, depth)
+
+    def from_wire(self, value, inp, path, depth):
+        return None if value is None else self.inner.from_wire(value, inp, path, depth)
+
+
+class _List(_Codec):
+    def __init__(self, item: _Codec):
+        self.item = item
+
+    def to_wire(self, value, out, path, depth):
+        if not isinstance(value, (list, tuple)):
+            raise _mismatch(path, "list", value)
+        _check_depth(path, depth)
+        return [self.item.to_wire(v, out, f"{path}[{i}]", depth + 1) for i, v in enumerate(value)]
+
+    def from_wire(self, value, inp, path, depth):
+        if not isinstance(value, list):
+            raise _mismatch(path, "list", value)
+        _check_depth(path, depth)
+        return [self.item.from_wire(v, inp, f"{path}[{i}]", depth + 1) for i, v in enumerate(value)]
+
+
+class _Tuple(_Codec):
+    """A fixed-length tuple: a msgpack array on the wire, a tuple again once decoded."""
+
+    def __init__(self, items: tuple[_Codec, ...]):
+        self.items = items
+
+    def to_wire(self, value, out, path, depth):
+        self._check(value, (list, tuple), path, depth)
+        return [c.to_wire(v, out, f"{path}[{i}]", depth + 1) for i, (c, v) in enumerate(zip(self.items, value))]
+
+    def from_wire(self, value, inp, path, depth):
+        self._check(value, (list,), path, depth)
+        return tuple(c.from_wire(v, inp, f"{path}[{i}]", depth + 1) for i, (c, v) in enumerate(zip(self.items, value)))
+
+    def _check(self, value: object, kinds: tuple[type, ...], path: str, depth: int) -> None:
+        if not isinstance(value, kinds) or len(value) != len(self.items):
+            raise _mismatch(path, f"a tuple of {len(self.items)}", value)
+        _check_depth(path, depth)
+
+
+class _Dict(_Codec):
+    """dict[str, X]."""
+
+    def __init__(self, value: _Codec):
+        self.value = value
+
+    def to_wire(self, value, out, path, depth):
+        self._check(value, path, depth)
+        return {k: self.value.to_wire(v, out, f"{path}[{k[:_SHOWN_CHARS]!r}]", depth + 1) for k, v in value.items()}
+
+    def from_wire(self, value, inp, path, depth):
+        self._check(value, path, depth)
+        return {k: self.value.from_wire(v, inp, f"{path}[{k[:_SHOWN_CHARS]!r}]", depth + 1) for k, v in value.items()}
+
+    def _check(self, value: object, path: str, depth: int) -> None:
+        if not isinstance(value, dict):
+            raise _mismatch(path, "dict", value)
+        _check_depth(path, depth)
+        for key in value:
+            if not isinstance(key, str):
+                raise _mismatch(f"{path} key", "str", key)
+
+
+_SCALAR_CODECS: dict[object, _Codec] = {
+    str: _Str(), bool: _Bool(), int: _Int(), bytes: _Blob(), np.ndarray: _Array(), Any: _Json(),
+}
+
+
+def _codec_for(annotation: object) -> _Codec:
+    """The codec of a declared field type; TypeError for a type the protocol cannot carry."""
+    if annotation in _SCALAR_CODECS:
+        return _SCALAR_CODECS[annotation]
+    origin, args = typing.get_origin(annotation), typing.get_args(annotation)
+    if origin in (Union, types.UnionType) and len(args) == 2 and type(None) in args:
+        (inner,) = (a for a in args if a is not type(None))
+        return _Optional(_codec_for(inner))
+    if origin is list and len(args) == 1:
+        return _List(_codec_for(args[0]))
+    if origin is dict and len(args) == 2 and args[0] is str:
+        return _Dict(_codec_for(args[1]))
+    if origin is tuple and args and Ellipsis not in args:
+        return _Tuple(tuple(_codec_for(a) for a in args))
+    raise TypeError(f"the protocol cannot carry fields of type {annotation!r}")
+
+
+# Message name -> (class, [(field name, codec)] in declaration order).
+_SCHEMAS: dict[str, tuple[type, list[tuple[str, _Codec]]]] = {}
+for _cls in MESSAGE_TYPES:
+    _hints = typing.get_type_hints(_cls)
+    _SCHEMAS[_cls.__name__] = (_cls, [(f.name, _codec_for(_hints[f.name])) for f in fields(_cls)])
+del _cls, _hints
+
+
+# --- encode and decode --------------------------------------------------------------------------
+
+
+def encode(msg: Message) -> list[bytes | memoryview]:
+    """Frames of `msg`: the header, then its raw buffers (views of the message's own arrays and
+    blobs, not copies). Raises ProtocolError if a field breaks its declared type or a limit.
+
+    Sent with `copy=False`, zmq reads the buffers later, from another thread: leave the arrays
+    unchanged until the send has completed (or send a copy)."""
+    name = type(msg).__name__
+    schema = _SCHEMAS.get(name)
+    if schema is None or schema[0] is not type(msg):
+        raise ProtocolError(ErrorCode.UNKNOWN_TYPE, f"{_type_name(msg)} is not a protocol message")
+    out = _Encoding()
+    body = {field: codec.to_wire(getattr(msg, field), out, f"{name}.{field}", 1) for field, codec in schema[1]}
+    if out.total_bytes > MAX_MESSAGE_BYTES:
+        raise ProtocolError(ErrorCode.TOO_LARGE, f"{name}: {out.total_bytes} bytes of arrays and blobs, "
+                                                 f"over MAX_MESSAGE_BYTES ({MAX_MESSAGE_BYTES})")
+    try:
+        header = msgpack.packb({"v": PROTOCOL_VERSION, "type": name, "body": body}, use_bin_type=True)
+    except (ValueError, TypeError, OverflowError) as e:  # e.g. a str that is not valid unicode
+        raise ProtocolError(ErrorCode.BAD_VALUE, f"{name}: cannot be packed: {e}") from None
+    if len(header) > MAX_HEADER_BYTES:
+        raise ProtocolError(ErrorCode.TOO_LARGE, f"{name}: header of {len(header)} bytes, over MAX_HEADER_BYTES "
+                                                 f"({MAX_HEADER_BYTES}); send bulk data as bytes or arrays")
+    return [header, *out.frames]
+
+
+def _reject_ext(code: int, data: bytes) -> object:
+    raise ProtocolError(ErrorCode.BAD_MSGPACK, f"msgpack extension type {code} is not part of the protocol")
+
+
+def _as_buffers(frames: object) -> list[memoryview]:
+    if not isinstance(frames, (list, tuple)) or not frames:
+        raise ProtocolError(ErrorCode.BAD_FRAMES, f"expected a non-empty list of frames, got {_type_name(frames)}")
+    if len(frames) > 1 + MAX_RAW_FRAMES:
+        raise ProtocolError(ErrorCode.TOO_LARGE, f"{len(frames)} frames, over 1 + MAX_RAW_FRAMES ({MAX_RAW_FRAMES})")
+    buffers, total = [], 0
+    for i, frame in enumerate(frames):
+        if isinstance(frame, str):  # a str has no buffer, but say so plainly
+            raise ProtocolError(ErrorCode.BAD_FRAMES, f"frame {i} is a str, not bytes")
+        try:
+            buffer = memoryview(frame)
+            if buffer.ndim != 1 or buffer.format != "B":
+                buffer = buffer.cast("B")
+        except TypeError:
+            raise ProtocolError(ErrorCode.BAD_FRAMES,
+                                f"frame {i} is a {_type_name(frame)}, not a contiguous buffer") from None
+        if buffer.nbytes > MAX_FRAME_BYTES:
+            raise ProtocolError(ErrorCode.TOO_LARGE,
+                                f"frame {i}: {buffer.nbytes} bytes, over MAX_FRAME_BYTES ({MAX_FRAME_BYTES})")
+        total += buffer.nbytes
+        buffers.append(buffer)
+    if total > MAX_MESSAGE_BYTES:
+        raise ProtocolError(ErrorCode.TOO_LARGE, f"{total} bytes in all, over MAX_MESSAGE_BYTES ({MAX_MESSAGE_BYTES})")
+    if buffers[0].nbytes > MAX_HEADER_BYTES:
+        raise ProtocolError(ErrorCode.TOO_LARGE,
+                            f"header of {buffers[0].nbytes} bytes, over MAX_HEADER_BYTES ({MAX_HEADER_BYTES})")
+    return buffers
+
+
+def decode(frames: Sequence[bytes | memoryview]) -> Message:
+    """The message in `frames` (header first; any buffers: bytes, memoryview, zmq.Frame). The only
+    deserializer of the project: raises ProtocolError, and nothing else, for any malformed input."""
+    buffers = _as_buffers(frames)
+    try:
+        header = msgpack.unpackb(
+            buffers[0], raw=False, strict_map_key=True, use_list=True, ext_hook=_reject_ext,
+            max_str_len=MAX_HEADER_BYTES, max_bin_len=MAX_HEADER_BYTES, max_array_len=MAX_HEADER_BYTES,
+            max_map_len=MAX_HEADER_BYTES, max_ext_len=MAX_HEADER_BYTES,
+        )
+    except ProtocolError:
+        raise
+    # The unpacker reports bad bytes as ValueError (its FormatError, StackError, ExtraData, bad
+    # UTF-8), TypeError (unhashable map keys) or its own UnpackException (truncated data).
+    except (ValueError, TypeError, msgpack.UnpackException) as e:
+        raise ProtocolError(ErrorCode.BAD_MSGPACK, f"header is not one msgpack object: {_show(str(e))}") from None
+
+    if not isinstance(header, dict):
+        raise ProtocolError(ErrorCode.BAD_HEADER, f"header must be a map of v, type, body; got {_type_name(header)}")
+    if "v" not in header:
+        raise ProtocolError(ErrorCode.BAD_HEADER, "header has no protocol version 'v'")
+    version = header["v"]
+    if type(version) is not int or version != PROTOCOL_VERSION:
+        raise ProtocolError(ErrorCode.BAD_VERSION,
+                            f"protocol version {_show(version)}; this process speaks version {PROTOCOL_VERSION}")
+    if header.keys() != {"v", "type", "body"}:
+        raise ProtocolError(ErrorCode.BAD_HEADER,
+                            f"header keys must be v, type, body; got {_show(sorted(map(repr, header)))}")
+    name, body = header["type"], header["body"]
+    schema = _SCHEMAS.get(name) if isinstance(name, str) else None
+    if schema is None:
+        raise ProtocolError(ErrorCode.UNKNOWN_TYPE, f"unknown message type {_show(name)}; known: {', '.join(_SCHEMAS)}")
+    if not isinstance(body, dict):
+        raise ProtocolError(ErrorCode.BAD_HEADER, f"{name}: body must be a map, got {_type_name(body)}")
+    cls, codecs = schema
+    declared = {field for field, _ in codecs}
+    missing, extra = declared - body.keys(), body.keys() - declared
+    if missing or extra:
+        problems = [f"missing {sorted(missing)}"] if missing else []
+        if extra:
+            problems.append(f"unexpected {_show(sorted(map(str, extra)))}")
+        raise ProtocolError(ErrorCode.BAD_FIELDS, f"{name}: fields {'; '.join(problems)}")
+
+    inp = _Decoding(buffers)
+    values = {field: codec.from_wire(body[field], inp, f"{name}.{field}", 1) for field, codec in codecs}
+    unused = sorted(set(range(1, len(buffers))) - inp.used)
+    if unused:
+        raise ProtocolError(ErrorCode.BAD_FRAMES, f"{name}: frames {_show(unused)} are not referenced by the header")
+    return cls(**values)

@@ -1,0 +1,182 @@
+"""Content-addressed blobs: the coordinator's checkpoint store and a worker's local checkpoint cache.
+
+A blob is named by the SHA-256 of its content (64 lowercase hex digits) and lives at
+`root/<first 2 digits>/<other 62 digits>`. It is written once, atomically (a temporary file in the
+same directory, fsync, rename, fsync of the directory), so a process killed mid-write leaves
+either the whole blob or nothing under its name; the temporary files it may leave behind
+(`.tmp-*`) can be deleted whenever no process writes to the store. Every read re-hashes the
+content, so a corrupted or truncated file is never handed out as a checkpoint.
+
+Hashes arrive from the network, so a name is checked to be exactly 64 lowercase hex digits
+before it is turned into a path: nothing else can name a file, let alone one outside `root`.
+
+This module knows nothing of what a blob holds (checking a checkpoint's format is
+`policies.checkpoint`'s job), nor of the database or sockets. It imports the standard library
+only, so that a worker's checkpoint cache can use `BlobCache` without pulling in the coordinator.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import os
+import re
+import tempfile
+from pathlib import Path
+from typing import Callable
+
+log = logging.getLogger(__name__)
+
+_SHA256_HEX = re.compile(r"[0-9a-f]{64}")
+
+
+class StoreError(Exception):
+    """Something is wrong with a blob; the message names it and says what to do."""
+
+
+class InvalidHashError(StoreError, ValueError):
+    """A string that is not a SHA-256 hex digest was given as a blob's name."""
+
+
+class HashMismatchError(StoreError):
+    """Content offered under a hash does not have that hash; nothing was stored."""
+
+    def __init__(self, sha256: str, actual: str, size_bytes: int):
+        super().__init__(sha256, actual, size_bytes)
+        self.sha256, self.actual, self.size_bytes = sha256, actual, size_bytes
+
+    def __str__(self) -> str:
+        return (f"checkpoint {self.sha256}: the {self.size_bytes} bytes received hash to {self.actual}; "
+                f"nothing was stored. The blob was damaged in transit or by its sender: send it again.")
+
+
+class BlobNotFoundError(StoreError, LookupError):
+    """No blob of that hash is stored."""
+
+
+class CorruptBlobError(StoreError):
+    """A stored blob's content no longer matches its name (bit rot, a truncated file, tampering)."""
+
+    def __init__(self, sha256: str, path: Path, remedy: str):
+        super().__init__(sha256, path, remedy)
+        self.sha256, self.path, self.remedy = sha256, path, remedy
+
+    def __str__(self) -> str:
+        return f"checkpoint {self.sha256} is corrupt: the content of {self.path} does not match its hash. {self.remedy}"
+
+
+def sha256_hex(data: bytes) -> str:
+    """The name of `data` in a store: its SHA-256 as 64 lowercase hex digits."""
+    return hashlib.sha256(data).hexdigest()
+
+
+def check_sha256(sha256: object) -> str:
+    """`sha256` if it is a valid blob name (64 lowercase hex digits), else InvalidHashError."""
+    if not isinstance(sha256, str) or not _SHA256_HEX.fullmatch(sha256):
+        shown = repr(sha256) if len(repr(sha256)) <= 80 else repr(sha256)[:80] + "..."
+        raise InvalidHashError(f"{shown} is not a checkpoint hash (64 lowercase hex digits of SHA-256)")
+    return sha256
+
+
+class BlobStore:
+    """The coordinator's store: blobs by SHA-256 under `root`, verified on every read."""
+
+    _CORRUPT_REMEDY = ("Delete the file; the checkpoint is usable again once a worker that still holds it "
+                       "uploads it, otherwise re-run the task that produced it.")
+
+    def __init__(self, root: Path):
+        self.root = Path(root)
+        self.root.mkdir(parents=True, exist_ok=True)
+
+    def path(self, sha256: str) -> Path:
+        """Where the blob named `sha256` is (or would be) kept."""
+        check_sha256(sha256)
+        return self.root / sha256[:2] / sha256[2:]
+
+    def has(self, sha256: str) -> bool:
+        """Whether a blob of that name is stored (its content is checked by `get`, not here)."""
+        return self.path(sha256).is_file()
+
+    def put(self, data: bytes) -> str:
+        """Store `data` and return its hash; storing the same content again writes nothing."""
+        sha256 = sha256_hex(data)
+        self._write(sha256, data)
+        return sha256
+
+    def verify_put(self, sha256: str, data: bytes) -> None:
+        """Store `data` claimed to have hash `sha256`, after checking the claim (HashMismatchError)."""
+        check_sha256(sha256)
+        actual = sha256_hex(data)
+        if actual != sha256:
+            raise HashMismatchError(sha256, actual, len(data))
+        self._write(sha256, data)
+
+    def get(self, sha256: str) -> bytes:
+        """The blob named `sha256`, re-hashed: BlobNotFoundError, or CorruptBlobError if it no longer matches."""
+        path = self.path(sha256)
+        try:
+            data = path.read_bytes()
+        except FileNotFoundError:
+            raise BlobNotFoundError(f"checkpoint {sha256} is not in the store at {self.root}") from None
+        if sha256_hex(data) != sha256:
+            raise CorruptBlobError(sha256, path, self._CORRUPT_REMEDY)
+        return data
+
+    def _write(self, sha256: str, data: bytes) -> None:
+        path = self.path(sha256)
+        # The name promises the content, so an intact existing blob is left alone, but a damaged one
+        # is replaced: uploading a checkpoint again is how a corrupt copy gets repaired.
+        try:
+            if sha256_hex(path.read_bytes()) == sha256:
+                return
+        except FileNotFoundError:
+            pass
+        path.parent.mkdir(exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-")
+        try:
+            with os.fdopen(fd, "wb") as f:
+                f.write(data)
+                f.flush()
+                os.fsync(f.fileno())
+            # Concurrent writers of the same blob both rename files of identical content: either wins.
+            os.replace(tmp, path)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+        # The rename is durable only once the directory entry is on disk, so that a blob recorded
+        # in the database after this returns survives a power loss.
+        dir_fd = os.open(path.parent, os.O_RDONLY)
+        try:
+            os.fsync(dir_fd)
+        finally:
+            os.close(dir_fd)
+
+
+class BlobCache(BlobStore):
+    """A worker's local copy of the checkpoints it uses. Same layout and checks as `BlobStore`, but a
+    cached blob found corrupt is deleted, so the caller can simply fetch it again."""
+
+    _CORRUPT_REMEDY = "It was deleted from the cache; fetch it again from the coordinator."
+
+    def get(self, sha256: str) -> bytes:
+        """The cached blob: BlobNotFoundError, or CorruptBlobError after deleting a corrupt copy."""
+        try:
+            return super().get(sha256)
+        except CorruptBlobError as e:
+            e.path.unlink(missing_ok=True)
+            log.warning("%s", e)
+            raise
+
+    def get_or_fetch(self, sha256: str, fetch: Callable[[str], bytes]) -> bytes:
+        """The blob from the cache, or else from `fetch(sha256)`, verified and cached.
+
+        A corrupt cached copy is deleted and fetched again; fetched bytes that do not match the
+        hash raise HashMismatchError, naming the checkpoint, and are not cached.
+        """
+        try:
+            return self.get(sha256)
+        except (BlobNotFoundError, CorruptBlobError):
+            pass
+        data = fetch(sha256)
+        self.verify_put(sha256, data)
+        return data
