@@ -143,6 +143,9 @@ def test_bad_requests_are_explained(tmp_path):
                     out_dir=tmp_path, progress=False)
     with pytest.raises(TrainingError, match="environment options: .*bogus"):
         train_local("selfplay", "laser_tag", timesteps=20000, env_options={"bogus": 1}, out_dir=tmp_path, progress=False)
+    if not torch.cuda.is_available():
+        with pytest.raises(TrainingError, match="no CUDA device"):
+            train_local("selfplay", "simple_push", timesteps=5000, device="cuda", out_dir=tmp_path, progress=False)
     with pytest.raises(TrainingError, match="unknown PPO setting"):
         train_local("selfplay", "simple_push", timesteps=5000, overrides={"lr": 1}, out_dir=tmp_path, progress=False)
 
