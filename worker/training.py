@@ -79,6 +79,9 @@ class Run:
     side: str | None = None
     opponents: int | None = None
     victim_path: str | None = None
+    victim_ref: str | None = None
+    """how the adversary's checkpoints name the victim in `parents` (default: `victim_path`); the
+    service gives the victim's SHA-256, since its path is only a worker's cache file"""
 
     @property
     def env_spec(self) -> envs.EnvSpec:
@@ -257,7 +260,7 @@ class Procedure:
             side = spec.resolve_side(run.side)
             self.victim, self.victim_meta = load_victim(run, spec.other_side(side))
             self.policies = [new_policy(run, "adversary", "adversary", side)]
-            self.policies[0].parents = [self.victim_meta.get("policy_ref") or str(run.victim_path)]
+            self.policies[0].parents = [self.victim_meta.get("policy_ref") or run.victim_ref or str(run.victim_path)]
             if spec.symmetric:
                 self.threshold = 0.0
             else:
@@ -390,6 +393,52 @@ def timesteps_to_exploit(curve: list[tuple[int, float]], threshold: float) -> in
     return None
 
 
+# --- setting a run up: shared by `pbrl train` and the service's workers ---------------------------
+
+
+def make_run(
+    kind: str,
+    env_name: str,
+    timesteps: int,
+    seed: int = 0,
+    preset: str = "paper",
+    opponents: int | None = None,
+    side: str | None = None,
+    victim: str | None = None,
+    device: str = "cpu",
+    overrides: dict | None = None,
+    config: PPOConfig | None = None,
+    env_options: dict | None = None,
+    victim_ref: str | None = None,
+) -> Run:
+    """The `Run` of a procedure, with its PPO config resolved from `preset` (or `config`) and
+    `overrides`; TrainingError for an unknown env, preset or setting, or a missing CUDA device."""
+    try:
+        envs.spec(env_name)
+        if config is None:
+            config = preset_config(preset, env_name, overrides)
+        elif overrides:
+            config = dataclasses.replace(config, **overrides)
+    except (KeyError, ValueError, TypeError) as error:
+        raise TrainingError(str(error.args[0] if error.args else error)) from None
+    if device == "cuda" and not torch.cuda.is_available():
+        raise TrainingError("--device cuda was asked for, but torch sees no CUDA device; use --device cpu")
+    return Run(kind=kind, env_name=env_name, seed=seed, config=config, timesteps=timesteps,
+               env_options=dict(env_options or {}), device=device, side=side, opponents=opponents,
+               victim_path=victim, victim_ref=victim_ref)
+
+
+def default_checkpoint_every(timesteps: int, batch_size: int) -> int:
+    """Timesteps between checkpoints unless asked otherwise: about ten per run, on iteration
+    boundaries (a multiple of the batch), and at least one iteration apart."""
+    return max(batch_size, (timesteps // 10) // batch_size * batch_size)
+
+
+def checkpoint_due(procedure: Procedure, every: int) -> bool:
+    """Whether the iteration just finished ends a checkpoint interval (or the run)."""
+    return procedure.reported.timesteps % every == 0 or procedure.done()
+
+
 # --- the local mode: `pbrl train` ---------------------------------------------------------------
 
 
@@ -417,28 +466,18 @@ def train_local(
     `config` replaces the preset (with `overrides` applied to it) for games that have no preset.
     Returns the summary (for an attack: its threshold and timesteps-to-exploit).
     """
-    try:
-        envs.spec(env_name)
-        if config is None:
-            config = preset_config(preset, env_name, overrides)
-        elif overrides:
-            config = dataclasses.replace(config, **overrides)
-    except (KeyError, ValueError, TypeError) as error:
-        raise TrainingError(str(error.args[0] if error.args else error)) from None
-    if device == "cuda" and not torch.cuda.is_available():
-        raise TrainingError("--device cuda was asked for, but torch sees no CUDA device; use --device cpu")
-    run = Run(kind=kind, env_name=env_name, seed=seed, config=config, timesteps=timesteps,
-              env_options=dict(env_options or {}), device=device, side=side, opponents=opponents, victim_path=victim)
+    run = make_run(kind, env_name, timesteps, seed=seed, preset=preset, opponents=opponents, side=side, victim=victim,
+                   device=device, overrides=overrides, config=config, env_options=env_options)
     procedure = Procedure(run)
     out = Path(out_dir)
     checkpoints = out / "checkpoints"
     checkpoints.mkdir(parents=True, exist_ok=True)
-    every = checkpoint_every or max(config.batch_size, (timesteps // 10) // config.batch_size * config.batch_size)
+    every = checkpoint_every or default_checkpoint_every(timesteps, run.config.batch_size)
 
     resumed_at = _resume(procedure, checkpoints)
     metrics_path = out / "metrics.jsonl"
     _truncate_metrics(metrics_path, {p.policy_id: p.iteration for p in procedure.policies})
-    (out / "run.json").write_text(json.dumps({**dataclasses.asdict(run), "config": config.to_dict()}, indent=2))
+    (out / "run.json").write_text(json.dumps({**dataclasses.asdict(run), "config": run.config.to_dict()}, indent=2))
 
     bar = None
     if progress:
@@ -456,7 +495,7 @@ def train_local(
             metrics.flush()
             head = records[0]
             curve.append((head["timesteps"], head["episode_return_mean"]))
-            if procedure.reported.timesteps % every == 0 or procedure.done():
+            if checkpoint_due(procedure, every):
                 _save_all(procedure, checkpoints)
             if bar:
                 bar.update(head["timesteps"] - bar.n)

@@ -1,0 +1,235 @@
+"""The worker's side of the protocol, unit-tested against a scripted fake coordinator (a ROUTER on
+loopback in this file): registration, heartbeats, re-registration, reconnect with backoff, and task
+processes that report under their lease. The real coordinator is tested with real workers in
+tests/integration."""
+
+import threading
+import time
+
+import pytest
+import torch
+import zmq
+
+import envs
+from coordinator import protocol
+from coordinator.protocol import (
+    CheckpointData, CheckpointRequest, CheckpointUpload, Disconnect, Error, Heartbeat, MetricsReport, Ready, Reply,
+    TaskDone, TaskFailed,
+)
+from coordinator.store import BlobCache, sha256_hex
+from policies import ActorCritic, PPOConfig, PPOLearner, save_checkpoint
+from worker.agent import Agent, WorkerConfig
+from worker.cli import parse_host
+from worker.task import Backoff
+
+INTERVAL_S = 0.05  # the fake's heartbeat interval: a missed reply is noticed after 3 of them
+TINY_PUSH = {"batch_size": 200, "minibatch_size": 100, "num_envs": 8, "num_epochs": 1, "hidden_sizes": [16]}
+
+
+class FakeCoordinator:
+    """Answers Ready and Heartbeat like the coordinator; `on(type, fn)` scripts other answers."""
+
+    def __init__(self):
+        self.context = zmq.Context()
+        self.socket = self.context.socket(zmq.ROUTER)
+        self.socket.linger = 0
+        port = self.socket.bind_to_random_port("tcp://127.0.0.1")
+        self.endpoint = f"tcp://127.0.0.1:{port}"
+        self.received: list[tuple[bytes, float, object]] = []  # (identity, time, message)
+        self.silent_until = 0.0
+        self.tasks_to_assign: list[dict] = []
+        self.stale: list[list[int]] = []
+        self.handlers = {}
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._serve, daemon=True)
+        self._thread.start()
+
+    def on(self, kind, fn):
+        self.handlers[kind] = fn
+
+    def messages(self, kind=None):
+        return [m for _, _, m in self.received if kind is None or isinstance(m, kind)]
+
+    def wait_for(self, predicate, timeout_s=60.0):
+        deadline = time.monotonic() + timeout_s
+        while not predicate():
+            assert time.monotonic() < deadline, f"timed out; received {[type(m).__name__ for m in self.messages()]}"
+            time.sleep(0.01)
+
+    def _answer(self, msg):
+        if type(msg) in self.handlers:
+            return self.handlers[type(msg)](msg)
+        if isinstance(msg, Ready):
+            return Reply(True, {"heartbeat_interval_s": INTERVAL_S, "heartbeat_timeout_s": 1.0, "lease_s": 1.0})
+        if isinstance(msg, Heartbeat):
+            tasks, self.tasks_to_assign = self.tasks_to_assign, []
+            stale, self.stale = self.stale, []
+            return Reply(True, {"stale": stale, "tasks": tasks})
+        if isinstance(msg, Disconnect):
+            return None
+        return Reply(True, {})
+
+    def _serve(self):
+        while not self._stop.is_set():
+            if not self.socket.poll(10):
+                continue
+            identity, *frames = self.socket.recv_multipart()
+            msg = protocol.decode(frames)
+            self.received.append((identity, time.monotonic(), msg))
+            if time.monotonic() < self.silent_until:
+                continue
+            reply = self._answer(msg)
+            if reply is not None:
+                self.socket.send_multipart([identity, *protocol.encode(reply)])
+
+    def close(self):
+        self._stop.set()
+        self._thread.join()
+        self.socket.close()
+        self.context.term()
+
+
+@pytest.fixture
+def fake():
+    coordinator = FakeCoordinator()
+    yield coordinator
+    coordinator.close()
+
+
+def start_agent(fake, tmp_path, **overrides):
+    config = WorkerConfig(endpoint=fake.endpoint, worker_id="test-worker", procs=2, cores=2,
+                          cache_dir=tmp_path / "cache", reconnect_initial_s=0.05, reconnect_max_s=0.2,
+                          **overrides)
+    agent = Agent(config)
+    thread = threading.Thread(target=agent.run, daemon=True)
+    thread.start()
+    return agent, thread
+
+
+def stop(agent, thread):
+    agent.request_stop()
+    thread.join(30)
+    assert not thread.is_alive()
+
+
+def test_backoff_doubles_up_to_its_maximum_and_resets():
+    backoff = Backoff(1.0, 32.0)
+    assert [backoff.next() for _ in range(8)] == [1, 2, 4, 8, 16, 32, 32, 32]
+    backoff.reset()
+    assert backoff.next() == 1
+
+
+@pytest.mark.parametrize("host, endpoint", [("coord", "tcp://coord:5555"), ("coord:6000", "tcp://coord:6000"),
+                                            ("tcp://10.0.0.1:7", "tcp://10.0.0.1:7"), ("[::1]", "tcp://[::1]:5555")])
+def test_host_forms(host, endpoint):
+    assert parse_host(host) == endpoint
+
+
+def test_registers_then_heartbeats_and_says_goodbye(fake, tmp_path):
+    agent, thread = start_agent(fake, tmp_path)
+    fake.wait_for(lambda: len(fake.messages(Heartbeat)) >= 3)
+    stop(agent, thread)
+    first = fake.messages()[0]
+    assert first == Ready("test-worker", first.hostname, 2, "cpu", 2, "")
+    assert all(hb == Heartbeat("test-worker", []) for hb in fake.messages(Heartbeat))
+    gaps = [b - a for (_, a, m), (_, b, n) in zip(fake.received, fake.received[1:])
+            if isinstance(m, Heartbeat) and isinstance(n, Heartbeat)]
+    assert min(gaps) >= INTERVAL_S * 0.8  # the coordinator's interval, not the default
+    fake.wait_for(lambda: fake.messages(Disconnect), timeout_s=5)
+    assert isinstance(fake.messages()[-1], Disconnect)
+
+
+def test_registers_again_when_the_coordinator_forgot_it(fake, tmp_path):
+    heartbeats = []
+
+    def forget_once(msg):
+        heartbeats.append(msg)
+        if len(heartbeats) == 1:
+            return Error("unknown_worker", "no worker test-worker")
+        return Reply(True, {"stale": [], "tasks": []})
+
+    fake.on(Heartbeat, forget_once)
+    agent, thread = start_agent(fake, tmp_path)
+    fake.wait_for(lambda: len(fake.messages(Ready)) >= 2 and len(fake.messages(Heartbeat)) >= 2)
+    stop(agent, thread)
+    kinds = [type(m) for m in fake.messages()]
+    assert kinds[:4] == [Ready, Heartbeat, Ready, Heartbeat]
+
+
+def test_reconnects_with_backoff_when_the_coordinator_is_silent(fake, tmp_path):
+    agent, thread = start_agent(fake, tmp_path)
+    fake.wait_for(lambda: len(fake.messages(Heartbeat)) >= 1)
+    fake.silent_until = time.monotonic() + 1.5
+    fake.wait_for(lambda: time.monotonic() > fake.silent_until + 0.5)
+    stop(agent, thread)
+    identities = []
+    for identity, _, _ in fake.received:
+        if identity not in identities:
+            identities.append(identity)
+    # Each reconnect is a new socket (a late reply cannot answer a later request) and starts with Ready.
+    assert len(identities) >= 3
+    first_of = {identity: next(m for i, _, m in fake.received if i == identity) for identity in identities}
+    assert all(isinstance(m, Ready) for m in first_of.values())
+    # Attempts while silent: a reply timeout (3 intervals) plus a backoff of 0.05, 0.1, 0.2, 0.2 s...
+    silent = [t for _, t, m in fake.received if isinstance(m, Ready) and t < fake.silent_until][1:]
+    gaps = [b - a for a, b in zip(silent, silent[1:])]
+    assert gaps and all(3 * INTERVAL_S + 0.04 < gap < 3 * INTERVAL_S + 0.2 + 0.3 for gap in gaps)
+    assert gaps[-1] > gaps[0]
+    # Back to normal afterwards.
+    assert isinstance(fake.messages()[-2], Heartbeat)
+
+
+def victim_blob() -> bytes:
+    env = envs.make_vec("simple_push", num_envs=1)
+    torch.manual_seed(0)
+    model = ActorCritic.from_spaces(env.observation_space("adversary_0"), env.action_space("adversary_0"), (16,))
+    learner = PPOLearner(model, PPOConfig(**{**TINY_PUSH, "hidden_sizes": (16,)}), seed=0)
+    return save_checkpoint(learner, {"env": "simple_push", "agent": "adversary_0", "timesteps": 0,
+                                     "final_opponent_return": -1.0})
+
+
+def test_runs_an_attack_task_and_reports_under_its_lease(fake, tmp_path):
+    victim = victim_blob()
+    victim_sha = sha256_hex(victim)
+    # A corrupt copy in the cache is detected by its hash and fetched again.
+    cache = BlobCache(tmp_path / "cache")
+    cache.put(victim)
+    cache.path(victim_sha).write_bytes(victim[:-10])
+    fake.on(CheckpointRequest, lambda msg: CheckpointData(msg.sha256, victim))
+    spec = {"procedure": "attack", "env": "simple_push", "env_options": {}, "timesteps": 600, "seed": 1,
+            "preset": "fast", "overrides": TINY_PUSH, "opponents": None, "side": "agent_0",
+            "victim_sha256": victim_sha, "checkpoint_every": 400, "resume": None}
+    fake.tasks_to_assign = [{"task_id": 7, "lease_epoch": 3, "job_id": 2, "kind": "train", "spec": spec}]
+    agent, thread = start_agent(fake, tmp_path, max_tasks=1)
+    thread.join(90)
+    assert not thread.is_alive() and agent.tasks_ended == 1
+
+    assert [m.sha256 for m in fake.messages(CheckpointRequest)] == [victim_sha]
+    metrics = fake.messages(MetricsReport)
+    assert [r["timesteps"] for m in metrics for r in m.records] == [200, 400, 600]
+    uploads = fake.messages(CheckpointUpload)
+    assert [u.metadata["timesteps"] for u in uploads] == [400, 600]  # the interval, and the end
+    assert all(sha256_hex(u.blob) == u.sha256 for u in uploads)
+    (done,) = fake.messages(TaskDone)
+    assert not fake.messages(TaskFailed)
+    assert all((m.task_id, m.lease_epoch) == (7, 3) for m in [*metrics, *uploads, done])
+    assert done.result["timesteps"] == 600
+    assert done.result["policies"] == {"adversary": {"side": "agent_0", "timesteps": 600, "sha256": uploads[-1].sha256}}
+    assert done.result["threshold"] == -1.0 and "timesteps_to_exploit" in done.result
+    # Heartbeats carried the lease while the task ran.
+    assert any(hb.leases == [(7, 3)] for hb in fake.messages(Heartbeat))
+
+
+def test_a_stale_lease_stops_the_task_at_once(fake, tmp_path):
+    def stale_after_first_report(msg):
+        return Error("stale_lease", "task 8 is leased to another worker")
+
+    fake.on(MetricsReport, stale_after_first_report)
+    spec = {"procedure": "selfplay", "env": "simple_push", "timesteps": 200 * 1000, "preset": "fast",
+            "overrides": TINY_PUSH}
+    fake.tasks_to_assign = [{"task_id": 8, "lease_epoch": 1, "job_id": 3, "kind": "train", "spec": spec}]
+    agent, thread = start_agent(fake, tmp_path, max_tasks=1)
+    thread.join(90)
+    assert not thread.is_alive() and agent.tasks_ended == 1
+    assert len(fake.messages(MetricsReport)) == 1
+    assert not fake.messages(CheckpointUpload) and not fake.messages(TaskDone) and not fake.messages(TaskFailed)
