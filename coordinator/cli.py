@@ -1,13 +1,30 @@
 """Command lines: `coordinator serve|keys` and the `pbrl` client.
 
-Exit codes: 0 success, 1 runtime error, 2 bad usage (argparse's convention).
+`pbrl train|envs|quickstart` run the library in this process; `pbrl submit|jobs|show|cancel|wait|query`
+talk to a coordinator (`--host`, default $PBRL_HOST) through `coordinator.client`. Module level
+imports no torch and no `envs`: `train` and `submit` import the library lazily (submit checks a
+spec against the env registry and the PPO presets before sending it), so `coordinator serve` runs
+without them.
+
+Exit codes: 0 success, 1 runtime error (no coordinator, a job that failed), 2 bad usage (argparse's
+convention; also an invalid job spec or SQL).
 """
 
 from __future__ import annotations
 
 import argparse
+import csv
 import json
 import sys
+import time
+
+import zmq
+
+from coordinator import jobs
+from coordinator.client import DEFAULT_HOST, HOST_ENV, REQUEST_TIMEOUT_S, CoordinatorClient, NoCoordinatorError, coordinator_address
+from coordinator.leases import HEARTBEAT_TIMEOUT_S
+from coordinator.protocol import Cancel, Error, Query, Submit
+from coordinator.server import DEFAULT_BIND
 
 NOT_YET = "not yet available in this version of pbrl (the service is being built)"
 
@@ -57,18 +74,7 @@ def build_pbrl_parser() -> argparse.ArgumentParser:
     quickstart.add_argument("--no-progress", action="store_true", help="no progress bars")
     quickstart.set_defaults(func=_quickstart)
 
-    for name, text in [
-        ("submit", "submit a job to a coordinator"),
-        ("jobs", "list jobs and their progress"),
-        ("show", "show one job"),
-        ("cancel", "cancel a job"),
-        ("wait", "wait for a job to end"),
-        ("query", "run SQL on the results"),
-        ("report", "draw the experiment's figures"),
-    ]:
-        sub = commands.add_parser(name, help=f"{text} ({NOT_YET.split(' (')[0]})")
-        sub.add_argument("args", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
-        sub.set_defaults(func=_not_yet)
+    _add_client_commands(commands)
     return parser
 
 
@@ -84,7 +90,7 @@ def parse_assignments(items: list[str], flag: str) -> dict:
             value = json.loads(raw)
         except json.JSONDecodeError:
             value = raw
-        overrides[key.strip()] = tuple(value) if isinstance(value, list) else value
+        overrides[key.strip()] = value
     return overrides
 
 
@@ -137,9 +143,390 @@ def _list_envs(args: argparse.Namespace) -> int:
     return 0
 
 
+# --- pbrl: the coordinator's clients ------------------------------------------------------------
+# These talk to `coordinator serve` through `coordinator.client`; listing and waiting are Query
+# requests on the documented views, so the CLI needs no message of its own for them.
+
+TERMINAL_STATES = ("succeeded", "failed", "cancelled")
+
+
+def _add_client_commands(commands) -> None:
+    host = argparse.ArgumentParser(add_help=False)
+    host.add_argument("--host", default=None,
+                      help=f"the coordinator: HOST, HOST:PORT or tcp://HOST:PORT (default: ${HOST_ENV}, "
+                           f"else {DEFAULT_HOST})")
+    host.add_argument("--timeout-request", type=float, default=REQUEST_TIMEOUT_S, dest="request_timeout",
+                      metavar="S", help=f"seconds to wait for each reply (default: {REQUEST_TIMEOUT_S:g})")
+
+    submit = commands.add_parser(
+        "submit", parents=[host], help="submit a job to a coordinator",
+        description="Submit a job. Fields come from --file (TOML, see experiments/) and the flags, the flags "
+                    "winning. The new job's id is printed alone on the last line.")
+    submit.add_argument("kind", choices=["selfplay", "pbrl", "attack", "evaluate", "experiment"])
+    submit.add_argument("--file", help="a TOML job file (its `kind`, if any, must match)")
+    submit.add_argument("--env", help="environment name (see `pbrl envs`)")
+    submit.add_argument("--timesteps", type=int, help="env steps of the trained policy (PBRL: the protagonist's)")
+    submit.add_argument("--seed", type=int, help="run seed (default: 0)")
+    submit.add_argument("--preset", help="PPO settings: paper or fast (default: paper)")
+    submit.add_argument("--name", help="a label for people")
+    submit.add_argument("--opponents", type=int, help="pbrl: population size n")
+    submit.add_argument("--side", help="pbrl: the protagonist's seat; attack: the adversary's seat")
+    submit.add_argument("--victim", help="attack: JOB:ROLE (e.g. 12:protagonist) or a checkpoint sha256")
+    submit.add_argument("--a", help="evaluate: checkpoint A, JOB:ROLE or sha256")
+    submit.add_argument("--b", help="evaluate: checkpoint B, JOB:ROLE or sha256")
+    submit.add_argument("--episodes", type=int, help=f"evaluate: episodes to play (default: {jobs.DEFAULT_EPISODES})")
+    submit.add_argument("--checkpoint-every", type=int, dest="checkpoint_every",
+                        help="timesteps between checkpoints (default: the worker's)")
+    submit.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", dest="overrides",
+                        help="override a PPO setting of the preset (repeatable)")
+    submit.add_argument("--env-option", action="append", default=[], metavar="OPTION=VALUE", dest="env_options",
+                        help="an environment option (repeatable)")
+    submit.set_defaults(func=_submit)
+
+    jobs_cmd = commands.add_parser("jobs", parents=[host], help="list jobs and their progress")
+    jobs_cmd.add_argument("job_ids", nargs="*", type=int, metavar="JOB", help="only these jobs (default: all)")
+    jobs_cmd.add_argument("--watch", action="store_true", help="redraw every --interval seconds until the jobs end")
+    jobs_cmd.add_argument("--interval", type=float, default=2.0, help="seconds between redraws (default: 2)")
+    jobs_cmd.add_argument("--format", choices=["table", "json"], default="table")
+    jobs_cmd.set_defaults(func=_jobs)
+
+    show = commands.add_parser("show", parents=[host], help="show one job: spec, policies, tasks, results")
+    show.add_argument("job_id", type=int, metavar="JOB")
+    show.add_argument("--format", choices=["text", "json"], default="text")
+    show.set_defaults(func=_show)
+
+    cancel = commands.add_parser("cancel", parents=[host], help="cancel a job (an experiment: with its children)")
+    cancel.add_argument("job_id", type=int, metavar="JOB")
+    cancel.set_defaults(func=_cancel)
+
+    wait = commands.add_parser("wait", parents=[host], help="wait for a job to end; exit 0 only if it succeeded")
+    wait.add_argument("job_id", type=int, metavar="JOB")
+    wait.add_argument("--timeout", type=float, default=None, help="give up after S seconds (exit 1)")
+    wait.add_argument("--interval", type=float, default=1.0, help="seconds between polls (default: 1)")
+    wait.set_defaults(func=_wait)
+
+    query = commands.add_parser("query", parents=[host], help="run read-only SQL on the results",
+                                description="Run one SELECT on the coordinator's database (views: learning_curves, "
+                                            "exploitability, job_progress; schema: coordinator/models.py).")
+    query.add_argument("sql")
+    query.add_argument("--format", choices=["table", "csv", "json"], default="table")
+    query.set_defaults(func=_query)
+
+    report = commands.add_parser("report", help=f"draw the experiment's figures ({NOT_YET.split(' (')[0]})")
+    report.add_argument("args", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
+    report.set_defaults(func=_not_yet)
+
+
 def _not_yet(args: argparse.Namespace) -> int:
     print(f"pbrl {args.command}: {NOT_YET}", file=sys.stderr)
     return 2
+
+
+class _Failure(Exception):
+    """Ends a client command with a message and an exit code (1 runtime error, 2 bad usage)."""
+
+    def __init__(self, message: str, code: int = 1):
+        super().__init__(message)
+        self.code = code
+
+
+def _client_command(func):
+    """Run a client command with a connection, turning failures into messages and exit codes."""
+
+    def run(args: argparse.Namespace) -> int:
+        try:
+            with CoordinatorClient(coordinator_address(args.host)) as client:
+                return func(args, lambda msg: client.request(msg, args.request_timeout))
+        except ValueError as error:  # a bad --host
+            print(f"pbrl {args.command}: {error}", file=sys.stderr)
+            return 2
+        except NoCoordinatorError as error:
+            print(f"pbrl {args.command}: {error}", file=sys.stderr)
+            return 1
+        except _Failure as failure:
+            print(f"pbrl {args.command}: {failure}", file=sys.stderr)
+            return failure.code
+
+    return run
+
+
+def _rows(request, sql: str) -> list[dict]:
+    """The rows of a query as dicts; bad_query is a bug of ours or a user's SQL: exit 2."""
+    reply = request(Query(sql))
+    if isinstance(reply, Error):
+        raise _Failure(f"{reply.code}: {reply.message}", 2 if reply.code == "bad_query" else 1)
+    return [dict(zip(reply.body["columns"], row)) for row in reply.body["rows"]]
+
+
+# --- submit ---
+
+
+def _load_toml(path: str) -> dict:
+    if sys.version_info >= (3, 11):
+        import tomllib
+    else:  # Python 3.10: the same parser as the `tomli` package
+        import tomli as tomllib
+    try:
+        with open(path, "rb") as f:
+            return tomllib.load(f)
+    except OSError as error:
+        raise _Failure(f"cannot read {path}: {error.strerror}", 2) from None
+    except tomllib.TOMLDecodeError as error:
+        raise _Failure(f"{path} is not valid TOML: {error}", 2) from None
+
+
+def _submit_spec(args: argparse.Namespace) -> dict:
+    """The job spec from --file and the flags, checked against the env registry and the presets."""
+    spec = _load_toml(args.file) if args.file else {}
+    if spec.setdefault("kind", args.kind) != args.kind:
+        raise _Failure(f"kind: {args.file} describes a {spec['kind']!r} job, not {args.kind!r}", 2)
+    for field in ("env", "timesteps", "seed", "preset", "name", "opponents", "side", "victim", "a", "b",
+                  "episodes", "checkpoint_every"):
+        if getattr(args, field) is not None:
+            spec[field] = getattr(args, field)
+    try:
+        for field, flag in (("overrides", "--set"), ("env_options", "--env-option")):
+            given = parse_assignments(getattr(args, field), flag)
+            if given:
+                spec[field] = {**spec.get(field, {}), **{k: list(v) if isinstance(v, tuple) else v
+                                                         for k, v in given.items()}}
+    except ValueError as error:
+        raise _Failure(str(error), 2) from None
+    errors = _check_against_env(spec)
+    if errors:
+        raise _Failure("invalid job spec:\n  " + "\n  ".join(errors), 2)
+    return spec
+
+
+def _check_against_env(spec: dict) -> list[str]:
+    """What only the library knows: the env exists, its seats, batch multiples. Adds "game" and
+    resolves side aliases (e.g. "defender") to agent names, as the coordinator expects them."""
+    env_name = spec.get("env")
+    if not isinstance(env_name, str):
+        return []  # missing or mistyped: the coordinator's validation names it
+    # Lazy: only submitting needs the library; the coordinator itself never imports it.
+    import envs
+
+    try:
+        env_spec = envs.spec(env_name)
+    except KeyError as error:
+        return [f"env: {error.args[0]}"]
+    errors = []
+    spec["game"] = {"agents": list(env_spec.agents), "symmetric": env_spec.symmetric}
+    for field in ("side", "victim_side", "attack_side"):
+        if isinstance(spec.get(field), str):
+            try:
+                spec[field] = env_spec.resolve_side(spec[field])
+            except ValueError as error:
+                errors.append(f"{field}: {error}")
+    options = spec.get("env_options", {})
+    if isinstance(options, dict):
+        try:
+            envs.make_vec(env_name, num_envs=1, **options)
+        except (TypeError, ValueError) as error:
+            errors.append(f"env_options: {error}")
+    steps = {"timesteps": spec.get("timesteps")} if spec["kind"] in jobs.TRAINING_KINDS else {}
+    if spec["kind"] == "experiment":
+        victim = spec.get("victim_timesteps")
+        steps = {"victim_timesteps": victim,
+                 "attack_timesteps": spec.get("attack_timesteps", 2 * victim if type(victim) is int else None)}
+    if steps and spec.get("preset", "paper") in jobs.PRESETS and isinstance(spec.get("overrides", {}), dict):
+        from worker.presets import preset_config
+
+        try:
+            batch = preset_config(spec.get("preset", "paper"), env_name, spec.get("overrides")).batch_size
+        except (KeyError, ValueError, TypeError) as error:
+            return errors + [f"overrides: {error.args[0] if error.args else error}"]
+        for field, value in steps.items():
+            if type(value) is int and value > 0 and value % batch:
+                upper, lower = (value // batch + 1) * batch, value // batch * batch
+                errors.append(f"{field}: must be a multiple of the batch of {batch} env steps per iteration; "
+                              f"use {upper}" + (f" or {lower}" if lower else ""))
+    return errors
+
+
+@_client_command
+def _submit(args: argparse.Namespace, request) -> int:
+    spec = _submit_spec(args)
+    reply = request(Submit(spec))
+    if isinstance(reply, Error):
+        if reply.code == "invalid_spec":
+            raise _Failure("invalid job spec:\n  " + "\n  ".join(reply.message.split("; ")), 2)
+        raise _Failure(f"{reply.code}: {reply.message}")
+    job_id, children = reply.body["job_id"], reply.body["children"]
+    if children:
+        print(f"experiment {job_id}: {len(children)} jobs ({children[0]}..{children[-1]})")
+    print(job_id)
+    return 0
+
+
+# --- jobs, show, wait ---
+
+_JOBS_SQL = """
+SELECT j.job_id, j.kind, j.name, j.state, j.parent_id, j.timesteps_done, j.timesteps_total, j.started_at,
+       j.finished_at, (SELECT MAX(m.recorded_at) FROM metrics AS m WHERE m.job_id = j.job_id) AS last_metrics_at
+FROM job_progress AS j {where} ORDER BY j.job_id
+"""
+
+
+def _job_rows(request, job_ids: list[int]) -> list[dict]:
+    where = f"WHERE j.job_id IN ({', '.join(str(int(i)) for i in job_ids)})" if job_ids else ""
+    rows = _rows(request, _JOBS_SQL.format(where=where))
+    for row in rows:
+        # The rate is the job's own: timesteps done over the time from its start to its latest
+        # metrics (a PBRL job's phases and an iteration's parts all count), so ETA is honest.
+        elapsed = (row.pop("last_metrics_at") or 0) - (row["started_at"] or 0)
+        done, total = row["timesteps_done"], row["timesteps_total"]
+        rate = done / elapsed if row["started_at"] and elapsed > 0 and done else None
+        row["steps_per_s"] = rate
+        row["eta_s"] = ((total - done) / rate if rate and total and row["state"] not in TERMINAL_STATES
+                        else None)
+    return rows
+
+
+def _duration(seconds: float | None) -> str:
+    if seconds is None:
+        return "-"
+    seconds = int(seconds)
+    return f"{seconds // 3600}h{seconds // 60 % 60:02d}m" if seconds >= 3600 else f"{seconds // 60}m{seconds % 60:02d}s"
+
+
+def _jobs_table(rows: list[dict]) -> str:
+    table = [["ID", "KIND", "NAME", "STATE", "TIMESTEPS", "STEPS/S", "ETA"]]
+    for row in rows:
+        total = row["timesteps_total"]
+        progress = f"{row['timesteps_done']:,}/{total:,} ({row['timesteps_done'] / total:.0%})" if total else "-"
+        table.append([str(row["job_id"]), row["kind"], row["name"] or "", row["state"], progress,
+                      f"{row['steps_per_s']:,.0f}" if row["steps_per_s"] else "-", _duration(row["eta_s"])])
+    return _format_table(table)
+
+
+def _format_table(table: list[list[str]]) -> str:
+    widths = [max(len(row[i]) for row in table) for i in range(len(table[0]))]
+    return "\n".join("  ".join(cell.ljust(width) for cell, width in zip(row, widths)).rstrip() for row in table)
+
+
+@_client_command
+def _jobs(args: argparse.Namespace, request) -> int:
+    while True:
+        rows = _job_rows(request, args.job_ids)
+        if args.format == "json":
+            output = json.dumps(rows, indent=2)
+        else:
+            output = _jobs_table(rows) if rows else "no jobs"
+        if args.watch and sys.stdout.isatty():
+            print("\033[H\033[J", end="")  # clear the screen, so the table redraws in place
+        print(output, flush=True)
+        if not args.watch or all(row["state"] in TERMINAL_STATES for row in rows):
+            return 0
+        time.sleep(args.interval)
+
+
+@_client_command
+def _show(args: argparse.Namespace, request) -> int:
+    job_id = int(args.job_id)
+    found = _rows(request, f"SELECT * FROM jobs WHERE id = {job_id}")
+    if not found:
+        raise _Failure(f"job {job_id} does not exist", 2)
+    details = {
+        "job": found[0],
+        "policies": _rows(request, f"SELECT id, role, side, seed, env, timesteps, latest_checkpoint FROM policies "
+                                   f"WHERE job_id = {job_id} ORDER BY id"),
+        "tasks": _rows(request, f"SELECT id, kind, state, attempts, max_attempts, lease_owner, lease_epoch, "
+                                f"last_error, result FROM tasks WHERE job_id = {job_id} ORDER BY id"),
+        "depends_on": [r["depends_on_job_id"] for r in _rows(
+            request, f"SELECT depends_on_job_id FROM job_dependencies WHERE job_id = {job_id}")],
+        "children": [r["id"] for r in _rows(request, f"SELECT id FROM jobs WHERE parent_id = {job_id} ORDER BY id")],
+        "exploitability": _rows(request, f"SELECT * FROM exploitability WHERE attack_job_id = {job_id}"),
+        "evaluations": _rows(request, f"SELECT * FROM evaluations WHERE job_id = {job_id}"),
+    }
+    # JSON columns come back as their stored text; show them as the structures they are.
+    for row in [details["job"], *details["tasks"]]:
+        for key in ("spec", "result"):
+            if isinstance(row.get(key), str):
+                row[key] = json.loads(row[key])
+    if args.format == "json":
+        print(json.dumps(details, indent=2))
+        return 0
+    job = details["job"]
+    print(f"job {job_id}: {job['kind']} {job['name'] or ''}".rstrip())
+    print(f"  state        {job['state']}" + (f" ({job['error']})" if job["error"] else ""))
+    if job["timesteps_total"]:
+        print(f"  timesteps    {job['timesteps_done']:,} / {job['timesteps_total']:,}")
+    for key in ("depends_on", "children"):
+        if details[key]:
+            print(f"  {key:<12} {', '.join(map(str, details[key]))}")
+    print(f"  spec         {json.dumps({k: v for k, v in job['spec'].items() if k not in ('game', 'refs')})}")
+    for policy in details["policies"]:
+        print(f"  policy {policy['id']}: {policy['side']}, seed {policy['seed']}, {policy['timesteps']:,} timesteps, "
+              f"checkpoint {policy['latest_checkpoint'] or '-'}")
+    for task in details["tasks"]:
+        print(f"  task {task['id']} ({task['kind']}): {task['state']}, attempt {task['attempts']}/"
+              f"{task['max_attempts']}" + (f", {task['lease_owner']}" if task["lease_owner"] else "")
+              + (f"; last error: {task['last_error']}" if task["last_error"] else ""))
+    for row in details["exploitability"]:
+        print(f"  exploitability: threshold {row['threshold']:g}, timesteps to exploit "
+              f"{row['timesteps_to_exploit'] if row['timesteps_to_exploit'] is not None else 'never'}")
+    for row in details["evaluations"]:
+        print(f"  evaluation: A {row['a_return_mean']:g} vs B {row['b_return_mean']:g} over {row['episodes']} episodes")
+    return 0
+
+
+@_client_command
+def _wait(args: argparse.Namespace, request) -> int:
+    deadline = None if args.timeout is None else time.monotonic() + args.timeout
+    unreachable = False
+    while True:
+        try:
+            found = _rows(request, f"SELECT state, error FROM jobs WHERE id = {int(args.job_id)}")
+        except NoCoordinatorError as error:
+            # A coordinator restart is part of normal operation: keep waiting through it.
+            if not unreachable:
+                print(f"pbrl wait: {error}; retrying", file=sys.stderr)
+            unreachable, found = True, None
+        if found == []:
+            raise _Failure(f"job {args.job_id} does not exist", 2)
+        if found:
+            unreachable = False
+            state, error = found[0]["state"], found[0]["error"]
+            if state in TERMINAL_STATES:
+                print(f"job {args.job_id} {state}" + (f": {error}" if error else ""))
+                return 0 if state == "succeeded" else 1
+        if deadline is not None and time.monotonic() >= deadline:
+            raise _Failure(f"job {args.job_id} has not ended after {args.timeout:g} s"
+                           + (f" (it is {found[0]['state']})" if found else ""))
+        time.sleep(args.interval)
+
+
+@_client_command
+def _cancel(args: argparse.Namespace, request) -> int:
+    reply = request(Cancel(args.job_id))
+    if isinstance(reply, Error):
+        raise _Failure(f"{reply.message}", 2 if reply.code == "not_found" else 1)
+    if reply.body["cancelled"]:
+        print(f"job {args.job_id} cancelled")
+        return 0
+    print(f"job {args.job_id} had already ended ({reply.body['state']}); nothing to cancel")
+    return 1
+
+
+@_client_command
+def _query(args: argparse.Namespace, request) -> int:
+    reply = request(Query(args.sql))
+    if isinstance(reply, Error):
+        raise _Failure(f"{reply.code}: {reply.message}", 2 if reply.code == "bad_query" else 1)
+    columns, rows = reply.body["columns"], reply.body["rows"]
+    if args.format == "json":
+        print(json.dumps([dict(zip(columns, row)) for row in rows], indent=2))
+    elif args.format == "csv":
+        writer = csv.writer(sys.stdout, lineterminator="\n")
+        writer.writerow(columns)
+        writer.writerows(rows)
+    else:
+        print(_format_table([columns] + [["NULL" if v is None else str(v) for v in row] for row in rows]))
+    if reply.body["truncated"]:
+        print(f"pbrl query: {reply.body['note']}", file=sys.stderr)
+    return 0
 
 
 def pbrl_main(argv: list[str] | None = None) -> int:
@@ -154,19 +541,57 @@ def build_coordinator_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="coordinator", description="The pbrl coordinator: job database, scheduler, checkpoint store.")
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     serve = commands.add_parser("serve", help="run the coordinator")
-    serve.add_argument("--db", default="sqlite:///pbrl.db", help="SQLAlchemy database URL (default: sqlite:///pbrl.db)")
-    serve.add_argument("--store", default="store", help="checkpoint store directory (default: ./store)")
-    serve.add_argument("--bind", default="tcp://127.0.0.1:5555", help="ZeroMQ address to bind (default: tcp://127.0.0.1:5555)")
+    serve.add_argument("--db", default="sqlite:///pbrl.db",
+                       help="SQLAlchemy database URL or SQLite file path (default: sqlite:///pbrl.db, in WAL mode)")
+    serve.add_argument("--store", default="store", help="checkpoint store directory, created if missing (default: ./store)")
+    serve.add_argument("--bind", default=DEFAULT_BIND, help=f"ZeroMQ address to bind (default: {DEFAULT_BIND})")
+    serve.add_argument("--heartbeat-timeout", type=float, default=HEARTBEAT_TIMEOUT_S, dest="heartbeat_timeout",
+                       metavar="S", help=f"seconds of worker silence before its leases are taken back "
+                                         f"(default: {HEARTBEAT_TIMEOUT_S:g})")
+    serve.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    serve.set_defaults(func=_serve)
     keys = commands.add_parser("keys", help="manage CURVE keys")
     keys.add_argument("action", choices=["init", "add-client"])
     keys.add_argument("name", nargs="?")
+    keys.set_defaults(func=lambda args: _not_yet_coordinator(args))
     return parser
+
+
+def _not_yet_coordinator(args: argparse.Namespace) -> int:
+    print(f"coordinator {args.command}: {NOT_YET}", file=sys.stderr)
+    return 2
+
+
+def _serve(args: argparse.Namespace) -> int:
+    import logging
+    import signal
+    import threading
+
+    from coordinator.server import Coordinator
+
+    logging.basicConfig(level=args.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:
+        coordinator = Coordinator(args.db, args.store, bind=args.bind, heartbeat_timeout_s=args.heartbeat_timeout)
+    except ValueError as error:
+        print(f"coordinator serve: {error}", file=sys.stderr)
+        return 2
+    stop = threading.Event()
+    # The first SIGINT/SIGTERM stops the loop after the request in hand; all state is already durable.
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signum, lambda *_: stop.set())
+    try:
+        coordinator.serve(stop)
+    except zmq.ZMQError as error:
+        print(f"coordinator serve: cannot bind {args.bind}: {error}", file=sys.stderr)
+        return 1
+    finally:
+        coordinator.close()
+    return 0
 
 
 def coordinator_main(argv: list[str] | None = None) -> int:
     args = build_coordinator_parser().parse_args(argv)
-    print(f"coordinator {args.command}: {NOT_YET}", file=sys.stderr)
-    return 2
+    return args.func(args)
 
 
 if __name__ == "__main__":

@@ -59,6 +59,9 @@ POLL_S = 0.2
 TERMINATE_GRACE_S = 5.0
 """How long a terminated task process gets to exit before it is killed (seconds)."""
 
+STALE_GRACE_S = 3.0
+"""How long a task process whose lease ended may take to exit by itself before it is terminated (seconds)."""
+
 GIVE_BACK_TIMEOUT_S = 2.0
 """How long a stopping worker waits for each reply when it gives its tasks back (seconds)."""
 
@@ -107,6 +110,8 @@ class _TaskProcess:
     started_at: float
     stopped_by_us: bool = False
     """terminated on purpose (stale lease, cold stop): its end is not reported as a crash"""
+    stale_since: float | None = None
+    """when the coordinator first said its lease is over (monotonic seconds)"""
 
 
 class Agent:
@@ -272,6 +277,13 @@ class Agent:
     def _stop_stale(self, task_id: int, lease_epoch: int) -> None:
         task = self._tasks.get(task_id)
         if task is None or task.lease_epoch != lease_epoch or task.stopped_by_us:
+            return
+        # A task that just sent TaskDone is reported stale while its process is still exiting:
+        # give it a grace period before treating it as a task another worker now owns.
+        now = time.monotonic()
+        if task.stale_since is None:
+            task.stale_since = now
+        if now - task.stale_since < STALE_GRACE_S:
             return
         log.warning("task %d: the coordinator no longer honours lease %d; terminating its process",
                     task_id, lease_epoch)

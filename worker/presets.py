@@ -54,7 +54,8 @@ def preset_config(preset: str, env_name: str, overrides: dict | None = None) -> 
     unknown = sorted(set(overrides or {}) - fields)
     if unknown:
         raise KeyError(f"unknown PPO setting(s) {', '.join(unknown)}; settings are {', '.join(sorted(fields))}")
-    settings.update(overrides or {})
+    # Overrides often come from JSON (job specs, --set), where tuples arrive as lists.
+    settings.update({k: tuple(v) if isinstance(v, list) else v for k, v in (overrides or {}).items()})
     config = PPOConfig(**settings)
     config.validate()
     return config

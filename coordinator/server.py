@@ -1,0 +1,629 @@
+"""`coordinator serve`: the ROUTER loop that answers workers and `pbrl` clients.
+
+Owns the request handlers (`Coordinator.handle`: message in, reply out, no sockets, so tests drive
+it directly), the socket loop (`Coordinator.serve`), the periodic reaper, and the read-only SQL
+of `Query`. State transitions and fenced result writes are `coordinator.leases`'s, spec checks
+`coordinator.jobs`'s, blobs `coordinator.store`'s, frames `coordinator.protocol`'s: this module
+only sequences them. Imports zmq, sqlalchemy and the coordinator's own modules; never torch or
+`envs` (it schedules by ids and specs).
+
+Message flow (every request gets exactly one reply; the loop never waits on a peer)
+------------------------------------------------------------------------------------
+Ready              register_worker -> Reply{heartbeat_interval_s, heartbeat_timeout_s, lease_s}
+Heartbeat          renew_leases, then claim up to (procs - leases held) tasks ->
+                   Reply{stale: [[task_id, epoch]...], tasks: [{task_id, lease_epoch, job_id, kind, spec}]}
+                   (Error unknown_worker for a worker that never sent Ready: it must send Ready)
+MetricsReport      record_metrics with policy ids "<job_id>:<procedure id>" -> Reply{written}
+CheckpointUpload   hash verified, blob stored, record_checkpoint -> Reply{recorded}
+CheckpointRequest  -> CheckpointData, or Error not_found / corrupt_checkpoint
+TaskDone           attack: exploitability_results row; evaluate: evaluations row; complete_task
+TaskFailed         fail_task -> Reply{state}
+                   (results of a lease not held: Error stale_lease, nothing recorded)
+Submit             validate, then job(s), policies, tasks, dependencies in one transaction ->
+                   Reply{job_id, children} or Error invalid_spec (nothing written)
+Cancel             cancel_job -> Reply{cancelled, state}
+Query              one SELECT/WITH on a read-only connection -> Reply{columns, rows, truncated}
+Disconnect         logged, not answered
+
+Task kinds on the wire: a learner task is sent as kind "train" (the whole Procedure of a job, one
+worker process) and an evaluate task as "evaluate". Claim time fills a train task's "resume"
+(the newest timesteps at which every policy of the job has a checkpoint) and an attack's
+"victim_sha256", and an evaluate task's "a_sha256"/"b_sha256".
+
+After a start, the reaper waits one heartbeat timeout before its first pass, so that the workers of
+a restarted coordinator can reconnect and renew their leases before silence counts against them.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import re
+import threading
+import time
+from typing import Any, Callable
+
+import msgpack
+import zmq
+from sqlalchemy import Engine, create_engine, delete, event, func, select
+from sqlalchemy.exc import SQLAlchemyError
+from sqlalchemy.orm import Session
+
+from coordinator import jobs, leases
+from coordinator.db import init_db, make_engine, session_factory
+from coordinator.models import (
+    Checkpoint,
+    Evaluation,
+    ExploitabilityResult,
+    Job,
+    JobDependency,
+    JobKind,
+    Policy,
+    Task,
+    TaskKind,
+    TaskState,
+    Worker,
+)
+from coordinator.protocol import (
+    DEFAULT_PORT,
+    HEARTBEAT_INTERVAL_S,
+    MAX_FRAME_BYTES,
+    MAX_HEADER_BYTES,
+    Cancel,
+    CheckpointData,
+    CheckpointRequest,
+    CheckpointUpload,
+    Disconnect,
+    Error,
+    Heartbeat,
+    Message,
+    MetricsReport,
+    ProtocolError,
+    Query,
+    Ready,
+    Reply,
+    Submit,
+    TaskDone,
+    TaskFailed,
+    decode,
+    encode,
+)
+from coordinator.store import BlobNotFoundError, BlobStore, CorruptBlobError, HashMismatchError, InvalidHashError
+
+log = logging.getLogger(__name__)
+
+DEFAULT_BIND = f"tcp://127.0.0.1:{DEFAULT_PORT}"
+REAP_INTERVAL_S = 1.0
+"""seconds between reaper passes"""
+MAX_QUERY_ROWS = 10_000
+"""the most rows a Query returns; the reply says `truncated` when there were more"""
+MAX_QUERY_REPLY_BYTES = MAX_HEADER_BYTES // 2
+"""packed size of the rows at which a Query reply is cut short: the reply travels in the header frame"""
+QUERY_TIMEOUT_S = 10.0
+"""a query running longer is interrupted: the loop answers everyone, one request at a time"""
+WIRE_TASK_KINDS = {TaskKind.LEARNER: "train", TaskKind.EVALUATE: "evaluate"}
+"""TaskAssigned kinds: a learner task runs a job's whole Procedure ("train")"""
+
+_FIRST_KEYWORD = re.compile(r"\s*(?:(?:--[^\n]*(?:\n|$)|/\*.*?\*/)\s*)*([A-Za-z]+)", re.DOTALL)
+
+
+class Coordinator:
+    """The coordinator's request handling over one database and one checkpoint store."""
+
+    def __init__(self, db_url: str, store_dir: str, bind: str = DEFAULT_BIND,
+                 heartbeat_timeout_s: float = leases.HEARTBEAT_TIMEOUT_S,
+                 heartbeat_interval_s: float = HEARTBEAT_INTERVAL_S, clock: Callable[[], float] = time.time):
+        if heartbeat_timeout_s <= heartbeat_interval_s:
+            raise ValueError(f"the heartbeat timeout ({heartbeat_timeout_s:g} s) must exceed the heartbeat "
+                             f"interval ({heartbeat_interval_s:g} s)")
+        self.bind = bind
+        self.heartbeat_timeout_s = heartbeat_timeout_s
+        self.heartbeat_interval_s = heartbeat_interval_s
+        # A lease lasts as long as a worker may stay silent: renewed by every heartbeat.
+        self.lease_s = heartbeat_timeout_s
+        self.clock = clock
+        self.engine = make_engine(db_url)
+        init_db(self.engine)
+        self.sessions = session_factory(self.engine)
+        self.store = BlobStore(store_dir)
+        self._query_engine = _read_only_engine(self.engine)
+        self._handlers: dict[type, Callable[[Any], Message | None]] = {
+            Ready: self._ready, Heartbeat: self._heartbeat, Disconnect: self._disconnect,
+            MetricsReport: self._metrics, CheckpointUpload: self._checkpoint_upload,
+            CheckpointRequest: self._checkpoint_request, TaskDone: self._task_done, TaskFailed: self._task_failed,
+            Submit: self._submit, Cancel: self._cancel, Query: self._query,
+        }
+
+    def close(self) -> None:
+        self._query_engine.dispose()
+        self.engine.dispose()
+
+    # --- the socket loop --------------------------------------------------------------------------
+
+    def serve(self, stop_event: threading.Event | None = None) -> None:
+        """Answer requests on `bind` until `stop_event` is set; reap expired leases every second."""
+        stop_event = stop_event or threading.Event()
+        context = zmq.Context()
+        socket = context.socket(zmq.ROUTER)
+        # Refused by libzmq before it is buffered: a peer cannot make us hold a huge frame.
+        socket.setsockopt(zmq.MAXMSGSIZE, MAX_FRAME_BYTES)
+        socket.setsockopt(zmq.LINGER, 0)
+        socket.bind(self.bind)
+        log.info("coordinator serving on %s (database %s, store %s, heartbeat timeout %g s)",
+                 self.bind, self.engine.url.render_as_string(hide_password=True), self.store.root,
+                 self.heartbeat_timeout_s)
+        next_reap = self.clock() + self.heartbeat_timeout_s
+        poller = zmq.Poller()
+        poller.register(socket, zmq.POLLIN)
+        try:
+            while not stop_event.is_set():
+                if poller.poll(timeout=100):
+                    # Drain what is waiting, but come back to the reaper and the stop flag.
+                    for _ in range(1000):
+                        try:
+                            frames = socket.recv_multipart(zmq.NOBLOCK, copy=False)
+                        except zmq.Again:
+                            break
+                        self._serve_one(socket, frames)
+                if self.clock() >= next_reap:
+                    self.reap()
+                    next_reap = self.clock() + REAP_INTERVAL_S
+        finally:
+            socket.close(linger=0)
+            context.term()
+            log.info("coordinator stopped")
+
+    def _serve_one(self, socket: zmq.Socket, frames: list[zmq.Frame]) -> None:
+        # ROUTER prepends the peer's identity; REQ peers (and our DEALER clients) put an empty
+        # delimiter before the message, which the reply must carry back.
+        identity = frames[0].bytes
+        envelope = [b""] if len(frames) > 1 and len(frames[1]) == 0 else []
+        body = frames[1 + len(envelope):]
+        if not body:
+            log.warning("dropped an empty message from peer %s", identity.hex())
+            return
+        reply = self.handle_frames(body, peer=identity.hex())
+        if reply is not None:
+            socket.send_multipart([identity, *envelope, *reply], copy=False)
+
+    def handle_frames(self, frames: list, peer: str = "-") -> list | None:
+        """Decode, handle and encode one message; an Error for anything malformed. Never raises."""
+        try:
+            message = decode(frames)
+        except ProtocolError as error:
+            log.warning("rejected a message from peer %s: %s", peer, error)
+            return encode(Error(error.code, error.message))
+        reply = self.handle(message)
+        if reply is None:
+            return None
+        try:
+            return encode(reply)
+        except ProtocolError as error:
+            log.error("could not encode the reply to a %s: %s", type(message).__name__, error)
+            return encode(Error(error.code, f"the reply could not be encoded: {error.message}"))
+
+    def reap(self) -> list[int]:
+        """Requeue (or fail) the tasks of silent workers and expired leases; their ids."""
+        with self.sessions() as session:
+            reaped = leases.reap_expired(session, self.clock(), self.heartbeat_timeout_s)
+        if reaped:
+            log.warning("took back the leases of tasks %s", reaped)
+        return reaped
+
+    # --- dispatch ---------------------------------------------------------------------------------
+
+    def handle(self, message: Message) -> Message | None:
+        """The reply to one decoded message (None for messages that are not answered)."""
+        handler = self._handlers.get(type(message))
+        if handler is None:
+            return Error("unexpected_message", f"the coordinator does not take {type(message).__name__} messages")
+        try:
+            return handler(message)
+        except SQLAlchemyError as error:
+            log.exception("database error while handling a %s", type(message).__name__)
+            return Error("internal", f"database error: {type(error).__name__}; see the coordinator's log")
+        except Exception as error:  # a bug must cost one request, not the service
+            log.exception("failed to handle a %s", type(message).__name__)
+            return Error("internal", f"{type(error).__name__}: {error}")
+
+    # --- workers ----------------------------------------------------------------------------------
+
+    def _ready(self, msg: Ready) -> Message:
+        with self.sessions() as session:
+            leases.register_worker(session, msg.worker_id, msg.hostname, msg.cores, msg.device, msg.procs, self.clock())
+        log.info("worker %s registered (%s, %d procs, %s)", msg.worker_id, msg.hostname, msg.procs, msg.device)
+        return Reply(True, {"heartbeat_interval_s": self.heartbeat_interval_s,
+                            "heartbeat_timeout_s": self.heartbeat_timeout_s, "lease_s": self.lease_s})
+
+    def _heartbeat(self, msg: Heartbeat) -> Message:
+        now = self.clock()
+        with self.sessions() as session:
+            with session.begin():
+                worker = session.get(Worker, msg.worker_id)
+                procs = worker.procs if worker is not None else 0
+            if worker is None:
+                return _unknown_worker(msg.worker_id)
+            stale = leases.renew_leases(session, msg.worker_id, msg.leases, now, self.lease_s)
+            with session.begin():
+                held = session.scalar(select(func.count()).select_from(Task).where(
+                    Task.lease_owner == msg.worker_id, Task.state == TaskState.LEASED))
+            assigned = []
+            for _ in range(max(0, procs - held)):
+                try:
+                    task = leases.claim_task(session, msg.worker_id, now, self.lease_s)
+                except leases.UnknownWorker:
+                    return _unknown_worker(msg.worker_id)
+                if task is None:
+                    break
+                assignment = self._assignment(session, task)
+                if assignment is not None:
+                    assigned.append(assignment)
+                    log.info("task %d (job %d) leased to %s under epoch %d", assignment["task_id"],
+                             assignment["job_id"], msg.worker_id, assignment["lease_epoch"])
+        return Reply(True, {"stale": [[task_id, epoch] for task_id, epoch in stale], "tasks": assigned})
+
+    def _assignment(self, session: Session, task: Task) -> dict[str, Any] | None:
+        """The TaskAssigned body of a claimed task, its spec completed; None if it cannot run (then failed)."""
+        task_id, epoch, job_id, kind, attempts = task.id, task.lease_epoch, task.job_id, task.kind, task.attempts
+        spec = dict(task.spec)
+        superseded: dict[str, int] = {}
+        problem = None
+        with session.begin():
+            refs = session.get(Job, job_id).spec.get("refs", {})
+            try:
+                if kind == TaskKind.EVALUATE:
+                    spec["a_sha256"] = _checkpoint_of(session, refs["a"])
+                    spec["b_sha256"] = _checkpoint_of(session, refs["b"])
+                else:
+                    if "victim" in refs:
+                        spec["victim_sha256"] = _checkpoint_of(session, refs["victim"])
+                    spec["resume"], superseded = _resume_point(session, job_id)
+            except LookupError as error:
+                problem = str(error.args[0])
+        if problem is not None:
+            # Retrying cannot make a checkpoint appear: the task fails for good, and its job with it.
+            leases.fail_task(session, task_id, epoch, problem, retryable=False, now=self.clock())
+            log.error("task %d of job %d cannot start: %s", task_id, job_id, problem)
+            return None
+        if attempts > 1:
+            # A successor of a lost learner redoes the iterations after its resume point: their rows
+            # are superseded now, so that curves and progress never count them twice.
+            for policy_id in superseded or _job_policy_ids(session, job_id):
+                leases.delete_metrics_after(session, policy_id, superseded.get(policy_id, 0))
+        return {"task_id": task_id, "lease_epoch": epoch, "job_id": job_id, "kind": WIRE_TASK_KINDS[kind], "spec": spec}
+
+    def _disconnect(self, msg: Disconnect) -> None:
+        log.info("a peer disconnected: %s", msg.reason)
+        return None
+
+    # --- results under a lease --------------------------------------------------------------------
+
+    def _held(self, session: Session, task_id: int, lease_epoch: int) -> Task | None:
+        """The task if (task_id, lease_epoch) is its current lease. `leases` checks again when it writes;
+        this check is what tells a stale lease apart from a result that changed nothing."""
+        with session.begin():
+            return session.scalars(select(Task).where(Task.id == task_id, Task.lease_epoch == lease_epoch,
+                                                      Task.state == TaskState.LEASED)).one_or_none()
+
+    def _metrics(self, msg: MetricsReport) -> Message:
+        with self.sessions() as session:
+            task = self._held(session, msg.task_id, msg.lease_epoch)
+            if task is None:
+                return _stale(msg.task_id, msg.lease_epoch)
+            records = []
+            for record in msg.records:
+                if not isinstance(record.get("policy_id"), str):
+                    return Error("bad_record", f"metrics record without a str policy_id: {str(record)[:200]}")
+                records.append({**record, "policy_id": jobs.policy_ref(task.job_id, record["policy_id"])})
+            try:
+                written = leases.record_metrics(session, msg.task_id, msg.lease_epoch, records, self.clock())
+            except ValueError as error:
+                return Error("bad_record", str(error)[:1000])
+        return Reply(True, {"written": written})
+
+    def _checkpoint_upload(self, msg: CheckpointUpload) -> Message:
+        meta = msg.metadata
+        fields = {"policy_id": str, "timesteps": int, "iteration": int}
+        wrong = [name for name, kind in fields.items() if type(meta.get(name)) is not kind]
+        if wrong:
+            return Error("bad_checkpoint", f"checkpoint metadata needs {', '.join(wrong)} "
+                                           f"(policy_id: str, timesteps: int, iteration: int)")
+        with self.sessions() as session:
+            task = self._held(session, msg.task_id, msg.lease_epoch)
+            if task is None:
+                return _stale(msg.task_id, msg.lease_epoch)
+            policy_id = jobs.policy_ref(task.job_id, meta["policy_id"])
+            try:
+                self.store.verify_put(msg.sha256, msg.blob)
+            except InvalidHashError as error:
+                return Error("bad_hash", str(error))
+            except HashMismatchError as error:
+                log.warning("task %d: %s", msg.task_id, error)
+                return Error("hash_mismatch", str(error))
+            try:
+                recorded = leases.record_checkpoint(
+                    session, msg.task_id, msg.lease_epoch, sha256=msg.sha256, policy_id=policy_id,
+                    timesteps=meta["timesteps"], iteration=meta["iteration"], size_bytes=len(msg.blob),
+                    metadata=meta, now=self.clock())
+            except ValueError as error:
+                return Error("bad_checkpoint", str(error))
+            if not recorded:
+                if self._held(session, msg.task_id, msg.lease_epoch) is None:
+                    return _stale(msg.task_id, msg.lease_epoch)
+                return Error("checkpoint_conflict", f"policy {policy_id} already has another checkpoint at "
+                                                    f"{meta['timesteps']} timesteps; this one was not recorded")
+        return Reply(True, {"recorded": msg.sha256})
+
+    def _checkpoint_request(self, msg: CheckpointRequest) -> Message:
+        try:
+            return CheckpointData(msg.sha256, self.store.get(msg.sha256))
+        except InvalidHashError as error:
+            return Error("bad_hash", str(error))
+        except BlobNotFoundError as error:
+            return Error("not_found", str(error))
+        except CorruptBlobError as error:
+            log.error("%s", error)
+            return Error("corrupt_checkpoint", str(error))
+
+    def _task_done(self, msg: TaskDone) -> Message:
+        with self.sessions() as session:
+            task = self._held(session, msg.task_id, msg.lease_epoch)
+            if task is None:
+                return _stale(msg.task_id, msg.lease_epoch)
+            job_id = task.job_id
+            # Results are written before the task completes, each keyed by its job so that writing
+            # again replaces: a coordinator killed in between has them written, the task still
+            # leased, and the worker's repeated TaskDone (or a re-run) lands on the same row.
+            try:
+                with session.begin():
+                    job = session.get(Job, job_id)
+                    if job.kind == JobKind.ATTACK:
+                        _write_exploitability(session, job, msg.result, self.clock())
+                    elif job.kind == JobKind.EVALUATE:
+                        _write_evaluation(session, job, msg.result, self.clock())
+            except (LookupError, ValueError) as error:
+                return Error("bad_result", str(error.args[0]))
+            if not leases.complete_task(session, msg.task_id, msg.lease_epoch, msg.result, self.clock()):
+                return _stale(msg.task_id, msg.lease_epoch)
+            with session.begin():
+                state = session.get(Job, job_id, populate_existing=True).state
+        log.info("task %d of job %d done; job %s", msg.task_id, job_id, state)
+        return Reply(True, {"job_state": str(state)})
+
+    def _task_failed(self, msg: TaskFailed) -> Message:
+        with self.sessions() as session:
+            state = leases.fail_task(session, msg.task_id, msg.lease_epoch, msg.error, msg.retryable, self.clock())
+        if state is None:
+            return _stale(msg.task_id, msg.lease_epoch)
+        log.warning("task %d failed (%s, now %s): %s", msg.task_id,
+                    "retryable" if msg.retryable else "not retryable", state, msg.error[:500])
+        return Reply(True, {"state": str(state)})
+
+    # --- clients ----------------------------------------------------------------------------------
+
+    def _submit(self, msg: Submit) -> Message:
+        with self.sessions() as session:
+            with session.begin():
+                spec, errors = jobs.validate_spec(msg.spec, _SessionLookup(session))
+                if errors:
+                    return Error("invalid_spec", "; ".join(errors))
+                job_id, children = self._create_job(session, spec, parent_id=None)
+        log.info("job %d (%s) submitted%s", job_id, spec["kind"], f" with children {children}" if children else "")
+        return Reply(True, {"job_id": job_id, "children": children})
+
+    def _create_job(self, session: Session, spec: dict[str, Any], parent_id: int | None) -> tuple[int, list[int]]:
+        """Add a validated job, its policies, task, dependencies and (an experiment) children; (id, child ids)."""
+        job = Job(kind=JobKind(spec["kind"]), name=spec.get("name"), spec=spec, parent_id=parent_id,
+                  timesteps_total=spec.get("timesteps"), created_at=self.clock())
+        session.add(job)
+        session.flush()
+        session.add_all(Policy(id=jobs.policy_ref(job.id, role), job_id=job.id, role=role, side=side,
+                               seed=spec["seed"], env=spec["env"]) for role, side in jobs.job_policies(spec))
+        waits = {ref["wait_for"] for ref in spec.get("refs", {}).values() if ref["wait_for"] is not None}
+        session.add_all(JobDependency(job_id=job.id, depends_on_job_id=other) for other in sorted(waits))
+        session.flush()
+        if spec["kind"] in jobs.TRAINING_KINDS:
+            session.add(Task(job_id=job.id, kind=TaskKind.LEARNER, spec=jobs.train_task_spec(spec),
+                             created_at=self.clock()))
+        elif spec["kind"] == "evaluate":
+            session.add(Task(job_id=job.id, kind=TaskKind.EVALUATE, spec=jobs.evaluate_task_spec(spec),
+                             created_at=self.clock()))
+        children: list[int] = []
+        if spec["kind"] == "experiment":
+            for child in jobs.expand_experiment(spec):
+                child_spec = dict(child.spec)
+                if child.victim_of is not None:
+                    victim_job = children[child.victim_of]
+                    child_spec["victim"] = jobs.policy_ref(victim_job, child.victim_role)
+                    child_spec["refs"] = {"victim": {"policy_id": child_spec["victim"], "sha256": None,
+                                                     "wait_for": victim_job}}
+                children.append(self._create_job(session, child_spec, parent_id=job.id)[0])
+        return job.id, children
+
+    def _cancel(self, msg: Cancel) -> Message:
+        with self.sessions() as session:
+            with session.begin():
+                exists = session.get(Job, msg.job_id) is not None
+            if not exists:
+                return Error("not_found", f"job {msg.job_id} does not exist")
+            cancelled = leases.cancel_job(session, msg.job_id, self.clock())
+            with session.begin():
+                state = session.get(Job, msg.job_id, populate_existing=True).state
+        if cancelled:
+            log.info("job %d cancelled", msg.job_id)
+        return Reply(True, {"cancelled": cancelled, "state": str(state)})
+
+    def _query(self, msg: Query) -> Message:
+        keyword = _FIRST_KEYWORD.match(msg.sql)
+        if keyword is None or keyword[1].lower() not in ("select", "with"):
+            return Error("bad_query", "only a single SELECT (or WITH ... SELECT) statement may be run")
+        try:
+            with self._query_engine.connect() as conn:
+                if conn.dialect.name == "sqlite":
+                    deadline = time.monotonic() + QUERY_TIMEOUT_S
+                    conn.connection.dbapi_connection.set_progress_handler(
+                        lambda: int(time.monotonic() > deadline), 10_000)
+                else:
+                    conn.exec_driver_sql("SET TRANSACTION READ ONLY")
+                    conn.exec_driver_sql(f"SET LOCAL statement_timeout = {int(QUERY_TIMEOUT_S * 1000)}")
+                result = conn.exec_driver_sql(msg.sql)
+                if not result.returns_rows:
+                    return Error("bad_query", "the statement returns no rows")
+                columns = list(result.keys())
+                rows, size, truncated = [], 0, False
+                for row in result:
+                    values = [_json_value(v) for v in row]
+                    size += len(msgpack.packb(values, use_bin_type=True))
+                    if len(rows) == MAX_QUERY_ROWS or size > MAX_QUERY_REPLY_BYTES:
+                        truncated = True
+                        break
+                    rows.append(values)
+                conn.rollback()
+        except SQLAlchemyError as error:
+            detail = getattr(error, "orig", None) or error
+            return Error("bad_query", str(detail).strip().splitlines()[0][:1000])
+        body: dict[str, Any] = {"columns": columns, "rows": rows, "truncated": truncated}
+        if truncated:
+            body["note"] = (f"only the first {len(rows)} rows are returned (at most {MAX_QUERY_ROWS} rows and "
+                            f"{MAX_QUERY_REPLY_BYTES} bytes); narrow the query or read the database directly")
+        return Reply(True, body)
+
+
+# --- helpers of the handlers ------------------------------------------------------------------------
+
+
+class _SessionLookup:
+    """`jobs.Lookup` on a session (inside the Submit transaction, so validation and writes agree)."""
+
+    def __init__(self, session: Session):
+        self.session = session
+
+    def job(self, job_id: int) -> jobs.JobInfo | None:
+        job = self.session.get(Job, job_id)
+        if job is None:
+            return None
+        roles = self.session.scalars(select(Policy.role).where(Policy.job_id == job_id).order_by(Policy.id)).all()
+        return jobs.JobInfo(kind=str(job.kind), state=str(job.state), policies=tuple(roles))
+
+    def policy(self, policy_id: str) -> jobs.PolicyInfo | None:
+        policy = self.session.get(Policy, policy_id)
+        return None if policy is None else jobs.PolicyInfo(job_id=policy.job_id, side=policy.side, env=policy.env)
+
+    def checkpoint_policy(self, sha256: str) -> str | None:
+        return self.session.scalar(select(Checkpoint.policy_id).where(Checkpoint.sha256 == sha256))
+
+
+def _checkpoint_of(session: Session, ref: dict[str, Any]) -> str:
+    """The checkpoint a resolved reference stands for now: its fixed hash, or its policy's latest."""
+    if ref["sha256"] is not None:
+        return ref["sha256"]
+    latest = session.scalar(select(Policy.latest_checkpoint).where(Policy.id == ref["policy_id"]))
+    if latest is None:
+        raise LookupError(f"policy {ref['policy_id']} has no checkpoint to use")
+    return latest
+
+
+def _job_policy_ids(session: Session, job_id: int) -> list[str]:
+    with session.begin():
+        return list(session.scalars(select(Policy.id).where(Policy.job_id == job_id)).all())
+
+
+def _resume_point(session: Session, job_id: int) -> tuple[dict[str, str] | None, dict[str, int]]:
+    """({procedure policy id: sha256}, {policy id: iteration}) of the newest timesteps at which every
+    policy of the job has a checkpoint; (None, {}) when there is no such set."""
+    policy_ids = session.scalars(select(Policy.id).where(Policy.job_id == job_id)).all()
+    if not policy_ids:
+        return None, {}
+    timesteps = session.scalar(
+        select(Checkpoint.timesteps).where(Checkpoint.policy_id.in_(policy_ids))
+        .group_by(Checkpoint.timesteps)
+        .having(func.count(func.distinct(Checkpoint.policy_id)) == len(policy_ids))
+        .order_by(Checkpoint.timesteps.desc()).limit(1)
+    )
+    if timesteps is None:
+        return None, {}
+    rows = session.execute(select(Checkpoint.policy_id, Checkpoint.sha256, Checkpoint.iteration)
+                           .where(Checkpoint.policy_id.in_(policy_ids), Checkpoint.timesteps == timesteps)).all()
+    return ({policy_id.split(":", 1)[1]: sha256 for policy_id, sha256, _ in rows},
+            {policy_id: iteration for policy_id, _, iteration in rows})
+
+
+def _number(result: dict[str, Any], key: str) -> float:
+    value = result.get(key)
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise ValueError(f"result.{key} must be a finite number, got {value!r}")
+    return float(value)
+
+
+def _write_exploitability(session: Session, job: Job, result: dict[str, Any], now: float) -> None:
+    """The attack's exploitability_results row (replacing one written before for the same job)."""
+    threshold = _number(result, "threshold")
+    steps = result.get("timesteps_to_exploit")
+    if steps is not None and (type(steps) is not int or steps < 0):
+        raise ValueError(f"result.timesteps_to_exploit must be null or an integer >= 0, got {steps!r}")
+    ref = job.spec["refs"]["victim"]
+    victim = session.get(Policy, ref["policy_id"])
+    victim_job = session.get(Job, victim.job_id)
+    row = session.get(ExploitabilityResult, job.id) or ExploitabilityResult(attack_job_id=job.id)
+    row.victim_job_id, row.victim_policy_id = victim_job.id, victim.id
+    row.victim_checkpoint = _checkpoint_of(session, ref)
+    row.victim_kind = victim_job.kind
+    row.population_size = victim_job.spec.get("opponents") if victim_job.kind == JobKind.PBRL else None
+    row.side, row.adversary_policy_id = job.spec["side"], jobs.policy_ref(job.id, "adversary")
+    row.adversary_seed, row.threshold, row.timesteps_to_exploit = job.spec["seed"], threshold, steps
+    row.attack_timesteps, row.created_at = job.spec["timesteps"], now
+    session.add(row)
+
+
+def _write_evaluation(session: Session, job: Job, result: dict[str, Any], now: float) -> None:
+    """The evaluate job's evaluations row (replacing one written before for the same job)."""
+    episodes = result.get("episodes")
+    if type(episodes) is not int or episodes <= 0:
+        raise ValueError(f"result.episodes must be an integer > 0, got {episodes!r}")
+    a_mean, b_mean = _number(result, "a_return_mean"), _number(result, "b_return_mean")
+    session.execute(delete(Evaluation).where(Evaluation.job_id == job.id))
+    session.add(Evaluation(job_id=job.id, a_ref=job.spec["a"], b_ref=job.spec["b"], episodes=episodes,
+                           a_return_mean=a_mean, b_return_mean=b_mean, created_at=now))
+
+
+def _json_value(value: Any) -> Any:
+    """A database value as JSON-like data for the reply (blobs as hex, decimals and dates as text)."""
+    if value is None or isinstance(value, (bool, int, float, str)):
+        return value
+    if isinstance(value, (bytes, memoryview)):
+        return bytes(value).hex()
+    return str(value)
+
+
+def _unknown_worker(worker_id: str) -> Error:
+    return Error("unknown_worker", f"worker {worker_id!r} is not registered here; send Ready first")
+
+
+def _stale(task_id: int, lease_epoch: int) -> Error:
+    return Error("stale_lease", f"task {task_id} is not leased under epoch {lease_epoch} (expired, re-leased, "
+                                "cancelled or finished); nothing was recorded")
+
+
+# SQLite actions a query may perform: reading and calling functions. Everything else (writes,
+# PRAGMA, ATTACH, transactions, DDL) is refused by the connection itself, whatever the text says.
+_SQLITE_READ_ACTIONS = frozenset({21, 20, 31, 33})  # SQLITE_SELECT, SQLITE_READ, SQLITE_FUNCTION, SQLITE_RECURSIVE
+
+
+def _read_only_engine(engine: Engine) -> Engine:
+    """A second engine on the same database whose connections cannot write (for `Query`)."""
+    url = engine.url
+    if url.get_backend_name() != "sqlite":
+        # PostgreSQL: every query runs in a transaction opened with SET TRANSACTION READ ONLY.
+        return create_engine(url, pool_pre_ping=True)
+    readonly = create_engine(url)
+
+    @event.listens_for(readonly, "connect")
+    def on_connect(dbapi_connection, connection_record):
+        # Autocommit: a query never holds a transaction (or the WAL snapshot) open after it ran.
+        dbapi_connection.isolation_level = None
+        dbapi_connection.execute("PRAGMA query_only = ON")
+        dbapi_connection.execute(f"PRAGMA busy_timeout = {int(QUERY_TIMEOUT_S * 1000)}")
+        dbapi_connection.set_authorizer(
+            lambda action, *args: 0 if action in _SQLITE_READ_ACTIONS else 1)  # SQLITE_OK / SQLITE_DENY
+
+    return readonly

@@ -1,0 +1,293 @@
+"""The coordinator's request handling (`coordinator.server.Coordinator.handle`) on a real SQLite file.
+
+No sockets here (tests/coordinator/test_cli.py runs the real server): messages go straight to
+`handle` / `handle_frames`, with a clock the tests move.
+"""
+
+import hashlib
+
+import msgpack
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from sqlalchemy import func, select
+
+from coordinator.models import Checkpoint, Job, JobDependency, Metric, Policy, Task
+from coordinator.protocol import (
+    Cancel, CheckpointRequest, CheckpointUpload, CheckpointData, Error, Heartbeat, MetricsReport, Query, Ready,
+    Reply, Submit, TaskDone, TaskFailed, decode, encode,
+)
+from coordinator.server import Coordinator
+
+PUSH = {"agents": ["adversary_0", "agent_0"], "symmetric": False}
+LASER = {"agents": ["player_0", "player_1"], "symmetric": True}
+TIMEOUT_S = 5.0
+
+
+class Clock:
+    def __init__(self):
+        self.now = 1000.0
+
+    def __call__(self):
+        return self.now
+
+
+@pytest.fixture
+def clock():
+    return Clock()
+
+
+@pytest.fixture
+def coord(tmp_path, clock):
+    coordinator = Coordinator(f"sqlite:///{tmp_path / 'pbrl.db'}", str(tmp_path / "store"),
+                              heartbeat_timeout_s=TIMEOUT_S, clock=clock)
+    yield coordinator
+    coordinator.close()
+
+
+def ok(reply):
+    assert isinstance(reply, Reply) and reply.ok, reply
+    return reply.body
+
+
+def submit(coord, **spec):
+    return ok(coord.handle(Submit(spec)))["job_id"]
+
+
+def join(coord, worker_id="w1", procs=1):
+    ok(coord.handle(Ready(worker_id, "host", 2, "cpu", procs, "tcp://127.0.0.1:6000")))
+
+
+def heartbeat(coord, worker_id="w1", leases=()):
+    return ok(coord.handle(Heartbeat(worker_id, list(leases))))
+
+
+def count(coord, model):
+    with coord.sessions() as session:
+        return session.scalar(select(func.count()).select_from(model))
+
+
+def blob_and_hash(content: bytes):
+    return content, hashlib.sha256(content).hexdigest()
+
+
+def upload(coord, task, policy_id, timesteps, iteration, content=None, epoch=None):
+    blob, sha = blob_and_hash(content or f"{task['job_id']}-{policy_id}-{timesteps}".encode())
+    meta = {"policy_id": policy_id, "timesteps": timesteps, "iteration": iteration}
+    return coord.handle(CheckpointUpload(task["task_id"], task["lease_epoch"] if epoch is None else epoch, sha,
+                                         meta, blob)), sha
+
+
+def record(policy_id, iteration, timesteps):
+    return {"policy_id": policy_id, "iteration": iteration, "timesteps": timesteps, "episode_return_mean": 0.5,
+            "episode_count": 4}
+
+
+def test_ready_and_heartbeat_assign_a_train_task_with_its_spec(coord):
+    job_id = submit(coord, kind="pbrl", env="simple_push", game=PUSH, timesteps=10000, opponents=2, side="agent_0",
+                    seed=3, checkpoint_every=5000)
+    with coord.sessions() as session:
+        policies = {p.id: (p.role, p.side, p.seed) for p in session.scalars(select(Policy))}
+    assert policies == {f"{job_id}:protagonist": ("protagonist", "agent_0", 3),
+                        f"{job_id}:opponent_0": ("opponent_0", "adversary_0", 3),
+                        f"{job_id}:opponent_1": ("opponent_1", "adversary_0", 3)}
+    reply = ok(coord.handle(Ready("w1", "host", 2, "cpu", 2, "tcp://127.0.0.1:6000")))
+    assert reply == {"heartbeat_interval_s": 1.0, "heartbeat_timeout_s": TIMEOUT_S, "lease_s": TIMEOUT_S}
+    body = heartbeat(coord)
+    assert body["stale"] == []
+    (task,) = body["tasks"]
+    assert task["job_id"] == job_id and task["kind"] == "train" and task["lease_epoch"] == 1
+    assert task["spec"] == {"procedure": "pbrl", "env": "simple_push", "env_options": {}, "timesteps": 10000,
+                            "seed": 3, "preset": "paper", "overrides": {}, "opponents": 2, "side": "agent_0",
+                            "victim_sha256": None, "checkpoint_every": 5000, "resume": None}
+    # the lease is renewed, nothing new to claim; a lease it does not hold is reported stale
+    assert heartbeat(coord, leases=[(task["task_id"], 1), (task["task_id"], 7)]) == {
+        "stale": [[task["task_id"], 7]], "tasks": []}
+
+
+def test_heartbeat_claims_only_as_many_tasks_as_free_procs(coord):
+    for seed in range(3):
+        submit(coord, kind="selfplay", env="laser_tag", game=LASER, timesteps=20000, seed=seed)
+    join(coord, procs=2)
+    assert len(heartbeat(coord)["tasks"]) == 2
+    assert heartbeat(coord)["tasks"] == []
+
+
+def test_an_unregistered_worker_is_told_to_send_ready(coord):
+    reply = coord.handle(Heartbeat("ghost", []))
+    assert isinstance(reply, Error) and reply.code == "unknown_worker"
+
+
+def test_results_under_a_stale_epoch_are_rejected_and_not_recorded(coord, clock):
+    submit(coord, kind="selfplay", env="laser_tag", game=LASER, timesteps=20000)
+    join(coord)
+    (task,) = heartbeat(coord)["tasks"]
+    stale = task["lease_epoch"] + 1
+    reply = coord.handle(MetricsReport(task["task_id"], stale, [record("shared", 1, 20000)]))
+    assert isinstance(reply, Error) and reply.code == "stale_lease"
+    reply, sha = upload(coord, task, "shared", 20000, 1, epoch=stale)
+    assert isinstance(reply, Error) and reply.code == "stale_lease"
+    assert not coord.store.has(sha)
+    for message in (TaskDone(task["task_id"], stale, {}), TaskFailed(task["task_id"], stale, "boom", True)):
+        assert coord.handle(message).code == "stale_lease"
+    assert count(coord, Metric) == 0 and count(coord, Checkpoint) == 0
+    # under the current epoch the same results are recorded
+    assert ok(coord.handle(MetricsReport(task["task_id"], task["lease_epoch"], [record("shared", 1, 20000)]))) == {
+        "written": 1}
+    assert ok(upload(coord, task, "shared", 20000, 1)[0])
+    with coord.sessions() as session:
+        assert session.get(Policy, f"{task['job_id']}:shared").latest_checkpoint == sha
+    ok(coord.handle(TaskDone(task["task_id"], task["lease_epoch"], {})))
+    assert coord.handle(Query("SELECT state FROM jobs")).body["rows"] == [["succeeded"]]
+
+
+def test_a_checkpoint_whose_hash_does_not_match_is_rejected(coord):
+    submit(coord, kind="selfplay", env="laser_tag", game=LASER, timesteps=20000)
+    join(coord)
+    (task,) = heartbeat(coord)["tasks"]
+    _, other_sha = blob_and_hash(b"other bytes")
+    reply = coord.handle(CheckpointUpload(task["task_id"], task["lease_epoch"], other_sha,
+                                          {"policy_id": "shared", "timesteps": 20000, "iteration": 1}, b"payload"))
+    assert isinstance(reply, Error) and reply.code == "hash_mismatch" and other_sha in reply.message
+    assert count(coord, Checkpoint) == 0 and not coord.store.has(other_sha)
+    reply = coord.handle(CheckpointUpload(task["task_id"], task["lease_epoch"], "not-a-hash",
+                                          {"policy_id": "shared", "timesteps": 20000, "iteration": 1}, b"payload"))
+    assert reply.code == "bad_hash"
+
+
+def test_checkpoints_are_served_from_the_store(coord):
+    submit(coord, kind="selfplay", env="laser_tag", game=LASER, timesteps=20000)
+    join(coord)
+    (task,) = heartbeat(coord)["tasks"]
+    _, sha = upload(coord, task, "shared", 20000, 1, content=b"weights")
+    assert coord.handle(CheckpointRequest(sha)) == CheckpointData(sha, b"weights")
+    assert coord.handle(CheckpointRequest("0" * 64)).code == "not_found"
+
+
+def test_a_requeued_task_resumes_from_the_last_complete_set_of_checkpoints(coord, clock):
+    job_id = submit(coord, kind="selfplay", env="simple_push", game=PUSH, timesteps=20000)
+    join(coord, "w1")
+    (task,) = heartbeat(coord, "w1")["tasks"]
+    lease = (task["task_id"], task["lease_epoch"])
+    ok(coord.handle(MetricsReport(*lease, [record(p, i, 5000 * i) for i in (1, 2, 3)
+                                           for p in ("adversary_0", "agent_0")])))
+    resume = {}
+    for policy in ("adversary_0", "agent_0"):
+        resume[policy] = ok(upload(coord, task, policy, 5000, 1)[0])["recorded"]
+    upload(coord, task, "agent_0", 10000, 2)  # the worker died before adversary_0's at 10000
+    # w1 goes silent: after the heartbeat timeout the reaper takes its lease back
+    clock.now += TIMEOUT_S + 1
+    assert coord.reap() == [task["task_id"]]
+    join(coord, "w2")
+    (again,) = heartbeat(coord, "w2")["tasks"]
+    assert again["task_id"] == task["task_id"] and again["lease_epoch"] == task["lease_epoch"] + 1
+    assert again["spec"]["resume"] == resume
+    # metrics past the resume point are superseded: the successor redoes iterations 2 and 3
+    rows = coord.handle(Query("SELECT policy_id, iteration FROM metrics ORDER BY policy_id, iteration")).body["rows"]
+    assert rows == [[f"{job_id}:adversary_0", 1], [f"{job_id}:agent_0", 1]]
+    assert coord.handle(Query("SELECT timesteps_done FROM jobs")).body["rows"] == [[5000]]
+    # the dead worker's late results are discarded
+    assert coord.handle(MetricsReport(*lease, [record("agent_0", 2, 10000)])).code == "stale_lease"
+    assert heartbeat(coord, "w1", [lease])["stale"] == [list(lease)]
+
+
+def test_an_attack_waits_for_its_victim_and_records_exploitability(coord):
+    victim_job = submit(coord, kind="pbrl", env="laser_tag", game=LASER, timesteps=20000, opponents=1,
+                        side="player_0")
+    attack_job = submit(coord, kind="attack", env="laser_tag", game=LASER, timesteps=40000, side="player_1",
+                        victim=f"{victim_job}:protagonist", seed=7)
+    with coord.sessions() as session:
+        assert session.scalars(select(JobDependency.depends_on_job_id)).all() == [victim_job]
+    join(coord, procs=2)
+    (task,) = heartbeat(coord)["tasks"]  # only the victim is runnable
+    assert task["job_id"] == victim_job
+    _, sha = upload(coord, task, "protagonist", 20000, 1)
+    upload(coord, task, "opponent_0", 20000, 1)
+    ok(coord.handle(TaskDone(task["task_id"], task["lease_epoch"], {})))
+    (attack,) = heartbeat(coord)["tasks"]
+    assert attack["job_id"] == attack_job and attack["spec"]["victim_sha256"] == sha
+    bad = coord.handle(TaskDone(attack["task_id"], attack["lease_epoch"], {"timesteps_to_exploit": 20000}))
+    assert bad.code == "bad_result" and "threshold" in bad.message
+    ok(coord.handle(TaskDone(attack["task_id"], attack["lease_epoch"],
+                             {"threshold": 0.0, "timesteps_to_exploit": 20000})))
+    view = coord.handle(Query("SELECT attack_job_id, victim_job_id, victim_kind, population_size, adversary_seed, "
+                              "threshold, timesteps_to_exploit, attack_timesteps FROM exploitability")).body
+    assert view["rows"] == [[attack_job, victim_job, "pbrl", 1, 7, 0.0, 20000, 40000]]
+
+
+def test_an_experiment_expands_into_jobs_with_dependencies(coord):
+    body = ok(coord.handle(Submit({"kind": "experiment", "name": "sweep", "env": "simple_push", "game": PUSH,
+                                   "victim_timesteps": 5000, "selfplay": True, "pbrl_opponents": [2],
+                                   "victim_seeds": [0, 1], "adversary_seeds": [0, 1], "victim_side": "agent_0"})))
+    assert len(body["children"]) == 4 + 8
+    assert count(coord, Job) == 13 and count(coord, Task) == 12 and count(coord, JobDependency) == 8
+    rows = coord.handle(Query("SELECT spec FROM jobs WHERE kind = 'attack' ORDER BY id LIMIT 1")).body["rows"]
+    assert f'"victim": "{body["children"][0]}:agent_0"' in rows[0][0]
+    ok(coord.handle(Cancel(body["job_id"])))
+    assert coord.handle(Query("SELECT DISTINCT state FROM jobs")).body["rows"] == [["cancelled"]]
+
+
+def test_an_invalid_spec_writes_nothing_and_names_the_field(coord):
+    reply = coord.handle(Submit({"kind": "pbrl", "env": "simple_push", "game": PUSH, "timesteps": 0, "opponents": 0,
+                                 "side": "agent_0"}))
+    assert isinstance(reply, Error) and reply.code == "invalid_spec"
+    assert "timesteps:" in reply.message and "opponents:" in reply.message
+    reply = coord.handle(Submit({"kind": "attack", "env": "simple_push", "game": PUSH, "timesteps": 5000,
+                                 "side": "adversary_0", "victim": "41:protagonist"}))
+    assert reply.code == "invalid_spec" and "victim: job 41 does not exist" in reply.message
+    assert count(coord, Job) == 0 and count(coord, Policy) == 0 and count(coord, Task) == 0
+
+
+def test_cancel(coord):
+    job_id = submit(coord, kind="selfplay", env="laser_tag", game=LASER, timesteps=20000)
+    assert ok(coord.handle(Cancel(job_id))) == {"cancelled": True, "state": "cancelled"}
+    assert ok(coord.handle(Cancel(job_id))) == {"cancelled": False, "state": "cancelled"}
+    assert coord.handle(Cancel(999)).code == "not_found"
+
+
+@pytest.mark.parametrize("sql", [
+    "UPDATE jobs SET state = 'failed'",
+    "DELETE FROM jobs",
+    "INSERT INTO workers (id) VALUES ('x')",
+    "DROP TABLE jobs",
+    "ATTACH DATABASE 'other.db' AS other",
+    "PRAGMA query_only = OFF",
+    "WITH doomed AS (SELECT id FROM jobs) DELETE FROM jobs WHERE id IN (SELECT id FROM doomed)",
+    "SELECT 1; DELETE FROM jobs",
+    "/* hidden */ DELETE FROM jobs",
+    "SELECT * FROM no_such_table",
+])
+def test_query_is_read_only(coord, sql, tmp_path):
+    submit(coord, kind="selfplay", env="laser_tag", game=LASER, timesteps=20000)
+    reply = coord.handle(Query(sql))
+    assert isinstance(reply, Error) and reply.code == "bad_query", reply
+    assert coord.handle(Query("SELECT id, state FROM jobs")).body["rows"] == [[1, "queued"]]
+    assert not (tmp_path / "other.db").exists()
+
+
+def test_query_returns_columns_and_caps_rows(coord, monkeypatch):
+    body = ok(coord.handle(Query("-- a comment\nWITH RECURSIVE n(i) AS (SELECT 1 UNION ALL SELECT i + 1 FROM n "
+                                 "WHERE i < 20) SELECT i, 'x' AS label FROM n")))
+    assert body["columns"] == ["i", "label"] and len(body["rows"]) == 20 and body["truncated"] is False
+    monkeypatch.setattr("coordinator.server.MAX_QUERY_ROWS", 5)
+    body = ok(coord.handle(Query("WITH RECURSIVE n(i) AS (SELECT 1 UNION ALL SELECT i + 1 FROM n WHERE i < 20) "
+                                 "SELECT i FROM n")))
+    assert body["rows"] == [[1], [2], [3], [4], [5]] and body["truncated"] is True and "5 rows" in body["note"]
+
+
+def test_garbage_frames_get_an_error_and_the_server_keeps_serving(coord):
+    for frames in ([b"garbage"], [b""], [msgpack.packb({"v": 2, "type": "Query", "body": {"sql": "SELECT 1"}})],
+                   [msgpack.packb({"v": 1, "type": "Nope", "body": {}})],
+                   [msgpack.packb({"v": 1, "type": "Submit", "body": {"spec": 5}})],
+                   [encode(Query("SELECT 1"))[0], b"unreferenced"]):
+        reply = decode(coord.handle_frames(frames))
+        assert isinstance(reply, Error), frames
+    assert decode(coord.handle_frames(encode(Query("SELECT 1 AS one")))).body["rows"] == [[1]]
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(frames=st.lists(st.binary(max_size=64), min_size=1, max_size=3))
+def test_random_frames_never_crash_or_write(coord, frames):
+    reply = coord.handle_frames(frames)
+    assert reply is None or isinstance(decode(reply), (Error, Reply))
+    assert count(coord, Job) == 0
