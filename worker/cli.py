@@ -113,8 +113,10 @@ def _join(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         parser.error(f"--max-tasks must be at least 1, got {args.max_tasks}")
     if args.insecure:
         if not _is_loopback(endpoint):
-            parser.error(f"--insecure is for a coordinator on loopback only, not {endpoint}; give --server-key "
-                         "and --client-key")
+            # The coordinator decides whether it accepts plaintext (it will insist on CURVE off
+            # loopback); the worker only warns, so that test hosts on private links can join.
+            print(f"worker join: warning: --insecure sends plaintext to {endpoint}, off loopback; anyone on the "
+                  "path can read and forge messages. Use --server-key and --client-key.", file=sys.stderr)
         keys = None
     else:
         if not (args.server_key and args.client_key):
