@@ -19,8 +19,9 @@ jobs                what the user submitted: kind, name, state, the validated sp
                     of the policy the job reports), times, error.
 job_dependencies    (job_id, depends_on_job_id): a job's tasks are claimable only once every job it
                     depends on succeeded (an attack waits for its victim).
-tasks               the leased unit of work. A job expands into tasks; a learner task trains one
-                    policy (policy_id) for as long as its job runs. Lease columns: lease_owner
+tasks               the leased unit of work. A training job is one "train" task that runs all the
+                    job's policies for as long as the job runs (policy_id NULL); a task that trains
+                    a single policy names it in policy_id. Lease columns: lease_owner
                     (worker id), lease_epoch (fencing token, +1 at every claim), lease_expires_at.
                     At most one leased task per policy (a partial unique index).
 workers             one row per `worker join`: resources, last_heartbeat, alive|lost.
@@ -101,8 +102,8 @@ TERMINAL_JOB_STATES = (JobState.SUCCEEDED, JobState.FAILED, JobState.CANCELLED)
 
 
 class TaskKind(StrEnum):
-    # trains one policy (`policy_id`) until its job's timesteps are reached
-    LEARNER = "learner"
+    # runs a selfplay, pbrl or attack job's procedure, all its policies, until its timesteps are reached
+    TRAIN = "train"
     # plays two checkpoints against each other
     EVALUATE = "evaluate"
 

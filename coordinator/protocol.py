@@ -212,7 +212,7 @@ class TaskAssigned:
     """fencing token: increases each time the task is leased"""
     job_id: int
     kind: str
-    """what to run, e.g. "learner" or "rollout" (the coordinator's task kinds)"""
+    """what to run: "train" (a selfplay, pbrl or attack job) or "evaluate" """
     spec: dict[str, JsonValue]
     """everything the task needs: env, PPO settings, policy ids, checkpoint hashes, endpoints"""
 

@@ -101,8 +101,6 @@ MAX_QUERY_REPLY_BYTES = MAX_HEADER_BYTES // 2
 """packed size of the rows at which a Query reply is cut short: the reply travels in the header frame"""
 QUERY_TIMEOUT_S = 10.0
 """a query running longer is interrupted: the loop answers everyone, one request at a time"""
-WIRE_TASK_KINDS = {TaskKind.LEARNER: "train", TaskKind.EVALUATE: "evaluate"}
-"""TaskAssigned kinds: a learner task runs a job's whole Procedure ("train")"""
 
 _FIRST_KEYWORD = re.compile(r"\s*(?:(?:--[^\n]*(?:\n|$)|/\*.*?\*/)\s*)*([A-Za-z]+)", re.DOTALL)
 
@@ -290,7 +288,7 @@ class Coordinator:
             # are superseded now, so that curves and progress never count them twice.
             for policy_id in superseded or _job_policy_ids(session, job_id):
                 leases.delete_metrics_after(session, policy_id, superseded.get(policy_id, 0))
-        return {"task_id": task_id, "lease_epoch": epoch, "job_id": job_id, "kind": WIRE_TASK_KINDS[kind], "spec": spec}
+        return {"task_id": task_id, "lease_epoch": epoch, "job_id": job_id, "kind": str(kind), "spec": spec}
 
     def _disconnect(self, msg: Disconnect) -> None:
         log.info("a peer disconnected: %s", msg.reason)
@@ -423,7 +421,7 @@ class Coordinator:
         session.add_all(JobDependency(job_id=job.id, depends_on_job_id=other) for other in sorted(waits))
         session.flush()
         if spec["kind"] in jobs.TRAINING_KINDS:
-            session.add(Task(job_id=job.id, kind=TaskKind.LEARNER, spec=jobs.train_task_spec(spec),
+            session.add(Task(job_id=job.id, kind=TaskKind.TRAIN, spec=jobs.train_task_spec(spec),
                              created_at=self.clock()))
         elif spec["kind"] == "evaluate":
             session.add(Task(job_id=job.id, kind=TaskKind.EVALUATE, spec=jobs.evaluate_task_spec(spec),

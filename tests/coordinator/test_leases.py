@@ -75,7 +75,7 @@ def add_job(session, kind=JobKind.SELFPLAY, roles=("shared",), priority=0, max_a
             policy = Policy(id=f"{job.id}:{role}", job_id=job.id, role=role, side="agent_0", seed=0, env="test_rps")
             session.add(policy)
             session.flush()
-            tasks.append(Task(job_id=job.id, kind=TaskKind.LEARNER, policy_id=policy.id, spec={},
+            tasks.append(Task(job_id=job.id, kind=TaskKind.TRAIN, policy_id=policy.id, spec={},
                               priority=priority, max_attempts=max_attempts))
         session.add_all(tasks)
         session.flush()
@@ -119,7 +119,7 @@ def test_claim_takes_highest_priority_then_oldest_and_starts_the_job(session):
 def test_claim_filters_by_kind(session):
     add_job(session)
     assert leases.claim_task(session, "w1", 1.0, LEASE_S, kinds=[TaskKind.EVALUATE]) is None
-    assert leases.claim_task(session, "w1", 1.0, LEASE_S, kinds=[TaskKind.LEARNER]) is not None
+    assert leases.claim_task(session, "w1", 1.0, LEASE_S, kinds=[TaskKind.TRAIN]) is not None
 
 
 def test_unregistered_worker_cannot_claim(session):
@@ -193,7 +193,7 @@ def test_dependents_of_a_failed_job_fail(session):
 def test_one_policy_is_never_leased_twice(session):
     job_id, (first,) = add_job(session)
     with session.begin():
-        second = Task(job_id=job_id, kind=TaskKind.LEARNER, policy_id=f"{job_id}:shared", spec={})
+        second = Task(job_id=job_id, kind=TaskKind.TRAIN, policy_id=f"{job_id}:shared", spec={})
         session.add(second)
     assert leases.claim_task(session, "w1", 1.0, LEASE_S).id == first
     assert leases.claim_task(session, "w2", 1.0, LEASE_S) is None
@@ -294,7 +294,7 @@ def test_max_attempts_fails_the_task_and_its_job_with_the_error(session):
     job_id, (task_id, sibling_id) = add_job(session, roles=("agent_0", "adversary_0"), max_attempts=2)
     other_job, (other_task,) = add_job(session)
 
-    first = leases.claim_task(session, "w1", 0.0, LEASE_S, kinds=[TaskKind.LEARNER])
+    first = leases.claim_task(session, "w1", 0.0, LEASE_S, kinds=[TaskKind.TRAIN])
     assert first.id == task_id
     assert leases.fail_task(session, task_id, 1, "non-finite PPO loss", retryable=True, now=1.0) == TaskState.QUEUED
     assert get(session, Job, job_id).state == JobState.RUNNING

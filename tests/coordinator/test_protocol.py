@@ -26,7 +26,7 @@ SAMPLES = [
     Heartbeat(worker_id="w-1", leases=[(3, 1), (7, 2)]),
     Heartbeat(worker_id="w-2", leases=[]),
     Disconnect(reason="worker stopping"),
-    TaskAssigned(task_id=3, lease_epoch=1, job_id=12, kind="learner",
+    TaskAssigned(task_id=3, lease_epoch=1, job_id=12, kind="train",
                  spec={"env": "laser_tag_v0", "ppo": {"learning_rate": 3e-4, "num_envs": 8}, "victim": None,
                        "opponents": ["opponent_0", "opponent_1"], "deterministic": False}),
     TaskAssigned(task_id=4, lease_epoch=9, job_id=12, kind="rollout", spec={}),

@@ -97,7 +97,7 @@ def test_foreign_keys_are_enforced(engine):
     with session_factory(engine)() as session:
         with pytest.raises(exc.IntegrityError):
             with session.begin():
-                session.add(Task(job_id=12345, kind=TaskKind.LEARNER, spec={}))
+                session.add(Task(job_id=12345, kind=TaskKind.TRAIN, spec={}))
 
 
 # --- schema -------------------------------------------------------------------------------------
@@ -125,7 +125,7 @@ def test_one_policy_cannot_hold_two_leases(engine):
             session.flush()
             session.add(Policy(id=f"{job.id}:shared", job_id=job.id, role="shared", side="A", seed=0, env="laser_tag"))
             session.flush()
-            first, second = (Task(job_id=job.id, kind=TaskKind.LEARNER, policy_id=f"{job.id}:shared", spec={})
+            first, second = (Task(job_id=job.id, kind=TaskKind.TRAIN, policy_id=f"{job.id}:shared", spec={})
                              for _ in range(2))
             session.add_all([first, second])
         with session.begin():
@@ -167,7 +167,7 @@ def _populate_experiment(engine):
         }
         session.add_all(policies.values())
         session.flush()
-        learner = Task(job_id=jobs["sp"].id, kind=TaskKind.LEARNER, policy_id=policies["sp"].id, spec={})
+        learner = Task(job_id=jobs["sp"].id, kind=TaskKind.TRAIN, policy_id=policies["sp"].id, spec={})
         session.add(learner)
         session.flush()
         for iteration, (timesteps, ret) in enumerate([(100, -0.5), (200, 0.25)], start=1):
