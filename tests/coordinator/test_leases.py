@@ -4,17 +4,14 @@ Every test runs on a SQLite file in tmp_path and, when PBRL_TEST_POSTGRES_URL na
 database that the tests may empty, on it too.
 """
 
-import os
 import threading
 
 import pytest
-from sqlalchemy import select, text
+from sqlalchemy import select
 
 from coordinator import leases
-from coordinator.db import init_db, make_engine, session_factory
+from coordinator.db import make_engine, session_factory
 from coordinator.models import (
-    VIEWS,
-    Base,
     Checkpoint,
     Job,
     JobDependency,
@@ -29,29 +26,9 @@ from coordinator.models import (
     WorkerState,
 )
 
-POSTGRES_URL = os.environ.get("PBRL_TEST_POSTGRES_URL")
 LEASE_S = 10.0
 
 
-def _drop_all(engine):
-    with engine.begin() as conn:
-        for name in VIEWS:
-            conn.execute(text(f"DROP VIEW IF EXISTS {name}"))
-        Base.metadata.drop_all(conn)
-
-
-@pytest.fixture(params=["sqlite", "postgresql"])
-def engine(request, tmp_path):
-    if request.param == "postgresql" and not POSTGRES_URL:
-        pytest.skip("PBRL_TEST_POSTGRES_URL is not set")
-    engine = make_engine(POSTGRES_URL if request.param == "postgresql" else f"sqlite:///{tmp_path / 'pbrl.db'}")
-    if request.param == "postgresql":
-        _drop_all(engine)
-    init_db(engine)
-    yield engine
-    if request.param == "postgresql":
-        _drop_all(engine)
-    engine.dispose()
 
 
 @pytest.fixture

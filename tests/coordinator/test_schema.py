@@ -4,7 +4,6 @@ The views are read the way a user reads them: SQLite with the standard library's
 pbrl code, PostgreSQL (when PBRL_TEST_POSTGRES_URL is set) with plain SQL.
 """
 
-import os
 import sqlite3
 
 import pytest
@@ -27,28 +26,8 @@ from coordinator.models import (
     Worker,
 )
 
-POSTGRES_URL = os.environ.get("PBRL_TEST_POSTGRES_URL")
 
 
-def _drop_all(engine):
-    with engine.begin() as conn:
-        for name in VIEWS:
-            conn.execute(text(f"DROP VIEW IF EXISTS {name}"))
-        Base.metadata.drop_all(conn)
-
-
-@pytest.fixture(params=["sqlite", "postgresql"])
-def engine(request, tmp_path):
-    if request.param == "postgresql" and not POSTGRES_URL:
-        pytest.skip("PBRL_TEST_POSTGRES_URL is not set")
-    engine = make_engine(POSTGRES_URL if request.param == "postgresql" else f"sqlite:///{tmp_path / 'pbrl.db'}")
-    if request.param == "postgresql":
-        _drop_all(engine)
-    init_db(engine)
-    yield engine
-    if request.param == "postgresql":
-        _drop_all(engine)
-    engine.dispose()
 
 
 def read(engine, sql):
