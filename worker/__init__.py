@@ -1,6 +1,10 @@
 """The worker: `worker join`, and the training procedures it runs (rollouts, PPO learners).
 
-`worker.training` holds the three procedures of the paper — self-play, PBRL and attack — as
-library functions that run in one process; the service runs exactly this code.
-Imports: `envs`, `policies`, and from `coordinator` only its protocol module.
+- `worker.training`: the three procedures of the paper — self-play, PBRL and attack — as library
+  functions that run in one process (`pbrl train`); the service runs exactly this code.
+- `worker.rollout`, `worker.presets`, `worker.evaluation`, `worker.quickstart`: their parts.
+- `worker.agent` (the `worker join` main process: registration, heartbeats, reconnects) and
+  `worker.task` (what runs in a task process, under a lease).
+
+Imports: `envs`, `policies`, and from `coordinator` only its protocol and store modules.
 """
