@@ -1,0 +1,392 @@
+"""Coordinator load: many simulated workers heartbeating and completing short tasks.
+
+    .venv/bin/python tests/benchmarks/bench_coordinator_load.py [--workers 1000] [--procs 4] [--seconds 60] [--tasks 5000]
+
+A coordinator (`Coordinator.serve`, exactly what `coordinator serve` runs, on a SQLite file in a
+temporary directory and a loopback TCP port) runs in a process of its own. `--tasks` self-play
+jobs are submitted first through the real path: one `pbrl submit` command line, which builds the
+spec (with the `game` field that only the CLI can add), then the same stored spec again with
+`Submit` messages over `coordinator.client`. Then `--workers` simulated workers, spread over
+`--procs` client processes (one single-threaded zmq.Poller loop each), talk to it as a real
+worker does: one DEALER socket each, `Ready`, then a `Heartbeat` every heartbeat interval (the
+interval the coordinator's reply to Ready gives, counted from the heartbeat's reply as
+`worker.agent` does), one request in flight at a time. Each announces one process, so a heartbeat
+is handed at most one task; the worker answers it at once with `TaskDone` and the result a real
+train task sends. Load stops when every task is done or after `--seconds`: no new request is
+sent (a TaskDone not sent yet leaves its task leased), and the requests still in flight are
+waited for (up to 30 s), so that the slowest replies are in the figures too.
+
+Printed: workers simulated, tasks completed, the coordinator's task-completion rate (from the
+finish times it recorded), requests sent, and the reply latency measured by the clients (send to
+reply) in percentiles, per message type and overall, against the goal: p99 under 50 ms. The
+coordinator's own side is timed as well (a subclass that wraps `handle`, `handle_frames` and
+`reap`, plus SQLAlchemy's cursor events): time per message type, SQL statements per message, and
+how busy its loop was, which says whether latency is queueing behind a saturated loop (busy near
+100%) or slow single requests.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import heapq
+import itertools
+import json
+import logging
+import multiprocessing
+import random
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
+import zmq
+from sqlalchemy import event
+
+from coordinator.client import CoordinatorClient
+from coordinator.protocol import (
+    HEARTBEAT_INTERVAL_S, HEARTBEAT_LIVENESS, Error, Heartbeat, Query, Ready, Reply, Submit, TaskDone, decode, encode,
+)
+from coordinator.server import Coordinator
+
+GOAL_P99_MS = 50.0
+ENV = "laser_tag"
+TIMESTEPS = 20_000  # one paper-preset iteration: the smallest valid self-play job
+DRAIN_S = 30.0
+"""how long clients wait, after the load stops, for replies to requests still in flight"""
+AGENT_TIMEOUT_S = HEARTBEAT_INTERVAL_S * HEARTBEAT_LIVENESS
+"""how long `worker.agent` waits for a reply before it presumes the coordinator gone and reconnects"""
+POLL_CAP_S = 0.05
+"""the longest a client loop sleeps, so that it notices the stop flag promptly"""
+
+
+# --- the coordinator, timed ---------------------------------------------------------------------------
+
+
+class TimedCoordinator(Coordinator):
+    """`Coordinator` with its request handling timed per message type; nothing else changed."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.handle_s: dict[str, list[float]] = collections.defaultdict(list)
+        # per bucket: [SQL statements, their seconds, commits, their seconds]
+        self.sql: dict[str, list[float]] = collections.defaultdict(lambda: [0, 0.0, 0, 0.0])
+        self.frames_s = 0.0  # decode + handle + encode, all messages
+        self.reap_s = 0.0
+        self._bucket = "startup"
+        self._sql_started = 0.0
+
+        @event.listens_for(self.engine, "before_cursor_execute")
+        def before(*_):
+            self._sql_started = time.perf_counter()
+
+        @event.listens_for(self.engine, "after_cursor_execute")
+        def after(*_):
+            counts = self.sql[self._bucket]
+            counts[0] += 1
+            counts[1] += time.perf_counter() - self._sql_started
+
+        # COMMIT is no cursor execution: it is timed at the dialect, where SQLite syncs the WAL.
+        dialect = self.engine.dialect
+        do_commit = dialect.do_commit
+
+        def timed_commit(dbapi_connection):
+            start = time.perf_counter()
+            do_commit(dbapi_connection)
+            counts = self.sql[self._bucket]
+            counts[2] += 1
+            counts[3] += time.perf_counter() - start
+
+        dialect.do_commit = timed_commit
+
+    def handle(self, message):
+        # Heartbeats that hand out a task do much more (claim, resume point) than empty ones.
+        self._bucket = type(message).__name__
+        start = time.perf_counter()
+        reply = super().handle(message)
+        elapsed = time.perf_counter() - start
+        name = self._bucket
+        if isinstance(message, Heartbeat) and isinstance(reply, Reply):
+            name += " (task)" if reply.body.get("tasks") else " (no task)"
+            self.sql[name] = [a + b for a, b in zip(self.sql[name], self.sql.pop(self._bucket, [0, 0.0, 0, 0.0]))]
+        self.handle_s[name].append(elapsed)
+        return reply
+
+    def handle_frames(self, frames, peer="-"):
+        start = time.perf_counter()
+        try:
+            return super().handle_frames(frames, peer)
+        finally:
+            self.frames_s += time.perf_counter() - start
+
+    def reap(self):
+        self._bucket = "reap"
+        start = time.perf_counter()
+        try:
+            return super().reap()
+        finally:
+            self.reap_s += time.perf_counter() - start
+
+
+def serve(db_url: str, store: str, bind: str, log_path: str, started, stop, results) -> None:
+    """The coordinator process: serve until `stop`, then put its timings on `results`."""
+    # What `coordinator serve` logs by default (INFO), to a file: logging is part of its cost.
+    logging.basicConfig(filename=log_path, level=logging.INFO,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    coordinator = TimedCoordinator(db_url, store, bind=bind)
+    started.set()
+    start = time.perf_counter()
+    try:
+        coordinator.serve(stop)
+    finally:
+        wall_s = time.perf_counter() - start
+        coordinator.close()
+        results.put({"wall_s": wall_s, "frames_s": coordinator.frames_s, "reap_s": coordinator.reap_s,
+                     "handle_s": dict(coordinator.handle_s), "sql": dict(coordinator.sql)})
+
+
+# --- the simulated workers ------------------------------------------------------------------------------
+
+
+class SimulatedWorker:
+    """One worker's side of the protocol: a DEALER, one request in flight, a queue of what comes next."""
+
+    def __init__(self, worker_id: str, sock: zmq.Socket):
+        self.worker_id = worker_id
+        self.sock = sock
+        self.in_flight: tuple[str, float] | None = None  # (message type, perf_counter at send)
+        self.outbox: collections.deque = collections.deque()
+        self.next_heartbeat = 0.0
+
+    def send(self, message, now: float) -> None:
+        self.sock.send_multipart(encode(message))
+        self.in_flight = (type(message).__name__, now)
+
+
+def client(index: int, count: int, endpoint: str, stop, tasks_done, results) -> None:
+    """A client process: `count` simulated workers in one poll loop; latencies go to `results`."""
+    context = zmq.Context()
+    poller = zmq.Poller()
+    workers: dict[zmq.Socket, SimulatedWorker] = {}
+    rng = random.Random(index)
+    order = itertools.count()  # heap tiebreak: workers themselves do not compare
+    due: list[tuple[float, int, SimulatedWorker]] = []  # (perf_counter, tiebreak, worker with nothing in flight)
+    first_contact = time.perf_counter()
+    for i in range(count):
+        sock = context.socket(zmq.DEALER)
+        sock.setsockopt(zmq.LINGER, 0)
+        sock.connect(endpoint)
+        poller.register(sock, zmq.POLLIN)
+        worker = SimulatedWorker(f"sim-{index}-{i}", sock)
+        worker.outbox.append(Ready(worker.worker_id, "loadsim", 1, "cpu", 1, ""))
+        workers[sock] = worker
+        # Workers join spread over the first heartbeat interval, as a cluster's do, not in one burst.
+        heapq.heappush(due, (first_contact + rng.random(), next(order), worker))
+    latencies: dict[str, list[float]] = collections.defaultdict(list)
+    errors: collections.Counter = collections.Counter()
+    interval_s, sent = HEARTBEAT_INTERVAL_S, 0  # until the reply to Ready says
+
+    def on_reply(worker: SimulatedWorker, reply, now: float) -> None:
+        nonlocal interval_s
+        kind, sent_at = worker.in_flight
+        worker.in_flight = None
+        latencies[kind].append(now - sent_at)
+        if isinstance(reply, Error):
+            errors[f"{kind}: {reply.code}"] += 1
+            if reply.code == "unknown_worker":
+                worker.outbox.append(Ready(worker.worker_id, "loadsim", 1, "cpu", 1, ""))
+        elif kind == "Ready":
+            interval_s = float(reply.body["heartbeat_interval_s"])
+            worker.next_heartbeat = now  # a real agent heartbeats right after registering
+        elif kind == "Heartbeat":
+            worker.next_heartbeat = now + interval_s
+            for task in reply.body["tasks"]:
+                # What a train task reports at its end (worker.task.run_train_task), minimal.
+                result = {"timesteps": TIMESTEPS, "resumed_at": None,
+                          "policies": {"shared": {"side": "player_0", "timesteps": TIMESTEPS, "sha256": "0" * 64}}}
+                worker.outbox.append(TaskDone(task["task_id"], task["lease_epoch"], result))
+        elif kind == "TaskDone":
+            with tasks_done.get_lock():
+                tasks_done.value += 1
+
+    def next_request(worker: SimulatedWorker, now: float) -> None:
+        nonlocal sent
+        if stop.is_set():
+            return
+        if worker.outbox:
+            worker.send(worker.outbox.popleft(), now)
+            sent += 1
+        else:
+            heapq.heappush(due, (worker.next_heartbeat, next(order), worker))
+
+    drain_until = None
+    while True:
+        now = time.perf_counter()
+        if stop.is_set():
+            drain_until = drain_until or now + DRAIN_S
+            if now >= drain_until or all(w.in_flight is None for w in workers.values()):
+                break
+        while due and due[0][0] <= now and not stop.is_set():
+            worker = heapq.heappop(due)[2]
+            if not worker.outbox:
+                worker.outbox.append(Heartbeat(worker.worker_id, []))  # TaskDone leaves no lease held
+            next_request(worker, now)
+        timeout = min(POLL_CAP_S, max(0.0, due[0][0] - now)) if due else POLL_CAP_S
+        for sock, _ in poller.poll(timeout * 1000):
+            while True:
+                try:
+                    frames = sock.recv_multipart(zmq.NOBLOCK)
+                except zmq.Again:
+                    break
+                now = time.perf_counter()
+                worker = workers[sock]
+                on_reply(worker, decode(frames), now)
+                next_request(worker, now)
+    unanswered = sum(w.in_flight is not None for w in workers.values())
+    for sock in workers:
+        sock.close()
+    context.term()
+    results.put({"latencies": {k: np.asarray(v) for k, v in latencies.items()}, "errors": dict(errors),
+                 "sent": sent, "unanswered": unanswered})
+
+
+# --- setting up and reporting ------------------------------------------------------------------------
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def submit_jobs(endpoint: str, count: int) -> float:
+    """Submit `count` self-play jobs (one task each); returns the seconds the Submit messages took."""
+    # The CLI path once: it resolves the env and adds the `game` field, as for any user.
+    subprocess.run([sys.executable, "-m", "coordinator.cli", "submit", "selfplay", "--env", ENV,
+                    "--timesteps", str(TIMESTEPS), "--name", "load", "--host", endpoint],
+                   check=True, stdout=subprocess.DEVNULL)
+    with CoordinatorClient(endpoint) as coordinator:
+        reply = coordinator.request(Query("SELECT spec FROM jobs WHERE id = 1"))
+        spec = json.loads(reply.body["rows"][0][0])
+        start = time.perf_counter()
+        for _ in range(count - 1):
+            reply = coordinator.request(Submit(spec))
+            if not isinstance(reply, Reply):
+                raise RuntimeError(f"submit refused: {reply}")
+    return time.perf_counter() - start
+
+
+def completion_rate(endpoint: str) -> tuple[int, float]:
+    """(tasks succeeded, tasks/s) by the coordinator's own clock: from the first claim (a job starts
+    with its task's claim) to the last completion."""
+    with CoordinatorClient(endpoint) as coordinator:
+        reply = coordinator.request(Query(
+            "SELECT COUNT(*), MIN(j.started_at), MAX(t.finished_at) FROM tasks AS t JOIN jobs AS j ON j.id = t.job_id "
+            "WHERE t.state = 'succeeded'"))
+    count, first, last = reply.body["rows"][0]
+    return count, (count / (last - first) if count and last > first else 0.0)
+
+
+def percentiles_ms(values: np.ndarray) -> str:
+    if values.size == 0:
+        return f"{'-':>8s}" * 4
+    p50, p90, p99 = np.percentile(values, [50, 90, 99]) * 1000
+    return f"{p50:8.1f}{p90:8.1f}{p99:8.1f}{values.max() * 1000:8.1f}"
+
+
+def report_server(stats: dict) -> None:
+    busy_s = stats["frames_s"] + stats["reap_s"]
+    total = sum(map(sum, stats["handle_s"].values()))
+    print(f"\ncoordinator side: loop busy {busy_s:.1f} s of {stats['wall_s']:.1f} s served "
+          f"({busy_s / stats['wall_s']:.0%}); decode+encode {stats['frames_s'] - total:.1f} s, "
+          f"reaper {stats['reap_s']:.1f} s")
+    print(f"{'handle(), by message':24s}{'count':>8s}{'total s':>9s}{'share':>7s}{'mean ms':>9s}{'p99 ms':>8s}"
+          f"{'max ms':>8s}{'SQL/msg':>8s}{'SQL ms':>8s}{'commits':>8s}{'commit ms':>10s}")
+    for name, times in sorted(stats["handle_s"].items(), key=lambda item: -sum(item[1])):
+        times = np.asarray(times)
+        statements, sql_s, commits, commit_s = stats["sql"].get(name, [0, 0.0, 0, 0.0])
+        print(f"{name:24s}{times.size:8d}{times.sum():9.1f}{times.sum() / total:7.0%}{times.mean() * 1000:9.2f}"
+              f"{np.percentile(times, 99) * 1000:8.1f}{times.max() * 1000:8.1f}{statements / times.size:8.1f}"
+              f"{sql_s / times.size * 1000:8.2f}{commits / times.size:8.1f}{commit_s / times.size * 1000:10.2f}")
+    print("(SQL ms, commits and commit ms are per message; the rest of a message's time is Python: ORM, logging)")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--workers", type=int, default=1000, help="simulated workers (default 1000)")
+    parser.add_argument("--procs", type=int, default=4, help="client processes they are spread over (default 4)")
+    parser.add_argument("--seconds", type=float, default=60.0, help="longest load phase in seconds (default 60)")
+    parser.add_argument("--tasks", type=int, default=5000,
+                        help="tasks (one-task self-play jobs) to complete (default 5000)")
+    args = parser.parse_args()
+    mp = multiprocessing.get_context("spawn")
+
+    with tempfile.TemporaryDirectory(prefix="bench-coordinator-") as tmp:
+        endpoint = f"tcp://127.0.0.1:{free_port()}"
+        started, stop, server_results = mp.Event(), mp.Event(), mp.Queue()
+        server = mp.Process(target=serve, args=(f"sqlite:///{tmp}/pbrl.db", f"{tmp}/store", endpoint,
+                                                f"{tmp}/coordinator.log", started, stop, server_results))
+        server.start()
+        if not started.wait(60):
+            raise RuntimeError("the coordinator did not start")
+        submit_s = submit_jobs(endpoint, args.tasks)
+        print(f"submitted {args.tasks} self-play jobs: 1 with `pbrl submit`, then {args.tasks - 1} Submit messages "
+              f"of its spec in {submit_s:.1f} s ({(args.tasks - 1) / submit_s:.0f} jobs/s)", flush=True)
+
+        client_stop, tasks_done, client_results = mp.Event(), mp.Value("l", 0), mp.Queue()
+        shares = [args.workers // args.procs + (i < args.workers % args.procs) for i in range(args.procs)]
+        clients = [mp.Process(target=client, args=(i, n, endpoint, client_stop, tasks_done, client_results))
+                   for i, n in enumerate(shares)]
+        load_started = time.monotonic()
+        for c in clients:
+            c.start()
+        deadline = load_started + args.seconds
+        while time.monotonic() < deadline and tasks_done.value < args.tasks:
+            time.sleep(0.1)
+        load_s = time.monotonic() - load_started
+        client_stop.set()
+        outcomes = [client_results.get() for _ in clients]
+        for c in clients:
+            c.join()
+        succeeded, rate = completion_rate(endpoint)
+        stop.set()
+        stats = server_results.get()
+        server.join()
+
+    latencies = collections.defaultdict(list)
+    errors: collections.Counter = collections.Counter()
+    for outcome in outcomes:
+        for kind, values in outcome["latencies"].items():
+            latencies[kind].append(values)
+        errors.update(outcome["errors"])
+    latencies = {kind: np.concatenate(parts) for kind, parts in latencies.items()}
+    every = np.concatenate(list(latencies.values()))
+    requests = sum(o["sent"] for o in outcomes)
+    unanswered = sum(o["unanswered"] for o in outcomes)
+
+    print(f"workers simulated     {args.workers} ({args.procs} client processes), heartbeat every "
+          f"{HEARTBEAT_INTERVAL_S:g} s, one task at a time each")
+    print(f"load phase            {load_s:.1f} s (stops at {args.tasks} tasks done or {args.seconds:g} s)")
+    print(f"tasks completed       {succeeded} of {args.tasks} (recorded as succeeded by the coordinator)")
+    print(f"task-completion rate  {rate:.0f} tasks/s "
+          f"(the workers could take {args.workers / HEARTBEAT_INTERVAL_S:.0f}/s)")
+    print(f"requests              {requests} sent, {every.size} answered, {unanswered} unanswered after "
+          f"{DRAIN_S:g} s of drain; {requests / load_s:.0f} requests/s")
+    late = int((every > AGENT_TIMEOUT_S).sum())
+    print(f"replies after {AGENT_TIMEOUT_S:g} s     {late} "
+          f"(a real worker gives up waiting then, reconnects and sends Ready)")
+    if errors:
+        print(f"error replies         {dict(errors)}")
+    print(f"\n{'reply latency (ms)':24s}{'count':>8s}{'p50':>8s}{'p90':>8s}{'p99':>8s}{'max':>8s}")
+    for kind, values in sorted(latencies.items()):
+        print(f"{kind:24s}{values.size:8d}{percentiles_ms(values)}")
+    print(f"{'all':24s}{every.size:8d}{percentiles_ms(every)}")
+    p99 = np.percentile(every, 99) * 1000 if every.size else float("inf")
+    print(f"\ngoal: p99 < {GOAL_P99_MS:g} ms: p99 = {p99:.1f} ms: {'PASS' if p99 < GOAL_P99_MS else 'MISS'}")
+    report_server(stats)
+
+
+if __name__ == "__main__":
+    main()
