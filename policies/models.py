@@ -215,6 +215,13 @@ class ActorCritic(nn.Module):
         return action, logprob, entropy, self.critic(obs).squeeze(-1)
 
     @torch.no_grad()
+    def sample(self, obs: Tensor | np.ndarray, generator: torch.Generator | None = None) -> Tensor:
+        """An action for a frozen player (an opponent, a victim): the actor alone, no critic.
+
+        Draws from `generator` exactly as `act` does, so either can play a seat reproducibly."""
+        return self._sample(self._factor_log_probs(self._as_obs(obs)), generator)
+
+    @torch.no_grad()
     def act(self, obs: Tensor | np.ndarray, generator: torch.Generator | None = None) -> tuple[Tensor, Tensor, Tensor]:
         """Rollout step without autograd or entropy: (action, log pi(action|s), V(s))."""
         obs = self._as_obs(obs)

@@ -66,7 +66,7 @@ def evaluate(env_name: str, a_blob: bytes, b_blob: bytes, episodes: int, seed: i
     obs, _ = env.reset(seed=seed_for(seed, 1))
     with torch.no_grad():
         while (played < quota).any():
-            actions = {side: model.act(obs[side], generator)[0].numpy() for side, model in models.items()}
+            actions = {side: model.sample(obs[side], generator).numpy() for side, model in models.items()}
             obs, _, _, _, infos = env.step(actions)
             done = infos["done"]
             counted = np.flatnonzero(done & (played < quota))

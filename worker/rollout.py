@@ -131,10 +131,10 @@ def collect(
             elif plan.per_episode:
                 for index in np.unique(mixture[agent]):
                     rows = torch.from_numpy(np.flatnonzero(mixture[agent] == index)).to(device)
-                    seat_actions[rows] = plan.models[index].act(agent_obs[rows], generator)[0]
+                    seat_actions[rows] = plan.models[index].sample(agent_obs[rows], generator)
             else:
                 for model, rows in zip(plan.models, seat_blocks[agent]):
-                    seat_actions[rows] = model.act(agent_obs[rows], generator)[0]
+                    seat_actions[rows] = model.sample(agent_obs[rows], generator)
             actions[agent] = seat_actions.cpu().numpy()
 
         obs, rewards, terminations, truncations, infos = env.step(actions)

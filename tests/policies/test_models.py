@@ -139,3 +139,12 @@ def test_init_follows_cleanrl():
             torch.testing.assert_close(w @ w.T, std**2 * torch.eye(w.shape[0]), atol=1e-5, rtol=1e-5)
     # Separate networks: no parameter is shared between actor and critic.
     assert not {id(p) for p in model.actor.parameters()} & {id(p) for p in model.critic.parameters()}
+
+
+@pytest.mark.parametrize("nvec", [(7,), (5, 50)])
+def test_sample_draws_what_act_draws(nvec):
+    """A frozen seat plays with `sample` (no critic); the same generator state gives act's action."""
+    model = ActorCritic(OBS_DIM, nvec, hidden_sizes=(32, 32))
+    acted, _, _ = model.act(obs(), torch.Generator().manual_seed(3))
+    sampled = model.sample(obs(), torch.Generator().manual_seed(3))
+    torch.testing.assert_close(sampled, acted)

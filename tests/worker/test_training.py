@@ -123,7 +123,7 @@ def test_truncation_bootstraps_from_the_final_observation():
     for t in range(5):
         with torch.no_grad():
             model.act(torch.from_numpy(obs["agent_0"]), gen)  # keep the generator in step with the rollout
-            adv = frozen.act(torch.from_numpy(obs["adversary_0"]), gen)[0]
+            adv = frozen.sample(torch.from_numpy(obs["adversary_0"]), gen)
         frozen_actions.append(adv)
         obs, _, _, _, infos = replay.step({"agent_0": traj.actions[t].numpy(), "adversary_0": adv.numpy()})
     with torch.no_grad():
