@@ -57,6 +57,9 @@ def _configure_sqlite(engine: Engine, busy_timeout_ms: int) -> None:
         # journal_mode is stored in the file; setting it again on every connection is harmless
         # and makes a database created by another tool WAL too. (":memory:" answers "memory".)
         cursor.execute("PRAGMA journal_mode = WAL")
+        # Under WAL, NORMAL syncs at checkpoints instead of at every commit: still safe when the
+        # coordinator is killed; only an OS crash or power loss can lose the last commits.
+        cursor.execute("PRAGMA synchronous = NORMAL")
         cursor.execute(f"PRAGMA busy_timeout = {int(busy_timeout_ms)}")
         cursor.execute("PRAGMA foreign_keys = ON")
         cursor.close()

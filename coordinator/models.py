@@ -228,8 +228,9 @@ class Task(Base):
         # weights and double its timesteps. NULL policy_ids (evaluate tasks) are distinct.
         Index("uq_tasks_leased_policy", "policy_id", unique=True,
               sqlite_where=text("state = 'leased'"), postgresql_where=text("state = 'leased'")),
-        # the claim's scan: queued tasks by priority, then id
-        Index("ix_tasks_claim", "state", "priority", "id"),
+        # the claim's scan: queued tasks by priority (highest first), then id. The DESC must match
+        # the claim's ORDER BY, or SQLite sorts every queued task before taking the first.
+        Index("ix_tasks_claim", "state", text("priority DESC"), "id"),
     )
 
     # sequential task id
