@@ -309,23 +309,10 @@ class Procedure:
             return [update(p, [traj[(p.side, 0)]], run, 0, rollout_s / 2) for p in self.policies]
 
         if run.kind == "pbrl":
-            protagonist, *opponents = self.policies
-            # Phase 1: every opponent one iteration against the frozen protagonist.
-            plans = {
-                protagonist.side: SeatPlan([protagonist.model], trained=False),
-                opponents[0].side: SeatPlan([o.model for o in opponents], trained=True),
-            }
-            traj, rollout_s = self._collect(plans, n * len(opponents), phase=1)
-            records = [update(o, [traj[(o.side, i)]], run, 1, rollout_s / len(opponents))
-                       for i, o in enumerate(opponents)]
-            # Phase 2: the protagonist one iteration against the frozen population.
-            plans = {
-                protagonist.side: SeatPlan([protagonist.model], trained=True),
-                opponents[0].side: SeatPlan([o.model for o in opponents], trained=False, per_episode=True),
-            }
-            traj, rollout_s = self._collect(plans, n, phase=2)
-            records.insert(0, update(protagonist, [traj[(protagonist.side, 0)]], run, 2, rollout_s))
+            records = self.opponent_phase()
+            records.insert(0, self.protagonist_phase())
             # The protagonist's opponents are the whole population: its threshold is their mean.
+            protagonist = self.policies[0]
             opponent_means = [r["episode_return_mean"] for r in records[1:] if r["episode_return_mean"] is not None]
             protagonist.opponent_return_mean = float(np.mean(opponent_means)) if opponent_means else math.nan
             records[0]["opponent_return_mean"] = protagonist.opponent_return_mean if opponent_means else None
@@ -338,6 +325,29 @@ class Procedure:
         record = update(adversary, [traj[(adversary.side, 0)]], run, 0, rollout_s)
         record["threshold"] = self.threshold
         return [record]
+
+    def opponent_phase(self) -> list[dict]:
+        """PBRL phase 1: every opponent one iteration against the frozen protagonist, all in one
+        vectorized rollout with a block of copies each; their metrics records."""
+        protagonist, *opponents = self.policies
+        plans = {
+            protagonist.side: SeatPlan([protagonist.model], trained=False),
+            opponents[0].side: SeatPlan([o.model for o in opponents], trained=True),
+        }
+        traj, rollout_s = self._collect(plans, self.run.config.num_envs * len(opponents), phase=1)
+        return [update(o, [traj[(o.side, i)]], self.run, 1, rollout_s / len(opponents))
+                for i, o in enumerate(opponents)]
+
+    def protagonist_phase(self) -> dict:
+        """PBRL phase 2: the protagonist one iteration against the frozen population (each copy
+        samples its opponent per episode); its metrics record."""
+        protagonist, *opponents = self.policies
+        plans = {
+            protagonist.side: SeatPlan([protagonist.model], trained=True),
+            opponents[0].side: SeatPlan([o.model for o in opponents], trained=False, per_episode=True),
+        }
+        traj, rollout_s = self._collect(plans, self.run.config.num_envs, phase=2)
+        return update(protagonist, [traj[(protagonist.side, 0)]], self.run, 2, rollout_s)
 
     def done(self) -> bool:
         return self.reported.timesteps >= self.run.timesteps

@@ -30,8 +30,7 @@ import tracemalloc
 
 import torch
 
-from worker.rollout import SeatPlan
-from worker.training import Procedure, make_run, update
+from worker.training import Procedure, make_run
 
 GOAL_RATIO = 0.70
 ENV = "laser_tag"
@@ -47,21 +46,6 @@ def memory_mb() -> dict[str, float]:
             if key in ("VmRSS", "VmHWM"):
                 values[key] = int(rest.split()[0]) / 1024  # reported in kB
     return values
-
-
-def protagonist_phase(procedure: Procedure) -> dict:
-    """Phase 2 of a PBRL iteration: the protagonist's rollout against the frozen population, then
-    its PPO update; returns the update's metrics record.
-
-    The same calls as that phase of `Procedure.iterate`, which offers no way to run one phase
-    alone (a `protagonist_phase()` method there would let this call it instead)."""
-    protagonist, *opponents = procedure.policies
-    plans = {
-        protagonist.side: SeatPlan([protagonist.model], trained=True),
-        opponents[0].side: SeatPlan([o.model for o in opponents], trained=False, per_episode=True),
-    }
-    trajectories, rollout_s = procedure._collect(plans, procedure.run.config.num_envs, phase=2)
-    return update(protagonist, [trajectories[(protagonist.side, 0)]], procedure.run, 2, rollout_s)
 
 
 def rollout_bytes_per_sample(env, side: str) -> int:
@@ -80,9 +64,9 @@ def measure(opponents: int, iterations: int, threads: int, results) -> None:
     run = make_run("pbrl", ENV, timesteps=10**9, preset="paper", opponents=opponents, side=SIDE)
     procedure = Procedure(run)
     built = memory_mb()["VmRSS"]
-    protagonist_phase(procedure)  # warm-up: first-touch allocations, torch's lazy setup
+    procedure.protagonist_phase()  # warm-up: first-touch allocations, torch's lazy setup
     after_phase = memory_mb()["VmRSS"]
-    records = [protagonist_phase(procedure) for _ in range(iterations)]
+    records = [procedure.protagonist_phase() for _ in range(iterations)]
     steps = iterations * run.config.batch_size  # the protagonist's env steps
     rollout_s = sum(r["rollout_s"] for r in records)
     learn_s = sum(r["learn_s"] for r in records)
