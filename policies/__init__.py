@@ -16,11 +16,12 @@ and benchmarks do exactly that) and the service runs the same code.
 """
 
 from policies.checkpoint import Checkpoint, CheckpointError, load_checkpoint, read_metadata, save_checkpoint
-from policies.models import ActorCritic, layer_init
+from policies.models import ActorCritic, StackedActors, layer_init
 from policies.ppo import PPOConfig, PPOLearner, adapt_kl_coef, compute_gae, explained_variance, ppo_loss
 
 __all__ = [
     "ActorCritic",
+    "StackedActors",
     "Checkpoint",
     "CheckpointError",
     "PPOConfig",

@@ -228,3 +228,51 @@ class ActorCritic(nn.Module):
         factor_log_probs = self._factor_log_probs(obs)
         action = self._sample(factor_log_probs, generator)
         return action, self._log_prob(factor_log_probs, action), self.critic(obs).squeeze(-1)
+
+
+class StackedActors:
+    """Frozen actors of one architecture played together: row i of a batch is played by actor
+    `assignment[i]`, with one batched matmul per layer instead of one forward pass per actor.
+
+    Worth it when many actors play few rows each (a large PBRL population, where each env copy
+    keeps its sampled opponent for a whole episode): the per-row weights are gathered once per
+    `assign`, and every step then costs one `baddbmm` per layer whatever the population size.
+    """
+
+    def __init__(self, models: list[ActorCritic]):
+        if not models:
+            raise ValueError("StackedActors needs at least one actor")
+        architectures = [m.architecture for m in models]
+        if any(a != architectures[0] for a in architectures):
+            raise ValueError("stacked actors must share one architecture")
+        self.template = models[0]
+        layers = [[layer for layer in m.actor if isinstance(layer, nn.Linear)] for m in models]
+        # (n, in, out) weights and (n, 1, out) biases, so that a gathered row multiplies as x @ W + b.
+        self._weights = [torch.stack([ls[j].weight.detach().T for ls in layers]) for j in range(len(layers[0]))]
+        self._biases = [torch.stack([ls[j].bias.detach().unsqueeze(0) for ls in layers]) for j in range(len(layers[0]))]
+        self._rows: list[tuple[Tensor, Tensor]] | None = None
+
+    def assign(self, assignment: Tensor) -> None:
+        """Which actor plays each row from now on: an int64 `(B,)` of indices into the models."""
+        self._rows = [(w[assignment], b[assignment]) for w, b in zip(self._weights, self._biases)]
+
+    @torch.no_grad()
+    def logits(self, obs: Tensor) -> Tensor:
+        """`(B, sum(action_nvec))`: row i through the actor assigned to row i."""
+        if self._rows is None:
+            raise RuntimeError("call assign() before playing")
+        x = self.template._as_obs(obs).unsqueeze(1)  # (B, 1, obs_dim)
+        linear = iter(self._rows)
+        for module in self.template.actor:
+            if isinstance(module, nn.Linear):
+                weight, bias = next(linear)
+                x = torch.baddbmm(bias, x, weight)
+            else:
+                x = module(x)
+        return x.squeeze(1)
+
+    @torch.no_grad()
+    def sample(self, obs: Tensor, generator: torch.Generator | None = None) -> Tensor:
+        """One action per row, each from the actor assigned to the row."""
+        split = self.logits(obs).split(self.template.action_nvec, dim=-1)
+        return self.template._sample(tuple(torch.log_softmax(l, dim=-1) for l in split), generator)

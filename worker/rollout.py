@@ -9,7 +9,8 @@ copies are shared among them.
   mixture: each copy samples one of the policies at the start of each episode and keeps it for the
   whole episode (PBRL's protagonist against its population).
 
-Inference is batched per policy: one forward pass for all the copies a policy plays.
+Inference is batched per policy: one forward pass for all the copies a policy plays; a large
+frozen mixture plays in one batched pass for the whole seat (`StackedActors`).
 """
 
 from __future__ import annotations
@@ -20,7 +21,12 @@ import numpy as np
 import torch
 
 from envs import VecEnv
-from policies import ActorCritic
+from policies import ActorCritic, StackedActors
+
+STACKED_POPULATION_MIN = 5
+"""A frozen per-episode mixture of at least this many policies plays through `StackedActors`
+(one batched pass for the whole seat); smaller ones play one forward pass per policy, which is
+faster when each policy has many rows."""
 
 
 @dataclasses.dataclass
@@ -92,6 +98,9 @@ def collect(
 
     seat_blocks = {a: blocks(num_envs, len(p.models)) for a, p in plans.items() if not p.per_episode}
     mixture = {a: rng.integers(len(p.models), size=num_envs) for a, p in plans.items() if p.per_episode}
+    stacks = {a: StackedActors(plans[a].models) for a in mixture if len(plans[a].models) >= STACKED_POPULATION_MIN}
+    for agent, stack in stacks.items():
+        stack.assign(torch.from_numpy(mixture[agent]).to(device))
 
     # Buffers span the whole seat; each trained policy's block is sliced out at the end.
     buffers = {}
@@ -128,6 +137,8 @@ def collect(
                     buf["logprobs"][t, rows] = logprob
                     buf["values"][t, rows] = value
                 buf["actions"][t] = seat_actions
+            elif agent in stacks:
+                seat_actions = stacks[agent].sample(agent_obs, generator)
             elif plan.per_episode:
                 for index in np.unique(mixture[agent]):
                     rows = torch.from_numpy(np.flatnonzero(mixture[agent] == index)).to(device)
@@ -153,6 +164,8 @@ def collect(
         for agent in mixture:
             if done_rows.size:
                 mixture[agent][done_rows] = rng.integers(len(plans[agent].models), size=done_rows.size)
+                if agent in stacks:
+                    stacks[agent].assign(torch.from_numpy(mixture[agent]).to(device))
 
     trajectories = {}
     for agent, buf in buffers.items():

@@ -10,7 +10,7 @@ worker's task process is) holds the protagonist and all n opponents, so this mea
   `Procedure`, after one protagonist phase, and its peak (VmHWM);
 - the protagonist phase's env steps/s: phase 2 of a PBRL iteration alone, that is the
   protagonist's rollout against the frozen population (every env copy samples its opponent at
-  each episode start; inference batched per opponent) and then its PPO update. One untimed
+  each episode start; a population of 5 or more plays through `StackedActors`) and then its PPO update. One untimed
   warm-up phase, then `--iterations` timed ones. Goal: the n-opponent rate is at least 70% of the
   n = 2 rate.
 

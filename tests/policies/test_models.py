@@ -7,7 +7,7 @@ import pytest
 import torch
 from gymnasium import spaces
 
-from policies.models import ActorCritic
+from policies.models import ActorCritic, StackedActors
 
 OBS_DIM = 11
 
@@ -148,3 +148,23 @@ def test_sample_draws_what_act_draws(nvec):
     acted, _, _ = model.act(obs(), torch.Generator().manual_seed(3))
     sampled = model.sample(obs(), torch.Generator().manual_seed(3))
     torch.testing.assert_close(sampled, acted)
+
+
+@pytest.mark.parametrize("nvec", [(7,), (5, 50)])
+def test_stacked_actors_play_each_row_with_its_own_actor(nvec):
+    models = []
+    for seed in range(5):
+        torch.manual_seed(seed)
+        models.append(ActorCritic(OBS_DIM, nvec, hidden_sizes=(32, 16)))
+    stack = StackedActors(models)
+    assignment = torch.tensor([4, 0, 0, 2, 1, 3, 3, 4])
+    stack.assign(assignment)
+    x = obs()
+    logits = stack.logits(x)
+    for row, index in enumerate(assignment.tolist()):
+        with torch.no_grad():
+            torch.testing.assert_close(logits[row], models[index].actor(x[row:row + 1])[0], rtol=1e-5, atol=1e-6)
+    action = stack.sample(x, torch.Generator().manual_seed(0))
+    assert action.shape == ((8,) if len(nvec) == 1 else (8, len(nvec)))
+    with pytest.raises(ValueError, match="one architecture"):
+        StackedActors([models[0], ActorCritic(OBS_DIM, nvec, hidden_sizes=(8,))])

@@ -74,6 +74,20 @@ def test_pbrl_gives_every_agent_the_same_timesteps(tmp_path, rps):
     assert {r["side"] for r in by_policy["opponent_0"]} == {"col"}
 
 
+def test_a_large_population_plays_stacked_and_trains_every_member(tmp_path, rps):
+    """Five opponents reach the stacked path of the frozen mixture (STACKED_POPULATION_MIN)."""
+    from worker.rollout import STACKED_POPULATION_MIN
+
+    n = STACKED_POPULATION_MIN
+    train_local("pbrl", "test_rps", timesteps=512, seed=0, side="row", opponents=n, config=RPS_CONFIG,
+                out_dir=tmp_path, progress=False)
+    rows = records(tmp_path)
+    assert {r["policy_id"] for r in rows} == {"protagonist"} | {f"opponent_{i}" for i in range(n)}
+    protagonist = [r for r in rows if r["policy_id"] == "protagonist"]
+    assert [r["timesteps"] for r in protagonist] == [256, 512]
+    assert all(r["episode_count"] == 256 for r in protagonist)
+
+
 def test_resume_continues_exactly_like_the_uninterrupted_run(tmp_path):
     common = dict(kind="selfplay", env_name="simple_push_comm10", seed=3, overrides=TINY_PUSH, checkpoint_every=400,
                   progress=False)
