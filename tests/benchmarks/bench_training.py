@@ -57,7 +57,7 @@ def flops_per_env_step(procedure: Procedure) -> float:
         per_sample = forward_flops(policy.model)
         total += per_sample + cfg.num_epochs * 3 * per_sample
     if run.kind == "attack":
-        total += forward_flops(procedure.victim)  # the victim's act() computes its value too
+        total += forward_flops(procedure.victim, actor_only=True)  # a frozen victim runs its actor alone
     return total
 
 
