@@ -38,6 +38,9 @@ from worker.presets import preset_config
 from worker.rollout import SeatPlan, Trajectory, collect
 
 KINDS = ("selfplay", "pbrl", "attack")
+OPPONENTS_PER_ROLLOUT = 16
+"""PBRL opponents trained in one vectorized rollout; more are trained in groups of this many
+(PBRL-80 on Laser Tag: 16 x 20 copies x 1000 steps, ~260 MB of rollout buffers, not ~1.2 GB)."""
 
 
 class TrainingError(ValueError):
@@ -327,16 +330,27 @@ class Procedure:
         return [record]
 
     def opponent_phase(self) -> list[dict]:
-        """PBRL phase 1: every opponent one iteration against the frozen protagonist, all in one
-        vectorized rollout with a block of copies each; their metrics records."""
+        """PBRL phase 1: every opponent one iteration against the frozen protagonist; their
+        metrics records.
+
+        Up to `OPPONENTS_PER_ROLLOUT` opponents share one vectorized rollout, a block of copies
+        each; a larger population is trained in several such groups, one after the other, so
+        that the rollout buffers stay bounded (the protagonist is frozen throughout, so the
+        order changes nothing)."""
         protagonist, *opponents = self.policies
-        plans = {
-            protagonist.side: SeatPlan([protagonist.model], trained=False),
-            opponents[0].side: SeatPlan([o.model for o in opponents], trained=True),
-        }
-        traj, rollout_s = self._collect(plans, self.run.config.num_envs * len(opponents), phase=1)
-        return [update(o, [traj[(o.side, i)]], self.run, 1, rollout_s / len(opponents))
-                for i, o in enumerate(opponents)]
+        records = []
+        for group_start in range(0, len(opponents), OPPONENTS_PER_ROLLOUT):
+            group = opponents[group_start:group_start + OPPONENTS_PER_ROLLOUT]
+            plans = {
+                protagonist.side: SeatPlan([protagonist.model], trained=False),
+                group[0].side: SeatPlan([o.model for o in group], trained=True),
+            }
+            # The first group keeps phase 1's random streams; later groups get their own.
+            phase = 1 if group_start == 0 else 1000 + group_start
+            traj, rollout_s = self._collect(plans, self.run.config.num_envs * len(group), phase=phase)
+            records += [update(o, [traj[(o.side, i)]], self.run, phase, rollout_s / len(group))
+                        for i, o in enumerate(group)]
+        return records
 
     def protagonist_phase(self) -> dict:
         """PBRL phase 2: the protagonist one iteration against the frozen population (each copy

@@ -16,9 +16,9 @@ worker's task process is) holds the protagonist and all n opponents, so this mea
 
 Full iterations are not run: the opponents' phase of PBRL-80 trains 80 policies, minutes per
 iteration. Its memory, the risk of large n, is estimated instead and printed: the rollout
-buffers of n x num_envs env copies x num_steps steps (the layout `worker.rollout.collect`
+buffers of a group of opponents (at most `OPPONENTS_PER_ROLLOUT`) x num_envs env copies x num_steps steps (the layout `worker.rollout.collect`
 allocates), the Adam state and gradients each opponent gains at its first update, and the
-n x num_envs copies of the env itself (built and reset here, its allocations traced).
+group x num_envs copies of the env itself (built and reset here, its allocations traced).
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ import tracemalloc
 
 import torch
 
-from worker.training import Procedure, make_run
+from worker.training import OPPONENTS_PER_ROLLOUT, Procedure, make_run
 
 GOAL_RATIO = 0.70
 ENV = "laser_tag"
@@ -72,14 +72,16 @@ def measure(opponents: int, iterations: int, threads: int, results) -> None:
     learn_s = sum(r["learn_s"] for r in records)
     peak = memory_mb()["VmHWM"]
 
-    # What the opponents' phase would add: its rollout buffers span n x num_envs copies for all steps.
+    # What the opponents' phase would add: each of its rollouts spans a group of opponents
+    # (`OPPONENTS_PER_ROLLOUT` at most) x num_envs copies for all steps.
     cfg = run.config
+    group = min(opponents, OPPONENTS_PER_ROLLOUT)
     opponent = procedure.policies[1]
     params = sum(p.numel() for p in opponent.model.parameters())
     bytes_per_sample = rollout_bytes_per_sample(procedure.env(1), opponent.side)
     # Traced, not read off RSS: after the phases, freed heap is reused and RSS would not grow.
     tracemalloc.start()
-    observations = procedure.env(opponents * cfg.num_envs).reset(seed=0)
+    observations = procedure.env(group * cfg.num_envs).reset(seed=0)
     env_mb = tracemalloc.get_traced_memory()[0] / 2**20
     tracemalloc.stop()
     del observations
@@ -90,8 +92,8 @@ def measure(opponents: int, iterations: int, threads: int, results) -> None:
         "params": params, "num_envs": cfg.num_envs, "num_steps": run.num_steps,
         # Adam's two moments and the gradients: three more float32 copies of the parameters.
         "optimizer_mb": opponents * 3 * params * 4 / 2**20,
-        "buffers_mb": opponents * cfg.num_envs * run.num_steps * bytes_per_sample / 2**20, "env_mb": env_mb,
-        "bytes_per_sample": bytes_per_sample,
+        "buffers_mb": group * cfg.num_envs * run.num_steps * bytes_per_sample / 2**20, "env_mb": env_mb,
+        "bytes_per_sample": bytes_per_sample, "group": group,
     })
 
 
@@ -133,14 +135,15 @@ def main() -> None:
     print(f"memory per opponent held: {(large['built'] - small['built']) / extra:.2f} MB after building "
           f"({large['params']:,} parameters, {large['params'] * 4 / 2**20:.2f} MB of float32 weights)")
 
-    print(f"\nopponents' phase, estimated for n = {large['opponents']} (not run): its rollout spans "
-          f"{large['opponents']} x {large['num_envs']} = {large['opponents'] * large['num_envs']} env copies")
+    copies = large["group"] * large["num_envs"]
+    print(f"\nopponents' phase, estimated for n = {large['opponents']} (not run): each rollout spans a group of "
+          f"{large['group']} opponents x {large['num_envs']} = {copies} env copies")
     total = 0.0
     for label, mb in (
-        (f"rollout buffers: {large['opponents'] * large['num_envs']} copies x {large['num_steps']} steps x "
+        (f"rollout buffers: {copies} copies x {large['num_steps']} steps x "
          f"{large['bytes_per_sample']} B", large["buffers_mb"]),
         (f"Adam moments + gradients of {large['opponents']} opponents (3 x weights)", large["optimizer_mb"]),
-        (f"env with {large['opponents'] * large['num_envs']} copies and its observations (built, reset, traced)",
+        (f"env with {copies} copies and its observations (built, reset, traced)",
          large["env_mb"]),
     ):
         total += mb

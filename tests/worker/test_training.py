@@ -88,6 +88,18 @@ def test_a_large_population_plays_stacked_and_trains_every_member(tmp_path, rps)
     assert all(r["episode_count"] == 256 for r in protagonist)
 
 
+def test_a_population_larger_than_one_rollout_trains_in_groups(tmp_path, rps, monkeypatch):
+    import worker.training
+
+    monkeypatch.setattr(worker.training, "OPPONENTS_PER_ROLLOUT", 2)
+    train_local("pbrl", "test_rps", timesteps=512, seed=0, side="row", opponents=5, config=RPS_CONFIG,
+                out_dir=tmp_path, progress=False)
+    rows = records(tmp_path)
+    for i in range(5):
+        assert [r["timesteps"] for r in rows if r["policy_id"] == f"opponent_{i}"] == [256, 512]
+        assert all(r["episode_count"] == 256 for r in rows if r["policy_id"] == f"opponent_{i}")
+
+
 def test_resume_continues_exactly_like_the_uninterrupted_run(tmp_path):
     common = dict(kind="selfplay", env_name="simple_push_comm10", seed=3, overrides=TINY_PUSH, checkpoint_every=400,
                   progress=False)
