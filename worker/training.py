@@ -578,9 +578,9 @@ def _truncate_metrics(path: Path, iterations: dict[str, int]) -> None:
     """Drop metric records newer than the checkpoint a run resumes from, so none is counted twice."""
     if not path.exists():
         return
-    kept = [line for line in path.read_text().splitlines()
-            if line and json.loads(line)["iteration"] <= iterations.get(json.loads(line)["policy_id"], 0)]
-    path.write_text("".join(line + "\n" for line in kept))
+    records = [json.loads(line) for line in path.read_text().splitlines() if line]
+    kept = [r for r in records if r["iteration"] <= iterations.get(r["policy_id"], 0)]
+    path.write_text("".join(json.dumps(r) + "\n" for r in kept))
 
 
 def _read_curve(path: Path, policy_id: str) -> list[tuple[int, float]]:
