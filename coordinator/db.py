@@ -17,6 +17,8 @@ outside readers (`sqlite3`, pandas):
   IMMEDIATE the second waits at its BEGIN (up to busy_timeout), then sees the first's changes.
   This is the recipe of SQLAlchemy's pysqlite documentation ("Serializable isolation /
   Savepoints / Transactional DDL") with IMMEDIATE in place of a plain BEGIN.
+- The coordinator checkpoints the WAL from a thread of its own (`WalCheckpointer`), not in the
+  commit that happens to fill it.
 
 Any other SQLAlchemy URL (PostgreSQL: `postgresql+psycopg://user@host/db`) is used as given;
 there, concurrent claims are kept apart by `FOR UPDATE SKIP LOCKED` in `coordinator.leases`.
@@ -24,6 +26,9 @@ there, concurrent claims are kept apart by `FOR UPDATE SKIP LOCKED` in `coordina
 
 from __future__ import annotations
 
+import logging
+import sqlite3
+import threading
 from pathlib import Path
 
 from sqlalchemy import Engine, create_engine, event, make_url, text
@@ -31,8 +36,12 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from coordinator.models import VIEWS, Base
 
+log = logging.getLogger(__name__)
+
 BUSY_TIMEOUT_MS = 30_000
 """how long a SQLite connection waits for another's write lock before raising "database is locked" """
+WAL_CHECKPOINT_INTERVAL_S = 1.0
+"""seconds between the background checkpoints of a SQLite WAL (`WalCheckpointer`)"""
 
 
 def make_engine(url: str, busy_timeout_ms: int = BUSY_TIMEOUT_MS) -> Engine:
@@ -75,11 +84,76 @@ def session_factory(engine: Engine) -> sessionmaker[Session]:
 
 
 def init_db(engine: Engine) -> None:
-    """Create the missing tables and (re)create the views, in one transaction; safe to run at every start."""
+    """Create the missing tables and indexes and (re)create the views, in one transaction; safe to run
+    at every start."""
     with engine.begin() as conn:
         Base.metadata.create_all(conn)
+        # create_all adds an index only with its table: a database made by an older pbrl gets the
+        # indexes added since then here.
+        for table in Base.metadata.sorted_tables:
+            for index in table.indexes:
+                index.create(conn, checkfirst=True)
         # DROP VIEW IF EXISTS + CREATE VIEW is the form both SQLite and PostgreSQL accept
         # (CREATE VIEW IF NOT EXISTS is SQLite's alone, CREATE OR REPLACE VIEW PostgreSQL's).
         for name, select_sql in VIEWS.items():
             conn.execute(text(f"DROP VIEW IF EXISTS {name}"))
             conn.execute(text(f"CREATE VIEW {name} AS {select_sql}"))
+
+
+class WalCheckpointer:
+    """Checkpoints a SQLite database's WAL every `interval_s` from a thread of its own.
+
+    By default SQLite checkpoints in the commit that takes the WAL past 1000 pages: that commit
+    copies the pages into the database file and syncs both files (the only syncs under
+    synchronous=NORMAL), so now and then one request waits for the disk, and on average a commit
+    cost about three times what it does without. Created before the engine's first connection,
+    this turns that off for the engine's connections (wal_autocheckpoint = 0) and runs PASSIVE
+    checkpoints instead: they copy what no reader still needs and never block a writer, and
+    Python's sqlite3 lets go of the GIL while SQLite works. Commits since the last checkpoint are
+    in the WAL, which SQLite replays after a crash, so a killed coordinator loses nothing; a power
+    loss may lose about `interval_s` of commits, as NORMAL may anyway.
+    """
+
+    def __init__(self, engine: Engine, interval_s: float = WAL_CHECKPOINT_INTERVAL_S):
+        self._path = engine.url.database
+        self._interval_s = interval_s
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="wal-checkpoint", daemon=True)
+        event.listen(engine, "connect", _disable_autocheckpoint)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self) -> None:
+        """Stop after the checkpoint in progress, if any."""
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join()
+
+    def _run(self) -> None:
+        # A plain connection of this thread's own: pysqlite connections stay in their thread.
+        connection = sqlite3.connect(self._path, isolation_level=None, timeout=BUSY_TIMEOUT_MS / 1000)
+        try:
+            connection.execute("PRAGMA synchronous = NORMAL")
+            while not self._stop.wait(self._interval_s):
+                try:
+                    connection.execute("PRAGMA wal_checkpoint(PASSIVE)").fetchall()
+                except sqlite3.Error as error:
+                    log.warning("WAL checkpoint of %s failed (%s); trying again in %g s", self._path, error,
+                                self._interval_s)
+        finally:
+            connection.close()
+
+
+def start_wal_checkpointer(engine: Engine) -> WalCheckpointer | None:
+    """A started `WalCheckpointer` for an engine on a SQLite file (call it before the engine's first
+    connection); None for any other database, which checkpoints by itself."""
+    if engine.dialect.name != "sqlite" or engine.url.database in (None, "", ":memory:"):
+        return None
+    checkpointer = WalCheckpointer(engine)
+    checkpointer.start()
+    return checkpointer
+
+
+def _disable_autocheckpoint(dbapi_connection, connection_record) -> None:
+    dbapi_connection.execute("PRAGMA wal_autocheckpoint = 0")

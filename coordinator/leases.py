@@ -1,10 +1,14 @@
 """Leases on tasks, and the results recorded under them: the coordinator's state transitions.
 
-Owns every change of a task's or job's state and the fenced writes of results (metrics,
-checkpoints). Each public function is one transaction of the `Session` it is given (which must not
-be in a transaction already) and takes the time as `now` (UTC epoch seconds), so that tests and a
-restarted coordinator control the clock. No sockets: `coordinator.server` calls these. Imports
-sqlalchemy, the standard library and `coordinator.models` only; never torch, `envs` or zmq.
+Owns every change of a task's or job's state, the fenced writes of results (metrics,
+checkpoints), and the heartbeats received but not yet written (`Heartbeats`). Each public function
+is one transaction of the `Session` it is given, or a part of the transaction that its caller
+began with `session.begin()` (`_transaction`), so that the steps of one request commit together;
+`Heartbeats.flush` (which `reap_expired` calls first) always commits a transaction of its own, so
+that what it clears from memory is written. Every function takes the time as `now` (UTC epoch
+seconds), so that tests and a restarted coordinator control the clock. No sockets:
+`coordinator.server` calls these. Imports sqlalchemy, the standard library and
+`coordinator.models` only; never torch, `envs` or zmq.
 
 The lease rules
 ---------------
@@ -19,9 +23,36 @@ The lease rules
   timeout to reconnect before reaping), and the fencing token keeps a reaped lease's late results
   out: every result carries (task_id, lease_epoch) and one whose epoch is not the task's current
   leased epoch is discarded, changing nothing.
-- Reaped tasks go back to the queue until they used `max_attempts` claims; then they fail, and
-  with them their job. A failed job takes its remaining tasks and the jobs that depend on it down
+- Reaped tasks, and tasks failed retryably, go back to the queue until they used `max_attempts`
+  claims without progress; then they fail, and with them their job. A lease under which a
+  checkpoint was recorded made progress: its task's count starts again from zero, since the next
+  lease resumes from that checkpoint. So a fault that repeats (a NaN loss, a crash before the
+  first checkpoint) is bounded, while a long job survives any number of worker losses. A failed job takes its remaining tasks and the jobs that depend on it down
   with it; an experiment ends when all its children ended.
+
+Heartbeats
+----------
+Every worker heartbeats every second, and a heartbeat changes only two times: the worker's
+`last_heartbeat` and the `lease_expires_at` of the leases it renews. `Heartbeats.record` reads the
+worker's processes and the leases it holds in one SELECT (what its reply needs: the stale leases,
+the room for new tasks) and keeps the two times in memory; `Heartbeats.flush` writes all that
+were received in one transaction, which the coordinator runs about once a second. Both times
+matter only to the reaper, and `reap_expired` flushes before it decides, so it never acts on a
+time older than the heartbeats received. A coordinator killed between flushes loses the heartbeats
+of at most that last second. That is safe because after a start the reaper waits one heartbeat
+timeout before its first pass (`coordinator.server`): a live worker heartbeats again within that
+wait, its heartbeat renews its leases to at least the start plus the lease time, and it is
+flushed before the first pass decides; a worker silent for the whole wait is lost anyway.
+
+Statements
+----------
+The statements of the frequent transitions (a heartbeat, a claim, a completion, a flush) are built
+once, below, as SQLAlchemy Core statements with bound parameters, and run on the session's
+connection: building a statement and running it through the ORM costs several times what the
+database takes to execute it, and the coordinator answers everyone from one thread. They compare
+`tasks.state` with constants (`state_literal`), which SQLite plans once. Tasks and jobs are read as
+rows (named tuples), never as ORM objects, so that no object in a session can go stale while a
+statement changes its row. Metrics and checkpoint rows, written far less often, use the ORM.
 
 The metrics rule
 ----------------
@@ -38,17 +69,20 @@ show the dead learner's iterations while they are redone. Checkpoints follow the
 
 from __future__ import annotations
 
+import contextlib
+import dataclasses
 import math
-from typing import Any, Iterable, Sequence
+from typing import Any, ContextManager, Iterable, Sequence
 
-from sqlalchemy import delete, exists, func, or_, select, update
-from sqlalchemy.orm import Session, aliased
+from sqlalchemy import Connection, Row, bindparam, delete, exists, func, insert, or_, select, update
+from sqlalchemy.orm import Session, SessionTransactionOrigin, aliased
 
 from coordinator.models import (
     TERMINAL_JOB_STATES,
     Checkpoint,
     Job,
     JobDependency,
+    JobKind,
     JobState,
     Metric,
     Policy,
@@ -57,6 +91,7 @@ from coordinator.models import (
     TaskState,
     Worker,
     WorkerState,
+    state_literal,
 )
 
 HEARTBEAT_TIMEOUT_S = 30.0
@@ -68,118 +103,280 @@ _METRIC_FLOATS = ("episode_return_mean", "episode_length_mean", "opponent_return
 """the optional float fields of a metrics record (`worker.training.update`) that are stored; other keys are ignored"""
 
 
+_LEASED = state_literal(TaskState.LEASED)
+_QUEUED = state_literal(TaskState.QUEUED)
+_SUCCEEDED = state_literal(TaskState.SUCCEEDED)
+
+
 class UnknownWorker(LookupError):
     """A worker that never registered (or whose row is gone) asked for work."""
 
 
-# --- workers ------------------------------------------------------------------------------------
+def _transaction(session: Session) -> ContextManager[Any]:
+    """The transaction a step on `session` runs in: the one its caller began with `session.begin()`,
+    else one of its own, committed when the step ends."""
+    current = session.get_transaction()
+    if current is not None and current.origin is SessionTransactionOrigin.BEGIN:
+        return contextlib.nullcontext()
+    # An autobegun transaction is nobody's to commit: session.begin() refuses it, as it should.
+    return session.begin()
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class ClaimedTask:
+    """A task as its claim leased it: what the worker is sent, and what completing its spec needs."""
+
+    id: int
+    job_id: int
+    kind: TaskKind
+    policy_id: str | None
+    lease_epoch: int
+    attempts: int
+    """claims so far, this one included: more than 1 means a predecessor's work is resumed"""
+    spec: dict[str, Any]
+    job_spec: dict[str, Any]
+    """the spec of the task's job, as submitted"""
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class Completion:
+    """A task just completed: its job, and the job's state afterwards."""
+
+    job_id: int
+    job_kind: JobKind
+    job_state: JobState
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class HeartbeatOutcome:
+    """What a heartbeat tells its worker."""
+
+    stale: list[tuple[int, int]]
+    """the (task_id, lease_epoch) it reported and no longer holds: reaped, re-claimed, cancelled or finished"""
+    free_procs: int
+    """how many more tasks it has room for"""
+
+
+# --- statements built once (module docstring: statements) -------------------------------------------
+
+# SET (and the INSERT's columns) from the parameters given.
+_UPDATE_WORKER = update(Worker).where(Worker.id == bindparam("worker_id"))
+_INSERT_WORKER = insert(Worker)
+
+_WORKER_AND_ITS_LEASES = (
+    select(Worker.procs, Task.id.label("task_id"), Task.lease_epoch)
+    .select_from(Worker)
+    .outerjoin(Task, (Task.lease_owner == Worker.id) & (Task.state == _LEASED))
+    .where(Worker.id == bindparam("worker_id"))
+)
+
+# Guarded by the time: Ready writes a worker's row at once, and a heartbeat still in memory from
+# before it must not set last_heartbeat back.
+_WRITE_HEARD_AT = (
+    update(Worker)
+    .where(Worker.id == bindparam("worker_id"), Worker.last_heartbeat < bindparam("heard_at"))
+    .values(last_heartbeat=bindparam("heard_at"), state=WorkerState.ALIVE)
+)
+
+_WRITE_LEASE_EXPIRY = (
+    update(Task)
+    .where(Task.id == bindparam("task_id"), Task.lease_epoch == bindparam("epoch"), Task.state == _LEASED,
+           Task.lease_owner == bindparam("worker_id"))
+    .values(lease_expires_at=bindparam("expires_at"))
+)
+
+
+def _of_the_job(column):
+    """A column of the task's job, for a RETURNING clause of an UPDATE of tasks."""
+    # On SQLite, SQLAlchemy writes the names in RETURNING unqualified, this subquery's too:
+    # "WHERE id = job_id", where `id` is the job's and `job_id`, which jobs lack, the task's.
+    job = aliased(Job)
+    return select(getattr(job, column.key)).where(job.id == Task.job_id).scalar_subquery()
+
+
+def _claim_statement(of_kinds: bool):
+    """UPDATE ... RETURNING that leases the top runnable queued task (module docstring: the lease rules)."""
+    # The candidate query reads `tasks` under an alias: a plain `Task` inside the UPDATE's WHERE
+    # would be correlated to the updated table instead of being scanned.
+    candidate = aliased(Task)
+    dependency = aliased(Job)
+    blocked = exists().where(
+        JobDependency.job_id == candidate.job_id,
+        dependency.id == JobDependency.depends_on_job_id,
+        dependency.state != JobState.SUCCEEDED,
+    )
+    other = aliased(Task)
+    policy_busy = exists().where(other.policy_id == candidate.policy_id, other.state == _LEASED)
+    top = (
+        select(candidate.id)
+        .join(Job, Job.id == candidate.job_id)
+        .where(candidate.state == _QUEUED,
+               Job.state.in_([state_literal(JobState.QUEUED), state_literal(JobState.RUNNING)]),
+               ~blocked, ~policy_busy)
+        .order_by(candidate.priority.desc(), candidate.id)
+        .limit(1)
+        # PostgreSQL: lock the chosen row and let concurrent claimers skip it. SQLite renders
+        # nothing here; BEGIN IMMEDIATE already serializes the claim.
+        .with_for_update(of=candidate, skip_locked=True)
+    )
+    if of_kinds:
+        top = top.where(candidate.kind.in_(bindparam("kinds", expanding=True)))
+    registered = exists().where(Worker.id == bindparam("worker_id"))
+    return (
+        update(Task)
+        # An unknown worker claims nothing (instead of violating the lease_owner foreign key).
+        .where(Task.id == top.scalar_subquery(), registered)
+        .values(state=TaskState.LEASED, lease_owner=bindparam("worker_id"), lease_epoch=Task.lease_epoch + 1,
+                lease_expires_at=bindparam("expires_at"), attempts=Task.attempts + 1)
+        # In the order of ClaimedTask's fields.
+        .returning(Task.id, Task.job_id, Task.kind, Task.policy_id, Task.lease_epoch, Task.attempts, Task.spec,
+                   _of_the_job(Job.spec))
+    )
+
+
+_CLAIM = _claim_statement(of_kinds=False)
+_CLAIM_OF_KINDS = _claim_statement(of_kinds=True)
+
+_parent = aliased(Job)
+# The job, and the experiment it belongs to, start with their first claimed task.
+_START_JOB = (
+    update(Job)
+    .where(Job.state == JobState.QUEUED,
+           or_(Job.id == bindparam("job_id"),
+               Job.id == select(_parent.parent_id).where(_parent.id == bindparam("job_id")).scalar_subquery()))
+    .values(state=JobState.RUNNING, started_at=bindparam("now"))
+)
+
+_LEASED_TASK_COLUMNS = (Task.id, Task.job_id, Task.kind, Task.policy_id, Task.attempts, Task.max_attempts,
+                        Task.lease_owner, Task.lease_epoch, Task.lease_expires_at)
+"""what ending a lease needs to know of its task"""
+
+_HELD_TASK = (
+    select(*_LEASED_TASK_COLUMNS)
+    .where(Task.id == bindparam("task_id"), Task.lease_epoch == bindparam("epoch"), Task.state == _LEASED)
+    .with_for_update()
+)
+
+_COMPLETE_TASK = (
+    update(Task)
+    .where(Task.id == bindparam("task_id"), Task.lease_epoch == bindparam("epoch"), Task.state == _LEASED)
+    .values(state=TaskState.SUCCEEDED, result=bindparam("task_result"), finished_at=bindparam("now"),
+            lease_expires_at=None)
+    .returning(Task.job_id, _of_the_job(Job.kind).label("job_kind"))
+)
+
+# A job succeeds with its last task.
+_SUCCEED_JOB_WHEN_DONE = (
+    update(Job)
+    .where(Job.id == bindparam("job_id"),
+           ~exists().where(Task.job_id == bindparam("job_id"), Task.state != _SUCCEEDED))
+    .values(state=JobState.SUCCEEDED, error=None, finished_at=bindparam("now"))
+    .returning(Job.parent_id)
+)
+
+_END_JOB = (
+    update(Job)
+    .where(Job.id == bindparam("job_id"))
+    .values(state=bindparam("new_state"), error=bindparam("job_error"), finished_at=bindparam("now"))
+    .returning(Job.parent_id)
+)
+
+
+# --- workers and heartbeats ----------------------------------------------------------------------
 
 
 def register_worker(session: Session, worker_id: str, hostname: str, cores: int, device: str, procs: int,
-                    now: float) -> Worker:
+                    now: float) -> None:
     """Record a worker's resources and mark it alive; a worker registering again updates its row.
 
     Leases it held before are not touched: a restarted worker's old leases are never renewed and
     expire, while one that only reconnected renews them with its next heartbeat.
     """
-    with session.begin():
-        worker = session.get(Worker, worker_id, populate_existing=True)
-        if worker is None:
-            worker = Worker(id=worker_id, registered_at=now)
-            session.add(worker)
-        worker.hostname, worker.cores, worker.device, worker.procs = hostname, cores, device, procs
-        worker.last_heartbeat, worker.state = now, WorkerState.ALIVE
-    return worker
+    values = {"hostname": hostname, "cores": cores, "device": device, "procs": procs, "last_heartbeat": now,
+              "state": WorkerState.ALIVE}
+    with _transaction(session):
+        conn = session.connection()
+        if conn.execute(_UPDATE_WORKER, {"worker_id": worker_id, **values}).rowcount == 0:
+            conn.execute(_INSERT_WORKER, {"id": worker_id, "registered_at": now, **values})
 
 
-def renew_leases(session: Session, worker_id: str, leases: Iterable[tuple[int, int]], now: float,
-                 lease_s: float) -> list[tuple[int, int]]:
-    """A heartbeat: mark the worker alive and extend the leases it still holds to `now + lease_s`.
+class Heartbeats:
+    """Heartbeats received and not yet written (module docstring: heartbeats)."""
 
-    Returns the (task_id, lease_epoch) pairs it no longer holds (reaped, re-claimed by another
-    worker, cancelled, finished): the worker must stop that work and drop its results. An unknown
-    worker holds nothing.
-    """
-    stale = []
-    with session.begin():
-        _touch_worker(session, worker_id, now)
-        for task_id, lease_epoch in leases:
-            renewed = session.execute(
-                update(Task)
-                .where(Task.id == task_id, Task.lease_epoch == lease_epoch, Task.state == TaskState.LEASED,
-                       Task.lease_owner == worker_id)
-                .values(lease_expires_at=now + lease_s)
-                .execution_options(synchronize_session="fetch")
-            )
-            if renewed.rowcount == 0:
-                stale.append((task_id, lease_epoch))
-    return stale
+    def __init__(self) -> None:
+        self._heard_at: dict[str, float] = {}
+        """worker id -> the time of its latest heartbeat"""
+        self._lease_expiry: dict[tuple[int, int], tuple[str, float]] = {}
+        """(task_id, lease_epoch) -> (the worker that renewed it, its new expiry)"""
 
+    def __len__(self) -> int:
+        """How many rows the next flush writes."""
+        return len(self._heard_at) + len(self._lease_expiry)
 
-def _touch_worker(session: Session, worker_id: str, now: float) -> bool:
-    """Any message from a worker counts as a heartbeat (as in the zguide's Paranoid Pirate)."""
-    touched = session.execute(
-        update(Worker).where(Worker.id == worker_id).values(last_heartbeat=now, state=WorkerState.ALIVE)
-        .execution_options(synchronize_session="fetch")
-    )
-    return touched.rowcount == 1
+    def record(self, session: Session, worker_id: str, leases: Iterable[tuple[int, int]], now: float,
+               lease_s: float) -> HeartbeatOutcome:
+        """A heartbeat: the worker is alive, and the leases it reports and still holds last until
+        `now + lease_s`. Written at the next flush; raises `UnknownWorker` for a worker that never registered."""
+        with _transaction(session):
+            rows = session.connection().execute(_WORKER_AND_ITS_LEASES, {"worker_id": worker_id}).all()
+        if not rows:
+            raise UnknownWorker(f"worker {worker_id!r} is not registered; register it before heartbeating")
+        held = {(row.task_id, row.lease_epoch) for row in rows if row.task_id is not None}
+        reported = list(leases)
+        stale = []
+        for lease in reported:
+            if lease in held:
+                self._lease_expiry[lease] = (worker_id, now + lease_s)
+            else:
+                stale.append(lease)
+        self._heard_at[worker_id] = now
+        # A task that has just reported its end still fills a slot until the worker reaps its
+        # process, and the worker still lists its lease; a lease whose assignment never reached
+        # the worker fills one until it expires: count what either side says is busy.
+        busy = max(len(held), len(reported))
+        return HeartbeatOutcome(stale, max(0, rows[0].procs - busy))
+
+    def flush(self, session: Session) -> None:
+        """Write every heartbeat received since the last flush, in a transaction of its own (the
+        session must not be in one)."""
+        if not len(self):
+            return
+        with session.begin():
+            conn = session.connection()
+            if self._heard_at:
+                conn.execute(_WRITE_HEARD_AT, [{"worker_id": worker_id, "heard_at": heard_at}
+                                               for worker_id, heard_at in self._heard_at.items()])
+            if self._lease_expiry:
+                # Changes nothing for a lease that ended since it was renewed: the epoch or the state differs.
+                conn.execute(_WRITE_LEASE_EXPIRY, [
+                    {"task_id": task_id, "epoch": epoch, "worker_id": worker_id, "expires_at": expires_at}
+                    for (task_id, epoch), (worker_id, expires_at) in self._lease_expiry.items()])
+        self._heard_at.clear()
+        self._lease_expiry.clear()
 
 
 # --- claiming -----------------------------------------------------------------------------------
 
 
 def claim_task(session: Session, worker_id: str, now: float, lease_s: float,
-               kinds: Sequence[TaskKind] | None = None) -> Task | None:
+               kinds: Sequence[TaskKind] | None = None) -> ClaimedTask | None:
     """Lease the top runnable queued task to `worker_id` until `now + lease_s`; None when there is none.
 
     `kinds` restricts the claim to those task kinds (a worker without room for a learner asks for
-    evaluations only). Raises `UnknownWorker` for a worker that has not registered. The task stays
-    attached to the session, so later calls on it refresh its attributes: read what the reply
-    needs (id, lease_epoch, spec) before making them.
+    evaluations only). Raises `UnknownWorker` for a worker that has not registered.
     """
-    with session.begin():
-        if not _touch_worker(session, worker_id, now):
-            raise UnknownWorker(f"worker {worker_id!r} is not registered; register it before claiming work")
-        # The candidate query reads `tasks` under an alias: a plain `Task` inside the UPDATE's WHERE
-        # would be correlated to the updated table instead of being scanned.
-        candidate = aliased(Task)
-        dependency = aliased(Job)
-        blocked = exists().where(
-            JobDependency.job_id == candidate.job_id,
-            dependency.id == JobDependency.depends_on_job_id,
-            dependency.state != JobState.SUCCEEDED,
-        )
-        other = aliased(Task)
-        policy_busy = exists().where(other.policy_id == candidate.policy_id, other.state == TaskState.LEASED)
-        top = (
-            select(candidate.id)
-            .join(Job, Job.id == candidate.job_id)
-            .where(candidate.state == TaskState.QUEUED, Job.state.in_([JobState.QUEUED, JobState.RUNNING]),
-                   ~blocked, ~policy_busy)
-            .order_by(candidate.priority.desc(), candidate.id)
-            .limit(1)
-            # PostgreSQL: lock the chosen row and let concurrent claimers skip it. SQLite renders
-            # nothing here; BEGIN IMMEDIATE already serializes the claim.
-            .with_for_update(of=candidate, skip_locked=True)
-        )
-        if kinds is not None:
-            top = top.where(candidate.kind.in_(list(kinds)))
-        task = session.scalars(
-            update(Task)
-            .where(Task.id == top.scalar_subquery())
-            .values(state=TaskState.LEASED, lease_owner=worker_id, lease_epoch=Task.lease_epoch + 1,
-                    lease_expires_at=now + lease_s, attempts=Task.attempts + 1)
-            .returning(Task)
-            .execution_options(populate_existing=True)
-        ).one_or_none()
-        if task is None:
+    params: dict[str, Any] = {"worker_id": worker_id, "expires_at": now + lease_s}
+    if kinds is not None:
+        params["kinds"] = list(kinds)
+    with _transaction(session):
+        conn = session.connection()
+        row = conn.execute(_CLAIM if kinds is None else _CLAIM_OF_KINDS, params).one_or_none()
+        if row is None:
+            if not conn.scalar(select(exists().where(Worker.id == worker_id))):
+                raise UnknownWorker(f"worker {worker_id!r} is not registered; register it before claiming work")
             return None
-        # The job, and the experiment it belongs to, start with their first claimed task.
-        job = session.get(Job, task.job_id, populate_existing=True)
-        parent = session.get(Job, job.parent_id, populate_existing=True) if job.parent_id is not None else None
-        for started in (job, parent):
-            if started is not None and started.state == JobState.QUEUED:
-                started.state, started.started_at = JobState.RUNNING, now
+        task = ClaimedTask(*row)
+        conn.execute(_START_JOB, {"job_id": task.job_id, "now": now})
     return task
 
 
@@ -187,20 +384,20 @@ def claim_task(session: Session, worker_id: str, now: float, lease_s: float,
 
 
 def complete_task(session: Session, task_id: int, lease_epoch: int, result: dict[str, Any] | None,
-                  now: float) -> bool:
-    """Mark a task succeeded with the worker's `result`; False, changing nothing, if the lease is not held."""
-    with session.begin():
-        task = _held_task(session, task_id, lease_epoch)
+                  now: float) -> Completion | None:
+    """Mark a task succeeded with the worker's `result`, and its job too if that was its last task;
+    None, changing nothing, if the lease is not held."""
+    with _transaction(session):
+        conn = session.connection()
+        task = conn.execute(_COMPLETE_TASK, {"task_id": task_id, "epoch": lease_epoch, "task_result": result,
+                                             "now": now}).one_or_none()
         if task is None:
-            return False
-        task.state, task.result, task.finished_at, task.lease_expires_at = TaskState.SUCCEEDED, result, now, None
-        session.flush()
-        unfinished = session.scalar(
-            select(func.count()).select_from(Task).where(Task.job_id == task.job_id, Task.state != TaskState.SUCCEEDED)
-        )
-        if unfinished == 0:
-            _end_job(session, session.get(Job, task.job_id, populate_existing=True), JobState.SUCCEEDED, None, now)
-    return True
+            return None
+        job = conn.execute(_SUCCEED_JOB_WHEN_DONE, {"job_id": task.job_id, "now": now}).one_or_none()
+        if job is None:
+            return Completion(task.job_id, task.job_kind, conn.scalar(select(Job.state).where(Job.id == task.job_id)))
+        _carry_job_end(conn, task.job_id, job.parent_id, JobState.SUCCEEDED, now)
+        return Completion(task.job_id, task.job_kind, JobState.SUCCEEDED)
 
 
 def fail_task(session: Session, task_id: int, lease_epoch: int, error: str, retryable: bool,
@@ -209,116 +406,128 @@ def fail_task(session: Session, task_id: int, lease_epoch: int, error: str, retr
 
     Returns the task's new state, or None, changing nothing, if the lease is not held.
     """
-    with session.begin():
-        task = _held_task(session, task_id, lease_epoch)
+    with _transaction(session):
+        conn = session.connection()
+        task = _held_task(conn, task_id, lease_epoch)
         if task is None:
             return None
-        _release(session, task, error, requeue=retryable, now=now)
-        return task.state
+        return _release(conn, task, error, requeue=retryable, now=now)
 
 
-def reap_expired(session: Session, now: float, heartbeat_timeout_s: float = HEARTBEAT_TIMEOUT_S) -> list[int]:
+def reap_expired(session: Session, heartbeats: Heartbeats, now: float,
+                 heartbeat_timeout_s: float = HEARTBEAT_TIMEOUT_S) -> list[int]:
     """Take back expired leases: workers silent for `heartbeat_timeout_s` become lost, and every task
     whose lease ran out or whose worker is lost is requeued, or failed once out of attempts.
 
+    The `heartbeats` received are written first, so that nothing is decided on older times.
     Returns the ids of the tasks taken back.
     """
-    with session.begin():
-        session.execute(
+    heartbeats.flush(session)
+    with _transaction(session):
+        conn = session.connection()
+        conn.execute(
             update(Worker)
             .where(Worker.state == WorkerState.ALIVE, Worker.last_heartbeat < now - heartbeat_timeout_s)
             .values(state=WorkerState.LOST)
-            .execution_options(synchronize_session="fetch")
         )
         lost_workers = select(Worker.id).where(Worker.state == WorkerState.LOST)
-        expired = session.scalars(
-            select(Task)
-            .where(Task.state == TaskState.LEASED,
-                   or_(Task.lease_expires_at < now, Task.lease_owner.in_(lost_workers)))
+        expired = conn.execute(
+            select(*_LEASED_TASK_COLUMNS)
+            .where(Task.state == _LEASED, or_(Task.lease_expires_at < now, Task.lease_owner.in_(lost_workers)))
             .order_by(Task.id)
             .with_for_update(skip_locked=True)
-            .execution_options(populate_existing=True)
         ).all()
+        reaped = []
         for task in expired:
             why = ("its lease expired" if task.lease_expires_at < now
                    else f"no heartbeat for {heartbeat_timeout_s:g} s")
-            _release(session, task, f"lease lost: worker {task.lease_owner!r} held it and {why}", requeue=True, now=now)
-        return [task.id for task in expired]
+            if _release(conn, task, f"lease lost: worker {task.lease_owner!r} held it and {why}", requeue=True,
+                        now=now) is not None:
+                reaped.append(task.id)
+        return reaped
 
 
 def cancel_job(session: Session, job_id: int, now: float) -> bool:
     """Cancel a job, its open tasks and (an experiment) its unfinished children; False if it already ended."""
-    with session.begin():
-        job = session.get(Job, job_id, populate_existing=True)
-        if job is None or job.state in TERMINAL_JOB_STATES:
+    with _transaction(session):
+        conn = session.connection()
+        state = conn.scalar(select(Job.state).where(Job.id == job_id))
+        if state is None or state in TERMINAL_JOB_STATES:
             return False
-        _end_job(session, job, JobState.CANCELLED, None, now)
-        children = session.scalars(
-            select(Job).where(Job.parent_id == job_id, Job.state.not_in(TERMINAL_JOB_STATES))
-            .execution_options(populate_existing=True)
-        ).all()
-        for child in children:
-            _end_job(session, child, JobState.CANCELLED, None, now)
+        children = conn.scalars(
+            select(Job.id).where(Job.parent_id == job_id, Job.state.not_in(TERMINAL_JOB_STATES))).all()
+        for ended in (job_id, *children):
+            _end_job(conn, ended, JobState.CANCELLED, None, now)
     return True
 
 
-def _held_task(session: Session, task_id: int, lease_epoch: int) -> Task | None:
-    """The task if it is leased under `lease_epoch` (row-locked on PostgreSQL), else None."""
-    return session.scalars(
-        select(Task)
-        .where(Task.id == task_id, Task.lease_epoch == lease_epoch, Task.state == TaskState.LEASED)
-        .with_for_update()
-        .execution_options(populate_existing=True)
-    ).one_or_none()
+_CHECKPOINTED_UNDER = select(
+    exists().where(Checkpoint.task_id == bindparam("task_id"), Checkpoint.lease_epoch == bindparam("epoch")))
 
 
-def _release(session: Session, task: Task, error: str, requeue: bool, now: float) -> None:
-    """End a lease that did not complete: back to the queue while attempts remain, else fail task and job."""
-    task.last_error, task.lease_expires_at = error, None
-    if requeue and task.attempts < task.max_attempts:
-        task.state = TaskState.QUEUED
-        return
-    task.state, task.finished_at = TaskState.FAILED, now
-    session.flush()
-    what = f"{task.kind} task {task.id}" + (f" of policy {task.policy_id}" if task.policy_id else "")
-    job = session.get(Job, task.job_id, populate_existing=True)
-    _end_job(session, job, JobState.FAILED, f"{what} failed after {task.attempts} attempt(s): {error}", now)
+def _held_task(conn: Connection, task_id: int, lease_epoch: int) -> Row | None:
+    """The task's row if it is leased under `lease_epoch` (row-locked on PostgreSQL), else None."""
+    return conn.execute(_HELD_TASK, {"task_id": task_id, "epoch": lease_epoch}).one_or_none()
 
 
-def _end_job(session: Session, job: Job, state: JobState, error: str | None, now: float) -> None:
+def _release(conn: Connection, task: Row, error: str, requeue: bool, now: float) -> TaskState | None:
+    """End a lease that did not complete: back to the queue while attempts remain, else fail task and job.
+
+    Returns the task's new state, or None if it is no longer leased (a sibling failing for good
+    just ended its job, and with it this task).
+    """
+    values: dict[str, Any] = {"state": TaskState.QUEUED, "last_error": error, "lease_expires_at": None}
+    progressed = conn.scalar(_CHECKPOINTED_UNDER, {"task_id": task.id, "epoch": task.lease_epoch})
+    if requeue and progressed:
+        # The lease moved the task forward, so the next lease resumes later: the attempt was not
+        # wasted. Without this, a job longer than `max_attempts` worker losses could never finish.
+        values["attempts"] = 0
+    elif not (requeue and task.attempts < task.max_attempts):
+        values.update(state=TaskState.FAILED, finished_at=now)
+    released = conn.execute(update(Task).where(Task.id == task.id, Task.state == _LEASED).values(**values))
+    if released.rowcount == 0:
+        return None
+    if values["state"] == TaskState.FAILED:
+        what = f"{task.kind} task {task.id}" + (f" of policy {task.policy_id}" if task.policy_id else "")
+        _end_job(conn, task.job_id, JobState.FAILED, f"{what} failed after {task.attempts} attempt(s): {error}", now)
+    return values["state"]
+
+
+def _end_job(conn: Connection, job_id: int, state: JobState, error: str | None, now: float) -> None:
     """Put a job in a terminal state and carry the consequences to its tasks, dependents and parent."""
-    job.state, job.error, job.finished_at = state, error, now
-    # Its open tasks can no longer be useful; leased ones show up as stale at the next heartbeat.
-    session.execute(
-        update(Task)
-        .where(Task.job_id == job.id, Task.state.in_([TaskState.QUEUED, TaskState.LEASED]))
-        .values(state=TaskState.CANCELLED, finished_at=now, lease_expires_at=None)
-        .execution_options(synchronize_session="fetch")
-    )
+    parent_id = conn.scalar(_END_JOB, {"job_id": job_id, "new_state": state, "job_error": error, "now": now})
+    _carry_job_end(conn, job_id, parent_id, state, now)
+
+
+def _carry_job_end(conn: Connection, job_id: int, parent_id: int | None, state: JobState, now: float) -> None:
+    """Carry a job's end in `state` to its tasks, the jobs that depend on it and its parent."""
     if state != JobState.SUCCEEDED:
+        # Its open tasks can no longer be useful; leased ones show up as stale at the next heartbeat.
+        # (A job succeeds only once all its tasks did: then none is open.)
+        conn.execute(
+            update(Task)
+            .where(Task.job_id == job_id, Task.state.in_([TaskState.QUEUED, TaskState.LEASED]))
+            .values(state=TaskState.CANCELLED, finished_at=now, lease_expires_at=None)
+        )
         # A job waiting for this one would wait forever.
-        dependents = session.scalars(
-            select(Job)
+        dependents = conn.scalars(
+            select(Job.id)
             .join(JobDependency, JobDependency.job_id == Job.id)
-            .where(JobDependency.depends_on_job_id == job.id, Job.state.not_in(TERMINAL_JOB_STATES))
-            .execution_options(populate_existing=True)
+            .where(JobDependency.depends_on_job_id == job_id, Job.state.not_in(TERMINAL_JOB_STATES))
+            .order_by(Job.id)
         ).all()
         for dependent in dependents:
-            _end_job(session, dependent, JobState.FAILED, f"job {job.id}, which it depends on, {state}", now)
-    if job.parent_id is None:
+            _end_job(conn, dependent, JobState.FAILED, f"job {job_id}, which it depends on, {state}", now)
+    if parent_id is None or conn.scalar(select(Job.state).where(Job.id == parent_id)) in TERMINAL_JOB_STATES:
         return
-    parent = session.get(Job, job.parent_id, populate_existing=True)
-    if parent.state in TERMINAL_JOB_STATES:
-        return
-    session.flush()
-    children = session.execute(select(Job.id, Job.state).where(Job.parent_id == parent.id).order_by(Job.id)).all()
+    children = conn.execute(select(Job.id, Job.state).where(Job.parent_id == parent_id).order_by(Job.id)).all()
     if all(child_state in TERMINAL_JOB_STATES for _, child_state in children):
         unsuccessful = [f"{child_id} {child_state}" for child_id, child_state in children
                         if child_state != JobState.SUCCEEDED]
         if unsuccessful:
-            _end_job(session, parent, JobState.FAILED, f"child jobs did not succeed: {', '.join(unsuccessful)}", now)
+            _end_job(conn, parent_id, JobState.FAILED, f"child jobs did not succeed: {', '.join(unsuccessful)}", now)
         else:
-            _end_job(session, parent, JobState.SUCCEEDED, None, now)
+            _end_job(conn, parent_id, JobState.SUCCEEDED, None, now)
 
 
 # --- results ------------------------------------------------------------------------------------
@@ -332,8 +541,8 @@ def record_metrics(session: Session, task_id: int, lease_epoch: int, records: It
     lease are not counted again (module docstring: the metrics rule). Raises ValueError, writing
     nothing, for a record that is malformed or names a policy the task does not train.
     """
-    with session.begin():
-        task = _held_task(session, task_id, lease_epoch)
+    with _transaction(session):
+        task = _held_task(session.connection(), task_id, lease_epoch)
         if task is None:
             return 0
         written = 0
@@ -372,7 +581,7 @@ def _metric_values(record: dict[str, Any]) -> dict[str, Any]:
     return values
 
 
-def _check_policy(session: Session, task: Task, policy_id: str) -> None:
+def _check_policy(session: Session, task: Row, policy_id: str) -> None:
     """A task writes results only for the policy it trains (or, training none, for its job's policies)."""
     if task.policy_id is not None:
         ok = policy_id == task.policy_id
@@ -395,7 +604,7 @@ def _update_progress(session: Session, job_id: int, policy_ids: Iterable[str]) -
 
 def delete_metrics_after(session: Session, policy_id: str, iteration: int) -> int:
     """Delete a policy's metrics rows past `iteration` (its resume checkpoint's); returns how many."""
-    with session.begin():
+    with _transaction(session):
         deleted = session.execute(
             delete(Metric).where(Metric.policy_id == policy_id, Metric.iteration > iteration)
             .execution_options(synchronize_session="fetch")
@@ -417,8 +626,8 @@ def record_checkpoint(session: Session, task_id: int, lease_epoch: int, *, sha25
     blob that this one may not replace (module docstring). Raises ValueError for a policy the task
     does not train.
     """
-    with session.begin():
-        task = _held_task(session, task_id, lease_epoch)
+    with _transaction(session):
+        task = _held_task(session.connection(), task_id, lease_epoch)
         if task is None:
             return False
         _check_policy(session, task, policy_id)

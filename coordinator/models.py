@@ -40,7 +40,8 @@ exploitability_results
 Task and job lifecycles
 -----------------------
 task: queued -> leased -> succeeded | failed | cancelled; leased -> queued again when its lease is
-reaped or it fails retryably (until attempts reaches max_attempts, then failed).
+reaped or it fails retryably (until attempts reaches max_attempts, then failed; a lease that
+recorded a checkpoint starts the count again).
 job: queued -> running (first task claimed) -> succeeded (all tasks succeeded; an experiment: all
 children succeeded) | failed (a task failed for good, a dependency or a child failed) | cancelled.
 
@@ -63,7 +64,8 @@ import sys
 import time
 from typing import Any
 
-from sqlalchemy import JSON, BigInteger, CheckConstraint, Enum, Float, ForeignKey, Index, String, Text, UniqueConstraint, text
+from sqlalchemy import (JSON, BigInteger, CheckConstraint, ColumnElement, Enum, Float, ForeignKey, Index, String, Text,
+                        UniqueConstraint, literal_column, text)
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
 
 
@@ -119,6 +121,14 @@ class TaskState(StrEnum):
     FAILED = "failed"
     # its job ended (cancelled, or failed elsewhere) before it did
     CANCELLED = "cancelled"
+
+
+def state_literal(state: StrEnum) -> ColumnElement[str]:
+    """A state written into the SQL as a constant ('leased'), for the statements run most often.
+    Compared with `tasks.state`, a bound parameter makes SQLite plan the statement anew at every
+    execution, since its value decides whether the partial index uq_tasks_leased_policy applies; and
+    a list of bound parameters, IN (...), makes SQLAlchemy rewrite the statement at every execution."""
+    return literal_column(f"'{state.value}'")
 
 
 class WorkerState(StrEnum):
@@ -193,7 +203,8 @@ class Worker(Base):
     procs: Mapped[int]
     # first registration
     registered_at: Mapped[float] = mapped_column(default=time.time)
-    # last heartbeat (or registration); `reap_expired` compares it with the timeout
+    # last heartbeat (or registration); `reap_expired` compares it with the timeout. Heartbeats are
+    # written in batches, about once a second (`leases.Heartbeats`), so it may lag by that much
     last_heartbeat: Mapped[float] = mapped_column(default=time.time)
     # alive or lost (module docstring)
     state: Mapped[WorkerState] = mapped_column(_enum(WorkerState), default=WorkerState.ALIVE)
@@ -231,6 +242,8 @@ class Task(Base):
         # the claim's scan: queued tasks by priority (highest first), then id. The DESC must match
         # the claim's ORDER BY, or SQLite sorts every queued task before taking the first.
         Index("ix_tasks_claim", "state", text("priority DESC"), "id"),
+        # every heartbeat reads the leases its worker holds
+        Index("ix_tasks_lease_owner", "lease_owner", "state"),
     )
 
     # sequential task id
@@ -247,15 +260,16 @@ class Task(Base):
     spec: Mapped[dict[str, Any]]
     # higher is claimed first; ties go to the older task
     priority: Mapped[int] = mapped_column(default=0)
-    # claims so far, this one included
+    # claims since the task last made progress (a checkpoint recorded under its lease), this one included
     attempts: Mapped[int] = mapped_column(default=0)
-    # claims allowed before a lost lease or retryable failure fails it for good
+    # claims without progress allowed before a lost lease or retryable failure fails it for good
     max_attempts: Mapped[int] = mapped_column(default=3)
     # the worker holding the lease, or that held it last (kept for the error messages and debugging)
     lease_owner: Mapped[str | None] = mapped_column(ForeignKey("workers.id"))
     # fencing token: +1 at every claim; a result carrying an older epoch is discarded
     lease_epoch: Mapped[int] = mapped_column(default=0)
-    # when the lease runs out unless renewed; NULL when not leased
+    # when the lease runs out unless renewed; NULL when not leased. Renewals are written in batches,
+    # like workers.last_heartbeat
     lease_expires_at: Mapped[float | None]
     # the most recent failure or lost lease, kept across retries
     last_error: Mapped[str | None] = mapped_column(Text)

@@ -10,13 +10,15 @@ only sequences them. Imports zmq, sqlalchemy and the coordinator's own modules; 
 Message flow (every request gets exactly one reply; the loop never waits on a peer)
 ------------------------------------------------------------------------------------
 Ready              register_worker -> Reply{heartbeat_interval_s, heartbeat_timeout_s, lease_s}
-Heartbeat          renew_leases, then claim up to (procs - leases held) tasks ->
+Heartbeat          Heartbeats.record (renewals kept in memory), then claim up to (procs - leases held)
+                   tasks, in one transaction ->
                    Reply{stale: [[task_id, epoch]...], tasks: [{task_id, lease_epoch, job_id, kind, spec}]}
                    (Error unknown_worker for a worker that never sent Ready: it must send Ready)
 MetricsReport      record_metrics with policy ids "<job_id>:<procedure id>" -> Reply{written}
 CheckpointUpload   hash verified, blob stored, record_checkpoint -> Reply{recorded}
 CheckpointRequest  -> CheckpointData, or Error not_found / corrupt_checkpoint
-TaskDone           attack: exploitability_results row; evaluate: evaluations row; complete_task
+TaskDone           complete_task and, for an attack, its exploitability_results row, for an evaluate
+                   job its evaluations row, in one transaction -> Reply{job_state}
 TaskFailed         fail_task -> Reply{state}
                    (results of a lease not held: Error stale_lease, nothing recorded)
 Submit             validate, then job(s), policies, tasks, dependencies in one transaction ->
@@ -32,12 +34,29 @@ worker process) and an evaluate task as "evaluate". Claim time fills a train tas
 
 After a start, the reaper waits one heartbeat timeout before its first pass, so that the workers of
 a restarted coordinator can reconnect and renew their leases before silence counts against them.
+
+The heartbeat path, the most frequent request, costs one SELECT: heartbeats are kept in memory
+and written together about once a second (`HEARTBEAT_FLUSH_INTERVAL_S`), and by the reaper before
+each pass (`coordinator.leases`, "Heartbeats": why a coordinator killed between two writes loses
+nothing that matters). A heartbeat claims only while the worker has a free process and a task may
+be claimable: after a claim found none, claims are skipped until something can have made one
+claimable (`_claimable_may_exist`). On SQLite the WAL is checkpointed by a thread of its own
+(`coordinator.db.WalCheckpointer`), not by the request whose commit fills it.
+
+Transport security: with `keys_dir` (`--keys DIR`) the ROUTER is a CURVE server, and
+`coordinator.keys.Authenticator` admits exactly the client keys in DIR/authorized/, logging each
+refusal with the peer's address. Handshakes that fail before a key is even checked (a client with
+another coordinator's server key, or one speaking plaintext) are logged from a socket monitor;
+libzmq does not tell a monitor the peer's address, so those lines name the local endpoint only.
+Plaintext needs `insecure` (`--insecure`) and a loopback `bind`; anything else is refused at
+construction, before the database is touched.
 """
 
 from __future__ import annotations
 
 import logging
 import math
+import os
 import re
 import threading
 import time
@@ -45,12 +64,13 @@ from typing import Any, Callable
 
 import msgpack
 import zmq
-from sqlalchemy import Engine, create_engine, delete, event, func, select
+from sqlalchemy import Engine, bindparam, create_engine, delete, event, func, select
 from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session
+from zmq.utils.monitor import recv_monitor_message
 
-from coordinator import jobs, leases
-from coordinator.db import init_db, make_engine, session_factory
+from coordinator import jobs, keys, leases
+from coordinator.db import init_db, make_engine, session_factory, start_wal_checkpointer
 from coordinator.models import (
     Checkpoint,
     Evaluation,
@@ -62,7 +82,6 @@ from coordinator.models import (
     Task,
     TaskKind,
     TaskState,
-    Worker,
 )
 from coordinator.protocol import (
     DEFAULT_PORT,
@@ -87,6 +106,7 @@ from coordinator.protocol import (
     TaskFailed,
     decode,
     encode,
+    is_loopback_endpoint,
 )
 from coordinator.store import BlobNotFoundError, BlobStore, CorruptBlobError, HashMismatchError, InvalidHashError
 
@@ -95,6 +115,8 @@ log = logging.getLogger(__name__)
 DEFAULT_BIND = f"tcp://127.0.0.1:{DEFAULT_PORT}"
 REAP_INTERVAL_S = 1.0
 """seconds between reaper passes"""
+HEARTBEAT_FLUSH_INTERVAL_S = 1.0
+"""seconds between writes of the heartbeats received to the database"""
 MAX_QUERY_ROWS = 10_000
 """the most rows a Query returns; the reply says `truncated` when there were more"""
 MAX_QUERY_REPLY_BYTES = MAX_HEADER_BYTES // 2
@@ -110,7 +132,10 @@ class Coordinator:
 
     def __init__(self, db_url: str, store_dir: str, bind: str = DEFAULT_BIND,
                  heartbeat_timeout_s: float = leases.HEARTBEAT_TIMEOUT_S,
-                 heartbeat_interval_s: float = HEARTBEAT_INTERVAL_S, clock: Callable[[], float] = time.time):
+                 heartbeat_interval_s: float = HEARTBEAT_INTERVAL_S, clock: Callable[[], float] = time.time,
+                 keys_dir: str | os.PathLike | None = None, insecure: bool = False):
+        self.keys_dir = keys_dir
+        self._server_keypair = _check_transport(bind, keys_dir, insecure)
         if heartbeat_timeout_s <= heartbeat_interval_s:
             raise ValueError(f"the heartbeat timeout ({heartbeat_timeout_s:g} s) must exceed the heartbeat "
                              f"interval ({heartbeat_interval_s:g} s)")
@@ -121,10 +146,18 @@ class Coordinator:
         self.lease_s = heartbeat_timeout_s
         self.clock = clock
         self.engine = make_engine(db_url)
+        self._checkpointer = start_wal_checkpointer(self.engine)
         init_db(self.engine)
         self.sessions = session_factory(self.engine)
         self.store = BlobStore(store_dir)
         self._query_engine = _read_only_engine(self.engine)
+        self.heartbeats = leases.Heartbeats()
+        self._next_heartbeat_flush = clock() + HEARTBEAT_FLUSH_INTERVAL_S
+        # False only from a claim that found nothing claimable until a change that can make a task
+        # claimable: a submit (new tasks), a completion (a dependency succeeded, a policy's lease
+        # ended), a retryable failure or a reap (requeued tasks). This coordinator is the
+        # database's only writer, so nothing else changes the queue.
+        self._claimable_may_exist = True
         self._handlers: dict[type, Callable[[Any], Message | None]] = {
             Ready: self._ready, Heartbeat: self._heartbeat, Disconnect: self._disconnect,
             MetricsReport: self._metrics, CheckpointUpload: self._checkpoint_upload,
@@ -133,6 +166,10 @@ class Coordinator:
         }
 
     def close(self) -> None:
+        """Write the heartbeats still in memory, then let go of the database."""
+        self.flush_heartbeats()
+        if self._checkpointer is not None:
+            self._checkpointer.stop()
         self._query_engine.dispose()
         self.engine.dispose()
 
@@ -146,16 +183,26 @@ class Coordinator:
         # Refused by libzmq before it is buffered: a peer cannot make us hold a huge frame.
         socket.setsockopt(zmq.MAXMSGSIZE, MAX_FRAME_BYTES)
         socket.setsockopt(zmq.LINGER, 0)
-        socket.bind(self.bind)
-        log.info("coordinator serving on %s (database %s, store %s, heartbeat timeout %g s)",
-                 self.bind, self.engine.url.render_as_string(hide_password=True), self.store.root,
-                 self.heartbeat_timeout_s)
-        next_reap = self.clock() + self.heartbeat_timeout_s
-        poller = zmq.Poller()
-        poller.register(socket, zmq.POLLIN)
+        # libzmq reports failed handshakes to a socket monitor only; this loop logs them.
+        handshakes = socket.get_monitor_socket(zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL
+                                               | zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL)
+        handshakes.linger = 0
+        authenticator = None
         try:
+            authenticator = self._secure(context, socket)
+            socket.bind(self.bind)
+            log.info("coordinator serving on %s (database %s, store %s, heartbeat timeout %g s)",
+                     self.bind, self.engine.url.render_as_string(hide_password=True), self.store.root,
+                     self.heartbeat_timeout_s)
+            next_reap = self.clock() + self.heartbeat_timeout_s
+            poller = zmq.Poller()
+            poller.register(socket, zmq.POLLIN)
+            poller.register(handshakes, zmq.POLLIN)
             while not stop_event.is_set():
-                if poller.poll(timeout=100):
+                ready = dict(poller.poll(timeout=100))
+                if handshakes in ready:
+                    _log_failed_handshake(recv_monitor_message(handshakes), curve=authenticator is not None)
+                if socket in ready:
                     # Drain what is waiting, but come back to the reaper and the stop flag.
                     for _ in range(1000):
                         try:
@@ -163,13 +210,37 @@ class Coordinator:
                         except zmq.Again:
                             break
                         self._serve_one(socket, frames)
+                self._flush_heartbeats_when_due()
                 if self.clock() >= next_reap:
                     self.reap()
                     next_reap = self.clock() + REAP_INTERVAL_S
         finally:
+            socket.disable_monitor()
+            handshakes.close()
             socket.close(linger=0)
+            if authenticator is not None:
+                authenticator.stop()
             context.term()
             log.info("coordinator stopped")
+
+    def _secure(self, context: zmq.Context, socket: zmq.Socket) -> keys.Authenticator | None:
+        """Make `socket` a CURVE server checked by a running authenticator; None when it serves plaintext."""
+        if self._server_keypair is None:
+            log.warning("serving PLAINTEXT on %s (--insecure): every local user can submit jobs and join as a "
+                        "worker; use --keys DIR on shared machines", self.bind)
+            return None
+        # Started before the socket binds: without a ZAP handler, libzmq admits every CURVE client.
+        authenticator = keys.Authenticator(context, self.keys_dir)
+        authenticator.start()
+        socket.curve_publickey, socket.curve_secretkey = self._server_keypair
+        socket.curve_server = True
+        authorized = len(keys.authorized_keys(self.keys_dir))
+        log.info("CURVE on: %d client key(s) authorized in %s", authorized,
+                 os.path.join(self.keys_dir, keys.AUTHORIZED))
+        if not authorized:
+            log.warning("no client is authorized yet: `coordinator keys add-client NAME --dir %s` issues a key",
+                        self.keys_dir)
+        return authenticator
 
     def _serve_one(self, socket: zmq.Socket, frames: list[zmq.Frame]) -> None:
         # ROUTER prepends the peer's identity; REQ peers (and our DEALER clients) put an empty
@@ -203,10 +274,26 @@ class Coordinator:
     def reap(self) -> list[int]:
         """Requeue (or fail) the tasks of silent workers and expired leases; their ids."""
         with self.sessions() as session:
-            reaped = leases.reap_expired(session, self.clock(), self.heartbeat_timeout_s)
+            reaped = leases.reap_expired(session, self.heartbeats, self.clock(), self.heartbeat_timeout_s)
         if reaped:
+            self._claimable_may_exist = True
             log.warning("took back the leases of tasks %s", reaped)
         return reaped
+
+    def flush_heartbeats(self) -> None:
+        """Write the heartbeats received since the last write; a database error is logged, and they
+        are written with the next."""
+        try:
+            with self.sessions() as session:
+                self.heartbeats.flush(session)
+        except SQLAlchemyError:
+            log.exception("could not write %d heartbeat rows; trying again at the next write", len(self.heartbeats))
+
+    def _flush_heartbeats_when_due(self) -> None:
+        now = self.clock()
+        if now >= self._next_heartbeat_flush:
+            self.flush_heartbeats()
+            self._next_heartbeat_flush = now + HEARTBEAT_FLUSH_INTERVAL_S
 
     # --- dispatch ---------------------------------------------------------------------------------
 
@@ -235,55 +322,49 @@ class Coordinator:
 
     def _heartbeat(self, msg: Heartbeat) -> Message:
         now = self.clock()
-        with self.sessions() as session:
-            with session.begin():
-                worker = session.get(Worker, msg.worker_id)
-                procs = worker.procs if worker is not None else 0
-            if worker is None:
+        # One transaction: the read of the worker's leases, its claims and their specs.
+        with self.sessions() as session, session.begin():
+            try:
+                outcome = self.heartbeats.record(session, msg.worker_id, msg.leases, now, self.lease_s)
+            except leases.UnknownWorker:
                 return _unknown_worker(msg.worker_id)
-            stale = leases.renew_leases(session, msg.worker_id, msg.leases, now, self.lease_s)
-            with session.begin():
-                held = session.scalar(select(func.count()).select_from(Task).where(
-                    Task.lease_owner == msg.worker_id, Task.state == TaskState.LEASED))
             assigned = []
-            for _ in range(max(0, procs - held)):
-                try:
-                    task = leases.claim_task(session, msg.worker_id, now, self.lease_s)
-                except leases.UnknownWorker:
-                    return _unknown_worker(msg.worker_id)
+            for _ in range(outcome.free_procs if self._claimable_may_exist else 0):
+                task = leases.claim_task(session, msg.worker_id, now, self.lease_s)
                 if task is None:
+                    self._claimable_may_exist = False
                     break
                 assignment = self._assignment(session, task)
                 if assignment is not None:
                     assigned.append(assignment)
                     log.info("task %d (job %d) leased to %s under epoch %d", assignment["task_id"],
                              assignment["job_id"], msg.worker_id, assignment["lease_epoch"])
-        return Reply(True, {"stale": [[task_id, epoch] for task_id, epoch in stale], "tasks": assigned})
+        return Reply(True, {"stale": [[task_id, epoch] for task_id, epoch in outcome.stale], "tasks": assigned})
 
-    def _assignment(self, session: Session, task: Task) -> dict[str, Any] | None:
-        """The TaskAssigned body of a claimed task, its spec completed; None if it cannot run (then failed)."""
-        task_id, epoch, job_id, kind, attempts = task.id, task.lease_epoch, task.job_id, task.kind, task.attempts
+    def _assignment(self, session: Session, task: leases.ClaimedTask) -> dict[str, Any] | None:
+        """The TaskAssigned body of a claimed task, its spec completed; None if it cannot run (then failed).
+        Runs in the claim's transaction."""
+        task_id, epoch, job_id, kind = task.id, task.lease_epoch, task.job_id, task.kind
         spec = dict(task.spec)
         superseded: dict[str, int] = {}
         problem = None
-        with session.begin():
-            refs = session.get(Job, job_id).spec.get("refs", {})
-            try:
-                if kind == TaskKind.EVALUATE:
-                    spec["a_sha256"] = _checkpoint_of(session, refs["a"])
-                    spec["b_sha256"] = _checkpoint_of(session, refs["b"])
-                else:
-                    if "victim" in refs:
-                        spec["victim_sha256"] = _checkpoint_of(session, refs["victim"])
-                    spec["resume"], superseded = _resume_point(session, job_id)
-            except LookupError as error:
-                problem = str(error.args[0])
+        refs = task.job_spec.get("refs", {})
+        try:
+            if kind == TaskKind.EVALUATE:
+                spec["a_sha256"] = _checkpoint_of(session, refs["a"])
+                spec["b_sha256"] = _checkpoint_of(session, refs["b"])
+            else:
+                if "victim" in refs:
+                    spec["victim_sha256"] = _checkpoint_of(session, refs["victim"])
+                spec["resume"], superseded = _resume_point(session, job_id)
+        except LookupError as error:
+            problem = str(error.args[0])
         if problem is not None:
             # Retrying cannot make a checkpoint appear: the task fails for good, and its job with it.
             leases.fail_task(session, task_id, epoch, problem, retryable=False, now=self.clock())
             log.error("task %d of job %d cannot start: %s", task_id, job_id, problem)
             return None
-        if attempts > 1:
+        if epoch > 1:
             # A successor of a lost learner redoes the iterations after its resume point: their rows
             # are superseded now, so that curves and progress never count them twice.
             for policy_id in superseded or _job_policy_ids(session, job_id):
@@ -364,35 +445,33 @@ class Coordinator:
             return Error("corrupt_checkpoint", str(error))
 
     def _task_done(self, msg: TaskDone) -> Message:
+        now = self.clock()
         with self.sessions() as session:
-            task = self._held(session, msg.task_id, msg.lease_epoch)
-            if task is None:
-                return _stale(msg.task_id, msg.lease_epoch)
-            job_id = task.job_id
-            # Results are written before the task completes, each keyed by its job so that writing
-            # again replaces: a coordinator killed in between has them written, the task still
-            # leased, and the worker's repeated TaskDone (or a re-run) lands on the same row.
             try:
+                # One transaction: an attack's or evaluation's result row is recorded exactly when
+                # its task succeeds (rows are keyed by their job, so a re-run's replaces the first).
+                # A stale lease writes nothing; a result that cannot be recorded rolls all back.
                 with session.begin():
-                    job = session.get(Job, job_id)
-                    if job.kind == JobKind.ATTACK:
-                        _write_exploitability(session, job, msg.result, self.clock())
-                    elif job.kind == JobKind.EVALUATE:
-                        _write_evaluation(session, job, msg.result, self.clock())
+                    done = leases.complete_task(session, msg.task_id, msg.lease_epoch, msg.result, now)
+                    if done is None:
+                        return _stale(msg.task_id, msg.lease_epoch)
+                    if done.job_kind == JobKind.ATTACK:
+                        _write_exploitability(session, session.get(Job, done.job_id), msg.result, now)
+                    elif done.job_kind == JobKind.EVALUATE:
+                        _write_evaluation(session, session.get(Job, done.job_id), msg.result, now)
             except (LookupError, ValueError) as error:
                 return Error("bad_result", str(error.args[0]))
-            if not leases.complete_task(session, msg.task_id, msg.lease_epoch, msg.result, self.clock()):
-                return _stale(msg.task_id, msg.lease_epoch)
-            with session.begin():
-                state = session.get(Job, job_id, populate_existing=True).state
-        log.info("task %d of job %d done; job %s", msg.task_id, job_id, state)
-        return Reply(True, {"job_state": str(state)})
+        self._claimable_may_exist = True
+        log.info("task %d of job %d done; job %s", msg.task_id, done.job_id, done.job_state)
+        return Reply(True, {"job_state": str(done.job_state)})
 
     def _task_failed(self, msg: TaskFailed) -> Message:
         with self.sessions() as session:
             state = leases.fail_task(session, msg.task_id, msg.lease_epoch, msg.error, msg.retryable, self.clock())
         if state is None:
             return _stale(msg.task_id, msg.lease_epoch)
+        if state == TaskState.QUEUED:
+            self._claimable_may_exist = True
         log.warning("task %d failed (%s, now %s): %s", msg.task_id,
                     "retryable" if msg.retryable else "not retryable", state, msg.error[:500])
         return Reply(True, {"state": str(state)})
@@ -406,6 +485,7 @@ class Coordinator:
                 if errors:
                     return Error("invalid_spec", "; ".join(errors))
                 job_id, children = self._create_job(session, spec, parent_id=None)
+        self._claimable_may_exist = True
         log.info("job %d (%s) submitted%s", job_id, spec["kind"], f" with children {children}" if children else "")
         return Reply(True, {"job_id": job_id, "children": children})
 
@@ -487,7 +567,59 @@ class Coordinator:
         return Reply(True, body)
 
 
+# --- transport security ------------------------------------------------------------------------------
+
+
+def _check_transport(bind: str, keys_dir: str | os.PathLike | None, insecure: bool) -> tuple[bytes, bytes] | None:
+    """The server keypair to serve CURVE with, or None for plaintext where that is allowed; ValueError otherwise."""
+    if keys_dir is not None:
+        if insecure:
+            raise ValueError("give either --keys (CURVE) or --insecure (plaintext), not both")
+        return keys.load_server_keypair(keys_dir)
+    if not insecure:
+        raise ValueError("no CURVE keys: create them with `coordinator keys init` and `coordinator keys add-client "
+                         "NAME`, then serve with --keys DIR; or, on a loopback address only, give --insecure to "
+                         "serve plaintext")
+    if not is_loopback_endpoint(bind):
+        raise ValueError(f"plaintext (--insecure) is only served on loopback (127.0.0.0/8, ::1, localhost, ipc://), "
+                         f"not on {bind}: serve with --keys DIR (`coordinator keys init` creates them)")
+    return None
+
+
+def _log_failed_handshake(event: dict[str, Any], curve: bool) -> None:
+    """Log a handshake that failed before any key was checked (refused keys are the authenticator's to log)."""
+    endpoint = event["endpoint"].decode(errors="replace")
+    if event["event"] == zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL:
+        # A peer that hung up mid-handshake: a port scanner or a TCP health check, nothing refused.
+        log.debug("a connection to %s closed during the handshake (%s)", endpoint, os.strerror(event["value"]))
+        return
+    if event["value"] == zmq.PROTOCOL_ERROR_ZMTP_MECHANISM_MISMATCH:
+        why = ("it speaks plaintext; it needs --server-key and --client-key" if curve else
+               "it offers CURVE keys, and this coordinator serves plaintext (--insecure)")
+    elif event["value"] == zmq.PROTOCOL_ERROR_ZMTP_CRYPTOGRAPHIC:
+        why = "its --server-key is not this coordinator's server.key"
+    else:
+        why = f"libzmq protocol error {event['value']:#x}"
+    log.warning("refused a connection to %s in the handshake: %s", endpoint, why)
+
+
 # --- helpers of the handlers ------------------------------------------------------------------------
+
+# The statements of the claim path, built once (`coordinator.leases`, "Statements").
+_job_policies = select(Policy.id).where(Policy.job_id == bindparam("job_id"))
+_RESUME_TIMESTEPS = (
+    select(Checkpoint.timesteps)
+    .where(Checkpoint.policy_id.in_(_job_policies))
+    .group_by(Checkpoint.timesteps)
+    .having(func.count(func.distinct(Checkpoint.policy_id))
+            == select(func.count()).select_from(Policy).where(Policy.job_id == bindparam("job_id")).scalar_subquery())
+    .order_by(Checkpoint.timesteps.desc())
+    .limit(1)
+)
+_RESUME_CHECKPOINTS = (
+    select(Checkpoint.policy_id, Checkpoint.sha256, Checkpoint.iteration)
+    .where(Checkpoint.policy_id.in_(_job_policies), Checkpoint.timesteps == bindparam("timesteps"))
+)
 
 
 class _SessionLookup:
@@ -522,26 +654,17 @@ def _checkpoint_of(session: Session, ref: dict[str, Any]) -> str:
 
 
 def _job_policy_ids(session: Session, job_id: int) -> list[str]:
-    with session.begin():
-        return list(session.scalars(select(Policy.id).where(Policy.job_id == job_id)).all())
+    return list(session.scalars(select(Policy.id).where(Policy.job_id == job_id)).all())
 
 
 def _resume_point(session: Session, job_id: int) -> tuple[dict[str, str] | None, dict[str, int]]:
     """({procedure policy id: sha256}, {policy id: iteration}) of the newest timesteps at which every
     policy of the job has a checkpoint; (None, {}) when there is no such set."""
-    policy_ids = session.scalars(select(Policy.id).where(Policy.job_id == job_id)).all()
-    if not policy_ids:
-        return None, {}
-    timesteps = session.scalar(
-        select(Checkpoint.timesteps).where(Checkpoint.policy_id.in_(policy_ids))
-        .group_by(Checkpoint.timesteps)
-        .having(func.count(func.distinct(Checkpoint.policy_id)) == len(policy_ids))
-        .order_by(Checkpoint.timesteps.desc()).limit(1)
-    )
+    conn = session.connection()
+    timesteps = conn.scalar(_RESUME_TIMESTEPS, {"job_id": job_id})
     if timesteps is None:
         return None, {}
-    rows = session.execute(select(Checkpoint.policy_id, Checkpoint.sha256, Checkpoint.iteration)
-                           .where(Checkpoint.policy_id.in_(policy_ids), Checkpoint.timesteps == timesteps)).all()
+    rows = conn.execute(_RESUME_CHECKPOINTS, {"job_id": job_id, "timesteps": timesteps}).all()
     return ({policy_id.split(":", 1)[1]: sha256 for policy_id, sha256, _ in rows},
             {policy_id: iteration for policy_id, _, iteration in rows})
 
@@ -598,6 +721,8 @@ def _unknown_worker(worker_id: str) -> Error:
 
 
 def _stale(task_id: int, lease_epoch: int) -> Error:
+    # Late results of a lost lease are expected after a network cut; operators want to see them refused.
+    log.warning("task %d: refused a result under lease %d, which is no longer held", task_id, lease_epoch)
     return Error("stale_lease", f"task {task_id} is not leased under epoch {lease_epoch} (expired, re-leased, "
                                 "cancelled or finished); nothing was recorded")
 

@@ -1,39 +1,51 @@
 """Coordinator load: many simulated workers heartbeating and completing short tasks.
 
     .venv/bin/python tests/benchmarks/bench_coordinator_load.py [--workers 1000] [--procs 4] [--seconds 60] [--tasks 5000]
+        [--task-seconds 0] [--profile]
 
 A coordinator (`Coordinator.serve`, exactly what `coordinator serve` runs, on a SQLite file in a
 temporary directory and a loopback TCP port) runs in a process of its own. `--tasks` self-play
 jobs are submitted first through the real path: one `pbrl submit` command line, which builds the
 spec (with the `game` field that only the CLI can add), then the same stored spec again with
 `Submit` messages over `coordinator.client`. Then `--workers` simulated workers, spread over
-`--procs` client processes (one single-threaded zmq.Poller loop each), talk to it as a real
+`--procs` client processes (one asyncio loop each, a coroutine per worker), talk to it as a real
 worker does: one DEALER socket each, `Ready`, then a `Heartbeat` every heartbeat interval (the
 interval the coordinator's reply to Ready gives, counted from the heartbeat's reply as
 `worker.agent` does), one request in flight at a time. Each announces one process, so a heartbeat
-is handed at most one task; the worker answers it at once with `TaskDone` and the result a real
-train task sends. Load stops when every task is done or after `--seconds`: no new request is
+is handed at most one task; the worker answers it with `TaskDone` and the result a real train task
+sends, at once (`--task-seconds 0`, the default: every worker asks for work as fast as the
+coordinator hands it out, so the coordinator is saturated and the latency is mostly its queue) or
+after running it for `--task-seconds`, heartbeating with its lease meanwhile (a cluster of short
+tasks: the offered load is one heartbeat per worker per second plus workers / (task seconds + 1)
+task hand-outs and completions per second). Load stops when every task is done or after `--seconds`: no new request is
 sent (a TaskDone not sent yet leaves its task leased), and the requests still in flight are
 waited for (up to 30 s), so that the slowest replies are in the figures too.
 
 Printed: workers simulated, tasks completed, the coordinator's task-completion rate (from the
 finish times it recorded), requests sent, and the reply latency measured by the clients (send to
 reply) in percentiles, per message type and overall, against the goal: p99 under 50 ms. The
-coordinator's own side is timed as well (a subclass that wraps `handle`, `handle_frames` and
-`reap`, plus SQLAlchemy's cursor events): time per message type, SQL statements per message, and
-how busy its loop was, which says whether latency is queueing behind a saturated loop (busy near
-100%) or slow single requests.
+coordinator's own side is timed as well (a subclass that wraps `handle`, `handle_frames`, `reap`
+and `flush_heartbeats`, plus SQLAlchemy's cursor events): time per message type, SQL statements
+per message, how busy its loop was and the CPU its process got, which say whether latency is
+queueing behind a saturated loop (busy near 100%), slow single requests, or a loop short of CPU.
+The CPU that the client processes' loops used is printed too: on a small machine they compete with
+the coordinator. `--profile` runs the coordinator's loop under cProfile and prints the functions
+where it spent its time.
 """
 
 from __future__ import annotations
 
 import argparse
+import asyncio
 import collections
-import heapq
-import itertools
+import contextlib
+import cProfile
+import io
 import json
 import logging
 import multiprocessing
+import os
+import pstats
 import random
 import socket
 import subprocess
@@ -43,6 +55,7 @@ import time
 
 import numpy as np
 import zmq
+import zmq.asyncio
 from sqlalchemy import event
 
 from coordinator.client import CoordinatorClient
@@ -59,7 +72,9 @@ DRAIN_S = 30.0
 AGENT_TIMEOUT_S = HEARTBEAT_INTERVAL_S * HEARTBEAT_LIVENESS
 """how long `worker.agent` waits for a reply before it presumes the coordinator gone and reconnects"""
 POLL_CAP_S = 0.05
-"""the longest a client loop sleeps, so that it notices the stop flag promptly"""
+"""how often a client process looks at the stop flag (seconds)"""
+PROFILE_LINES = 30
+"""functions printed by --profile, by their own time and by cumulative time"""
 
 
 # --- the coordinator, timed ---------------------------------------------------------------------------
@@ -75,6 +90,7 @@ class TimedCoordinator(Coordinator):
         self.sql: dict[str, list[float]] = collections.defaultdict(lambda: [0, 0.0, 0, 0.0])
         self.frames_s = 0.0  # decode + handle + encode, all messages
         self.reap_s = 0.0
+        self.flush_s = 0.0
         self._bucket = "startup"
         self._sql_started = 0.0
 
@@ -129,127 +145,163 @@ class TimedCoordinator(Coordinator):
         finally:
             self.reap_s += time.perf_counter() - start
 
+    def flush_heartbeats(self):
+        self._bucket = "heartbeat flush"
+        start = time.perf_counter()
+        try:
+            return super().flush_heartbeats()
+        finally:
+            self.flush_s += time.perf_counter() - start
 
-def serve(db_url: str, store: str, bind: str, log_path: str, started, stop, results) -> None:
-    """The coordinator process: serve until `stop`, then put its timings on `results`."""
+
+def serve(db_url: str, store: str, bind: str, log_path: str, profile: bool, started, stop, results) -> None:
+    """The coordinator process: serve until `stop`, then put its timings (and profile) on `results`."""
     # What `coordinator serve` logs by default (INFO), to a file: logging is part of its cost.
     logging.basicConfig(filename=log_path, level=logging.INFO,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    coordinator = TimedCoordinator(db_url, store, bind=bind)
+    coordinator = TimedCoordinator(db_url, store, bind=bind, insecure=True)
+    profiler = cProfile.Profile() if profile else None
     started.set()
-    start = time.perf_counter()
+    start, cpu_start = time.perf_counter(), time.process_time()
     try:
-        coordinator.serve(stop)
+        if profiler is None:
+            coordinator.serve(stop)
+        else:
+            profiler.runcall(coordinator.serve, stop)
     finally:
-        wall_s = time.perf_counter() - start
+        wall_s, cpu_s = time.perf_counter() - start, time.process_time() - cpu_start
         coordinator.close()
-        results.put({"wall_s": wall_s, "frames_s": coordinator.frames_s, "reap_s": coordinator.reap_s,
-                     "handle_s": dict(coordinator.handle_s), "sql": dict(coordinator.sql)})
+        results.put({"wall_s": wall_s, "cpu_s": cpu_s, "frames_s": coordinator.frames_s,
+                     "reap_s": coordinator.reap_s, "flush_s": coordinator.flush_s,
+                     "handle_s": dict(coordinator.handle_s), "sql": dict(coordinator.sql),
+                     "profile": None if profiler is None else profile_text(profiler)})
+
+
+def profile_text(profiler: cProfile.Profile) -> str:
+    """The top functions by own time, then by cumulative time, as pstats prints them."""
+    out = io.StringIO()
+    stats = pstats.Stats(profiler, stream=out).strip_dirs()
+    for order in ("tottime", "cumulative"):
+        stats.sort_stats(order).print_stats(PROFILE_LINES)
+    return out.getvalue()
 
 
 # --- the simulated workers ------------------------------------------------------------------------------
 
 
-class SimulatedWorker:
-    """One worker's side of the protocol: a DEALER, one request in flight, a queue of what comes next."""
+class ClientStats:
+    """What one client process measured, over all its simulated workers."""
 
-    def __init__(self, worker_id: str, sock: zmq.Socket):
-        self.worker_id = worker_id
-        self.sock = sock
-        self.in_flight: tuple[str, float] | None = None  # (message type, perf_counter at send)
-        self.outbox: collections.deque = collections.deque()
-        self.next_heartbeat = 0.0
+    def __init__(self):
+        self.latencies: dict[str, list[float]] = collections.defaultdict(list)  # message type -> seconds
+        self.errors: collections.Counter = collections.Counter()
+        self.sent = 0
+        self.in_flight = 0  # at the end: the requests never answered
 
-    def send(self, message, now: float) -> None:
-        self.sock.send_multipart(encode(message))
-        self.in_flight = (type(message).__name__, now)
+    async def request(self, sock: zmq.asyncio.Socket, message):
+        """Send one request and wait for its reply, timed from send to reply."""
+        kind = type(message).__name__
+        self.sent += 1
+        self.in_flight += 1
+        sent_at = time.perf_counter()
+        await sock.send_multipart(encode(message))
+        reply = decode(await sock.recv_multipart())
+        self.in_flight -= 1
+        self.latencies[kind].append(time.perf_counter() - sent_at)
+        if isinstance(reply, Error):
+            self.errors[f"{kind}: {reply.code}"] += 1
+        return reply
 
 
-def client(index: int, count: int, endpoint: str, stop, tasks_done, results) -> None:
-    """A client process: `count` simulated workers in one poll loop; latencies go to `results`."""
-    context = zmq.Context()
-    poller = zmq.Poller()
-    workers: dict[zmq.Socket, SimulatedWorker] = {}
-    rng = random.Random(index)
-    order = itertools.count()  # heap tiebreak: workers themselves do not compare
-    due: list[tuple[float, int, SimulatedWorker]] = []  # (perf_counter, tiebreak, worker with nothing in flight)
-    first_contact = time.perf_counter()
-    for i in range(count):
+async def wait_until(deadline: float, stopping: asyncio.Event) -> bool:
+    """Sleep until `deadline` (perf_counter); False, at once, when the load stops."""
+    delay = deadline - time.perf_counter()
+    if delay > 0 and not stopping.is_set():
+        with contextlib.suppress(asyncio.TimeoutError):
+            await asyncio.wait_for(stopping.wait(), delay)
+    return not stopping.is_set()
+
+
+async def simulate_worker(worker_id: str, sock: zmq.asyncio.Socket, join_at: float, stopping: asyncio.Event,
+                          tasks_done, stats: ClientStats, task_s: float) -> None:
+    """One worker's side of the protocol, as `worker.agent` talks it: Ready, then a heartbeat every
+    interval counted from the heartbeat's reply, one request in flight at a time. A task assigned
+    "runs" for `task_s` seconds, during which the worker's heartbeats carry its lease, and is then
+    answered with the TaskDone a real train task sends (at once, with the next reply, when 0)."""
+    interval_s = HEARTBEAT_INTERVAL_S  # until the reply to Ready says
+    registered = False
+    next_contact = join_at
+    running: tuple[dict, float] | None = None  # (task, when it is done)
+    while await wait_until(next_contact, stopping):
+        if not registered:
+            reply = await stats.request(sock, Ready(worker_id, "loadsim", 1, "cpu", 1, ""))
+            if isinstance(reply, Reply):
+                interval_s, registered = float(reply.body["heartbeat_interval_s"]), True
+            next_contact = time.perf_counter()  # a real agent heartbeats right after registering
+            continue
+        if running is not None and time.perf_counter() >= running[1]:
+            task = running[0]
+            result = {"timesteps": TIMESTEPS, "resumed_at": None,
+                      "policies": {"shared": {"side": "player_0", "timesteps": TIMESTEPS, "sha256": "0" * 64}}}
+            running = None
+            if isinstance(await stats.request(sock, TaskDone(task["task_id"], task["lease_epoch"], result)), Reply):
+                with tasks_done.get_lock():
+                    tasks_done.value += 1
+            if stopping.is_set():
+                break
+            if task_s == 0:  # answered right after the heartbeat that brought it: the beat is spent
+                next_contact = time.perf_counter() + interval_s
+                continue
+        held = [] if running is None else [(running[0]["task_id"], running[0]["lease_epoch"])]
+        reply = await stats.request(sock, Heartbeat(worker_id, held))
+        next_contact = time.perf_counter() + interval_s
+        if isinstance(reply, Error):
+            registered = reply.code != "unknown_worker"
+            continue
+        for task in reply.body["tasks"]:
+            running = (task, time.perf_counter() + task_s)
+        if running is not None and task_s == 0:
+            next_contact = time.perf_counter()  # answer the task at once, as before the next beat
+
+
+def client(index: int, count: int, endpoint: str, stop, tasks_done, results, task_s: float) -> None:
+    """A client process: `count` simulated workers, one coroutine and one DEALER each; what they
+    measured goes to `results`."""
+    results.put(asyncio.run(run_client(index, count, endpoint, stop, tasks_done, task_s)))
+
+
+async def run_client(index: int, count: int, endpoint: str, stop, tasks_done, task_s: float) -> dict:
+    # asyncio waits on the sockets through epoll, at a cost per reply: a zmq poll costs per socket
+    # polled, and with hundreds in flight it took the CPU that the coordinator on this machine needs.
+    context = zmq.asyncio.Context()
+    stats, stopping, rng = ClientStats(), asyncio.Event(), random.Random(index)
+    sockets = []
+    for _ in range(count):
         sock = context.socket(zmq.DEALER)
         sock.setsockopt(zmq.LINGER, 0)
         sock.connect(endpoint)
-        poller.register(sock, zmq.POLLIN)
-        worker = SimulatedWorker(f"sim-{index}-{i}", sock)
-        worker.outbox.append(Ready(worker.worker_id, "loadsim", 1, "cpu", 1, ""))
-        workers[sock] = worker
-        # Workers join spread over the first heartbeat interval, as a cluster's do, not in one burst.
-        heapq.heappush(due, (first_contact + rng.random(), next(order), worker))
-    latencies: dict[str, list[float]] = collections.defaultdict(list)
-    errors: collections.Counter = collections.Counter()
-    interval_s, sent = HEARTBEAT_INTERVAL_S, 0  # until the reply to Ready says
-
-    def on_reply(worker: SimulatedWorker, reply, now: float) -> None:
-        nonlocal interval_s
-        kind, sent_at = worker.in_flight
-        worker.in_flight = None
-        latencies[kind].append(now - sent_at)
-        if isinstance(reply, Error):
-            errors[f"{kind}: {reply.code}"] += 1
-            if reply.code == "unknown_worker":
-                worker.outbox.append(Ready(worker.worker_id, "loadsim", 1, "cpu", 1, ""))
-        elif kind == "Ready":
-            interval_s = float(reply.body["heartbeat_interval_s"])
-            worker.next_heartbeat = now  # a real agent heartbeats right after registering
-        elif kind == "Heartbeat":
-            worker.next_heartbeat = now + interval_s
-            for task in reply.body["tasks"]:
-                # What a train task reports at its end (worker.task.run_train_task), minimal.
-                result = {"timesteps": TIMESTEPS, "resumed_at": None,
-                          "policies": {"shared": {"side": "player_0", "timesteps": TIMESTEPS, "sha256": "0" * 64}}}
-                worker.outbox.append(TaskDone(task["task_id"], task["lease_epoch"], result))
-        elif kind == "TaskDone":
-            with tasks_done.get_lock():
-                tasks_done.value += 1
-
-    def next_request(worker: SimulatedWorker, now: float) -> None:
-        nonlocal sent
-        if stop.is_set():
-            return
-        if worker.outbox:
-            worker.send(worker.outbox.popleft(), now)
-            sent += 1
-        else:
-            heapq.heappush(due, (worker.next_heartbeat, next(order), worker))
-
-    drain_until = None
-    while True:
-        now = time.perf_counter()
-        if stop.is_set():
-            drain_until = drain_until or now + DRAIN_S
-            if now >= drain_until or all(w.in_flight is None for w in workers.values()):
-                break
-        while due and due[0][0] <= now and not stop.is_set():
-            worker = heapq.heappop(due)[2]
-            if not worker.outbox:
-                worker.outbox.append(Heartbeat(worker.worker_id, []))  # TaskDone leaves no lease held
-            next_request(worker, now)
-        timeout = min(POLL_CAP_S, max(0.0, due[0][0] - now)) if due else POLL_CAP_S
-        for sock, _ in poller.poll(timeout * 1000):
-            while True:
-                try:
-                    frames = sock.recv_multipart(zmq.NOBLOCK)
-                except zmq.Again:
-                    break
-                now = time.perf_counter()
-                worker = workers[sock]
-                on_reply(worker, decode(frames), now)
-                next_request(worker, now)
-    unanswered = sum(w.in_flight is not None for w in workers.values())
-    for sock in workers:
+        sockets.append(sock)
+    first_contact = time.perf_counter()
+    # Workers join spread over the first heartbeat interval, as a cluster's do, not in one burst.
+    workers = [asyncio.create_task(simulate_worker(f"sim-{index}-{i}", sock, first_contact + rng.random(), stopping,
+                                                   tasks_done, stats, task_s))
+               for i, sock in enumerate(sockets)]
+    cpu_start = time.process_time()  # after the imports and the sockets: the loop's own CPU
+    while not stop.is_set():
+        await asyncio.sleep(POLL_CAP_S)
+    stopping.set()
+    done, unanswered = await asyncio.wait(workers, timeout=DRAIN_S)
+    for worker in unanswered:
+        worker.cancel()
+    await asyncio.gather(*unanswered, return_exceptions=True)
+    for worker in done:
+        worker.result()  # a simulated worker that failed fails the benchmark
+    cpu_s = time.process_time() - cpu_start
+    for sock in sockets:
         sock.close()
     context.term()
-    results.put({"latencies": {k: np.asarray(v) for k, v in latencies.items()}, "errors": dict(errors),
-                 "sent": sent, "unanswered": unanswered})
+    return {"latencies": {k: np.asarray(v) for k, v in stats.latencies.items()}, "errors": dict(stats.errors),
+            "sent": stats.sent, "unanswered": stats.in_flight, "cpu_s": cpu_s}
 
 
 # --- setting up and reporting ------------------------------------------------------------------------
@@ -265,7 +317,7 @@ def submit_jobs(endpoint: str, count: int) -> float:
     """Submit `count` self-play jobs (one task each); returns the seconds the Submit messages took."""
     # The CLI path once: it resolves the env and adds the `game` field, as for any user.
     subprocess.run([sys.executable, "-m", "coordinator.cli", "submit", "selfplay", "--env", ENV,
-                    "--timesteps", str(TIMESTEPS), "--name", "load", "--host", endpoint],
+                    "--timesteps", str(TIMESTEPS), "--name", "load", "--host", endpoint, "--insecure"],
                    check=True, stdout=subprocess.DEVNULL)
     with CoordinatorClient(endpoint) as coordinator:
         reply = coordinator.request(Query("SELECT spec FROM jobs WHERE id = 1"))
@@ -297,11 +349,14 @@ def percentiles_ms(values: np.ndarray) -> str:
 
 
 def report_server(stats: dict) -> None:
-    busy_s = stats["frames_s"] + stats["reap_s"]
+    busy_s = stats["frames_s"] + stats["reap_s"] + stats["flush_s"]
     total = sum(map(sum, stats["handle_s"].values()))
-    print(f"\ncoordinator side: loop busy {busy_s:.1f} s of {stats['wall_s']:.1f} s served "
+    # A loop far from busy whose replies are late is short of CPU: the clients, its own threads
+    # (zmq I/O, WAL checkpoints) and whatever else runs on the machine share its cores.
+    print(f"\ncoordinator side: CPU {stats['cpu_s']:.1f} s (all its threads) in {stats['wall_s']:.1f} s served; "
+          f"loop busy {busy_s:.1f} s "
           f"({busy_s / stats['wall_s']:.0%}); decode+encode {stats['frames_s'] - total:.1f} s, "
-          f"reaper {stats['reap_s']:.1f} s")
+          f"reaper {stats['reap_s']:.1f} s, heartbeat writes {stats['flush_s']:.1f} s")
     print(f"{'handle(), by message':24s}{'count':>8s}{'total s':>9s}{'share':>7s}{'mean ms':>9s}{'p99 ms':>8s}"
           f"{'max ms':>8s}{'SQL/msg':>8s}{'SQL ms':>8s}{'commits':>8s}{'commit ms':>10s}")
     for name, times in sorted(stats["handle_s"].items(), key=lambda item: -sum(item[1])):
@@ -311,6 +366,9 @@ def report_server(stats: dict) -> None:
               f"{np.percentile(times, 99) * 1000:8.1f}{times.max() * 1000:8.1f}{statements / times.size:8.1f}"
               f"{sql_s / times.size * 1000:8.2f}{commits / times.size:8.1f}{commit_s / times.size * 1000:10.2f}")
     print("(SQL ms, commits and commit ms are per message; the rest of a message's time is Python: ORM, logging)")
+    if stats["profile"] is not None:
+        print("\ncoordinator loop under cProfile (it slows the loop, so the figures above are not comparable):")
+        print(stats["profile"])
 
 
 def main() -> None:
@@ -320,14 +378,20 @@ def main() -> None:
     parser.add_argument("--seconds", type=float, default=60.0, help="longest load phase in seconds (default 60)")
     parser.add_argument("--tasks", type=int, default=5000,
                         help="tasks (one-task self-play jobs) to complete (default 5000)")
+    parser.add_argument("--task-seconds", type=float, default=0.0, dest="task_s",
+                        help="how long each task runs before its TaskDone (default 0: at once, the coordinator "
+                             "saturated by design)")
+    parser.add_argument("--profile", action="store_true", help="profile the coordinator's loop with cProfile")
     args = parser.parse_args()
     mp = multiprocessing.get_context("spawn")
 
     with tempfile.TemporaryDirectory(prefix="bench-coordinator-") as tmp:
         endpoint = f"tcp://127.0.0.1:{free_port()}"
         started, stop, server_results = mp.Event(), mp.Event(), mp.Queue()
-        server = mp.Process(target=serve, args=(f"sqlite:///{tmp}/pbrl.db", f"{tmp}/store", endpoint,
-                                                f"{tmp}/coordinator.log", started, stop, server_results))
+        # daemon: should setting up fail, the main process must not wait for the coordinator at exit
+        server = mp.Process(daemon=True, target=serve,
+                            args=(f"sqlite:///{tmp}/pbrl.db", f"{tmp}/store", endpoint, f"{tmp}/coordinator.log",
+                                  args.profile, started, stop, server_results))
         server.start()
         if not started.wait(60):
             raise RuntimeError("the coordinator did not start")
@@ -337,8 +401,9 @@ def main() -> None:
 
         client_stop, tasks_done, client_results = mp.Event(), mp.Value("l", 0), mp.Queue()
         shares = [args.workers // args.procs + (i < args.workers % args.procs) for i in range(args.procs)]
-        clients = [mp.Process(target=client, args=(i, n, endpoint, client_stop, tasks_done, client_results))
+        clients = [mp.Process(target=client, args=(i, n, endpoint, client_stop, tasks_done, client_results, args.task_s))
                    for i, n in enumerate(shares)]
+        load_average = os.getloadavg()[0]
         load_started = time.monotonic()
         for c in clients:
             c.start()
@@ -385,6 +450,8 @@ def main() -> None:
     print(f"{'all':24s}{every.size:8d}{percentiles_ms(every)}")
     p99 = np.percentile(every, 99) * 1000 if every.size else float("inf")
     print(f"\ngoal: p99 < {GOAL_P99_MS:g} ms: p99 = {p99:.1f} ms: {'PASS' if p99 < GOAL_P99_MS else 'MISS'}")
+    print(f"client CPU            {sum(o['cpu_s'] for o in outcomes):.1f} s in their loops ({args.procs} processes); "
+          f"{os.cpu_count()} cores here, load average {load_average:.1f} when the load started")
     report_server(stats)
 
 

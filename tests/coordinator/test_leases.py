@@ -65,6 +65,19 @@ def get(session, cls, key):
         return session.get(cls, key, populate_existing=True)
 
 
+def renew(session, worker_id, reported, now):
+    """A heartbeat, written at once (as the coordinator's next flush writes it); the stale leases."""
+    heartbeats = leases.Heartbeats()
+    stale = heartbeats.record(session, worker_id, reported, now, LEASE_S).stale
+    heartbeats.flush(session)
+    return stale
+
+
+def reap(session, now, **kwargs):
+    """`reap_expired` with no heartbeat pending: these tests write heartbeats when received (`renew`)."""
+    return leases.reap_expired(session, leases.Heartbeats(), now, **kwargs)
+
+
 def record(policy_id, iteration, timesteps, episode_return_mean=0.0):
     """A metrics record as `worker.training.update` returns it (the fields that matter here)."""
     return {"policy_id": policy_id, "role": "shared", "side": "agent_0", "iteration": iteration,
@@ -86,7 +99,7 @@ def test_claim_takes_highest_priority_then_oldest_and_starts_the_job(session):
 
     assert [t.id for t in claimed[:3]] == [high_old, high_new, low]
     assert claimed[3] is None
-    first = claimed[0]
+    first = get(session, Task, claimed[0].id)
     assert (first.state, first.lease_owner, first.lease_epoch, first.attempts, first.lease_expires_at) == (
         TaskState.LEASED, "w1", 1, 1, 1.0 + LEASE_S)
     job = get(session, Job, job_low)
@@ -185,33 +198,100 @@ def test_renew_leases_extends_held_leases_and_reports_the_rest(session):
     mine = leases.claim_task(session, "w1", 0.0, LEASE_S)
     theirs = leases.claim_task(session, "w2", 0.0, LEASE_S)
 
-    stale = leases.renew_leases(session, "w1", [(mine.id, 1), (theirs.id, 1), (mine.id, 7)], now=8.0,
-                                lease_s=LEASE_S)
+    stale = renew(session, "w1", [(mine.id, 1), (theirs.id, 1), (mine.id, 7)], now=8.0)
 
     assert stale == [(theirs.id, 1), (mine.id, 7)]
     assert get(session, Task, mine.id).lease_expires_at == 18.0
     assert get(session, Task, theirs.id).lease_expires_at == 10.0
     assert get(session, Worker, "w1").last_heartbeat == 8.0
-    assert leases.reap_expired(session, now=15.0) == [theirs.id]  # w1's renewed lease survives
-    assert leases.renew_leases(session, "stranger", [(mine.id, 1)], 9.0, LEASE_S) == [(mine.id, 1)]
+    assert reap(session, now=15.0) == [theirs.id]  # w1's renewed lease survives
+    with pytest.raises(leases.UnknownWorker, match="not registered"):
+        renew(session, "stranger", [(mine.id, 1)], 9.0)
+
+
+def test_heartbeats_reach_the_database_only_when_flushed(session):
+    add_job(session)
+    task = leases.claim_task(session, "w1", 0.0, LEASE_S)
+    heartbeats = leases.Heartbeats()
+
+    outcome = heartbeats.record(session, "w1", [(task.id, task.lease_epoch)], now=8.0, lease_s=LEASE_S)
+
+    assert outcome == leases.HeartbeatOutcome(stale=[], free_procs=1)  # w1 has 2 procs, 1 lease
+    assert len(heartbeats) == 2  # one worker row, one lease
+    assert get(session, Worker, "w1").last_heartbeat == 0.0
+    assert get(session, Task, task.id).lease_expires_at == LEASE_S
+    heartbeats.flush(session)
+    assert len(heartbeats) == 0
+    assert get(session, Worker, "w1").last_heartbeat == 8.0
+    assert get(session, Task, task.id).lease_expires_at == 8.0 + LEASE_S
+
+
+def test_reap_expired_writes_the_pending_heartbeats_before_it_decides(session):
+    _, (kept,) = add_job(session)
+    _, (lost,) = add_job(session)
+    leases.claim_task(session, "w1", 0.0, LEASE_S)
+    leases.claim_task(session, "w2", 0.0, LEASE_S)
+    heartbeats = leases.Heartbeats()
+    heartbeats.record(session, "w1", [(kept, 1)], now=9.0, lease_s=LEASE_S)  # in memory only
+
+    # Both leases ran out at 10 in the database; w1's heartbeat at 9 renewed its own to 19.
+    assert leases.reap_expired(session, heartbeats, now=15.0, heartbeat_timeout_s=12.0) == [lost]
+
+    assert get(session, Task, kept).state == TaskState.LEASED
+    assert get(session, Worker, "w1").state == WorkerState.ALIVE
+    assert get(session, Worker, "w2").state == WorkerState.LOST
+
+
+def test_a_flushed_heartbeat_changes_neither_a_newer_registration_nor_an_ended_lease(session):
+    add_job(session)
+    add_job(session)
+    done = leases.claim_task(session, "w1", 0.0, LEASE_S)
+    moved = leases.claim_task(session, "w1", 0.0, LEASE_S)
+    heartbeats = leases.Heartbeats()
+    heartbeats.record(session, "w1", [(done.id, 1), (moved.id, 1)], now=3.0, lease_s=LEASE_S)
+    # Before the flush: w1 registers again, one task completes, the other is reaped and re-leased.
+    leases.register_worker(session, "w1", "host1", 2, "cpu", 2, now=5.0)
+    leases.complete_task(session, done.id, 1, {}, now=5.0)
+    leases.reap_expired(session, leases.Heartbeats(), now=LEASE_S + 1)
+    leases.claim_task(session, "w2", LEASE_S + 1, LEASE_S)
+
+    heartbeats.flush(session)
+
+    assert get(session, Worker, "w1").last_heartbeat == 5.0
+    assert get(session, Task, done.id).lease_expires_at is None
+    again = get(session, Task, moved.id)
+    assert (again.lease_owner, again.lease_epoch, again.lease_expires_at) == ("w2", 2, 2 * LEASE_S + 1)
+
+
+def test_a_heartbeat_counts_as_busy_what_either_side_holds(session):
+    add_job(session)
+    add_job(session)
+    task = leases.claim_task(session, "w1", 0.0, LEASE_S)
+    heartbeats = leases.Heartbeats()
+    # A lease the worker never heard of (its reply was lost) fills a process until it expires ...
+    assert heartbeats.record(session, "w1", [], 1.0, LEASE_S).free_procs == 1
+    # ... and so does a task that just finished, while the worker still lists it.
+    leases.complete_task(session, task.id, task.lease_epoch, {}, now=2.0)
+    outcome = heartbeats.record(session, "w1", [(task.id, task.lease_epoch)], 3.0, LEASE_S)
+    assert outcome == leases.HeartbeatOutcome(stale=[(task.id, task.lease_epoch)], free_procs=1)
 
 
 def test_expired_lease_is_requeued_and_its_epoch_bumped_at_the_next_claim(session):
     _, (task_id,) = add_job(session)
     first_epoch = leases.claim_task(session, "w1", 0.0, LEASE_S).lease_epoch
-    leases.renew_leases(session, "w2", [], now=5.0, lease_s=LEASE_S)  # w2 stays alive
+    renew(session, "w2", [], now=5.0)  # w2 stays alive
 
-    assert leases.reap_expired(session, now=5.0) == []
-    assert leases.reap_expired(session, now=LEASE_S + 1) == [task_id]
+    assert reap(session, now=5.0) == []
+    assert reap(session, now=LEASE_S + 1) == [task_id]
 
     task = get(session, Task, task_id)
     assert (task.state, task.lease_expires_at) == (TaskState.QUEUED, None)
     assert "lease expired" in task.last_error and "'w1'" in task.last_error
-    second = leases.claim_task(session, "w2", LEASE_S + 2, LEASE_S)
+    second = get(session, Task, leases.claim_task(session, "w2", LEASE_S + 2, LEASE_S).id)
     assert (second.id, second.lease_epoch, second.attempts, second.lease_owner) == (task_id, 2, 2, "w2")
     # w1 comes back late: its results are discarded and the new lease is untouched
     assert not leases.complete_task(session, task_id, first_epoch, {}, now=LEASE_S + 3)
-    assert leases.renew_leases(session, "w1", [(task_id, first_epoch)], LEASE_S + 3, LEASE_S) == [(task_id, 1)]
+    assert renew(session, "w1", [(task_id, first_epoch)], LEASE_S + 3) == [(task_id, 1)]
     assert get(session, Task, task_id).state == TaskState.LEASED
 
 
@@ -219,14 +299,14 @@ def test_lost_worker_leases_are_requeued(session):
     _, (task_id,) = add_job(session)
     leases.claim_task(session, "w1", 0.0, lease_s=1000.0)  # the lease itself is far from expiring
 
-    assert leases.reap_expired(session, now=20.0, heartbeat_timeout_s=30.0) == []
-    assert leases.reap_expired(session, now=31.0, heartbeat_timeout_s=30.0) == [task_id]
+    assert reap(session, now=20.0, heartbeat_timeout_s=30.0) == []
+    assert reap(session, now=31.0, heartbeat_timeout_s=30.0) == [task_id]
 
     assert get(session, Worker, "w1").state == WorkerState.LOST
     task = get(session, Task, task_id)
     assert task.state == TaskState.QUEUED and "no heartbeat for 30 s" in task.last_error
     # a heartbeat brings the worker back, but not its lease
-    assert leases.renew_leases(session, "w1", [(task_id, 1)], 32.0, LEASE_S) == [(task_id, 1)]
+    assert renew(session, "w1", [(task_id, 1)], 32.0) == [(task_id, 1)]
     assert get(session, Worker, "w1").state == WorkerState.ALIVE
 
 
@@ -291,13 +371,32 @@ def test_max_attempts_fails_the_task_and_its_job_with_the_error(session):
 def test_expired_lease_at_max_attempts_fails_the_job(session):
     job_id, (task_id,) = add_job(session, max_attempts=1)
     leases.claim_task(session, "w1", 0.0, LEASE_S)
-    leases.renew_leases(session, "w1", [], now=LEASE_S + 1, lease_s=LEASE_S)  # alive, but the lease was not renewed
+    renew(session, "w1", [], now=LEASE_S + 1)  # alive, but the lease was not renewed
 
-    assert leases.reap_expired(session, now=LEASE_S + 1) == [task_id]
+    assert reap(session, now=LEASE_S + 1) == [task_id]
 
     assert get(session, Task, task_id).state == TaskState.FAILED
     job = get(session, Job, job_id)
     assert job.state == JobState.FAILED and "lease expired" in job.error
+
+
+def test_a_lease_that_checkpointed_does_not_use_up_the_attempts(session):
+    job_id, (task_id,) = add_job(session, max_attempts=2)
+    for epoch in range(1, 6):  # five worker losses, each after some progress: the task goes on
+        task = leases.claim_task(session, "w1", 10.0 * epoch, LEASE_S)
+        assert (task.id, task.lease_epoch, task.attempts) == (task_id, epoch, 1)
+        assert leases.record_checkpoint(session, task_id, epoch, sha256=f"{epoch:064x}", policy_id=f"{job_id}:shared",
+                                        timesteps=100 * epoch, iteration=epoch, size_bytes=1, metadata={},
+                                        now=10.0 * epoch + 1)
+        assert reap(session, now=10.0 * epoch + LEASE_S + 1) == [task_id]
+        assert get(session, Task, task_id).state == TaskState.QUEUED
+    # Losses without progress count again, up to max_attempts.
+    leases.claim_task(session, "w1", 100.0, LEASE_S)
+    assert reap(session, now=100.0 + LEASE_S + 1) == [task_id]
+    leases.claim_task(session, "w1", 200.0, LEASE_S)
+    assert reap(session, now=200.0 + LEASE_S + 1) == [task_id]
+    assert get(session, Task, task_id).state == TaskState.FAILED
+    assert "failed after 2 attempt(s)" in get(session, Job, job_id).error
 
 
 def test_non_retryable_failure_fails_at_once(session):
@@ -316,7 +415,7 @@ def test_cancel_job_stops_its_tasks(session):
 
     assert get(session, Job, job_id).state == JobState.CANCELLED
     assert get(session, Task, queued_id).state == TaskState.CANCELLED
-    assert leases.renew_leases(session, "w1", [(leased_id, leased.lease_epoch)], 2.0, LEASE_S) == [(leased_id, 1)]
+    assert renew(session, "w1", [(leased_id, leased.lease_epoch)], 2.0) == [(leased_id, 1)]
     assert leases.claim_task(session, "w2", 2.0, LEASE_S) is None
 
 
@@ -354,7 +453,7 @@ def test_metrics_of_a_dead_learner_are_superseded_not_double_counted(session):
                                     timesteps=200, iteration=2, size_bytes=10, metadata={"iteration": 2}, now=1.0)
     assert get(session, Job, job_id).timesteps_done == 300
     # w1 dies after iteration 3; its successor resumes from the checkpoint (iteration 2)
-    leases.reap_expired(session, now=LEASE_S + 1)
+    reap(session, now=LEASE_S + 1)
     successor_epoch = leases.claim_task(session, "w2", LEASE_S + 1, LEASE_S).lease_epoch
     assert leases.record_metrics(session, task_id, successor_epoch,
                                  [record(policy_id, i, 100 * i, episode_return_mean=1.0) for i in (3, 4)],
@@ -419,7 +518,7 @@ def test_checkpoints_are_recorded_once_and_the_latest_tracked(session):
     row = get(session, Checkpoint, "a" * 64)
     assert (row.timesteps, row.iteration, row.size_bytes, row.meta, row.lease_epoch) == (100, 1, 123, {"timesteps": 100}, 1)
     # a successor writing a different blob at the same timesteps replaces the dead learner's
-    leases.reap_expired(session, now=LEASE_S + 1)
+    reap(session, now=LEASE_S + 1)
     leases.claim_task(session, "w2", LEASE_S + 1, LEASE_S)
     assert checkpoint("d" * 64, 200, epoch=2)
     with session.begin():

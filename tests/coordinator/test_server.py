@@ -4,15 +4,17 @@ No sockets here (tests/coordinator/test_cli.py runs the real server): messages g
 `handle` / `handle_frames`, with a clock the tests move.
 """
 
+import contextlib
 import hashlib
 
 import msgpack
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from sqlalchemy import func, select
+from sqlalchemy import event, func, inspect, select, text
 
-from coordinator.models import Checkpoint, Job, JobDependency, Metric, Policy, Task
+from coordinator import leases
+from coordinator.models import Checkpoint, Job, JobDependency, Metric, Policy, Task, Worker
 from coordinator.protocol import (
     Cancel, CheckpointRequest, CheckpointUpload, CheckpointData, Error, Heartbeat, MetricsReport, Query, Ready,
     Reply, Submit, TaskDone, TaskFailed, decode, encode,
@@ -37,10 +39,14 @@ def clock():
     return Clock()
 
 
+def start_coordinator(tmp_path, clock):
+    return Coordinator(f"sqlite:///{tmp_path / 'pbrl.db'}", str(tmp_path / "store"), heartbeat_timeout_s=TIMEOUT_S,
+                       clock=clock, insecure=True)
+
+
 @pytest.fixture
 def coord(tmp_path, clock):
-    coordinator = Coordinator(f"sqlite:///{tmp_path / 'pbrl.db'}", str(tmp_path / "store"),
-                              heartbeat_timeout_s=TIMEOUT_S, clock=clock)
+    coordinator = start_coordinator(tmp_path, clock)
     yield coordinator
     coordinator.close()
 
@@ -65,6 +71,26 @@ def heartbeat(coord, worker_id="w1", leases=()):
 def count(coord, model):
     with coord.sessions() as session:
         return session.scalar(select(func.count()).select_from(model))
+
+
+def row(coord, model, key):
+    with coord.sessions() as session:
+        return session.get(model, key)
+
+
+@contextlib.contextmanager
+def statements(coord):
+    """The SQL statements the coordinator runs inside the block."""
+    seen = []
+
+    def record(conn, cursor, statement, *args):
+        seen.append(statement)
+
+    event.listen(coord.engine, "before_cursor_execute", record)
+    try:
+        yield seen
+    finally:
+        event.remove(coord.engine, "before_cursor_execute", record)
 
 
 def blob_and_hash(content: bytes):
@@ -111,6 +137,103 @@ def test_heartbeat_claims_only_as_many_tasks_as_free_procs(coord):
     join(coord, procs=2)
     assert len(heartbeat(coord)["tasks"]) == 2
     assert heartbeat(coord)["tasks"] == []
+
+
+def test_heartbeats_are_written_at_the_flush_and_when_the_coordinator_stops(tmp_path, clock):
+    coord = start_coordinator(tmp_path, clock)
+    submit(coord, kind="selfplay", env="laser_tag", game=LASER, timesteps=20000)
+    join(coord)
+    (task,) = heartbeat(coord)["tasks"]
+    clock.now += 2
+    heartbeat(coord, leases=[(task["task_id"], task["lease_epoch"])])
+    assert row(coord, Worker, "w1").last_heartbeat == 1000.0  # still the registration's
+    assert row(coord, Task, task["task_id"]).lease_expires_at == 1000.0 + TIMEOUT_S
+    coord.flush_heartbeats()
+    assert row(coord, Worker, "w1").last_heartbeat == 1002.0
+    assert row(coord, Task, task["task_id"]).lease_expires_at == 1002.0 + TIMEOUT_S
+    clock.now += 2
+    heartbeat(coord, leases=[(task["task_id"], task["lease_epoch"])])
+    coord.close()
+    restarted = start_coordinator(tmp_path, clock)
+    try:
+        assert row(restarted, Worker, "w1").last_heartbeat == 1004.0
+    finally:
+        restarted.close()
+
+
+def test_a_worker_keeps_its_lease_across_a_coordinator_killed_between_flushes(tmp_path, clock):
+    crashed = start_coordinator(tmp_path, clock)
+    submit(crashed, kind="selfplay", env="laser_tag", game=LASER, timesteps=20000)
+    submit(crashed, kind="selfplay", env="laser_tag", game=LASER, timesteps=20000)
+    join(crashed, "w1")
+    join(crashed, "w2")
+    (kept,) = heartbeat(crashed, "w1")["tasks"]
+    (lost,) = heartbeat(crashed, "w2")["tasks"]
+    clock.now += TIMEOUT_S - 1
+    heartbeat(crashed, "w1", [(kept["task_id"], kept["lease_epoch"])])
+    # Killed before its next flush: that heartbeat never reached the database.
+    crashed.heartbeats = leases.Heartbeats()
+    crashed.close()
+    clock.now += 2
+    restarted = start_coordinator(tmp_path, clock)
+    try:
+        started_at = clock.now
+        # By the database, both leases have run out; w1 reconnects and heartbeats, w2 does not.
+        assert row(restarted, Task, kept["task_id"]).lease_expires_at < started_at
+        clock.now += 1
+        assert heartbeat(restarted, "w1", [(kept["task_id"], kept["lease_epoch"])]) == {"stale": [], "tasks": []}
+        # The reaper's first pass, one heartbeat timeout after the start (as `serve` runs it).
+        clock.now = started_at + TIMEOUT_S
+        assert restarted.reap() == [lost["task_id"]]
+        assert heartbeat(restarted, "w1", [(kept["task_id"], kept["lease_epoch"])])["stale"] == []
+    finally:
+        restarted.close()
+
+
+def test_a_claim_is_skipped_while_nothing_can_be_claimable(coord, clock):
+    submit(coord, kind="selfplay", env="laser_tag", game=LASER, timesteps=20000)
+    for worker_id in ("w1", "w2", "w3"):
+        join(coord, worker_id)
+    (first,) = heartbeat(coord, "w1")["tasks"]
+    assert heartbeat(coord, "w2")["tasks"] == []  # this claim found the queue empty ...
+    with statements(coord) as seen:
+        assert heartbeat(coord, "w3")["tasks"] == []
+    assert not [sql for sql in seen if sql.startswith("UPDATE tasks")]  # ... so this one is not tried
+    # A submit makes a task claimable again ...
+    submit(coord, kind="selfplay", env="laser_tag", game=LASER, timesteps=20000)
+    (second,) = heartbeat(coord, "w2")["tasks"]
+    assert heartbeat(coord, "w3")["tasks"] == []
+    # ... and so does a requeue: w1 falls silent, w2 and w3 do not.
+    clock.now += TIMEOUT_S + 1
+    heartbeat(coord, "w2", [(second["task_id"], second["lease_epoch"])])
+    heartbeat(coord, "w3")
+    assert coord.reap() == [first["task_id"]]
+    (again,) = heartbeat(coord, "w3")["tasks"]
+    assert (again["task_id"], again["lease_epoch"]) == (first["task_id"], 2)
+
+
+def test_a_retryable_failure_makes_its_task_claimable_again(coord):
+    submit(coord, kind="selfplay", env="laser_tag", game=LASER, timesteps=20000)
+    join(coord, "w1")
+    join(coord, "w2")
+    (task,) = heartbeat(coord, "w1")["tasks"]
+    assert heartbeat(coord, "w2")["tasks"] == []
+    assert ok(coord.handle(TaskFailed(task["task_id"], task["lease_epoch"], "out of memory", True))) == {
+        "state": "queued"}
+    (again,) = heartbeat(coord, "w2")["tasks"]
+    assert (again["task_id"], again["lease_epoch"]) == (task["task_id"], 2)
+
+
+def test_a_database_made_before_an_index_existed_gets_it_at_the_start(tmp_path, clock):
+    coord = start_coordinator(tmp_path, clock)
+    with coord.engine.begin() as conn:
+        conn.execute(text("DROP INDEX ix_tasks_lease_owner"))
+    coord.close()
+    restarted = start_coordinator(tmp_path, clock)
+    try:
+        assert "ix_tasks_lease_owner" in {index["name"] for index in inspect(restarted.engine).get_indexes("tasks")}
+    finally:
+        restarted.close()
 
 
 def test_an_unregistered_worker_is_told_to_send_ready(coord):
