@@ -1,13 +1,17 @@
 """Command lines: `coordinator serve|keys` and the `pbrl` client.
 
 `pbrl train|envs|quickstart` run the library in this process; `pbrl submit|jobs|show|cancel|wait|query`
-talk to a coordinator (`--host`, default $PBRL_HOST) through `coordinator.client`. Module level
-imports no torch and no `envs`: `train` and `submit` import the library lazily (submit checks a
-spec against the env registry and the PPO presets before sending it), so `coordinator serve` runs
-without them.
+talk to a coordinator (`--host`, default $PBRL_HOST) through `coordinator.client`; `pbrl report`
+reads the database itself (`coordinator.report`). Module level imports no torch and no `envs`:
+`train` and `submit` import the library lazily (submit checks a spec against the env registry and
+the PPO presets before sending it), so `coordinator serve` runs without them.
 
-Exit codes: 0 success, 1 runtime error (no coordinator, a job that failed), 2 bad usage (argparse's
-convention; also an invalid job spec or SQL).
+Every connection is CURVE (`coordinator serve --keys DIR`; clients `--server-key` and
+`--client-key`, from `coordinator keys`) unless both ends say `--insecure`, which is plaintext on
+loopback only: the coordinator refuses to serve it elsewhere, and the clients to send it.
+
+Exit codes: 0 success, 1 runtime error (no coordinator, a job that failed, a refused key), 2 bad
+usage (argparse's convention; also an invalid job spec or SQL, missing keys).
 """
 
 from __future__ import annotations
@@ -15,18 +19,29 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import os
 import sys
 import time
 
 import zmq
 
-from coordinator import jobs
-from coordinator.client import DEFAULT_HOST, HOST_ENV, REQUEST_TIMEOUT_S, CoordinatorClient, NoCoordinatorError, coordinator_address
+from coordinator import jobs, keys
+from coordinator.client import (
+    CLIENT_KEY_ENV,
+    DEFAULT_HOST,
+    HOST_ENV,
+    INSECURE_ENV,
+    REQUEST_TIMEOUT_S,
+    SERVER_KEY_ENV,
+    CoordinatorClient,
+    HandshakeError,
+    NoCoordinatorError,
+    coordinator_address,
+)
 from coordinator.leases import HEARTBEAT_TIMEOUT_S
-from coordinator.protocol import Cancel, Error, Query, Submit
+from coordinator.progress import TERMINAL_STATES, JobBars
+from coordinator.protocol import Cancel, CurveKeys, Error, Query, Submit, is_loopback_endpoint
 from coordinator.server import DEFAULT_BIND
-
-NOT_YET = "not yet available in this version of pbrl (the service is being built)"
 
 
 # --- pbrl ---------------------------------------------------------------------------------------
@@ -66,11 +81,14 @@ def build_pbrl_parser() -> argparse.ArgumentParser:
     envs_cmd.set_defaults(func=_list_envs)
 
     quickstart = commands.add_parser(
-        "quickstart", help="a miniature of the paper's experiment on this machine (a few minutes on 2 cores)",
-        description="Train a self-play and a PBRL-2 victim on simple_push_comm50, attack both, print the "
-                    "exploitability table. Re-running resumes.")
-    quickstart.add_argument("--out", default="runs/quickstart", help="where the runs go (default: runs/quickstart)")
-    quickstart.add_argument("--seed", type=int, default=0)
+        "quickstart", help="the paper's experiment in miniature, through a local coordinator and worker (~10 min on 2 cores)",
+        description="Start a coordinator and a worker on this machine, train self-play and PBRL-2 victims on "
+                    "simple_push_comm50 (2 seeds each), attack each with 2 adversary seeds, print the "
+                    "exploitability table and write the report. Re-running resumes.")
+    quickstart.add_argument("--out", default="runs/quickstart",
+                            help="database, store, logs and report (default: runs/quickstart)")
+    quickstart.add_argument("--procs", type=int, default=None,
+                            help="tasks run at once (default: one per core, at most 2)")
     quickstart.add_argument("--no-progress", action="store_true", help="no progress bars")
     quickstart.set_defaults(func=_quickstart)
 
@@ -129,9 +147,16 @@ def _train(args: argparse.Namespace) -> int:
 
 
 def _quickstart(args: argparse.Namespace) -> int:
-    from worker.quickstart import run_quickstart
+    from coordinator.quickstart import QuickstartError, run_quickstart
 
-    run_quickstart(args.out, seed=args.seed, progress=not args.no_progress)
+    try:
+        run_quickstart(args.out, progress=not args.no_progress, procs=args.procs)
+    except QuickstartError as error:
+        print(f"pbrl quickstart: {error}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print(f"\npbrl quickstart: stopped; run it again to resume from {args.out}", file=sys.stderr)
+        return 130
     return 0
 
 
@@ -147,7 +172,6 @@ def _list_envs(args: argparse.Namespace) -> int:
 # These talk to `coordinator serve` through `coordinator.client`; listing and waiting are Query
 # requests on the documented views, so the CLI needs no message of its own for them.
 
-TERMINAL_STATES = ("succeeded", "failed", "cancelled")
 
 
 def _add_client_commands(commands) -> None:
@@ -157,6 +181,14 @@ def _add_client_commands(commands) -> None:
                            f"else {DEFAULT_HOST})")
     host.add_argument("--timeout-request", type=float, default=REQUEST_TIMEOUT_S, dest="request_timeout",
                       metavar="S", help=f"seconds to wait for each reply (default: {REQUEST_TIMEOUT_S:g})")
+    host.add_argument("--server-key", default=os.environ.get(SERVER_KEY_ENV), metavar="FILE",
+                      help=f"the coordinator's public key, its server.key [env: {SERVER_KEY_ENV}]")
+    host.add_argument("--client-key", default=os.environ.get(CLIENT_KEY_ENV), metavar="FILE",
+                      help=f"this client's secret key, a NAME.key_secret from `coordinator keys add-client NAME` "
+                           f"[env: {CLIENT_KEY_ENV}]")
+    host.add_argument("--insecure", action="store_true",
+                      default=os.environ.get(INSECURE_ENV, "").lower() in ("1", "true", "yes"),
+                      help=f"plaintext, no keys: only to a coordinator on loopback [env: {INSECURE_ENV}]")
 
     submit = commands.add_parser(
         "submit", parents=[host], help="submit a job to a coordinator",
@@ -185,7 +217,8 @@ def _add_client_commands(commands) -> None:
 
     jobs_cmd = commands.add_parser("jobs", parents=[host], help="list jobs and their progress")
     jobs_cmd.add_argument("job_ids", nargs="*", type=int, metavar="JOB", help="only these jobs (default: all)")
-    jobs_cmd.add_argument("--watch", action="store_true", help="redraw every --interval seconds until the jobs end")
+    jobs_cmd.add_argument("--watch", action="store_true", help="progress bars (timesteps, steps/s, ETA) per job, polled every --interval seconds, until "
+                               "the jobs end; then the listing")
     jobs_cmd.add_argument("--interval", type=float, default=2.0, help="seconds between redraws (default: 2)")
     jobs_cmd.add_argument("--format", choices=["table", "json"], default="table")
     jobs_cmd.set_defaults(func=_jobs)
@@ -212,14 +245,40 @@ def _add_client_commands(commands) -> None:
     query.add_argument("--format", choices=["table", "csv", "json"], default="table")
     query.set_defaults(func=_query)
 
-    report = commands.add_parser("report", help=f"draw the experiment's figures ({NOT_YET.split(' (')[0]})")
-    report.add_argument("args", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
-    report.set_defaults(func=_not_yet)
+    # Not a client: the report reads the database itself, so it also works with no coordinator running.
+    report = commands.add_parser(
+        "report", help="draw the paper's figures and a summary page from the database",
+        description="Draw the adversaries' training curves, timesteps-to-exploit and the victims' training "
+                    "curves (PNG) and a summary page (summary.md) from the database alone. Prints the paths "
+                    "written. Exit 1 when there is nothing to report, 2 for an unknown experiment.")
+    report.add_argument("--db", default="pbrl.db",
+                        help="SQLAlchemy database URL or SQLite file path (default: pbrl.db)")
+    report.add_argument("--experiment", metavar="NAME",
+                        help="report this experiment only, by name or job id (default: every attack)")
+    report.add_argument("--out", metavar="DIR", help='output directory (default: reports/NAME, or reports/all)')
+    report.set_defaults(func=_report)
 
 
-def _not_yet(args: argparse.Namespace) -> int:
-    print(f"pbrl {args.command}: {NOT_YET}", file=sys.stderr)
-    return 2
+def _report(args: argparse.Namespace) -> int:
+    # Lazy: numpy, and matplotlib and scipy once drawing, are this command's alone.
+    from coordinator import report
+
+    out_dir = args.out or f"reports/{args.experiment or 'all'}"
+    try:
+        engine = report.open_database(args.db)
+    except report.ReportError as error:
+        print(f"pbrl report: {error}", file=sys.stderr)
+        return 1
+    try:
+        summary = report.write_report(engine, out_dir, args.experiment)
+    except report.ReportError as error:
+        print(f"pbrl report: {error}", file=sys.stderr)
+        return 2 if isinstance(error, report.UnknownExperiment) else 1
+    finally:
+        engine.dispose()
+    for name in report.REPORT_FILES:
+        print(summary.parent / name)
+    return 0
 
 
 class _Failure(Exception):
@@ -235,12 +294,13 @@ def _client_command(func):
 
     def run(args: argparse.Namespace) -> int:
         try:
-            with CoordinatorClient(coordinator_address(args.host)) as client:
+            address = coordinator_address(args.host)
+            with CoordinatorClient(address, _client_keys(args, address)) as client:
                 return func(args, lambda msg: client.request(msg, args.request_timeout))
         except ValueError as error:  # a bad --host
             print(f"pbrl {args.command}: {error}", file=sys.stderr)
             return 2
-        except NoCoordinatorError as error:
+        except (NoCoordinatorError, HandshakeError) as error:
             print(f"pbrl {args.command}: {error}", file=sys.stderr)
             return 1
         except _Failure as failure:
@@ -248,6 +308,22 @@ def _client_command(func):
             return failure.code
 
     return run
+
+
+def _client_keys(args: argparse.Namespace, address: str) -> CurveKeys | None:
+    """The CURVE keys that the flags (or their environment variables) name; None for --insecure."""
+    if args.insecure:
+        if not is_loopback_endpoint(address):
+            raise _Failure(f"--insecure is plaintext, which a coordinator serves on loopback only, not at {address}: "
+                           "give --server-key and --client-key", 2)
+        return None
+    if not (args.server_key and args.client_key):
+        raise _Failure(f"give --server-key and --client-key (or ${SERVER_KEY_ENV} and ${CLIENT_KEY_ENV}) for CURVE, "
+                       "or --insecure for a coordinator on loopback", 2)
+    try:
+        return CurveKeys.load(args.server_key, args.client_key)
+    except (OSError, ValueError) as error:
+        raise _Failure(f"cannot read the keys: {error}") from None
 
 
 def _rows(request, sql: str) -> list[dict]:
@@ -292,13 +368,13 @@ def _submit_spec(args: argparse.Namespace) -> dict:
                                                          for k, v in given.items()}}
     except ValueError as error:
         raise _Failure(str(error), 2) from None
-    errors = _check_against_env(spec)
+    errors = check_against_env(spec)
     if errors:
         raise _Failure("invalid job spec:\n  " + "\n  ".join(errors), 2)
     return spec
 
 
-def _check_against_env(spec: dict) -> list[str]:
+def check_against_env(spec: dict) -> list[str]:
     """What only the library knows: the env exists, its seats, batch multiples. Adds "game" and
     resolves side aliases (e.g. "defender") to agent names, as the coordinator expects them."""
     env_name = spec.get("env")
@@ -408,18 +484,28 @@ def _format_table(table: list[list[str]]) -> str:
 
 @_client_command
 def _jobs(args: argparse.Namespace, request) -> int:
-    while True:
-        rows = _job_rows(request, args.job_ids)
-        if args.format == "json":
-            output = json.dumps(rows, indent=2)
-        else:
-            output = _jobs_table(rows) if rows else "no jobs"
-        if args.watch and sys.stdout.isatty():
-            print("\033[H\033[J", end="")  # clear the screen, so the table redraws in place
-        print(output, flush=True)
-        if not args.watch or all(row["state"] in TERMINAL_STATES for row in rows):
-            return 0
-        time.sleep(args.interval)
+    if args.watch:
+        _watch_jobs(args, request, bars=args.format == "table")
+    rows = _job_rows(request, args.job_ids)
+    if args.format == "json":
+        print(json.dumps(rows, indent=2))
+    else:
+        print(_jobs_table(rows) if rows else "no jobs")
+    return 0
+
+
+def _watch_jobs(args: argparse.Namespace, request, bars: bool) -> None:
+    """Until every listed job has ended, with a progress bar per job if `bars` (the listing follows)."""
+    bars = JobBars(file=sys.stdout, disable=not bars)
+    try:
+        while True:
+            rows = _job_rows(request, args.job_ids)
+            bars.update(rows)
+            if all(row["state"] in TERMINAL_STATES for row in rows):
+                return
+            time.sleep(args.interval)
+    finally:
+        bars.close()
 
 
 @_client_command
@@ -548,18 +634,87 @@ def build_coordinator_parser() -> argparse.ArgumentParser:
     serve.add_argument("--heartbeat-timeout", type=float, default=HEARTBEAT_TIMEOUT_S, dest="heartbeat_timeout",
                        metavar="S", help=f"seconds of worker silence before its leases are taken back "
                                          f"(default: {HEARTBEAT_TIMEOUT_S:g})")
+    serve.add_argument("--keys", metavar="DIR",
+                       help="serve CURVE with the server key in DIR, admitting the clients in DIR/authorized/ "
+                            "(see `coordinator keys`)")
+    serve.add_argument("--insecure", action="store_true",
+                       help="serve plaintext, no keys: only on a loopback --bind (127.0.0.0/8, ::1, localhost, ipc://)")
     serve.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     serve.set_defaults(func=_serve)
-    keys = commands.add_parser("keys", help="manage CURVE keys")
-    keys.add_argument("action", choices=["init", "add-client"])
-    keys.add_argument("name", nargs="?")
-    keys.set_defaults(func=lambda args: _not_yet_coordinator(args))
+
+    keys_cmd = commands.add_parser(
+        "keys", help="create and manage CURVE keys",
+        description="The coordinator's keypair and its clients' (see coordinator/keys.py for the layout of DIR). "
+                    "The coordinator reads DIR/authorized/ at every new connection: added and revoked clients "
+                    "count from their next connection, no restart needed.")
+    actions = keys_cmd.add_subparsers(dest="action", required=True, metavar="ACTION")
+    where = argparse.ArgumentParser(add_help=False)
+    where.add_argument("--dir", default=keys.DEFAULT_KEYS_DIR,
+                       help=f"the key directory (default: {keys.DEFAULT_KEYS_DIR})")
+    init = actions.add_parser("init", parents=[where], help="create the coordinator's keypair, DIR/server.key(_secret)")
+    init.add_argument("--force", action="store_true", help="replace an existing server key (every client then "
+                                                           "needs the new server.key)")
+    init.set_defaults(func=_keys_init)
+    add = actions.add_parser("add-client", parents=[where], help="issue a client a keypair and authorize it")
+    add.add_argument("name", help="the client's name: a worker host or a person (letters, digits, . _ -)")
+    add.add_argument("--force", action="store_true", help="issue an existing client a new keypair (its old one is "
+                                                          "then refused)")
+    add.set_defaults(func=_keys_add_client)
+    listing = actions.add_parser("list", parents=[where], help="list the clients, authorized or revoked")
+    listing.set_defaults(func=_keys_list)
+    revoke = actions.add_parser("revoke", parents=[where], help="stop admitting a client (its new connections)")
+    revoke.add_argument("name")
+    revoke.set_defaults(func=_keys_revoke)
     return parser
 
 
-def _not_yet_coordinator(args: argparse.Namespace) -> int:
-    print(f"coordinator {args.command}: {NOT_YET}", file=sys.stderr)
-    return 2
+def _keys_command(func):
+    """Run a `coordinator keys` action, turning a KeysError into its message (exit 2 for a bad name, else 1)."""
+
+    def run(args: argparse.Namespace) -> int:
+        try:
+            func(args)
+        except keys.KeysError as error:
+            print(f"coordinator keys {args.action}: {error}", file=sys.stderr)
+            return 2 if isinstance(error, keys.BadClientName) else 1
+        return 0
+
+    return run
+
+
+@_keys_command
+def _keys_init(args: argparse.Namespace) -> None:
+    server_key = keys.init_keys(args.dir, force=args.force)
+    print(f"wrote the coordinator's keypair to {server_key}_secret (keep it on this machine) and its public key "
+          f"to {server_key}: every client needs a copy of {server_key} as its --server-key.\n"
+          f"next: `coordinator keys add-client NAME --dir {args.dir}` for each worker host and user, then "
+          f"`coordinator serve --keys {args.dir}`")
+
+
+@_keys_command
+def _keys_add_client(args: argparse.Namespace) -> None:
+    secret = keys.add_client(args.dir, args.name, force=args.force)
+    server_key = os.path.join(args.dir, keys.SERVER_KEY)
+    print(f"client {args.name} is authorized. Give it, over a private channel, {secret} (its --client-key, "
+          f"secret) and {server_key} (its --server-key), e.g.\n"
+          f"  worker join --host HOST --server-key server.key --client-key {args.name}.key_secret")
+
+
+@_keys_command
+def _keys_list(args: argparse.Namespace) -> None:
+    clients = keys.list_clients(args.dir)
+    if not clients:
+        print(f"no clients yet: `coordinator keys add-client NAME --dir {args.dir}`")
+        return
+    print(_format_table([["NAME", "STATUS", "PUBLIC KEY"]] + [
+        [client.name, "authorized" if client.authorized else "revoked", client.public_key] for client in clients]))
+
+
+@_keys_command
+def _keys_revoke(args: argparse.Namespace) -> None:
+    keys.revoke_client(args.dir, args.name)
+    print(f"client {args.name} is revoked: the coordinator refuses its new connections from now on. A connection "
+          "it has open stays until it closes; restart `coordinator serve` to drop it now.")
 
 
 def _serve(args: argparse.Namespace) -> int:
@@ -571,7 +726,8 @@ def _serve(args: argparse.Namespace) -> int:
 
     logging.basicConfig(level=args.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:
-        coordinator = Coordinator(args.db, args.store, bind=args.bind, heartbeat_timeout_s=args.heartbeat_timeout)
+        coordinator = Coordinator(args.db, args.store, bind=args.bind, heartbeat_timeout_s=args.heartbeat_timeout,
+                                  keys_dir=args.keys, insecure=args.insecure)
     except ValueError as error:
         print(f"coordinator serve: {error}", file=sys.stderr)
         return 2

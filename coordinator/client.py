@@ -4,6 +4,11 @@ Owns the client's DEALER socket and the address format (`coordinator_address`). 
 in flight at a time; a request that gets no answer in time closes the socket, so that a late reply
 can never be taken for the answer to the next request. Imports zmq and `coordinator.protocol`
 only; never torch, `envs` or the database.
+
+With `CurveKeys` the socket is a CURVE client. libzmq reports a refused handshake only to a socket
+monitor, and would otherwise retry it quietly until the request timed out; the client watches
+one, so that a key the coordinator does not authorize, a server key that is not the
+coordinator's, or plaintext against CURVE fails at once with `HandshakeError`, saying which.
 """
 
 from __future__ import annotations
@@ -11,18 +16,33 @@ from __future__ import annotations
 import os
 
 import zmq
+from zmq.utils.monitor import recv_monitor_message
 
-from coordinator.protocol import DEFAULT_PORT, MAX_FRAME_BYTES, Message, decode, encode
+from coordinator.protocol import DEFAULT_PORT, MAX_FRAME_BYTES, CurveKeys, Message, decode, encode
 
 DEFAULT_HOST = f"tcp://127.0.0.1:{DEFAULT_PORT}"
 HOST_ENV = "PBRL_HOST"
 """environment variable holding the default `--host`"""
+SERVER_KEY_ENV = "PBRL_SERVER_KEY"
+"""environment variable holding the default `--server-key` (the coordinator's server.key)"""
+CLIENT_KEY_ENV = "PBRL_CLIENT_KEY"
+"""environment variable holding the default `--client-key` (this client's NAME.key_secret)"""
+INSECURE_ENV = "PBRL_INSECURE"
+"""environment variable that, set to 1, true or yes, is `--insecure`"""
 REQUEST_TIMEOUT_S = 10.0
 """how long a request waits for its reply by default"""
+
+_HANDSHAKE_FAILED = (zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL | zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL
+                     | zmq.EVENT_HANDSHAKE_FAILED_AUTH)
 
 
 class NoCoordinatorError(ConnectionError):
     """No reply came in time: the coordinator is down, unreachable or busy."""
+
+
+class HandshakeError(ConnectionError):
+    """The coordinator refused the connection in the security handshake; retrying will not help
+    until the keys (or `--insecure`) are changed."""
 
 
 def coordinator_address(host: str | None = None) -> str:
@@ -39,12 +59,17 @@ def coordinator_address(host: str | None = None) -> str:
 
 
 class CoordinatorClient:
-    """Requests to one coordinator: `request(msg)` returns its reply message."""
+    """Requests to one coordinator: `request(msg)` returns its reply message.
 
-    def __init__(self, address: str):
+    `keys` makes the connection CURVE; None is plaintext, which a coordinator serves on loopback only.
+    """
+
+    def __init__(self, address: str, keys: CurveKeys | None = None):
         self.address = address
+        self._keys = keys
         self._context = zmq.Context()
         self._socket: zmq.Socket | None = None
+        self._handshakes: zmq.Socket | None = None  # the socket's monitor, for failed handshakes
 
     def __enter__(self) -> CoordinatorClient:
         return self
@@ -56,23 +81,63 @@ class CoordinatorClient:
         self._drop_socket()
         self._context.term()
 
+    def _open_socket(self) -> None:
+        socket = self._context.socket(zmq.DEALER)
+        socket.setsockopt(zmq.MAXMSGSIZE, MAX_FRAME_BYTES)
+        socket.setsockopt(zmq.LINGER, 0)
+        if self._keys is not None:
+            socket.curve_serverkey = self._keys.server_public
+            socket.curve_publickey = self._keys.client_public
+            socket.curve_secretkey = self._keys.client_secret
+        self._handshakes = socket.get_monitor_socket(_HANDSHAKE_FAILED)
+        self._handshakes.linger = 0
+        socket.connect(self.address)
+        self._socket = socket
+
     def _drop_socket(self) -> None:
         if self._socket is not None:
+            self._socket.disable_monitor()
+            self._handshakes.close()
             self._socket.close(linger=0)
-            self._socket = None
+            self._socket = self._handshakes = None
 
     def request(self, message: Message, timeout_s: float = REQUEST_TIMEOUT_S) -> Message:
-        """Send `message`, return the reply (Reply, Error, ...); NoCoordinatorError if none came in time."""
+        """Send `message`, return the reply (Reply, Error, ...). Raises NoCoordinatorError if none came
+        in time, HandshakeError if the coordinator refused the connection."""
         if self._socket is None:
-            self._socket = self._context.socket(zmq.DEALER)
-            self._socket.setsockopt(zmq.MAXMSGSIZE, MAX_FRAME_BYTES)
-            self._socket.setsockopt(zmq.LINGER, 0)
-            self._socket.connect(self.address)
+            self._open_socket()
         # The empty delimiter makes the envelope the one REQ uses, which the server echoes back.
         self._socket.send_multipart([b"", *encode(message)], copy=False)
-        if not self._socket.poll(int(timeout_s * 1000), zmq.POLLIN):
+        poller = zmq.Poller()
+        poller.register(self._socket, zmq.POLLIN)
+        poller.register(self._handshakes, zmq.POLLIN)
+        ready = dict(poller.poll(timeout_s * 1000))
+        if self._socket in ready:
+            frames = self._socket.recv_multipart()
+            return decode(frames[1:] if frames and frames[0] == b"" else frames)
+        if self._handshakes in ready:
+            refusal = self._refusal(recv_monitor_message(self._handshakes))
             self._drop_socket()
-            raise NoCoordinatorError(f"no coordinator answered at {self.address} within {timeout_s:g} s "
-                                     f"(is `coordinator serve` running there? set --host or ${HOST_ENV})")
-        frames = self._socket.recv_multipart()
-        return decode(frames[1:] if frames and frames[0] == b"" else frames)
+            raise HandshakeError(refusal)
+        self._drop_socket()
+        raise NoCoordinatorError(f"no coordinator answered at {self.address} within {timeout_s:g} s "
+                                 f"(is `coordinator serve` running there? set --host or ${HOST_ENV})")
+
+    def _refusal(self, event: dict) -> str:
+        """What a failed handshake means for the user. A coordinator that cannot make sense of the
+        client's first message hangs up, so that a plaintext client, or a CURVE client with the wrong
+        server key, mostly sees the connection end with no detail."""
+        where = f"the coordinator at {self.address}"
+        mismatch = (event["event"] == zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL
+                    and event["value"] == zmq.PROTOCOL_ERROR_ZMTP_MECHANISM_MISMATCH)
+        if self._keys is None:
+            return (f"{where} refused this plaintext (--insecure) client: it requires CURVE keys. Give --server-key "
+                    f"(its server.key) and --client-key (a NAME.key_secret from `coordinator keys add-client NAME`), "
+                    f"or ${SERVER_KEY_ENV} and ${CLIENT_KEY_ENV}")
+        if event["event"] == zmq.EVENT_HANDSHAKE_FAILED_AUTH:
+            return (f"{where} refused this client's key ({self._keys.client_public.decode()}): ask its operator "
+                    "to run `coordinator keys add-client NAME` and use the NAME.key_secret it writes as --client-key")
+        if mismatch:
+            return f"{where} serves plaintext (`coordinator serve --insecure`): give --insecure instead of keys"
+        return (f"the server key does not match the coordinator at {self.address}: --server-key must be the "
+                "server.key of its `coordinator keys init` (or, if it serves plaintext, give --insecure)")

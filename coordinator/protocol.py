@@ -38,11 +38,17 @@ it sends, so that a sender's mistake shows up at the sender.
 
 Bump `PROTOCOL_VERSION` for any change to the messages or the frame format: old peers then get a
 clear `bad_version` error instead of a misread message.
+
+Transport security is the sockets' (CURVE, set up by the callers), but what both ends must agree
+on lives here, free of zmq: `CurveKeys` and `read_certificate` read the key files that
+`coordinator keys` writes, and `is_loopback_endpoint` says where plaintext (`--insecure`) may go.
 """
 
 from __future__ import annotations
 
+import ipaddress
 import math
+import os
 import types
 import typing
 from dataclasses import dataclass, fields
@@ -290,7 +296,10 @@ class CheckpointData:
     blob: bytes
 
 
-# Weights and rollouts (between workers: a learner and the rollout workers serving it).
+# Weights and rollouts (between a learner and the rollout workers serving it; on one host, its
+# own rollout processes over ipc://). A rollout worker says `RolloutReady` once connected; the
+# learner sends it a `RolloutRequest` per rollout; the worker fetches the weights it lacks with
+# `WeightsRequest` and sends back a `TrajectoryBatch` per trained policy of its share.
 
 
 @dataclass(frozen=True, slots=True)
@@ -309,8 +318,44 @@ class Weights:
     policy_id: str
     policy_version: int
     """the learner's update count when these weights were taken"""
+    architecture: dict[str, JsonValue]
+    """what the model is rebuilt from before the tensors are loaded (`ActorCritic.architecture`)"""
     tensors: dict[str, np.ndarray]
     """parameter name -> array, as in the model's state dict"""
+
+
+@dataclass(frozen=True, slots=True)
+class RolloutReady:
+    """rollout worker -> learner, first after connecting: ready for `RolloutRequest`s. Not answered."""
+
+    worker_id: str
+    """unique per rollout worker process (a restarted one gets a new id); also its ZeroMQ routing
+    id, so that the learner knows who sent each message"""
+
+
+@dataclass(frozen=True, slots=True)
+class RolloutRequest:
+    """learner -> rollout worker: play one share of a rollout. Answered by one `TrajectoryBatch` per
+    trained (seat, policy) of the rollout, or by an `Error` when it cannot be played."""
+
+    rollout_id: int
+    """increases with every rollout of the learner; a batch of an earlier one is stale"""
+    share: int
+    """which share of the rollout this is; the worker derives its seeds from the rollout's and it"""
+    env: str
+    """the game's registry name, e.g. "simple_push_comm50" """
+    env_options: dict[str, JsonValue]
+    num_envs: int
+    """env copies in this share"""
+    num_steps: int
+    seats: list[tuple[str, bool, bool, list[tuple[str, int]]]]
+    """(seat, trained, per_episode, [(policy_id, policy_version), ...]) for every seat of the game:
+    who plays it, as in `worker.rollout.SeatPlan` (each policy of a seat that is not a per-episode
+    mixture plays an equal block of the copies)"""
+    env_seed: int
+    generator_seed: int
+    rng_seed: int
+    """the rollout's seeds (`worker.rollout.RolloutSeeds`), the same in every share"""
 
 
 @dataclass(frozen=True, slots=True)
@@ -325,10 +370,16 @@ class TrajectoryBatch:
     worker_id: str
     sequence: int
     """increases by one per batch a worker sends"""
+    rollout_id: int
+    share: int
+    """the `RolloutRequest` (rollout and share) this batch answers"""
+    seat: str
+    """the seat the policy played (a shared self-play policy plays both: a batch for each)"""
     env_steps: int
     """the trained policy's environment steps in this batch"""
     arrays: dict[str, np.ndarray]
-    """name -> array of shape (num_steps, num_envs, ...): obs, actions, logprobs, rewards, ..."""
+    """name -> array: per step, shape (num_steps, num_envs, ...) (obs, actions, logprobs, rewards,
+    ...); per finished episode, shape (episodes,) (episode_returns, ...)"""
 
 
 # Client requests (`pbrl` CLI -> coordinator).
@@ -380,8 +431,8 @@ class Error:
 
 Message = Union[
     Ready, Heartbeat, Disconnect, TaskAssigned, TaskRevoked, TaskDone, TaskFailed, MetricsReport,
-    CheckpointUpload, CheckpointRequest, CheckpointData, WeightsRequest, Weights, TrajectoryBatch,
-    Submit, Cancel, Query, Reply, Error,
+    CheckpointUpload, CheckpointRequest, CheckpointData, WeightsRequest, Weights, RolloutReady, RolloutRequest,
+    TrajectoryBatch, Submit, Cancel, Query, Reply, Error,
 ]
 MESSAGE_TYPES: tuple[type, ...] = typing.get_args(Message)
 
@@ -798,3 +849,79 @@ def decode(frames: Sequence[bytes | memoryview]) -> Message:
     if unused:
         raise ProtocolError(ErrorCode.BAD_FRAMES, f"{name}: frames {_show(unused)} are not referenced by the header")
     return cls(**values)
+
+
+# --- transport security: key files and where plaintext may go ------------------------------------
+
+Z85_KEY_CHARS = 40
+"""A CURVE key (32 bytes) as Z85 text, the form `zmq.auth` writes to files and libzmq takes."""
+
+_Z85_ALPHABET = frozenset(b"0123456789abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ.-:+=^!/*?&<>()[]{}@%$#")
+
+
+@dataclass(frozen=True)
+class CurveKeys:
+    """The CURVE keys of a client socket, as Z85 text: the coordinator's public key and this
+    client's keypair."""
+
+    server_public: bytes
+    client_public: bytes
+    client_secret: bytes
+
+    @classmethod
+    def load(cls, server_key_file: str | os.PathLike, client_key_file: str | os.PathLike) -> CurveKeys:
+        """The keys in the files of `coordinator keys`: the coordinator's server.key and the
+        client's NAME.key_secret. Raises OSError (unreadable) or ValueError (not such a file)."""
+        server_public, _ = read_certificate(server_key_file)
+        client_public, client_secret = read_certificate(client_key_file)
+        if client_secret is None:
+            raise ValueError(f"{os.fspath(client_key_file)} holds only a public key; the client key is the "
+                             "NAME.key_secret file that `coordinator keys add-client NAME` wrote")
+        return cls(server_public, client_public, client_secret)
+
+
+def read_certificate(path: str | os.PathLike) -> tuple[bytes, bytes | None]:
+    """(public key, secret key or None) of a ZeroMQ certificate file, the text `zmq.auth` writes:
+    `public-key = "..."` and, in a .key_secret file, `secret-key = "..."`.
+
+    Stricter than `zmq.auth.load_certificate`: each key must be 40 Z85 characters, so that a damaged
+    file is named here rather than refused by libzmq as an "invalid argument". Raises OSError for
+    an unreadable file, ValueError naming the file and line for anything else.
+    """
+    keys: dict[bytes, bytes] = {}
+    with open(path, "rb") as f:
+        for number, line in enumerate(f, 1):
+            name, sep, value = line.partition(b"=")
+            name = name.strip()
+            if not sep or name not in (b"public-key", b"secret-key"):
+                continue  # comments, section names, metadata
+            key = value.strip().strip(b"\"'")
+            if len(key) != Z85_KEY_CHARS or not set(key) <= _Z85_ALPHABET:
+                raise ValueError(f"{os.fspath(path)}, line {number}: the {name.decode()} is not a "
+                                 f"{Z85_KEY_CHARS}-character Z85 key; the file is damaged")
+            keys[name] = key
+    if b"public-key" not in keys:
+        raise ValueError(f"{os.fspath(path)} holds no public-key: it is not a key file of `coordinator keys`")
+    return keys[b"public-key"], keys.get(b"secret-key")
+
+
+def is_loopback_endpoint(endpoint: str) -> bool:
+    """Whether a ZeroMQ endpoint (to bind or to connect to) stays on this machine: ipc:// and
+    inproc://, or tcp:// on localhost, 127.0.0.0/8 or ::1. Anything else is not, `*`, 0.0.0.0,
+    host and interface names included: plaintext goes only where this says True."""
+    scheme, sep, rest = endpoint.strip().partition("://")
+    if not sep:
+        return False
+    if scheme in ("ipc", "inproc"):
+        return True
+    if scheme != "tcp":
+        return False
+    host = rest.rpartition(":")[0]
+    if host.startswith("[") and host.endswith("]"):
+        host = host[1:-1]
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:  # a host or interface name, `*`, or a source address (`tcp://SRC;HOST:PORT`)
+        return False

@@ -67,11 +67,6 @@ def parse_host(host: str) -> str:
     return f"tcp://{name}:{port or protocol.DEFAULT_PORT}"
 
 
-def _is_loopback(endpoint: str) -> bool:
-    host = endpoint[len("tcp://"):].rpartition(":")[0]
-    return host in ("localhost", "[::1]") or host.startswith("127.")
-
-
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="worker", description="A pbrl worker: runs training and evaluation tasks for a coordinator.")
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -83,6 +78,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add(join, "cache", "directory for cached checkpoint blobs (default: ~/.cache/pbrl/checkpoints)")
     _add(join, "name", "this worker's id (default: HOSTNAME-PID)")
     _add(join, "max-tasks", "exit after this many tasks ended (default: run until stopped)", type=int)
+    _add(join, "rollout-procs", "rollout processes per training task, which play its rollouts while it learns "
+         "(default: 0, the task plays them itself: faster on few cores; K > 0 pays off on many cores)", type=int)
     _add(join, "server-key", "the coordinator's public key file (from `coordinator keys init`)")
     _add(join, "client-key", "this worker's secret key file (from `coordinator keys add-client NAME`)")
     join.add_argument("--insecure", action="store_true", default=_flag_from_env("insecure"),
@@ -95,8 +92,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _join(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     # Imported here: `worker --help` should not pay for zmq and multiprocessing.
-    from worker.agent import Agent, WorkerConfig, default_worker_id
-    from worker.task import LOG_FORMAT, CurveKeys
+    from worker.agent import DEFAULT_ROLLOUT_PROCS, Agent, WorkerConfig, default_worker_id
+    from worker.task import LOG_FORMAT
 
     logging.basicConfig(level=args.log_level, format=LOG_FORMAT)
     if not args.host:
@@ -111,18 +108,19 @@ def _join(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         parser.error(f"--procs must be at least 1, got {procs}")
     if args.max_tasks is not None and args.max_tasks < 1:
         parser.error(f"--max-tasks must be at least 1, got {args.max_tasks}")
+    if args.rollout_procs is not None and args.rollout_procs < 0:
+        parser.error(f"--rollout-procs must be 0 (rollouts in the task process) or more, got {args.rollout_procs}")
     if args.insecure:
-        if not _is_loopback(endpoint):
-            # The coordinator decides whether it accepts plaintext (it will insist on CURVE off
-            # loopback); the worker only warns, so that test hosts on private links can join.
-            print(f"worker join: warning: --insecure sends plaintext to {endpoint}, off loopback; anyone on the "
-                  "path can read and forge messages. Use --server-key and --client-key.", file=sys.stderr)
+        if not protocol.is_loopback_endpoint(endpoint):
+            # No coordinator serves plaintext off loopback: whatever answered there would be an impostor.
+            parser.error(f"--insecure is plaintext, which a coordinator serves on loopback only, not at {endpoint}: "
+                         "give --server-key and --client-key")
         keys = None
     else:
         if not (args.server_key and args.client_key):
             parser.error("give --server-key and --client-key (CURVE), or --insecure for a coordinator on loopback")
         try:
-            keys = CurveKeys.load(args.server_key, args.client_key)
+            keys = protocol.CurveKeys.load(args.server_key, args.client_key)
         except (OSError, ValueError) as error:
             print(f"worker join: cannot read the keys: {error}", file=sys.stderr)
             return 1
@@ -134,7 +132,8 @@ def _join(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
             return 1
     config = WorkerConfig(endpoint=endpoint, worker_id=args.name or default_worker_id(), procs=procs, cores=cores,
                           device=args.device, cache_dir=Path(args.cache) if args.cache else default_cache_dir(),
-                          max_tasks=args.max_tasks, keys=keys)
+                          max_tasks=args.max_tasks, keys=keys,
+                          rollout_procs=DEFAULT_ROLLOUT_PROCS if args.rollout_procs is None else args.rollout_procs)
     agent = Agent(config)
     for signum in (signal.SIGTERM, signal.SIGINT):
         signal.signal(signum, lambda *_: agent.request_stop())

@@ -11,8 +11,6 @@ from pathlib import Path
 
 import pytest
 
-from coordinator.client import CoordinatorClient, NoCoordinatorError
-from coordinator.protocol import Query, Reply
 
 BIN = Path(sys.executable).parent
 EXPERIMENTS = Path(__file__).resolve().parents[2] / "experiments"
@@ -25,28 +23,12 @@ def free_port() -> int:
 
 
 @pytest.fixture(scope="module")
-def server(tmp_path_factory):
-    tmp = tmp_path_factory.mktemp("coordinator")
-    address = f"tcp://127.0.0.1:{free_port()}"
-    process = subprocess.Popen([BIN / "coordinator", "serve", "--db", str(tmp / "pbrl.db"), "--store",
-                                str(tmp / "store"), "--bind", address], stderr=subprocess.PIPE, text=True)
-    with CoordinatorClient(address) as client:
-        for _ in range(60):
-            try:
-                assert isinstance(client.request(Query("SELECT 1"), timeout_s=1.0), Reply)
-                break
-            except NoCoordinatorError:
-                assert process.poll() is None, process.stderr.read()
-        else:
-            pytest.fail("coordinator serve did not answer")
-    yield address
-    process.terminate()
-    _, stderr = process.communicate(timeout=10)
-    assert process.returncode == 0, stderr
+def server(served):
+    return served.address
 
 
 def pbrl(*args, address=None):
-    command = [BIN / "pbrl", *args] + (["--host", address] if address else [])
+    command = [BIN / "pbrl", *args, "--insecure"] + (["--host", address] if address else [])
     return subprocess.run(command, capture_output=True, text=True, timeout=120)
 
 
@@ -100,6 +82,7 @@ def test_query_formats_and_read_only(server):
 
 @pytest.mark.parametrize("args, field", [
     (["selfplay", "--env", "simple_push", "--timesteps", "0"], "timesteps"),
+    (["selfplay", "--env", "simple_push", "--timesteps", "-5000"], "timesteps"),
     (["selfplay", "--env", "simple_push", "--timesteps", "1234"], "timesteps"),  # not a batch multiple
     (["selfplay", "--env", "no_such_env", "--timesteps", "5000"], "env"),
     (["pbrl", "--env", "simple_push", "--timesteps", "5000", "--opponents", "0", "--side", "defender"], "opponents"),
@@ -113,6 +96,22 @@ def test_bad_specs_exit_2_naming_the_field_and_write_nothing(server, args, field
     result = pbrl("submit", *args, address=server)
     assert result.returncode == 2, result
     assert f"{field}:" in result.stderr
+    assert query_json(server, "SELECT COUNT(*) AS n FROM jobs") == before
+
+
+def test_an_unknown_kind_is_refused_by_name(server):
+    result = pbrl("submit", "tournament", "--env", "simple_push", address=server)
+    assert result.returncode == 2 and "invalid choice: 'tournament'" in result.stderr
+
+
+def test_a_victim_that_will_never_finish_is_refused(server):
+    submitted = pbrl("submit", "selfplay", "--env", "simple_push", "--timesteps", "5000", address=server)
+    victim = int(submitted.stdout.strip().splitlines()[-1])
+    assert pbrl("cancel", str(victim), address=server).returncode == 0
+    before = query_json(server, "SELECT COUNT(*) AS n FROM jobs")
+    result = pbrl("submit", "attack", "--env", "simple_push", "--timesteps", "5000", "--side", "defender",
+                  "--victim", f"{victim}:adversary_0", address=server)
+    assert result.returncode == 2 and "victim:" in result.stderr and "cancelled" in result.stderr
     assert query_json(server, "SELECT COUNT(*) AS n FROM jobs") == before
 
 

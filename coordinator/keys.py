@@ -1,0 +1,232 @@
+"""CURVE keys: the key directory of `coordinator keys init|add-client|list|revoke`, and the
+authenticator through which `coordinator serve --keys DIR` lets in exactly its authorized clients.
+
+A key directory (default `keys/`) holds, in `zmq.auth`'s certificate format:
+
+    server.key               the coordinator's public key: every client gets a copy (--server-key)
+    server.key_secret        the coordinator's keypair; it never leaves the coordinator's machine
+    clients/NAME.key_secret  the keypair issued to client NAME (a worker host, a person running
+                             `pbrl`): handed to that client alone (--client-key)
+    clients/NAME.key         its public half
+    authorized/NAME.key      the public keys the coordinator lets in; `revoke NAME` removes one
+
+Secret files are written 0600, into directories created 0700; a keypair is written in a private
+temporary directory and renamed into place, so that no secret is ever readable by others and an
+interrupted command leaves no half-written pair.
+
+The authenticator reads authorized/ afresh at every CURVE handshake: `add-client` and `revoke`
+apply to the next connection without a restart. A connection already open stays up until it
+closes; restarting `coordinator serve` drops every connection of a revoked client. Every refusal
+is logged at WARNING with the peer's address and the key it offered (pyzmq logs them at DEBUG).
+
+Imports zmq and `coordinator.protocol`. Workers read their keys with `protocol.CurveKeys` (they may
+import only the protocol from here), so the certificate parser lives there.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import os
+import re
+import shutil
+import tempfile
+from pathlib import Path
+
+import zmq
+import zmq.auth
+from zmq.auth.thread import ThreadAuthenticator
+
+from coordinator.protocol import read_certificate
+
+log = logging.getLogger(__name__)
+
+DEFAULT_KEYS_DIR = "keys"
+SERVER_KEY = "server.key"
+SERVER_SECRET = "server.key_secret"
+CLIENTS = "clients"
+AUTHORIZED = "authorized"
+
+_CLIENT_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")
+
+
+class KeysError(ValueError):
+    """A key directory that cannot be used or changed as asked; the message says why and what to do."""
+
+
+class BadClientName(KeysError):
+    """A client name that cannot be a file name of the key directory."""
+
+
+@dataclasses.dataclass(frozen=True)
+class ClientKey:
+    """A client of a key directory, as `coordinator keys list` shows it."""
+
+    name: str
+    authorized: bool
+    """whether authorized/NAME.key exists: False for a revoked client"""
+    public_key: str
+    """Z85 text; what the coordinator's log names when it refuses or admits the client"""
+
+
+def init_keys(keys_dir: str | os.PathLike, force: bool = False) -> Path:
+    """Create the server keypair and the empty clients/ and authorized/; returns server.key's path.
+
+    An existing server key is replaced only with `force`: every client then needs the new one.
+    """
+    root = Path(keys_dir)
+    existing = [root / name for name in (SERVER_KEY, SERVER_SECRET) if (root / name).exists()]
+    if existing and not force:
+        raise KeysError(f"{existing[0]} exists: {root} already has a server key. Give --force to replace it "
+                        f"(every client then needs the new {SERVER_KEY})")
+    root.mkdir(mode=0o700, parents=True, exist_ok=True)
+    (root / AUTHORIZED).mkdir(exist_ok=True)
+    (root / CLIENTS).mkdir(mode=0o700, exist_ok=True)
+    _create_keypair(root, "server")
+    return root / SERVER_KEY
+
+
+def add_client(keys_dir: str | os.PathLike, name: str, force: bool = False) -> Path:
+    """Issue client NAME a keypair and authorize it; returns the secret file to hand to the client.
+
+    An existing NAME gets a new keypair only with `force` (its old key is then refused).
+    """
+    root = _initialized(keys_dir)
+    _check_name(name)
+    secret = root / CLIENTS / f"{name}.key_secret"
+    authorized = root / AUTHORIZED / f"{name}.key"
+    if (secret.exists() or authorized.exists()) and not force:
+        raise KeysError(f"a client named {name!r} exists in {root}: choose another name, or give --force to issue "
+                        "it a new keypair (its old one is then refused)")
+    public, secret = _create_keypair(root / CLIENTS, name)
+    # Copied under a name the authenticator ignores, then renamed: it never reads half a file.
+    partial = authorized.with_name(f".{name}.key.partial")
+    shutil.copyfile(public, partial)
+    os.replace(partial, authorized)
+    return secret
+
+
+def revoke_client(keys_dir: str | os.PathLike, name: str) -> None:
+    """Remove NAME from authorized/ (its keypair stays in clients/, so `list` shows it revoked)."""
+    root = _initialized(keys_dir)
+    _check_name(name)
+    try:
+        (root / AUTHORIZED / f"{name}.key").unlink()
+    except FileNotFoundError:
+        raise KeysError(f"no authorized client named {name!r} in {root / AUTHORIZED} "
+                        f"(`coordinator keys list --dir {root}` shows the clients)") from None
+
+
+def list_clients(keys_dir: str | os.PathLike) -> list[ClientKey]:
+    """Every client issued here or authorized here, by name."""
+    root = _initialized(keys_dir)
+    authorized = {path.name.removesuffix(".key"): path for path in (root / AUTHORIZED).glob("*.key")}
+    issued = {path.name.removesuffix(".key"): path for path in (root / CLIENTS).glob("*.key")}
+    clients = []
+    for name in sorted(authorized.keys() | issued.keys()):
+        try:
+            public_key = read_certificate(authorized.get(name) or issued[name])[0].decode()
+        except (OSError, ValueError) as error:
+            public_key = f"unreadable: {error}"
+        clients.append(ClientKey(name, name in authorized, public_key))
+    return clients
+
+
+def load_server_keypair(keys_dir: str | os.PathLike) -> tuple[bytes, bytes]:
+    """(public, secret) of the coordinator, Z85 text, from DIR/server.key_secret, checked to be a pair."""
+    path = Path(keys_dir) / SERVER_SECRET
+    try:
+        public, secret = read_certificate(path)
+    except FileNotFoundError:
+        raise KeysError(f"{keys_dir} has no server key ({path} is missing): create one with "
+                        f"`coordinator keys init --dir {keys_dir}`") from None
+    except (OSError, ValueError) as error:
+        raise KeysError(f"cannot read the server key: {error}") from None
+    if secret is None:
+        raise KeysError(f"{path} holds no secret key; it must be the {SERVER_SECRET} that `coordinator keys init` "
+                        "wrote")
+    if zmq.curve_public(secret) != public:
+        raise KeysError(f"{path} is damaged: its public key is not the one of its secret key. Restore it, or run "
+                        f"`coordinator keys init --dir {keys_dir} --force` and give every client the new {SERVER_KEY}")
+    if not (Path(keys_dir) / AUTHORIZED).is_dir():
+        raise KeysError(f"{keys_dir} has no {AUTHORIZED}/ directory of client keys; `coordinator keys init` makes it")
+    return public, secret
+
+
+def authorized_keys(keys_dir: str | os.PathLike) -> dict[bytes, str]:
+    """Z85 public key -> client name, for every certificate in DIR/authorized/; unreadable ones are
+    logged and skipped (they authorize nobody)."""
+    keys = {}
+    for path in sorted((Path(keys_dir) / AUTHORIZED).glob("*.key")):
+        try:
+            public, _ = read_certificate(path)
+        except (OSError, ValueError) as error:
+            log.error("ignoring %s: %s", path, error)
+            continue
+        keys[public] = path.name.removesuffix(".key")
+    return keys
+
+
+class Authenticator(ThreadAuthenticator):
+    """pyzmq's ZAP handler thread, admitting the CURVE clients whose key is in DIR/authorized/.
+
+    Start it before the CURVE socket binds: libzmq admits every client that knows the server key
+    when no ZAP handler is running. It serves the sockets of the context it is given.
+    """
+
+    def __init__(self, context: zmq.Context, keys_dir: str | os.PathLike):
+        super().__init__(context)
+        self.keys_dir = Path(keys_dir)
+        self._peer_address = "an unknown address"
+        # pyzmq asks a credentials provider `callback(domain, key)`; this object is its own.
+        self.configure_curve_callback("*", credentials_provider=self)
+
+    async def handle_zap_message(self, msg: list[bytes]) -> None:
+        # The callback is not told who is connecting. ZAP requests are handled one at a time in this
+        # thread, so the address of the one in hand is noted here (frame 3 of a ZAP request, RFC 27).
+        if len(msg) > 3:
+            self._peer_address = msg[3].decode(errors="replace")
+        await super().handle_zap_message(msg)
+
+    def callback(self, domain: str, client_key: bytes) -> bool:
+        """Whether the client with this Z85 public key may connect; refusals are logged."""
+        try:
+            name = authorized_keys(self.keys_dir).get(client_key)
+        except Exception:
+            # An exception would end the authenticator's thread, and every later handshake would
+            # wait forever for its answer: refuse this one and keep serving.
+            log.exception("could not read the authorized keys in %s; refusing %s", self.keys_dir / AUTHORIZED,
+                          self._peer_address)
+            return False
+        if name is None:
+            log.warning("refused a connection from %s: its client key %s is not in %s (`coordinator keys "
+                        "add-client NAME` issues and authorizes a key)", self._peer_address, client_key.decode(),
+                        self.keys_dir / AUTHORIZED)
+            return False
+        log.info("client %s connected from %s", name, self._peer_address)
+        return True
+
+
+def _initialized(keys_dir: str | os.PathLike) -> Path:
+    root = Path(keys_dir)
+    if not (root / SERVER_SECRET).exists():
+        raise KeysError(f"{root} is not a key directory (no {SERVER_SECRET}): run `coordinator keys init --dir {root}` "
+                        "first")
+    return root
+
+
+def _check_name(name: str) -> None:
+    if not _CLIENT_NAME.fullmatch(name):
+        raise BadClientName(f"bad client name {name!r}: use 1 to 64 letters, digits, '.', '_' or '-', starting with a "
+                        "letter or digit (it becomes a file name)")
+
+
+def _create_keypair(directory: Path, name: str) -> tuple[Path, Path]:
+    """A new keypair as directory/NAME.key and directory/NAME.key_secret (0600), replacing any there."""
+    # mkdtemp makes the directory 0700: the secret is private from its first byte.
+    with tempfile.TemporaryDirectory(dir=directory, prefix=".new-") as private:
+        public, secret = zmq.auth.create_certificates(private, name)
+        os.chmod(secret, 0o600)
+        os.replace(secret, directory / f"{name}.key_secret")
+        os.replace(public, directory / f"{name}.key")
+    return directory / f"{name}.key", directory / f"{name}.key_secret"
