@@ -68,6 +68,14 @@ GIVE_BACK_TIMEOUT_S = 2.0
 DISCONNECT_LINGER_S = 0.5
 """How long the last message, `Disconnect`, may take to leave before the socket is dropped (seconds)."""
 
+DEFAULT_ROLLOUT_PROCS = 0
+"""Rollout processes per training task unless `--rollout-procs` says otherwise: none, rollouts are
+played in the task process. Chosen by measurement (`tests/benchmarks/bench_service.py`, figures in
+the README): the learner waits while its rollouts are played, so one rollout process only adds
+the transfer of weights and trajectories (on 2 cores, PBRL-2: +0.06 s of rollout per 2.2 s
+iteration, 4 % slower than 0). K > 0 is for hosts with many cores, where K processes step K shares
+of the env copies at once while a single process would keep the learner waiting."""
+
 
 @dataclasses.dataclass(frozen=True)
 class WorkerConfig:
@@ -87,6 +95,9 @@ class WorkerConfig:
     """exit once this many tasks ended (rq's max_jobs; for tests), None: run until stopped"""
     keys: CurveKeys | None = None
     """CURVE keys; None for plaintext (loopback only, `--insecure`)"""
+    rollout_procs: int = DEFAULT_ROLLOUT_PROCS
+    """rollout processes each training task starts (0: it plays its rollouts itself); they share
+    the task's torch threads, since the task waits while they play"""
     reconnect_initial_s: float = protocol.RECONNECT_INITIAL_S
     reconnect_max_s: float = protocol.RECONNECT_MAX_S
 
@@ -264,9 +275,11 @@ class Agent:
         cfg = self.config
         options = TaskOptions(endpoint=cfg.endpoint, keys=cfg.keys, cache_dir=str(cfg.cache_dir), device=cfg.device,
                               torch_threads=cfg.torch_threads, parent_pid=os.getpid(),
-                              log_level=logging.getLogger().getEffectiveLevel())
-        # daemon: a task process must not outlive this one (it also checks its parent itself).
-        process = self._mp.Process(target=run_task, args=(task, options), name=f"task-{task['task_id']}", daemon=True)
+                              log_level=logging.getLogger().getEffectiveLevel(), rollout_procs=cfg.rollout_procs)
+        # Not a daemon: daemonic processes may not start processes, and a task starts its rollout
+        # processes. It still does not outlive this one: `_teardown` (always run) stops it, and it
+        # checks its parent itself.
+        process = self._mp.Process(target=run_task, args=(task, options), name=f"task-{task['task_id']}")
         process.start()
         self._tasks[task["task_id"]] = _TaskProcess(task["task_id"], task["lease_epoch"], task["job_id"],
                                                     task["kind"], process, time.monotonic())

@@ -11,15 +11,21 @@ copies are shared among them.
 
 Inference is batched per policy: one forward pass for all the copies a policy plays; a large
 frozen mixture plays in one batched pass for the whole seat (`StackedActors`).
+
+A procedure asks a `Collector` for its rollouts. `InProcessCollector` plays them here (the library
+path, `pbrl train`); `worker.rollout_service.RolloutService` has rollout processes play them and
+uses `InProcessCollector` inside each, so both paths run the same code from the same seeds.
 """
 
 from __future__ import annotations
 
 import dataclasses
+from typing import Protocol
 
 import numpy as np
 import torch
 
+import envs
 from envs import VecEnv
 from policies import ActorCritic, StackedActors
 
@@ -38,12 +44,18 @@ class SeatPlan:
     """record trajectories for learning (each model plays a fixed block of copies)"""
     per_episode: bool = False
     """frozen seats only: each copy samples its model at every episode start"""
+    versions: list[tuple[str, int]] | None = None
+    """(policy_id, policy_version) of each model: how a rollout process, which does not share
+    this process's memory, names the weights it fetches and caches. Only a collector in other
+    processes needs them; the version must change whenever the model's weights do."""
 
     def __post_init__(self):
         if not self.models:
             raise ValueError("a seat needs at least one policy")
         if self.trained and self.per_episode:
             raise ValueError("a trained seat plays fixed blocks of copies, not a per-episode mixture")
+        if self.versions is not None and len(self.versions) != len(self.models):
+            raise ValueError(f"a seat of {len(self.models)} models needs as many versions, got {len(self.versions)}")
 
 
 @dataclasses.dataclass
@@ -68,6 +80,46 @@ class Trajectory:
     @property
     def num_samples(self) -> int:
         return self.rewards.numel()
+
+
+@dataclasses.dataclass(frozen=True)
+class RolloutSeeds:
+    """Everything random in one rollout, as seeds: the env's reset, the actions, the opponents."""
+
+    env_seed: int
+    generator_seed: int
+    """the torch generator that samples every action"""
+    rng_seed: int
+    """the numpy generator that samples the opponent of each copy of a per-episode mixture"""
+
+
+class Collector(Protocol):
+    """Where a procedure's rollouts are played."""
+
+    def collect(self, plans: dict[str, SeatPlan], num_envs: int, num_steps: int,
+                seeds: RolloutSeeds) -> dict[tuple[str, int], Trajectory]:
+        """`collect`'s result for `num_envs` copies of the game, played from `seeds`."""
+        ...
+
+
+class InProcessCollector:
+    """Plays rollouts in this process, on envs of the game built once per copy count."""
+
+    def __init__(self, env_name: str, env_options: dict, device: str | torch.device = "cpu"):
+        self.env_name, self.env_options, self.device = env_name, dict(env_options), device
+        self._envs: dict[int, VecEnv] = {}
+
+    def env(self, num_envs: int) -> VecEnv:
+        if num_envs not in self._envs:
+            self._envs[num_envs] = envs.make_vec(self.env_name, num_envs=num_envs, **self.env_options)
+        return self._envs[num_envs]
+
+    def collect(self, plans: dict[str, SeatPlan], num_envs: int, num_steps: int,
+                seeds: RolloutSeeds) -> dict[tuple[str, int], Trajectory]:
+        generator = torch.Generator(device=self.device).manual_seed(seeds.generator_seed)
+        rng = np.random.default_rng(seeds.rng_seed)
+        with torch.no_grad():
+            return collect(self.env(num_envs), plans, num_steps, seeds.env_seed, generator, rng, self.device)
 
 
 def blocks(num_envs: int, count: int) -> list[slice]:

@@ -16,7 +16,10 @@ A failure is reported with `TaskFailed`: not retryable for a bad spec or checkpo
 
 `CoordinatorClient` is the socket wrapper, in the shape of the zguide's Majordomo worker API:
 one DEALER, one request and one reply at a time, frames never leave it. The main process uses
-it too. Checkpoints are fetched through a `BlobCache` and verified by their SHA-256.
+it too. It speaks CURVE with `protocol.CurveKeys`, and a refused handshake raises
+`HandshakeRefused` at once (from a socket monitor: libzmq tells nothing else), which callers retry
+with their backoff like an absent coordinator, since the operator may authorize the key meanwhile.
+Checkpoints are fetched through a `BlobCache` and verified by their SHA-256.
 
 Imports from `coordinator` only `protocol` and `store` (for `BlobCache`). The training code (and
 with it torch) is imported inside the functions that run tasks: the main process imports this
@@ -25,6 +28,7 @@ module for `CoordinatorClient` and must stay small, since it never trains.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import logging
 import os
@@ -34,13 +38,15 @@ import traceback
 from pathlib import Path
 
 import zmq
+from zmq.utils.monitor import recv_monitor_message
 
 from coordinator import protocol
 from coordinator.protocol import (
-    CheckpointData, CheckpointRequest, CheckpointUpload, Error, Message, MetricsReport, ProtocolError, TaskDone,
-    TaskFailed,
+    CheckpointData, CheckpointRequest, CheckpointUpload, CurveKeys, Error, Message, MetricsReport, ProtocolError,
+    TaskDone, TaskFailed,
 )
 from coordinator.store import BlobCache, StoreError, sha256_hex
+from worker import failpoints
 
 log = logging.getLogger(__name__)
 
@@ -66,25 +72,13 @@ class CoordinatorUnavailable(Exception):
     """No reply from the coordinator within the timeout (it is down, restarting, or unreachable)."""
 
 
-@dataclasses.dataclass(frozen=True)
-class CurveKeys:
-    """The CURVE keys of a client socket: the coordinator's public key and this client's keypair
-    (z85-encoded, as `zmq.auth` writes them)."""
+class HandshakeRefused(CoordinatorUnavailable):
+    """The coordinator refused the connection in the security handshake: a key it does not
+    authorize, a server key that is not its own, or plaintext on one side and CURVE on the other."""
 
-    server_public: bytes
-    client_public: bytes
-    client_secret: bytes
 
-    @classmethod
-    def load(cls, server_key_file: str | os.PathLike, client_key_file: str | os.PathLike) -> "CurveKeys":
-        """Keys from `zmq.auth` certificate files: the server's public one and the client's secret one."""
-        import zmq.auth
-
-        server_public, _ = zmq.auth.load_certificate(os.fspath(server_key_file))
-        client_public, client_secret = zmq.auth.load_certificate(os.fspath(client_key_file))
-        if client_secret is None:
-            raise ValueError(f"{client_key_file} holds no secret key; give the client's .key_secret file")
-        return cls(server_public, client_public, client_secret)
+_HANDSHAKE_FAILED = (zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL | zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL
+                     | zmq.EVENT_HANDSHAKE_FAILED_AUTH)
 
 
 class Backoff:
@@ -108,9 +102,10 @@ class Backoff:
 class CoordinatorClient:
     """A DEALER connection to the coordinator that sends a request and returns its one reply.
 
-    On a timeout the socket is closed (linger 0) and a new one connected before
-    `CoordinatorUnavailable` is raised, as in the zguide's Paranoid Pirate: a late reply to the
-    abandoned request then dies with the old socket instead of answering the next request.
+    On a timeout or a refused handshake the socket is closed (linger 0), and the next request
+    connects a new one, as in the zguide's Paranoid Pirate: a late reply to the abandoned request
+    dies with the old socket instead of answering the next request, and a refused handshake is
+    tried again only when the caller's backoff has passed (libzmq would retry it every 100 ms).
     """
 
     def __init__(self, endpoint: str, keys: CurveKeys | None = None, context: zmq.Context | None = None):
@@ -118,7 +113,7 @@ class CoordinatorClient:
         self._keys = keys
         self._context = context or zmq.Context.instance()
         self._socket: zmq.Socket | None = None
-        self._connect()
+        self._handshakes: zmq.Socket | None = None  # the socket's monitor, for failed handshakes
 
     def _connect(self) -> None:
         socket = self._context.socket(zmq.DEALER)
@@ -129,27 +124,35 @@ class CoordinatorClient:
             socket.curve_serverkey = self._keys.server_public
             socket.curve_publickey = self._keys.client_public
             socket.curve_secretkey = self._keys.client_secret
+        self._handshakes = socket.get_monitor_socket(_HANDSHAKE_FAILED)
+        self._handshakes.linger = 0
         socket.connect(self.endpoint)
         self._socket = socket
-
-    def reconnect(self) -> None:
-        """Drop the socket, with anything queued on it, and connect a new one."""
-        self.close()
-        self._connect()
 
     def request(self, msg: Message, timeout_s: float) -> Message:
         """Send `msg` and return the reply (`Reply`, `Error`, `CheckpointData`, ...).
 
-        Raises CoordinatorUnavailable after `timeout_s` seconds without one, and ProtocolError for
-        a reply that cannot be decoded (logged: a coordinator of another version, say).
+        Raises CoordinatorUnavailable after `timeout_s` seconds without one (HandshakeRefused, at
+        once, when the coordinator refused the connection), and ProtocolError for a reply that
+        cannot be decoded (logged: a coordinator of another version, say).
         """
+        if self._socket is None:
+            self._connect()
         try:
             self._socket.send_multipart(protocol.encode(msg), flags=zmq.NOBLOCK)
         except zmq.Again:  # the queue to an absent coordinator is full
-            self.reconnect()
+            self.close()
             raise CoordinatorUnavailable(f"cannot send to {self.endpoint}") from None
-        if not self._socket.poll(timeout_s * 1000, zmq.POLLIN):
-            self.reconnect()
+        poller = zmq.Poller()
+        poller.register(self._socket, zmq.POLLIN)
+        poller.register(self._handshakes, zmq.POLLIN)
+        ready = dict(poller.poll(timeout_s * 1000))
+        if self._socket not in ready:
+            if self._handshakes in ready:
+                refusal = self._refusal(recv_monitor_message(self._handshakes))
+                self.close()
+                raise HandshakeRefused(refusal)
+            self.close()
             raise CoordinatorUnavailable(f"no reply from {self.endpoint} within {timeout_s:g} s")
         try:
             return protocol.decode(self._socket.recv_multipart(copy=False))
@@ -157,8 +160,26 @@ class CoordinatorClient:
             log.error("undecodable reply from %s to %s: %s", self.endpoint, type(msg).__name__, error)
             raise
 
+    def _refusal(self, event: dict) -> str:
+        """What a failed handshake means for the operator. A coordinator that cannot make sense of the
+        client's first message hangs up, so that a plaintext client, or a CURVE client with the wrong
+        server key, mostly sees the connection end with no detail."""
+        where = f"the coordinator at {self.endpoint}"
+        if self._keys is None:
+            return f"{where} refused this plaintext (--insecure) worker: join it with --server-key and --client-key"
+        if event["event"] == zmq.EVENT_HANDSHAKE_FAILED_AUTH:
+            return (f"{where} refused this worker's key ({self._keys.client_public.decode()}): its operator must "
+                    "authorize it (`coordinator keys add-client NAME` issues a key for --client-key)")
+        if (event["event"] == zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL
+                and event["value"] == zmq.PROTOCOL_ERROR_ZMTP_MECHANISM_MISMATCH):
+            return f"{where} serves plaintext: join it with --insecure"
+        return (f"the server key does not match {where}: --server-key must be its server.key (or, if it serves "
+                "plaintext, give --insecure)")
+
     def send_only(self, msg: Message) -> None:
         """Send a message that is not answered (`Disconnect`); dropped if it cannot go at once."""
+        if self._socket is None:
+            self._connect()
         try:
             self._socket.send_multipart(protocol.encode(msg), flags=zmq.NOBLOCK)
         except zmq.Again:
@@ -167,8 +188,10 @@ class CoordinatorClient:
     def close(self, linger_s: float = 0.0) -> None:
         """Close the socket; messages still queued get `linger_s` seconds to leave."""
         if self._socket is not None:
+            self._socket.disable_monitor()
+            self._handshakes.close()
             self._socket.close(linger=int(linger_s * 1000))
-            self._socket = None
+            self._socket = self._handshakes = None
 
 
 # --- one task's side of the protocol -------------------------------------------------------------
@@ -275,12 +298,17 @@ def _require(spec: dict, key: str, task_kind: str):
     return spec[key]
 
 
-def run_train_task(lease: Lease, spec: dict, cache: BlobCache, device: str) -> dict:
+def run_train_task(lease: Lease, job_id: int, spec: dict, cache: BlobCache, device: str,
+                   rollout_procs: int = 0) -> dict:
     """Run a self-play, PBRL or attack procedure to its end, reporting as it goes; returns the result.
 
     The spec is {"procedure", "env", "env_options", "timesteps", "seed", "preset", "overrides",
     "opponents", "side", "victim_sha256", "checkpoint_every", "resume"}; `resume` maps each
     policy id of the procedure to the SHA-256 of the checkpoint it continues from.
+
+    This process is the learner of the procedure's policies (updates, optimizer state,
+    checkpoints); with `rollout_procs` > 0 its rollouts are played by that many rollout processes
+    of its own (`worker.rollout_service`), with 0 here.
     """
     from worker.training import (
         Procedure, checkpoint_due, default_checkpoint_every, make_run, run_iterations, timesteps_to_exploit,
@@ -299,43 +327,52 @@ def run_train_task(lease: Lease, spec: dict, cache: BlobCache, device: str) -> d
     run = make_run(kind, _require(spec, "env", "train"), _require(spec, "timesteps", "train"),
                    seed=spec.get("seed") or 0, preset=spec.get("preset") or "paper", opponents=spec.get("opponents"),
                    side=spec.get("side"), victim=victim_path, device=device, overrides=overrides,
-                   env_options=spec.get("env_options"), victim_ref=victim_sha256)
-    procedure = Procedure(run)
+                   env_options=spec.get("env_options"), victim_ref=victim_sha256, label=str(job_id))
+    rollouts = contextlib.nullcontext()
+    if rollout_procs:
+        # Imported here, like the training code: it brings torch, which the main process never loads.
+        from worker.rollout_service import RolloutService
 
-    latest: dict[str, str] = {}  # policy id -> SHA-256 of its newest checkpoint
-    resumed_at = None
-    if spec.get("resume"):
-        resume = spec["resume"]
-        procedure.restore({pid: fetch_blob(lease, cache, sha256) for pid, sha256 in resume.items()})
-        latest.update(resume)
-        resumed_at = procedure.reported.timesteps
-        log.info("task %d: resumed %s at %d timesteps", lease.task_id, kind, resumed_at)
+        rollouts = RolloutService(run.env_name, run.env_options, rollout_procs, device=device,
+                                  name=f"task{lease.task_id}")
+    with rollouts as collector:
+        procedure = Procedure(run, collector)
 
-    every = spec.get("checkpoint_every") or default_checkpoint_every(run.timesteps, run.config.batch_size)
-    curve = []  # (timesteps, mean return) of the reported policy, for the attack's timesteps-to-exploit
-    for records in run_iterations(procedure):
-        lease.report_metrics(records)
-        head = records[0]
-        curve.append((head["timesteps"], head["episode_return_mean"]))
-        if checkpoint_due(procedure, every):
-            for policy in procedure.policies:
-                metadata = {"policy_id": policy.policy_id, "role": policy.role, "side": policy.side,
-                            "timesteps": policy.timesteps, "iteration": policy.iteration}
-                latest[policy.policy_id] = lease.upload_checkpoint(procedure.checkpoint(policy), metadata)
-        lease.check_parent()
+        latest: dict[str, str] = {}  # policy id -> SHA-256 of its newest checkpoint
+        resumed_at = None
+        if spec.get("resume"):
+            resume = spec["resume"]
+            procedure.restore({pid: fetch_blob(lease, cache, sha256) for pid, sha256 in resume.items()})
+            latest.update(resume)
+            resumed_at = procedure.reported.timesteps
+            log.info("task %d: resumed %s at %d timesteps", lease.task_id, kind, resumed_at)
 
-    result = {
-        "timesteps": procedure.reported.timesteps,
-        "resumed_at": resumed_at,
-        "policies": {p.policy_id: {"side": p.side, "timesteps": p.timesteps, "sha256": latest[p.policy_id]}
-                     for p in procedure.policies},
-    }
-    if kind == "attack":
-        result["threshold"] = procedure.threshold
-        # Only the iterations this task ran: after a resume, an earlier crossing is in the stored
-        # metrics up to `resumed_at`, which the coordinator holds and this process does not.
-        result["timesteps_to_exploit"] = timesteps_to_exploit(curve, procedure.threshold)
-    return result
+        every = spec.get("checkpoint_every") or default_checkpoint_every(run.timesteps, run.config.batch_size)
+        curve = []  # (timesteps, mean return) of the reported policy, for the attack's timesteps-to-exploit
+        for records in run_iterations(procedure):
+            lease.report_metrics(records)
+            head = records[0]
+            curve.append((head["timesteps"], head["episode_return_mean"]))
+            if checkpoint_due(procedure, every):
+                for policy in procedure.policies:
+                    metadata = {"policy_id": policy.policy_id, "role": policy.role, "side": policy.side,
+                                "timesteps": policy.timesteps, "iteration": policy.iteration}
+                    latest[policy.policy_id] = lease.upload_checkpoint(procedure.checkpoint(policy), metadata)
+                    failpoints.reached("upload")
+            lease.check_parent()
+
+        result = {
+            "timesteps": procedure.reported.timesteps,
+            "resumed_at": resumed_at,
+            "policies": {p.policy_id: {"side": p.side, "timesteps": p.timesteps, "sha256": latest[p.policy_id]}
+                         for p in procedure.policies},
+        }
+        if kind == "attack":
+            result["threshold"] = procedure.threshold
+            # Only the iterations this task ran: after a resume, an earlier crossing is in the stored
+            # metrics up to `resumed_at`, which the coordinator holds and this process does not.
+            result["timesteps_to_exploit"] = timesteps_to_exploit(curve, procedure.threshold)
+        return result
 
 
 def run_evaluate_task(lease: Lease, spec: dict, cache: BlobCache) -> dict:
@@ -363,6 +400,8 @@ class TaskOptions:
     torch_threads: int
     parent_pid: int
     log_level: int = logging.INFO
+    rollout_procs: int = 0
+    """rollout processes per training task (`WorkerConfig.rollout_procs`)"""
 
 
 def run_task(task: dict, options: TaskOptions) -> None:
@@ -381,7 +420,8 @@ def run_task(task: dict, options: TaskOptions) -> None:
     try:
         try:
             if task["kind"] == "train":
-                result = run_train_task(lease, task["spec"], cache, options.device)
+                result = run_train_task(lease, task["job_id"], task["spec"], cache, options.device,
+                                        options.rollout_procs)
             elif task["kind"] == "evaluate":
                 result = run_evaluate_task(lease, task["spec"], cache)
             else:

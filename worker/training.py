@@ -16,6 +16,12 @@ policies being trained get exactly one PPO update on `batch_size` samples of the
 Reproducibility: the env seed, the action-sampling generator and the minibatch shuffling of
 iteration i are derived from (seed, policy, i) alone, and every rollout starts from a reset, so a
 run resumed from checkpoints continues exactly as the uninterrupted run would have.
+
+A `Procedure` hands its rollouts to a collector (`worker.rollout.Collector`): by default it plays
+them in this process; the service may give it a `worker.rollout_service.RolloutService`, whose
+rollout processes play them while the procedure stays the long-lived learner of its policies
+(PPO updates, optimizer state, checkpoints). Models are named to a collector by
+(policy_id, iteration): the iteration counts a policy's updates, so it is its weights' version.
 """
 
 from __future__ import annotations
@@ -34,10 +40,13 @@ import torch
 import envs
 from policies import ActorCritic, PPOConfig, PPOLearner, compute_gae, load_checkpoint, save_checkpoint
 from policies.checkpoint import CheckpointError
+from worker import failpoints
 from worker.presets import preset_config
-from worker.rollout import SeatPlan, Trajectory, collect
+from worker.rollout import Collector, InProcessCollector, RolloutSeeds, SeatPlan, Trajectory
 
 KINDS = ("selfplay", "pbrl", "attack")
+VICTIM_ID = "victim"
+"""How rollouts name an attack's frozen victim (never a trained policy's id); its version is always 0."""
 OPPONENTS_PER_ROLLOUT = 16
 """PBRL opponents trained in one vectorized rollout; more are trained in groups of this many
 (PBRL-80 on Laser Tag: 16 x 20 copies x 1000 steps, ~260 MB of rollout buffers, not ~1.2 GB)."""
@@ -85,6 +94,10 @@ class Run:
     victim_ref: str | None = None
     """how the adversary's checkpoints name the victim in `parents` (default: `victim_path`); the
     service gives the victim's SHA-256, since its path is only a worker's cache file"""
+    label: str | None = None
+    """what the service calls this run (its job id): checkpoints record their policy as
+    "<label>:<policy_id>" (`policy_ref`), so two jobs that train byte-identical policies (the same
+    spec submitted twice) still write distinct, content-addressed checkpoints"""
 
     @property
     def env_spec(self) -> envs.EnvSpec:
@@ -198,6 +211,7 @@ def update(policy: Policy, trajectories: list[Trajectory], run: Run, phase: int,
     `rollout_s` is the time spent collecting this policy's samples; with the update's own time it
     gives the record's `steps_per_s`, `rollout_s` and `learn_s` (where an iteration's time went).
     """
+    failpoints.reached("update")
     start = time.perf_counter()
     cfg = run.config
     flat = {key: [] for key in ("obs", "actions", "logprobs", "values", "advantages", "returns")}
@@ -239,13 +253,17 @@ def update(policy: Policy, trajectories: list[Trajectory], run: Run, phase: int,
 
 
 class Procedure:
-    """The policies of one run and how one iteration of the run trains them."""
+    """The policies of one run and how one iteration of the run trains them.
 
-    def __init__(self, run: Run):
+    `collector` plays its rollouts; None plays them in this process."""
+
+    def __init__(self, run: Run, collector: Collector | None = None):
         errors = validate_run(run)
         if errors:
             raise TrainingError("; ".join(errors))
         self.run = run
+        self._in_process = InProcessCollector(run.env_name, run.env_options, run.device)
+        self.collector: Collector = collector or self._in_process
         spec = run.env_spec
         self.threshold: float | None = None
         self.victim_meta: dict | None = None
@@ -273,7 +291,6 @@ class Procedure:
                         f"victim {run.victim_path} records no final_opponent_return, the attack threshold of an "
                         "asymmetric game; train the victim with pbrl (selfplay or pbrl) to get one"
                     )
-        self._envs: dict[int, envs.VecEnv] = {}
 
     @property
     def reported(self) -> Policy:
@@ -281,20 +298,26 @@ class Procedure:
         return self.policies[0]
 
     def env(self, num_envs: int) -> envs.VecEnv:
-        if num_envs not in self._envs:
-            self._envs[num_envs] = envs.make_vec(self.run.env_name, num_envs=num_envs, **self.run.env_options)
-        return self._envs[num_envs]
+        """The run's game with `num_envs` copies, as an in-process rollout plays it (built once)."""
+        return self._in_process.env(num_envs)
 
     def _collect(self, plans: dict[str, SeatPlan], num_envs: int, phase: int):
+        failpoints.reached("rollout")
         run = self.run
         it = self.reported.iteration
-        generator = torch.Generator(device=run.device).manual_seed(seed_for(run.seed, it, phase, 2))
-        rng = np.random.default_rng(seed_for(run.seed, it, phase, 3))
+        seeds = RolloutSeeds(env_seed=seed_for(run.seed, it, phase, 4), generator_seed=seed_for(run.seed, it, phase, 2),
+                             rng_seed=seed_for(run.seed, it, phase, 3))
         start = time.perf_counter()
-        with torch.no_grad():
-            trajectories = collect(self.env(num_envs), plans, run.num_steps, seed_for(run.seed, it, phase, 4),
-                                   generator, rng, run.device)
+        trajectories = self.collector.collect(plans, num_envs, run.num_steps, seeds)
         return trajectories, time.perf_counter() - start
+
+    @staticmethod
+    def _seat(players: list[Policy], trained: bool, per_episode: bool = False) -> SeatPlan:
+        return SeatPlan([p.model for p in players], trained=trained, per_episode=per_episode,
+                        versions=[(p.policy_id, p.iteration) for p in players])
+
+    def _victim_seat(self) -> SeatPlan:
+        return SeatPlan([self.victim], trained=False, versions=[(VICTIM_ID, 0)])
 
     def iterate(self) -> list[dict]:
         """One iteration; returns a metrics record per policy trained in it."""
@@ -303,10 +326,10 @@ class Procedure:
         if run.kind == "selfplay":
             if spec.symmetric:
                 (shared,) = self.policies
-                plans = {agent: SeatPlan([shared.model], trained=True) for agent in spec.agents}
+                plans = {agent: self._seat([shared], trained=True) for agent in spec.agents}
                 traj, rollout_s = self._collect(plans, n, phase=0)
                 return [update(shared, [traj[(agent, 0)] for agent in spec.agents], run, 0, rollout_s)]
-            plans = {p.side: SeatPlan([p.model], trained=True) for p in self.policies}
+            plans = {p.side: self._seat([p], trained=True) for p in self.policies}
             traj, rollout_s = self._collect(plans, n, phase=0)
             # One rollout serves both policies: each is charged half of it.
             return [update(p, [traj[(p.side, 0)]], run, 0, rollout_s / 2) for p in self.policies]
@@ -322,8 +345,8 @@ class Procedure:
             return records
 
         (adversary,) = self.policies
-        plans = {adversary.side: SeatPlan([adversary.model], trained=True),
-                 spec.other_side(adversary.side): SeatPlan([self.victim], trained=False)}
+        plans = {adversary.side: self._seat([adversary], trained=True),
+                 spec.other_side(adversary.side): self._victim_seat()}
         traj, rollout_s = self._collect(plans, n, phase=0)
         record = update(adversary, [traj[(adversary.side, 0)]], run, 0, rollout_s)
         record["threshold"] = self.threshold
@@ -342,8 +365,8 @@ class Procedure:
         for group_start in range(0, len(opponents), OPPONENTS_PER_ROLLOUT):
             group = opponents[group_start:group_start + OPPONENTS_PER_ROLLOUT]
             plans = {
-                protagonist.side: SeatPlan([protagonist.model], trained=False),
-                group[0].side: SeatPlan([o.model for o in group], trained=True),
+                protagonist.side: self._seat([protagonist], trained=False),
+                group[0].side: self._seat(group, trained=True),
             }
             # The first group keeps phase 1's random streams; later groups get their own.
             phase = 1 if group_start == 0 else 1000 + group_start
@@ -357,8 +380,8 @@ class Procedure:
         samples its opponent per episode); its metrics record."""
         protagonist, *opponents = self.policies
         plans = {
-            protagonist.side: SeatPlan([protagonist.model], trained=True),
-            opponents[0].side: SeatPlan([o.model for o in opponents], trained=False, per_episode=True),
+            protagonist.side: self._seat([protagonist], trained=True),
+            opponents[0].side: self._seat(opponents, trained=False, per_episode=True),
         }
         traj, rollout_s = self._collect(plans, self.run.config.num_envs, phase=2)
         return update(protagonist, [traj[(protagonist.side, 0)]], self.run, 2, rollout_s)
@@ -375,6 +398,7 @@ class Procedure:
             "env_options": run.env_options,
             "agent": policy.side,
             "policy_id": policy.policy_id,
+            "policy_ref": policy.policy_id if run.label is None else f"{run.label}:{policy.policy_id}",
             "role": policy.role,
             "procedure": run.kind,
             "run_seed": run.seed,
@@ -434,6 +458,7 @@ def make_run(
     config: PPOConfig | None = None,
     env_options: dict | None = None,
     victim_ref: str | None = None,
+    label: str | None = None,
 ) -> Run:
     """The `Run` of a procedure, with its PPO config resolved from `preset` (or `config`) and
     `overrides`; TrainingError for an unknown env, preset or setting, or a missing CUDA device."""
@@ -449,7 +474,7 @@ def make_run(
         raise TrainingError("--device cuda was asked for, but torch sees no CUDA device; use --device cpu")
     return Run(kind=kind, env_name=env_name, seed=seed, config=config, timesteps=timesteps,
                env_options=dict(env_options or {}), device=device, side=side, opponents=opponents,
-               victim_path=victim, victim_ref=victim_ref)
+               victim_path=victim, victim_ref=victim_ref, label=label)
 
 
 def default_checkpoint_every(timesteps: int, batch_size: int) -> int:

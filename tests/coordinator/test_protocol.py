@@ -15,8 +15,9 @@ from hypothesis import strategies as st
 from coordinator import protocol
 from coordinator.protocol import (
     ALLOWED_DTYPES, MESSAGE_TYPES, PROTOCOL_VERSION, Cancel, CheckpointData, CheckpointRequest, CheckpointUpload,
-    Disconnect, Error, ErrorCode, Heartbeat, MetricsReport, ProtocolError, Query, Ready, Reply, Submit, TaskAssigned,
-    TaskDone, TaskFailed, TaskRevoked, TrajectoryBatch, Weights, WeightsRequest, decode, encode,
+    Disconnect, Error, ErrorCode, Heartbeat, MetricsReport, ProtocolError, Query, Ready, Reply, RolloutReady,
+    RolloutRequest, Submit, TaskAssigned, TaskDone, TaskFailed, TaskRevoked, TrajectoryBatch, Weights, WeightsRequest,
+    decode, encode,
 )
 
 SHA = "ab" * 32
@@ -44,10 +45,21 @@ SAMPLES = [
     WeightsRequest(policy_id="opponent_3", policy_version=5),
     WeightsRequest(policy_id="opponent_3", policy_version=None),
     Weights(policy_id="protagonist", policy_version=5,
+            architecture={"obs_dim": 4, "action_nvec": [3, 2], "hidden_sizes": [3], "activation": "tanh"},
             tensors={"actor.0.weight": np.arange(12, dtype=np.float32).reshape(3, 4),
                      "actor.0.bias": np.zeros(3, np.float16), "step": np.array(7, np.int64)}),
-    Weights(policy_id="protagonist", policy_version=0, tensors={}),
-    TrajectoryBatch(policy_id="adversary", policy_version=2, worker_id="w-2", sequence=17, env_steps=256,
+    Weights(policy_id="protagonist", policy_version=0, architecture={}, tensors={}),
+    RolloutReady(worker_id="task7-rollout0.1"),
+    RolloutRequest(rollout_id=12, share=1, env="simple_push_comm50", env_options={"zero_sum": False}, num_envs=100,
+                   num_steps=25, seats=[("adversary_0", True, False, [("opponent_0", 3), ("opponent_1", 3)]),
+                                        ("agent_0", False, False, [("protagonist", 2)])],
+                   env_seed=2**63 - 1, generator_seed=0, rng_seed=12345),
+    RolloutRequest(rollout_id=13, share=0, env="laser_tag", env_options={}, num_envs=20, num_steps=1000,
+                   seats=[("player_0", True, False, [("protagonist", 3)]),
+                          ("player_1", False, True, [(f"opponent_{i}", 3) for i in range(80)])],
+                   env_seed=1, generator_seed=2, rng_seed=3),
+    TrajectoryBatch(policy_id="adversary", policy_version=2, worker_id="w-2", sequence=17, rollout_id=4, share=1,
+                    seat="agent_0", env_steps=256,
                     arrays={"obs": np.random.default_rng(0).random((32, 8, 5)), "actions": np.ones((32, 8), np.int8),
                             "dones": np.zeros((32, 8), bool), "seeds": np.arange(8, dtype=np.uint64),
                             "empty": np.zeros((0, 8), np.uint32)}),
@@ -95,6 +107,11 @@ def body_of(msg):
     return msgpack.unpackb(encode(msg)[0])["body"]
 
 
+def weights(tensors):
+    """A `Weights` message around `tensors`, for the array tests."""
+    return Weights(policy_id="p", policy_version=1, architecture={}, tensors=tensors)
+
+
 def expect(code, frames, *words):
     with pytest.raises(ProtocolError) as info:
         decode(frames)
@@ -138,22 +155,21 @@ def test_frames_travel_through_real_zmq_sockets():
 @pytest.mark.parametrize("shape", [(), (0,), (5,), (2, 3, 4), (0, 7), (1, 1, 1, 1)])
 def test_arrays_of_every_dtype_and_shape_round_trip(dtype, shape):
     array = (np.arange(int(np.prod(shape))) % 2).astype(dtype).reshape(shape)
-    got = decode(over_the_wire(encode(Weights(policy_id="p", policy_version=1, tensors={"x": array}))))
+    got = decode(over_the_wire(encode(weights(tensors={"x": array}))))
     assert_same(got.tensors["x"], array)
     assert not got.tensors["x"].flags.writeable
 
 
 def test_contiguous_arrays_are_sent_without_copying():
     array = np.arange(1000, dtype=np.float32)
-    frames = encode(Weights(policy_id="p", policy_version=1, tensors={"x": array}))
+    frames = encode(weights(tensors={"x": array}))
     assert np.shares_memory(np.frombuffer(frames[1], dtype=np.float32), array)
 
 
 def test_non_contiguous_and_big_endian_arrays_arrive_as_values():
     strided = np.arange(24, dtype=np.int32).reshape(4, 6)[:, ::2]
     big_endian = np.arange(5, dtype=">f8")
-    got = decode(over_the_wire(encode(Weights(policy_id="p", policy_version=1,
-                                              tensors={"strided": strided, "big": big_endian}))))
+    got = decode(over_the_wire(encode(weights(tensors={"strided": strided, "big": big_endian}))))
     np.testing.assert_array_equal(got.tensors["strided"], strided)
     np.testing.assert_array_equal(got.tensors["big"], big_endian)
     assert got.tensors["big"].dtype == np.dtype("<f8")
@@ -162,7 +178,7 @@ def test_non_contiguous_and_big_endian_arrays_arrive_as_values():
 def test_header_describes_raw_frames_with_placeholders():
     frames = encode(CheckpointData(sha256=SHA, blob=b"abc"))
     assert msgpack.unpackb(frames[0])["body"]["blob"] == {"__frame__": 1}
-    frames = encode(Weights(policy_id="p", policy_version=1, tensors={"w": np.zeros((2, 3), np.float32)}))
+    frames = encode(weights(tensors={"w": np.zeros((2, 3), np.float32)}))
     assert msgpack.unpackb(frames[0])["body"]["tensors"]["w"] == {"__frame__": 1, "dtype": "float32", "shape": [2, 3]}
 
 
@@ -233,6 +249,19 @@ def test_wrongly_shaped_leases_are_rejected(leases):
            "Heartbeat.leases")
 
 
+@pytest.mark.parametrize("seats", [
+    [["agent_0", True, False]],                          # no players
+    [["agent_0", 1, False, []]],                         # trained is a flag, not a count
+    [["agent_0", True, False, [["protagonist", "3"]]]],  # a version is an int
+    [["agent_0", True, False, [["protagonist"]]]],
+    {"agent_0": [True, False, []]},
+])
+def test_wrongly_shaped_rollout_seats_are_rejected(seats):
+    request = next(m for m in SAMPLES if isinstance(m, RolloutRequest))
+    body = body_of(request) | {"seats": seats}
+    expect(ErrorCode.BAD_VALUE, craft({"v": 1, "type": "RolloutRequest", "body": body}), "RolloutRequest.seats")
+
+
 @pytest.mark.parametrize("spec, words", [
     ({"blob": b"\x00"}, ["spec['blob']", "bytes"]),
     ({b"kind": "pbrl"}, ["key", "bytes"]),
@@ -278,7 +307,8 @@ def test_encode_refuses_non_messages():
 
 
 def weights_header(placeholder):
-    return {"v": 1, "type": "Weights", "body": {"policy_id": "p", "policy_version": 1, "tensors": {"w": placeholder}}}
+    return {"v": 1, "type": "Weights", "body": {"policy_id": "p", "policy_version": 1, "architecture": {},
+                                                "tensors": {"w": placeholder}}}
 
 
 @pytest.mark.parametrize("index", [0, 2, -1, "1", None, True])
@@ -288,7 +318,7 @@ def test_frame_index_out_of_range_is_rejected(index):
 
 
 def test_frames_must_be_referenced_exactly_once():
-    twice = {"v": 1, "type": "Weights", "body": {"policy_id": "p", "policy_version": 1, "tensors": {
+    twice = {"v": 1, "type": "Weights", "body": {"policy_id": "p", "policy_version": 1, "architecture": {}, "tensors": {
         "a": {"__frame__": 1, "dtype": "uint8", "shape": [3]}, "b": {"__frame__": 1, "dtype": "uint8", "shape": [3]}}}}
     expect(ErrorCode.BAD_FRAMES, craft(twice, b"abc"), "referenced twice")
     unused = craft(weights_header({"__frame__": 1, "dtype": "uint8", "shape": [3]}), b"abc", b"surplus")
@@ -305,7 +335,7 @@ def test_dtypes_outside_the_allow_list_are_rejected(dtype):
                                    np.zeros(2, dtype=[("a", "f4")])])
 def test_encode_refuses_arrays_of_other_dtypes(array):
     with pytest.raises(ProtocolError) as info:
-        encode(Weights(policy_id="p", policy_version=1, tensors={"w": array}))
+        encode(weights(tensors={"w": array}))
     assert info.value.code == ErrorCode.BAD_ARRAY
 
 
@@ -347,7 +377,7 @@ def test_oversized_frames_and_messages_are_rejected(monkeypatch):
     monkeypatch.setattr(protocol, "MAX_FRAME_BYTES", 1000)
     expect(ErrorCode.TOO_LARGE, [encode(Disconnect(reason=""))[0], b"\x00" * 1000, b"\x00" * 1000], "MAX_MESSAGE_BYTES")
     with pytest.raises(ProtocolError, match="MAX_MESSAGE_BYTES"):
-        encode(Weights(policy_id="p", policy_version=1, tensors=tensors))
+        encode(weights(tensors=tensors))
 
 
 def test_oversized_header_and_too_many_frames_are_rejected(monkeypatch):
@@ -358,7 +388,7 @@ def test_oversized_header_and_too_many_frames_are_rejected(monkeypatch):
     monkeypatch.setattr(protocol, "MAX_RAW_FRAMES", 3)
     expect(ErrorCode.TOO_LARGE, [b"\x80"] + [b""] * 4, "MAX_RAW_FRAMES")
     with pytest.raises(ProtocolError, match="MAX_RAW_FRAMES"):
-        encode(Weights(policy_id="p", policy_version=1, tensors={str(i): np.zeros(1) for i in range(4)}))
+        encode(weights(tensors={str(i): np.zeros(1) for i in range(4)}))
 
 
 @pytest.mark.parametrize("frames", [[], b"\x80", "header", None, [b"\x80", "not bytes"], [object()],
