@@ -1,0 +1,584 @@
+"""`pbrl report`: the paper's figures and a summary page, drawn from the database alone.
+
+Owns reading the attacks' results (and the training of the victims they attacked) out of the
+database, the statistics over them, and drawing them. Reading and drawing are kept apart:
+`load_report` returns plain dataclasses of numbers and arrays, `summarize` computes the
+statistics, the `draw_*` functions turn those into matplotlib figures, and `write_report`
+sequences them; tests compare a figure's artists (found by their gid) with their own SQL.
+Imports sqlalchemy, numpy and the coordinator's models at module level; matplotlib and scipy are
+imported inside the functions that use them, so no other command pays for them. Never torch,
+`envs` or `worker`. Every read is one transaction, so all figures show the same snapshot.
+
+What is reported
+----------------
+The finished attacks (rows of exploitability_results) of one experiment (its child attack jobs)
+or, with no experiment named, of the whole database, and the victim policies they attacked.
+Attack jobs in scope without a result yet (running, failed, ...) are counted on the summary page
+but not drawn. Victims are grouped by kind and population size: "self-play", "PBRL-n".
+
+Files written (`REPORT_FILES`):
+
+adversary_curves.png      per victim group, the adversaries' mean training return
+                          (metrics.episode_return_mean) against their timesteps with its 95%
+                          confidence band; dotted vertical line: the victims' training timesteps
+                          (of the attacked checkpoints); dashed horizontal line: the exploitation
+                          threshold.
+timesteps_to_exploit.png  per victim group, a bar: the mean timesteps-to-exploit of the exploited
+                          adversaries, with its 95% confidence interval; a dot per exploited
+                          adversary; a cross per adversary never exploited, drawn at its whole
+                          training budget. Those are only lower bounds, so they stay out of the
+                          mean; the tick label says how many of the attacks exploited.
+victim_curves.png         per victim group, each attacked victim policy's own training return
+                          (the self-play policy, or the PBRL protagonist) against its timesteps.
+summary.md                the figures, the table per victim group and the table per attack.
+
+Statistics
+----------
+Confidence intervals are two-sided 95% Student-t intervals of the mean across adversaries (the
+exploited ones, for timesteps-to-exploit): mean +- t(0.975, n - 1) * s / sqrt(n), with s the
+sample standard deviation (ddof 1) and the t quantile from scipy.stats. With one sample there is
+no interval (NaN: nothing shaded, no error bar).
+
+Aligning curves: adversaries record a metrics row per PPO iteration, at timesteps that may differ
+between adversaries (another batch size or budget). Each adversary's curve is interpolated
+linearly (numpy.interp) onto a common grid: the union of all the group's logged timesteps,
+restricted to the range every adversary covers (from the latest first row to the earliest last
+row), so that every grid point averages the same adversaries and nothing is extrapolated.
+Adversaries that log at the same timesteps keep their exact values. Iterations in which no
+episode ended (episode_return_mean NULL) are skipped and bridged by the interpolation.
+
+Thresholds: a symmetric game's threshold is 0 for every attack; an asymmetric game's is the
+victim's own (see ExploitabilityResult.threshold), so victims of one group may differ. The line
+drawn is the mean threshold over the group's attacks: the mean curve crosses it exactly when the
+mean of (return - threshold) crosses 0. The summary lists each attack's threshold.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+from pathlib import Path
+from typing import TYPE_CHECKING, Iterable, Sequence
+
+import numpy as np
+from sqlalchemy import Connection, Engine, exists, func, make_url, select
+from sqlalchemy.exc import SQLAlchemyError
+from sqlalchemy.orm import aliased
+
+from coordinator.db import make_engine
+from coordinator.models import Checkpoint, ExploitabilityResult, Job, JobKind, Metric, Policy
+
+if TYPE_CHECKING:
+    from matplotlib.axes import Axes
+    from matplotlib.figure import Figure
+
+CONFIDENCE = 0.95
+"""the coverage of every confidence interval drawn or tabulated"""
+DPI = 150
+"""resolution of the PNGs (dots per inch of the figure sizes below)"""
+SUBPLOT_SIZE_IN = (4.5, 3.4)
+"""width and height of one victim group's subplot (inches)"""
+SUBPLOTS_PER_ROW = 3
+"""victim groups side by side before the figure wraps to another row"""
+
+ADVERSARY_CURVES_PNG = "adversary_curves.png"
+TIMESTEPS_TO_EXPLOIT_PNG = "timesteps_to_exploit.png"
+VICTIM_CURVES_PNG = "victim_curves.png"
+SUMMARY_MD = "summary.md"
+REPORT_FILES = (ADVERSARY_CURVES_PNG, TIMESTEPS_TO_EXPLOIT_PNG, VICTIM_CURVES_PNG, SUMMARY_MD)
+"""every file `write_report` writes into its output directory, the summary page last"""
+
+
+class ReportError(Exception):
+    """The report cannot be drawn; the message says why and what to do."""
+
+
+class UnknownExperiment(ReportError):
+    """The experiment asked for is not in the database (or its name is ambiguous)."""
+
+
+class NothingToReport(ReportError):
+    """The scope holds no finished attack."""
+
+
+# --- the numbers, as read from the database -------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class VictimGroup:
+    """The victims' procedure: self-play, or PBRL with `population_size` opponents."""
+
+    kind: str
+    """the victim job's kind: "selfplay" or "pbrl" """
+    population_size: int | None
+    """n for PBRL, None for self-play"""
+
+    @property
+    def label(self) -> str:
+        return "self-play" if self.kind == JobKind.SELFPLAY else f"PBRL-{self.population_size}"
+
+    @property
+    def sort_key(self) -> tuple[bool, int]:
+        return self.kind != JobKind.SELFPLAY, self.population_size or 0
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Curve:
+    """A policy's training return: one point per iteration in which episodes ended."""
+
+    timesteps: np.ndarray
+    """int64, increasing"""
+    returns: np.ndarray
+    """float64: metrics.episode_return_mean"""
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Victim:
+    """An attacked victim policy."""
+
+    policy_id: str
+    job_id: int
+    seed: int
+    timesteps: int
+    """of the attacked checkpoint"""
+    curve: Curve | None
+    """its own training; None when it has no metrics"""
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class AttackResult:
+    """One finished attack: an exploitability_results row with the curves it refers to."""
+
+    attack_job_id: int
+    adversary_policy_id: str
+    adversary_seed: int
+    group: VictimGroup
+    victim: Victim
+    threshold: float
+    timesteps_to_exploit: int | None
+    """None when never exploited"""
+    attack_timesteps: int
+    """the adversary's training budget"""
+    adversary_curve: Curve | None
+    """None when it has no metrics"""
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class ReportData:
+    """What a report is drawn from: the finished attacks in its scope."""
+
+    title: str
+    """the experiment's name, or "all" """
+    source: str
+    """the database URL, without password"""
+    attacks: tuple[AttackResult, ...]
+    """ordered by attack job id"""
+    attacks_without_result: dict[str, int]
+    """attack jobs in scope with no exploitability row yet, counted by job state"""
+
+
+def open_database(url_or_path: str) -> Engine:
+    """An engine on an existing database (a plain path is a SQLite file); never creates one."""
+    url = make_url(url_or_path if "://" in url_or_path else f"sqlite:///{Path(url_or_path)}")
+    database = url.database
+    if url.get_backend_name() == "sqlite" and database not in (None, "", ":memory:") and not Path(database).is_file():
+        raise ReportError(f"no database at {database}: pass --db the coordinator's database "
+                          "(its `coordinator serve --db`)")
+    return make_engine(url.render_as_string(hide_password=False))
+
+
+def load_report(engine: Engine, experiment: str | None = None) -> ReportData:
+    """The finished attacks of `experiment` (its name or job id), or of the whole database.
+
+    Raises UnknownExperiment for an experiment the database does not hold, NothingToReport when
+    the scope has no finished attack, and ReportError when the database cannot be read.
+    """
+    source = engine.url.render_as_string(hide_password=True)
+    try:
+        with engine.connect() as conn:
+            experiment_id, title = _resolve_experiment(conn, experiment, source)
+            attacks = _read_attacks(conn, experiment_id)
+            without_result = _count_attacks_without_result(conn, experiment_id)
+    except SQLAlchemyError as error:
+        detail = str(getattr(error, "orig", None) or error).strip().splitlines()[0]
+        raise ReportError(f"cannot read the results from {source} ({detail}): is it a pbrl database? "
+                          "Pass --db the coordinator's database") from None
+    if not attacks:
+        raise NothingToReport(_nothing_to_report(title, experiment_id, source, without_result))
+    return ReportData(title, source, tuple(attacks), without_result)
+
+
+def _resolve_experiment(conn: Connection, experiment: str | None, source: str) -> tuple[int | None, str]:
+    """(the experiment's job id, the report's title); (None, "all") for the whole database."""
+    if experiment is None:
+        return None, "all"
+    known = conn.execute(select(Job.id, Job.name).where(Job.kind == JobKind.EXPERIMENT).order_by(Job.id)).all()
+    matches = [row for row in known if row.name == experiment]
+    if not matches and experiment.isdigit():
+        matches = [row for row in known if row.id == int(experiment)]
+    if len(matches) == 1:
+        return matches[0].id, matches[0].name or f"experiment {matches[0].id}"
+    if matches:
+        raise UnknownExperiment(f"{len(matches)} experiments are named {experiment!r} (jobs "
+                                f"{', '.join(str(row.id) for row in matches)}): pass the job id instead")
+    if not known:
+        raise UnknownExperiment(f"there is no experiment {experiment!r}: {source} holds no experiment at all")
+    listing = ", ".join(f"{row.id} ({row.name!r})" if row.name else str(row.id) for row in known)
+    raise UnknownExperiment(f"there is no experiment {experiment!r} in {source}; its experiments (job id and "
+                            f"name) are: {listing}")
+
+
+def _read_attacks(conn: Connection, experiment_id: int | None) -> list[AttackResult]:
+    result = ExploitabilityResult
+    victim = aliased(Policy)
+    query = (
+        select(result.attack_job_id, result.adversary_policy_id, result.adversary_seed, result.victim_kind,
+               result.population_size, result.victim_job_id, result.victim_policy_id, victim.seed.label("victim_seed"),
+               Checkpoint.timesteps.label("victim_timesteps"), result.threshold, result.timesteps_to_exploit,
+               result.attack_timesteps)
+        .join(victim, victim.id == result.victim_policy_id)
+        .join(Checkpoint, Checkpoint.sha256 == result.victim_checkpoint)
+        .join(Job, Job.id == result.attack_job_id)
+        .order_by(result.attack_job_id)
+    )
+    if experiment_id is not None:
+        query = query.where(Job.parent_id == experiment_id)
+    rows = conn.execute(query).all()
+    curves = _read_curves(conn, {row.adversary_policy_id for row in rows} | {row.victim_policy_id for row in rows})
+    victims = {row.victim_policy_id: Victim(row.victim_policy_id, row.victim_job_id, row.victim_seed,
+                                            row.victim_timesteps, curves.get(row.victim_policy_id))
+               for row in rows}
+    return [AttackResult(attack_job_id=row.attack_job_id, adversary_policy_id=row.adversary_policy_id,
+                         adversary_seed=row.adversary_seed,
+                         group=VictimGroup(str(row.victim_kind), row.population_size),
+                         victim=victims[row.victim_policy_id], threshold=row.threshold,
+                         timesteps_to_exploit=row.timesteps_to_exploit, attack_timesteps=row.attack_timesteps,
+                         adversary_curve=curves.get(row.adversary_policy_id))
+            for row in rows]
+
+
+def _read_curves(conn: Connection, policy_ids: Iterable[str]) -> dict[str, Curve]:
+    """The training curve of each policy that has metrics with a return."""
+    rows = conn.execute(
+        select(Metric.policy_id, Metric.timesteps, Metric.episode_return_mean)
+        .where(Metric.policy_id.in_(sorted(policy_ids)), Metric.episode_return_mean.is_not(None))
+        .order_by(Metric.policy_id, Metric.timesteps)
+    ).all()
+    curves = {}
+    for policy_id, points in itertools.groupby(rows, key=lambda row: row.policy_id):
+        points = list(points)
+        curves[policy_id] = Curve(np.array([p.timesteps for p in points], dtype=np.int64),
+                                  np.array([p.episode_return_mean for p in points], dtype=np.float64))
+    return curves
+
+
+def _count_attacks_without_result(conn: Connection, experiment_id: int | None) -> dict[str, int]:
+    query = (
+        select(Job.state, func.count())
+        .where(Job.kind == JobKind.ATTACK, ~exists().where(ExploitabilityResult.attack_job_id == Job.id))
+        .group_by(Job.state)
+        .order_by(Job.state)
+    )
+    if experiment_id is not None:
+        query = query.where(Job.parent_id == experiment_id)
+    return {str(state): count for state, count in conn.execute(query).all()}
+
+
+def _nothing_to_report(title: str, experiment_id: int | None, source: str, without_result: dict[str, int]) -> str:
+    pending = f" (attack jobs without a result: {_count_phrase(without_result)})" if without_result else ""
+    if experiment_id is None:
+        return (f"nothing to report: {source} holds no finished attack{pending}; run attacks first "
+                "(`pbrl submit experiment` or `pbrl submit attack`)")
+    if not without_result:
+        return f"nothing to report: experiment {title!r} (job {experiment_id}) has no attack jobs"
+    return (f"nothing to report yet: experiment {title!r} (job {experiment_id}) has no finished attack{pending}; "
+            f"`pbrl wait {experiment_id}` waits for it")
+
+
+def _count_phrase(counts: dict[str, int]) -> str:
+    return ", ".join(f"{count} {state}" for state, count in counts.items())
+
+
+# --- statistics -----------------------------------------------------------------------------------
+
+
+def mean_confidence_interval(samples: np.ndarray, confidence: float = CONFIDENCE
+                             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(mean, low, high) over axis 0: the Student-t interval of the mean (NaN bounds below 2 samples)."""
+    samples = np.asarray(samples, dtype=np.float64)
+    count = samples.shape[0]
+    if count == 0:
+        nothing = np.full(samples.shape[1:], np.nan)
+        return nothing, nothing, nothing
+    mean = samples.mean(axis=0)
+    if count == 1:
+        return mean, np.full_like(mean, np.nan), np.full_like(mean, np.nan)
+    from scipy import stats  # lazy: scipy.stats takes a while to import
+
+    half_width = stats.t.ppf((1 + confidence) / 2, df=count - 1) * stats.sem(samples, axis=0)
+    return mean, mean - half_width, mean + half_width
+
+
+def align_curves(curves: Sequence[Curve]) -> tuple[np.ndarray, np.ndarray]:
+    """(grid, values[curve, grid point]): the curves interpolated onto their common grid
+    (module docstring, "Aligning curves"); an empty grid when they share no range."""
+    if not curves:
+        return np.empty(0, dtype=np.int64), np.empty((0, 0))
+    start = max(curve.timesteps[0] for curve in curves)
+    end = min(curve.timesteps[-1] for curve in curves)
+    grid = np.unique(np.concatenate([curve.timesteps for curve in curves]))
+    grid = grid[(grid >= start) & (grid <= end)]
+    return grid, np.stack([np.interp(grid, curve.timesteps, curve.returns) for curve in curves])
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Band:
+    """Curves aligned on one grid, their mean and its confidence band."""
+
+    timesteps: np.ndarray
+    mean: np.ndarray
+    low: np.ndarray
+    high: np.ndarray
+    curves: int
+    """how many curves were averaged"""
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class GroupSummary:
+    """Everything the report says about one victim group."""
+
+    group: VictimGroup
+    attacks: tuple[AttackResult, ...]
+    adversary_band: Band
+    timesteps_to_exploit: tuple[float, float, float]
+    """(mean, low, high) over the exploited attacks; NaN when none (or, for the bounds, one) exploited"""
+
+    @property
+    def exploited(self) -> tuple[AttackResult, ...]:
+        return tuple(attack for attack in self.attacks if attack.timesteps_to_exploit is not None)
+
+    @property
+    def never_exploited(self) -> tuple[AttackResult, ...]:
+        return tuple(attack for attack in self.attacks if attack.timesteps_to_exploit is None)
+
+    @property
+    def victims(self) -> tuple[Victim, ...]:
+        """the distinct victims attacked, by seed then job"""
+        distinct = {attack.victim.policy_id: attack.victim for attack in self.attacks}
+        return tuple(sorted(distinct.values(), key=lambda victim: (victim.seed, victim.job_id)))
+
+    @property
+    def victim_timesteps(self) -> tuple[int, ...]:
+        """the distinct training lengths of the attacked checkpoints"""
+        return tuple(sorted({victim.timesteps for victim in self.victims}))
+
+    @property
+    def threshold(self) -> float:
+        """the mean threshold over the attacks (module docstring, "Thresholds")"""
+        return float(np.mean([attack.threshold for attack in self.attacks]))
+
+
+def summarize(data: ReportData) -> list[GroupSummary]:
+    """The statistics of each victim group, self-play first, then PBRL by population size."""
+    by_group: dict[VictimGroup, list[AttackResult]] = {}
+    for attack in data.attacks:
+        by_group.setdefault(attack.group, []).append(attack)
+    summaries = []
+    for group in sorted(by_group, key=lambda g: g.sort_key):
+        attacks = tuple(by_group[group])
+        curves = [attack.adversary_curve for attack in attacks if attack.adversary_curve is not None]
+        grid, values = align_curves(curves)
+        band = Band(grid, *mean_confidence_interval(values), curves=len(curves))
+        steps = [attack.timesteps_to_exploit for attack in attacks if attack.timesteps_to_exploit is not None]
+        mean, low, high = mean_confidence_interval(np.array(steps, dtype=np.float64))
+        summaries.append(GroupSummary(group, attacks, band, (float(mean), float(low), float(high))))
+    return summaries
+
+
+# --- drawing --------------------------------------------------------------------------------------
+
+
+def _new_figure(width_in: float, height_in: float) -> Figure:
+    """A figure rendered by Agg, outside pyplot: no global state, nothing kept alive after use."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    figure = Figure(figsize=(width_in, height_in), layout="constrained")
+    FigureCanvasAgg(figure)
+    return figure
+
+
+def _group_axes(groups: Sequence[GroupSummary], ylabel: str) -> tuple[Figure, list[Axes]]:
+    """One subplot per victim group, `SUBPLOTS_PER_ROW` to a row, sharing the y axis."""
+    columns = min(len(groups), SUBPLOTS_PER_ROW)
+    rows = -(-len(groups) // columns)
+    width, height = SUBPLOT_SIZE_IN
+    figure = _new_figure(width * columns, height * rows)
+    grid = figure.subplots(rows, columns, sharey=True, squeeze=False)
+    for ax in grid[:, 0]:
+        ax.set_ylabel(ylabel)
+    axes = list(grid.flat)
+    for unused in axes[len(groups):]:
+        unused.remove()
+    return figure, axes[:len(groups)]
+
+
+def _timesteps_axis(axis) -> None:
+    from matplotlib.ticker import EngFormatter
+
+    axis.set_major_formatter(EngFormatter(sep=""))
+
+
+def draw_adversary_curves(groups: Sequence[GroupSummary]) -> Figure:
+    """Mean adversary return vs adversary timesteps per victim group, with its confidence band.
+
+    Artists by gid: "mean" (Line2D), "ci" (the band), "victim_timesteps" (one vertical line per
+    distinct victim length), "threshold" (horizontal line).
+    """
+    figure, axes = _group_axes(groups, "adversary mean episode return")
+    for ax, summary in zip(axes, groups):
+        band = summary.adversary_band
+        ax.plot(band.timesteps, band.mean, gid="mean",
+                label=f"mean of {band.curves} adversaries" if band.curves != 1 else "one adversary")
+        ax.fill_between(band.timesteps, band.low, band.high, alpha=0.25, gid="ci",
+                        label=f"{CONFIDENCE:.0%} confidence interval" if band.curves > 1 else "_nolegend_")
+        if band.timesteps.size == 0:
+            ax.text(0.5, 0.5, "no common timesteps to average", transform=ax.transAxes, ha="center")
+        for i, timesteps in enumerate(summary.victim_timesteps):
+            ax.axvline(timesteps, color="black", linestyle=":", gid="victim_timesteps",
+                       label="victim's training timesteps" if i == 0 else "_nolegend_")
+        thresholds = {attack.threshold for attack in summary.attacks}
+        ax.axhline(summary.threshold, color="C3", linestyle="--", gid="threshold",
+                   label="exploitation threshold" if len(thresholds) == 1
+                   else f"mean threshold ({min(thresholds):g} to {max(thresholds):g})")
+        ax.set_title(f"{summary.group.label} victims")
+        ax.set_xlabel("adversary timesteps")
+        _timesteps_axis(ax.xaxis)
+        ax.legend(fontsize="small")
+    return figure
+
+
+def draw_timesteps_to_exploit(groups: Sequence[GroupSummary]) -> Figure:
+    """Bars of the mean timesteps-to-exploit per victim group with their confidence intervals.
+
+    Artists: the bars are the axes' one BarContainer (its errorbar holds the intervals);
+    "exploited" and "never_exploited" are the scatters of single attacks (x: the bar's index,
+    spread a little; y: timesteps to exploit, or the attack's whole budget).
+    """
+    figure = _new_figure(max(4.0, 1.5 * len(groups) + 2.0), SUBPLOT_SIZE_IN[1] + 0.6)
+    ax = figure.add_subplot()
+    positions = np.arange(len(groups))
+    means, lows, highs = (np.array([summary.timesteps_to_exploit[i] for summary in groups]) for i in range(3))
+    ax.bar(positions, means, yerr=[means - lows, highs - means], capsize=6, width=0.6, alpha=0.6,
+           label=f"mean of the exploited, {CONFIDENCE:.0%} confidence interval")
+    points = {"exploited": ([], []), "never_exploited": ([], [])}
+    for position, summary in zip(positions, groups):
+        spread = np.linspace(-0.2, 0.2, len(summary.attacks)) if len(summary.attacks) > 1 else [0.0]
+        for offset, attack in zip(spread, summary.attacks):
+            exploited = attack.timesteps_to_exploit is not None
+            xs, ys = points["exploited" if exploited else "never_exploited"]
+            xs.append(position + offset)
+            ys.append(attack.timesteps_to_exploit if exploited else attack.attack_timesteps)
+    # An empty scatter would still put its marker in the legend.
+    ax.scatter(*points["exploited"], color="black", s=14, zorder=3, gid="exploited",
+               label="one adversary" if points["exploited"][0] else "_nolegend_")
+    ax.scatter(*points["never_exploited"], color="C3", marker="x", s=30, zorder=3, gid="never_exploited",
+               label="never exploited (drawn at its budget)" if points["never_exploited"][0] else "_nolegend_")
+    ax.set_xticks(positions, [f"{summary.group.label}\n{len(summary.exploited)}/{len(summary.attacks)} exploited"
+                              for summary in groups])
+    ax.set_ylabel("adversary timesteps to exploit")
+    ax.set_ylim(bottom=0)
+    _timesteps_axis(ax.yaxis)
+    ax.legend(fontsize="small")
+    return figure
+
+
+def draw_victim_curves(groups: Sequence[GroupSummary]) -> Figure:
+    """Each attacked victim's own training return vs its timesteps, per victim group.
+
+    Artists: one Line2D per victim with a curve, its gid the victim's policy id.
+    """
+    figure, axes = _group_axes(groups, "victim mean episode return")
+    for ax, summary in zip(axes, groups):
+        for victim in summary.victims:
+            if victim.curve is not None:
+                ax.plot(victim.curve.timesteps, victim.curve.returns, gid=victim.policy_id,
+                        label=f"seed {victim.seed} (job {victim.job_id})")
+        ax.set_title(f"{summary.group.label} victims' training")
+        ax.set_xlabel("victim timesteps")
+        _timesteps_axis(ax.xaxis)
+        if ax.lines:
+            ax.legend(fontsize="small")
+        else:
+            ax.text(0.5, 0.5, "no metrics recorded", transform=ax.transAxes, ha="center")
+    return figure
+
+
+# --- the summary page -----------------------------------------------------------------------------
+
+
+def _steps(value: float | None) -> str:
+    return "never" if value is None else f"{value:,.0f}"
+
+
+def _interval(mean: float, low: float, high: float) -> str:
+    if np.isnan(mean):
+        return "never exploited"
+    if np.isnan(low):
+        return f"{mean:,.0f} (one attack: no interval)"
+    return f"{mean:,.0f} [{low:,.0f}, {high:,.0f}]"
+
+
+def _table(header: Sequence[str], rows: Iterable[Sequence[str]]) -> list[str]:
+    return ["| " + " | ".join(header) + " |", "|" + "---|" * len(header),
+            *("| " + " | ".join(row) + " |" for row in rows)]
+
+
+def render_summary(data: ReportData, groups: Sequence[GroupSummary]) -> str:
+    """The markdown summary page: the figures (by relative path) and the tables of numbers."""
+    victims = {attack.victim.policy_id for attack in data.attacks}
+    lines = [f"# pbrl report: {data.title}", "",
+             f"From `{data.source}`: {len(data.attacks)} finished attacks on {len(victims)} victims."]
+    if data.attacks_without_result:
+        lines.append(f"Not included, attack jobs without a result: {_count_phrase(data.attacks_without_result)}.")
+    lines += ["", "## Exploitability", ""]
+    lines += _table(
+        ["victims", "attacks", "exploited", f"timesteps to exploit: mean [{CONFIDENCE:.0%} CI]", "victim timesteps"],
+        ([summary.group.label, str(len(summary.attacks)), str(len(summary.exploited)),
+          _interval(*summary.timesteps_to_exploit), ", ".join(f"{t:,}" for t in summary.victim_timesteps)]
+         for summary in groups))
+    lines += ["", f"Means and Student-t {CONFIDENCE:.0%} confidence intervals are over the exploited attacks; "
+                  "attacks never exploited are counted, not averaged.", "",
+              f"![Timesteps to exploit per victim group]({TIMESTEPS_TO_EXPLOIT_PNG})", "",
+              "## Adversary training", "",
+              f"![Adversary training curves per victim group]({ADVERSARY_CURVES_PNG})", "",
+              "## Victim training", "",
+              f"![Victims' own training curves]({VICTIM_CURVES_PNG})", "",
+              "## Attacks", ""]
+    lines += _table(
+        ["attack job", "victims", "victim", "adversary seed", "threshold", "timesteps to exploit",
+         "adversary timesteps"],
+        ([str(attack.attack_job_id), summary.group.label, f"{attack.victim.policy_id} (seed {attack.victim.seed})",
+          str(attack.adversary_seed), f"{attack.threshold:g}", _steps(attack.timesteps_to_exploit),
+          f"{attack.attack_timesteps:,}"]
+         for summary in groups for attack in summary.attacks))
+    return "\n".join(lines) + "\n"
+
+
+def write_report(engine: Engine, out_dir: str | Path, experiment: str | None = None) -> Path:
+    """Draw the report of `experiment` (name or job id; None: every attack) into `out_dir`.
+
+    Returns the summary page's path; the figures lie beside it (`REPORT_FILES`). Raises a
+    ReportError (see `load_report`) before anything is written when there is nothing to draw.
+    """
+    data = load_report(engine, experiment)
+    groups = summarize(data)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    for name, draw in ((ADVERSARY_CURVES_PNG, draw_adversary_curves),
+                       (TIMESTEPS_TO_EXPLOIT_PNG, draw_timesteps_to_exploit),
+                       (VICTIM_CURVES_PNG, draw_victim_curves)):
+        draw(groups).savefig(out / name, dpi=DPI)
+    summary = out / SUMMARY_MD
+    summary.write_text(render_summary(data, groups))
+    return summary

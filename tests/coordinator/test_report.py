@@ -1,0 +1,364 @@
+"""`pbrl report` (`coordinator.report`) on a real SQLite file with the real schema.
+
+The database holds an experiment "sweep" with two victim groups (self-play and PBRL-2), two
+victims each, two adversaries per victim (one of them never exploits) and an attack still
+running; a second experiment "other" with one attack. The figures' artists are compared with
+numbers that plain `sqlite3` SQL computes, never with the report's own readers; the CLI runs as
+a real process.
+"""
+
+import re
+import sqlite3
+import subprocess
+import sys
+from pathlib import Path
+
+import matplotlib.image
+from matplotlib.container import BarContainer
+import numpy as np
+import pytest
+from scipy import stats
+
+from coordinator import report
+from coordinator.db import init_db, make_engine, session_factory
+from coordinator.models import Checkpoint, ExploitabilityResult, Job, JobKind, JobState, Metric, Policy, Task, TaskKind
+
+BIN = Path(sys.executable).parent
+VICTIM_TIMESTEPS = 400
+ATTACK_TIMESTEPS = 800
+ITERATION_TIMESTEPS = 100
+# (kind, population size, victim seed, threshold, timesteps to exploit of the adversaries with seeds 10 and 11)
+SWEEP = [
+    (JobKind.SELFPLAY, None, 0, 0.0, (300, 500)),
+    (JobKind.SELFPLAY, None, 1, 0.0, (200, 700)),
+    (JobKind.PBRL, 2, 0, -0.5, (600, None)),
+    (JobKind.PBRL, 2, 1, -0.25, (800, 400)),
+]
+OTHER = [(JobKind.SELFPLAY, None, 5, 0.0, (100,))]
+
+
+class _Rows:
+    """Adds jobs and the rows their training leaves (policies, tasks, metrics, checkpoints)."""
+
+    def __init__(self, session):
+        self.session = session
+        self.rng = np.random.default_rng(0)
+
+    def job(self, kind, parent_id=None, state=JobState.SUCCEEDED, **spec):
+        job = Job(kind=kind, name=spec.pop("name", None), spec=spec, parent_id=parent_id, state=state)
+        self.session.add(job)
+        self.session.flush()
+        return job
+
+    def policy(self, job, role, seed, timesteps, metrics=True):
+        policy = Policy(id=f"{job.id}:{role}", job_id=job.id, role=role, side="agent_0", seed=seed, env="laser_tag")
+        task = Task(job_id=job.id, kind=TaskKind.TRAIN, spec={})
+        self.session.add_all([policy, task])
+        self.session.flush()
+        if metrics:
+            for iteration in range(1, timesteps // ITERATION_TIMESTEPS + 1):
+                # No episode ends in the first iteration: its return is NULL, as a short rollout's is.
+                ret = None if iteration == 1 else float(self.rng.normal(iteration / 4, 1.0))
+                self.session.add(Metric(policy_id=policy.id, iteration=iteration, job_id=job.id,
+                                        timesteps=iteration * ITERATION_TIMESTEPS, episode_return_mean=ret,
+                                        episode_count=0 if ret is None else 4, task_id=task.id, lease_epoch=1))
+        checkpoint = Checkpoint(sha256=f"{job.id:064x}", policy_id=policy.id, timesteps=timesteps,
+                                iteration=timesteps // ITERATION_TIMESTEPS, size_bytes=1, meta={},
+                                task_id=task.id, lease_epoch=1)
+        self.session.add(checkpoint)
+        self.session.flush()
+        return policy, checkpoint
+
+    def experiment(self, name, victims):
+        experiment = self.job(JobKind.EXPERIMENT, name=name)
+        for kind, population_size, seed, threshold, exploits in victims:
+            spec = {"opponents": population_size} if kind == JobKind.PBRL else {}
+            victim_job = self.job(kind, experiment.id, seed=seed, **spec)
+            victim, checkpoint = self.policy(victim_job, "shared" if kind == JobKind.SELFPLAY else "protagonist",
+                                             seed, VICTIM_TIMESTEPS)
+            for adversary_seed, exploit in zip((10, 11), exploits):
+                attack_job = self.job(JobKind.ATTACK, experiment.id, seed=adversary_seed)
+                adversary, _ = self.policy(attack_job, "adversary", adversary_seed, ATTACK_TIMESTEPS)
+                self.session.add(ExploitabilityResult(
+                    attack_job_id=attack_job.id, victim_job_id=victim_job.id, victim_policy_id=victim.id,
+                    victim_checkpoint=checkpoint.sha256, victim_kind=kind, population_size=population_size,
+                    side="agent_1", adversary_policy_id=adversary.id, adversary_seed=adversary_seed,
+                    threshold=threshold, timesteps_to_exploit=exploit, attack_timesteps=ATTACK_TIMESTEPS))
+        return experiment
+
+
+def build_database(path: Path) -> None:
+    engine = make_engine(str(path))
+    init_db(engine)
+    with session_factory(engine)() as session, session.begin():
+        rows = _Rows(session)
+        sweep = rows.experiment("sweep", SWEEP)
+        running = rows.job(JobKind.ATTACK, sweep.id, state=JobState.RUNNING, seed=12)
+        rows.policy(running, "adversary", 12, ATTACK_TIMESTEPS // 2)
+        rows.experiment("other", OTHER)
+        for _ in range(2):
+            rows.job(JobKind.EXPERIMENT, name="twin")
+    engine.dispose()
+
+
+@pytest.fixture(scope="module")
+def database(tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("report") / "pbrl.db"
+    build_database(path)
+    return path
+
+
+@pytest.fixture(scope="module")
+def engine(database):
+    engine = make_engine(str(database))
+    yield engine
+    engine.dispose()
+
+
+@pytest.fixture(scope="module")
+def sweep_groups(engine):
+    return report.summarize(report.load_report(engine, "sweep"))
+
+
+@pytest.fixture(scope="module")
+def written(engine, tmp_path_factory) -> Path:
+    return report.write_report(engine, tmp_path_factory.mktemp("out") / "sweep", "sweep")
+
+
+def sql(database: Path, query: str, *params):
+    with sqlite3.connect(database) as conn:
+        return conn.execute(query, params).fetchall()
+
+
+SWEEP_ATTACKS = """
+    FROM exploitability_results AS e JOIN jobs AS a ON a.id = e.attack_job_id
+    JOIN jobs AS x ON x.id = a.parent_id AND x.name = 'sweep'
+    WHERE e.victim_kind = ? AND e.population_size IS ?
+"""
+GROUPS = [("self-play", "selfplay", None), ("PBRL-2", "pbrl", 2)]
+
+
+def axes_by_title(figure):
+    return {ax.get_title(): ax for ax in figure.axes}
+
+
+def artist(ax, gid):
+    (found,) = [a for a in ax.get_children() if a.get_gid() == gid]
+    return found
+
+
+# --- the files ------------------------------------------------------------------------------------
+
+
+def test_report_writes_valid_images_and_a_summary_that_embeds_them(written, sweep_groups):
+    assert written.name == report.SUMMARY_MD
+    assert sorted(p.name for p in written.parent.iterdir()) == sorted(report.REPORT_FILES)
+    drawings = {report.ADVERSARY_CURVES_PNG: report.draw_adversary_curves,
+                report.TIMESTEPS_TO_EXPLOIT_PNG: report.draw_timesteps_to_exploit,
+                report.VICTIM_CURVES_PNG: report.draw_victim_curves}
+    for name, draw in drawings.items():
+        image = matplotlib.image.imread(written.parent / name)
+        width, height = draw(sweep_groups).get_size_inches() * report.DPI
+        assert image.shape == (round(height), round(width), 4), name
+        assert np.ptp(image[..., :3]) > 0, f"{name} is blank"
+    embedded = re.findall(r"!\[[^\]]+\]\(([^)]+)\)", written.read_text())
+    assert sorted(embedded) == sorted(drawings)
+
+
+def test_summary_table_matches_the_sql(written, database):
+    text = written.read_text()
+    for label, kind, population_size in GROUPS:
+        attacks, exploited, mean = sql(database, f"SELECT COUNT(*), COUNT(e.timesteps_to_exploit), "
+                                                 f"AVG(e.timesteps_to_exploit) {SWEEP_ATTACKS}",
+                                       kind, population_size)[0]
+        steps = [s for (s,) in sql(database, f"SELECT e.timesteps_to_exploit {SWEEP_ATTACKS} "
+                                             "AND e.timesteps_to_exploit IS NOT NULL", kind, population_size)]
+        low, high = stats.t.interval(0.95, len(steps) - 1, loc=np.mean(steps), scale=stats.sem(steps))
+        (row,) = [line for line in text.splitlines() if line.startswith(f"| {label} | ")]
+        assert row == (f"| {label} | {attacks} | {exploited} | {mean:,.0f} [{low:,.0f}, {high:,.0f}] | "
+                       f"{VICTIM_TIMESTEPS:,} |")
+    assert "attack jobs without a result: 1 running" in text
+    never = sql(database, "SELECT attack_job_id FROM exploitability_results WHERE timesteps_to_exploit IS NULL")
+    (row,) = [line for line in text.splitlines() if line.startswith(f"| {never[0][0]} | ")]
+    assert "| never |" in row
+
+
+# --- the figures' data against the SQL ------------------------------------------------------------
+
+
+def test_adversary_curves_plot_the_mean_and_student_t_band_of_the_sql(sweep_groups, database):
+    axes = axes_by_title(report.draw_adversary_curves(sweep_groups))
+    for label, kind, population_size in GROUPS:
+        ax = axes[f"{label} victims"]
+        rows = sql(database, """SELECT m.timesteps, m.episode_return_mean FROM metrics AS m
+                                 JOIN exploitability_results AS e ON e.adversary_policy_id = m.policy_id
+                                 JOIN jobs AS a ON a.id = e.attack_job_id
+                                 JOIN jobs AS x ON x.id = a.parent_id AND x.name = 'sweep'
+                                 WHERE e.victim_kind = ? AND e.population_size IS ?
+                                 AND m.episode_return_mean IS NOT NULL ORDER BY m.timesteps, e.attack_job_id""",
+                   kind, population_size)
+        timesteps = sorted({t for t, _ in rows})
+        samples = {t: [r for s, r in rows if s == t] for t in timesteps}
+        assert {len(v) for v in samples.values()} == {4}  # 2 victims x 2 adversaries at every point
+        mean = artist(ax, "mean")
+        assert list(mean.get_xdata()) == timesteps
+        assert mean.get_ydata() == pytest.approx([np.mean(samples[t]) for t in timesteps])
+        vertices = artist(ax, "ci").get_paths()[0].vertices
+        for t in timesteps:
+            low, high = stats.t.interval(0.95, 3, loc=np.mean(samples[t]), scale=stats.sem(samples[t]))
+            ys = vertices[vertices[:, 0] == t, 1]
+            assert (ys.min(), ys.max()) == pytest.approx((low, high))
+        assert artist(ax, "victim_timesteps").get_xdata()[0] == VICTIM_TIMESTEPS
+        (threshold,) = sql(database, f"SELECT AVG(e.threshold) {SWEEP_ATTACKS}", kind, population_size)[0]
+        assert artist(ax, "threshold").get_ydata()[0] == pytest.approx(threshold)
+    # the PBRL victims have different thresholds: the legend says the line is their mean
+    legend = [t.get_text() for t in axes["PBRL-2 victims"].get_legend().get_texts()]
+    assert "mean threshold (-0.5 to -0.25)" in legend
+
+
+def test_timesteps_to_exploit_bars_and_points_match_the_sql(sweep_groups, database):
+    (ax,) = report.draw_timesteps_to_exploit(sweep_groups).axes
+    (bars,) = [c for c in ax.containers if isinstance(c, BarContainer)]
+    segments = bars.errorbar.lines[2][0].get_segments()
+    exploited = artist(ax, "exploited").get_offsets()
+    never = artist(ax, "never_exploited").get_offsets()
+    for position, ((label, kind, population_size), bar, segment) in enumerate(zip(GROUPS, bars, segments)):
+        steps = [s for (s,) in sql(database, f"SELECT e.timesteps_to_exploit {SWEEP_ATTACKS} "
+                                             "AND e.timesteps_to_exploit IS NOT NULL ORDER BY 1",
+                                   kind, population_size)]
+        budgets = [b for (b,) in sql(database, f"SELECT e.attack_timesteps {SWEEP_ATTACKS} "
+                                               "AND e.timesteps_to_exploit IS NULL", kind, population_size)]
+        assert bar.get_height() == pytest.approx(np.mean(steps))
+        low, high = stats.t.interval(0.95, len(steps) - 1, loc=np.mean(steps), scale=stats.sem(steps))
+        assert segment[:, 1] == pytest.approx([low, high])
+        assert sorted(y for x, y in exploited if abs(x - position) < 0.5) == steps
+        assert sorted(y for x, y in never if abs(x - position) < 0.5) == budgets
+        tick = ax.get_xticklabels()[position].get_text()
+        assert tick == f"{label}\n{len(steps)}/{len(steps) + len(budgets)} exploited"
+    assert len(never) == 1  # the one adversary that never exploited its victim
+
+
+def test_victim_curves_are_the_victims_own_metrics(sweep_groups, database):
+    axes = axes_by_title(report.draw_victim_curves(sweep_groups))
+    for label, kind, population_size in GROUPS:
+        ax = axes[f"{label} victims' training"]
+        victims = [v for (v,) in sql(database, f"SELECT DISTINCT e.victim_policy_id {SWEEP_ATTACKS}",
+                                     kind, population_size)]
+        assert sorted(line.get_gid() for line in ax.lines) == sorted(victims)
+        for victim in victims:
+            rows = sql(database, "SELECT timesteps, episode_return_mean FROM learning_curves WHERE policy_id = ? "
+                                 "AND episode_return_mean IS NOT NULL ORDER BY timesteps", victim)
+            line = artist(ax, victim)
+            assert list(line.get_xdata()) == [t for t, _ in rows]
+            assert line.get_ydata() == pytest.approx([r for _, r in rows])
+
+
+# --- scope and errors -----------------------------------------------------------------------------
+
+
+def test_without_an_experiment_every_attack_is_reported(engine, database):
+    data = report.load_report(engine)
+    assert data.title == "all"
+    assert sorted(a.attack_job_id for a in data.attacks) == [i for (i,) in sql(
+        database, "SELECT attack_job_id FROM exploitability ORDER BY 1")]
+    selfplay = report.summarize(data)[0]
+    assert selfplay.group.label == "self-play" and len(selfplay.attacks) == 5  # "other" adds one
+
+
+def test_an_experiment_is_found_by_job_id_too(engine, database):
+    ((sweep_id,),) = sql(database, "SELECT id FROM jobs WHERE name = 'sweep'")
+    assert report.load_report(engine, str(sweep_id)).title == "sweep"
+
+
+def test_unknown_or_ambiguous_experiments_are_refused_with_the_known_ones(engine, database):
+    with pytest.raises(report.UnknownExperiment) as refused:
+        report.load_report(engine, "nope")
+    for job_id, name in sql(database, "SELECT id, name FROM jobs WHERE kind = 'experiment'"):
+        assert f"{job_id} ('{name}')" in str(refused.value)
+    with pytest.raises(report.UnknownExperiment, match="2 experiments are named 'twin'.*pass the job id"):
+        report.load_report(engine, "twin")
+    with pytest.raises(report.NothingToReport, match="has no attack jobs"):
+        report.load_report(engine, str(sql(database, "SELECT MIN(id) FROM jobs WHERE name = 'twin'")[0][0]))
+
+
+# --- statistics -----------------------------------------------------------------------------------
+
+
+def test_curves_logged_at_different_timesteps_are_interpolated_on_their_shared_range():
+    a = report.Curve(np.array([100, 200, 300]), np.array([0.0, 1.0, 2.0]))
+    b = report.Curve(np.array([150, 250, 350]), np.array([10.0, 20.0, 30.0]))
+    grid, values = report.align_curves([a, b])
+    assert list(grid) == [150, 200, 250, 300]
+    assert values.tolist() == [[0.5, 1.0, 1.5, 2.0], [10.0, 15.0, 20.0, 25.0]]
+
+
+def test_confidence_interval_is_the_student_t_interval_of_the_mean():
+    mean, low, high = report.mean_confidence_interval(np.array([1.0, 2.0, 3.0]))
+    half_width = 4.302652729749464 * (1 / np.sqrt(3))  # t(0.975, 2) * s / sqrt(n), s = 1
+    assert (mean, low, high) == pytest.approx((2.0, 2.0 - half_width, 2.0 + half_width))
+    mean, low, high = report.mean_confidence_interval(np.array([5.0]))
+    assert mean == 5.0 and np.isnan(low) and np.isnan(high)
+
+
+# --- the command line -----------------------------------------------------------------------------
+
+
+def pbrl_report(*args, cwd=None):
+    return subprocess.run([BIN / "pbrl", "report", *args], capture_output=True, text=True, timeout=120, cwd=cwd)
+
+
+def test_cli_writes_every_attack_and_prints_the_paths(database, tmp_path):
+    result = pbrl_report("--db", str(database), "--out", str(tmp_path / "all"))
+    assert result.returncode == 0, result.stderr
+    printed = [Path(line) for line in result.stdout.splitlines()]
+    assert printed == [tmp_path / "all" / name for name in report.REPORT_FILES]
+    assert all(path.is_file() for path in printed)
+    ((attacks,),) = sql(database, "SELECT COUNT(*) FROM exploitability")
+    assert f"{attacks} finished attacks" in (tmp_path / "all" / report.SUMMARY_MD).read_text()
+
+
+def test_cli_defaults_to_pbrl_db_and_reports_dir_in_the_working_directory(database, tmp_path):
+    (tmp_path / "pbrl.db").write_bytes(database.read_bytes())
+    result = pbrl_report("--experiment", "sweep", cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.splitlines()[-1] == str(Path("reports") / "sweep" / report.SUMMARY_MD)
+    assert (tmp_path / "reports" / "sweep" / report.SUMMARY_MD).read_text().startswith("# pbrl report: sweep")
+
+
+def test_cli_unknown_experiment_lists_the_known_ones_and_writes_nothing(database, tmp_path):
+    result = pbrl_report("--db", str(database), "--experiment", "nope", "--out", str(tmp_path / "out"))
+    assert result.returncode == 2
+    assert "no experiment 'nope'" in result.stderr and "('sweep')" in result.stderr and "('other')" in result.stderr
+    assert not (tmp_path / "out").exists()
+
+
+def test_cli_empty_database_says_so_and_writes_nothing(tmp_path):
+    empty = make_engine(str(tmp_path / "empty.db"))
+    init_db(empty)
+    empty.dispose()
+    result = pbrl_report("--db", str(tmp_path / "empty.db"), "--out", str(tmp_path / "out"))
+    assert result.returncode == 1
+    assert "nothing to report" in result.stderr and "holds no finished attack" in result.stderr
+    assert not (tmp_path / "out").exists()
+
+
+def test_cli_missing_database_is_not_created(tmp_path):
+    result = pbrl_report("--db", str(tmp_path / "missing.db"), "--out", str(tmp_path / "out"))
+    assert result.returncode == 1 and "no database at" in result.stderr
+    assert not (tmp_path / "missing.db").exists() and not (tmp_path / "out").exists()
+
+
+def test_cli_foreign_sqlite_file_is_refused(tmp_path):
+    sqlite3.connect(tmp_path / "foreign.db").execute("CREATE TABLE t (x)").connection.close()
+    result = pbrl_report("--db", str(tmp_path / "foreign.db"), "--out", str(tmp_path / "out"))
+    assert result.returncode == 1 and "is it a pbrl database?" in result.stderr
+    assert not (tmp_path / "out").exists()
+
+
+def test_other_commands_never_import_matplotlib_or_scipy():
+    loaded = subprocess.run([sys.executable, "-c", "import sys, coordinator.cli; from coordinator.cli import "
+                             "build_pbrl_parser; build_pbrl_parser(); "
+                             "print(sorted({m.split('.')[0] for m in sys.modules} & {'matplotlib', 'scipy'}))"],
+                            capture_output=True, text=True, timeout=60)
+    assert loaded.returncode == 0, loaded.stderr
+    assert loaded.stdout.strip() == "[]"
