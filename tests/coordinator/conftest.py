@@ -1,13 +1,20 @@
-"""The database fixture of the coordinator tests: a real SQLite file, and a real PostgreSQL
-server too when PBRL_TEST_POSTGRES_URL is set."""
+"""The coordinator tests' fixtures: the database (a real SQLite file, and a real PostgreSQL server
+too when PBRL_TEST_POSTGRES_URL is set), and a real `coordinator serve` process."""
 
+import dataclasses
 import os
+import socket
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 from sqlalchemy import text
 
+from coordinator.client import CoordinatorClient, NoCoordinatorError
 from coordinator.db import init_db, make_engine
 from coordinator.models import VIEWS, Base
+from coordinator.protocol import Query, Reply
 
 POSTGRES_URL = os.environ.get("PBRL_TEST_POSTGRES_URL")
 
@@ -31,3 +38,39 @@ def engine(request, tmp_path):
     if request.param == "postgresql":
         _drop_all(engine)
     engine.dispose()
+
+
+@dataclasses.dataclass
+class Served:
+    address: str
+    process: subprocess.Popen
+    db: Path
+
+
+@pytest.fixture(scope="module")
+def served(tmp_path_factory):
+    """`coordinator serve --insecure` on a free loopback port, once it answers; it must exit
+    cleanly when terminated at the end of the module."""
+    tmp = tmp_path_factory.mktemp("coordinator")
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        address = f"tcp://127.0.0.1:{s.getsockname()[1]}"
+    # A file, not a pipe: a coordinator logging every rejected frame would fill an unread pipe and block.
+    log = tmp / "coordinator.log"
+    with open(log, "w") as out:
+        process = subprocess.Popen([Path(sys.executable).parent / "coordinator", "serve", "--db",
+                                    str(tmp / "pbrl.db"), "--store", str(tmp / "store"), "--bind", address,
+                                    "--insecure"], stdout=out, stderr=subprocess.STDOUT)
+    with CoordinatorClient(address) as client:
+        for _ in range(60):
+            try:
+                assert isinstance(client.request(Query("SELECT 1"), timeout_s=1.0), Reply)
+                break
+            except NoCoordinatorError:
+                assert process.poll() is None, log.read_text()
+        else:
+            pytest.fail("coordinator serve did not answer")
+    yield Served(address, process, tmp / "pbrl.db")
+    process.terminate()
+    process.wait(timeout=10)
+    assert process.returncode == 0, log.read_text()[-3000:]

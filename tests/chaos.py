@@ -1,0 +1,136 @@
+"""Chaos run, by hand: an experiment through the real service while workers are SIGKILLed every few
+seconds and the coordinator once; then an audit of every row.
+
+    .venv/bin/python tests/chaos.py [--workers 3] [--kill-every 4] [--seed 0] [--keep DIR]
+
+Starts a coordinator (heartbeat timeout 3 s) and N `worker join` processes on loopback, submits a
+small experiment (self-play and PBRL-2 victims x 2 seeds on simple_push_comm10, each attacked by 2
+adversary seeds: 12 jobs), and until it ends: every `--kill-every` seconds SIGKILLs a random worker
+with its task processes and starts a fresh one in its place; once, 20 to 40 s in, SIGKILLs
+the coordinator and restarts it on the same database and store.
+Prints kills survived, jobs completed, and rows lost or duplicated (the service's promise is 0):
+the same audit (`harness.audit_policy`) that the fault tests assert on.
+Exit code 0 only if the experiment succeeded with nothing lost or duplicated.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import random
+import sqlite3
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).parent / "integration"))
+from harness import audit_policy, free_port, service  # noqa: E402
+
+EVERY = 400
+VICTIM_TIMESTEPS = 2000
+ATTACK_TIMESTEPS = 2 * VICTIM_TIMESTEPS
+EXPERIMENT = ["experiment", "--env", "simple_push_comm10", "--checkpoint-every", str(EVERY)]
+
+
+def experiment_file(directory: Path) -> Path:
+    path = directory / "chaos.toml"
+    path.write_text(f'''kind = "experiment"
+name = "chaos"
+victim_timesteps = {VICTIM_TIMESTEPS}
+attack_timesteps = {ATTACK_TIMESTEPS}
+selfplay = true
+pbrl_opponents = [2]
+victim_seeds = [0, 1]
+adversary_seeds = [0, 1]
+victim_side = "aggressor"
+attack_side = "defender"
+''')
+    return path
+
+
+def audit(db: Path, experiment_id: int) -> dict:
+    with sqlite3.connect(db) as con:
+        jobs = con.execute("SELECT id, kind, state, timesteps_total FROM jobs WHERE parent_id = ?",
+                           (experiment_id,)).fetchall()
+        totals = {"jobs": len(jobs), "succeeded": sum(state == "succeeded" for _, _, state, _ in jobs),
+                  "lost": 0, "duplicated": 0, "checkpoint_errors": 0, "problems": []}
+        for job_id, kind, _, _ in jobs:
+            target = ATTACK_TIMESTEPS if kind == "attack" else VICTIM_TIMESTEPS
+            for (policy_id,) in con.execute("SELECT id FROM policies WHERE job_id = ?", (job_id,)).fetchall():
+                problems = audit_policy(con, policy_id, target, EVERY)
+                totals["lost"] += len(problems["lost"])
+                totals["duplicated"] += len(problems["duplicated"])
+                totals["checkpoint_errors"] += len(problems["checkpoints"])
+                if any(problems.values()):
+                    totals["problems"].append((policy_id, problems))
+        (state,) = con.execute("SELECT state FROM jobs WHERE id = ?", (experiment_id,)).fetchone()
+    totals["experiment"] = state
+    return totals
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--workers", type=int, default=3)
+    parser.add_argument("--kill-every", type=float, default=4.0, metavar="S")
+    parser.add_argument("--seed", type=int, default=0, help="of the choice of victims and moments")
+    parser.add_argument("--timeout", type=float, default=1800, metavar="S")
+    parser.add_argument("--keep", type=Path, help="run in this directory and keep it (logs, database)")
+    args = parser.parse_args()
+    rng = random.Random(args.seed)
+    tmp = args.keep or Path(tempfile.mkdtemp(prefix="pbrl-chaos-"))
+    tmp.mkdir(parents=True, exist_ok=True)
+    host = f"127.0.0.1:{free_port()}"
+    heartbeat = ["--heartbeat-timeout", "3"]
+    worker_kills = 0
+    coordinator_kills = 0
+    start = time.monotonic()
+    with service(tmp) as svc:
+        svc.coordinator(f"tcp://{host}", extra=heartbeat)
+        names = [f"w{i}" for i in range(args.workers)]
+        for name in names:
+            svc.worker(name, host)
+        experiment_id = svc.submit(host, *EXPERIMENT, "--file", str(experiment_file(tmp)))
+        print(f"chaos: experiment {experiment_id}, {args.workers} workers, a kill every {args.kill_every:g} s, "
+              f"in {tmp}", flush=True)
+        coordinator_kill_at = start + rng.uniform(20, 40)
+        spawned = len(names)
+        while time.monotonic() - start < args.timeout:
+            time.sleep(args.kill_every)
+            done = svc.pbrl("jobs", str(experiment_id), "--host", host, "--format", "json", timeout_s=60)
+            rows = json.loads(done.stdout) if done.returncode == 0 else []
+            if rows and rows[0]["state"] in ("succeeded", "failed", "cancelled"):
+                break
+            if coordinator_kills == 0 and time.monotonic() >= coordinator_kill_at:
+                svc.kill("coordinator")
+                time.sleep(1)
+                svc.coordinator(f"tcp://{host}", name="coordinator-restarted", extra=heartbeat)
+                coordinator_kills += 1
+                print(f"  {time.monotonic() - start:6.1f} s  killed and restarted the coordinator", flush=True)
+                continue
+            victim = rng.choice(names)
+            svc.kill(victim)
+            worker_kills += 1
+            names.remove(victim)
+            replacement = f"w{spawned}"
+            spawned += 1
+            svc.worker(replacement, host)
+            names.append(replacement)
+            print(f"  {time.monotonic() - start:6.1f} s  SIGKILLed worker {victim}, started {replacement}", flush=True)
+    elapsed = time.monotonic() - start
+    result = audit(tmp / "pbrl.db", experiment_id)
+    print(f"\nchaos: {elapsed:.0f} s, experiment {result['experiment']}")
+    print(f"  kills survived          {worker_kills} workers, {coordinator_kills} coordinator")
+    print(f"  jobs completed          {result['succeeded']} / {result['jobs']}")
+    print(f"  metric rows lost        {result['lost']}")
+    print(f"  rows duplicated         {result['duplicated']}")
+    print(f"  checkpoint gaps/extras  {result['checkpoint_errors']}")
+    for policy_id, problems in result["problems"]:
+        print(f"  {policy_id}: {problems}")
+    clean = (result["experiment"] == "succeeded" and not result["lost"] and not result["duplicated"]
+             and not result["checkpoint_errors"])
+    return 0 if clean else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
