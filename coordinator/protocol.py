@@ -49,6 +49,7 @@ from __future__ import annotations
 import ipaddress
 import math
 import os
+import random
 import types
 import typing
 from dataclasses import dataclass, fields
@@ -64,6 +65,16 @@ DEFAULT_PORT = 5555
 
 HEARTBEAT_INTERVAL_S = 1.0
 """Seconds between a worker's heartbeats; any message from a peer also counts as one."""
+
+HEARTBEAT_JITTER = 0.2
+"""A worker waits the interval times a uniform factor in [1 - jitter, 1 + jitter] between
+heartbeats. Without it, workers whose replies came together (after any pause of the coordinator)
+stay in step for good, and the coordinator gets all their heartbeats as one burst every interval."""
+
+
+def heartbeat_delay(interval_s: float, rng: random.Random) -> float:
+    """Seconds until a worker's next heartbeat, jittered (`HEARTBEAT_JITTER`)."""
+    return interval_s * rng.uniform(1 - HEARTBEAT_JITTER, 1 + HEARTBEAT_JITTER)
 
 HEARTBEAT_LIVENESS = 3
 """Heartbeats a peer may miss before it is presumed dead (zguide's Paranoid Pirate)."""

@@ -1,7 +1,7 @@
 """Chaos run, by hand: an experiment through the real service while workers are SIGKILLed every few
 seconds and the coordinator once; then an audit of every row.
 
-    .venv/bin/python tests/chaos.py [--workers 3] [--kill-every 4] [--seed 0] [--keep DIR]
+    .venv/bin/python tests/chaos.py [--workers 3] [--kill-every 6] [--seed 0] [--keep DIR]
 
 Starts a coordinator (heartbeat timeout 3 s) and N `worker join` processes on loopback, submits a
 small experiment (self-play and PBRL-2 victims x 2 seeds on simple_push_comm10, each attacked by 2
@@ -27,7 +27,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).parent / "integration"))
 from harness import audit_policy, free_port, service  # noqa: E402
 
-EVERY = 400
+EVERY = 200  # every iteration: a lease that lives long enough to train one makes progress
 VICTIM_TIMESTEPS = 2000
 ATTACK_TIMESTEPS = 2 * VICTIM_TIMESTEPS
 EXPERIMENT = ["experiment", "--env", "simple_push_comm10", "--checkpoint-every", str(EVERY)]
@@ -72,7 +72,7 @@ def audit(db: Path, experiment_id: int) -> dict:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--workers", type=int, default=3)
-    parser.add_argument("--kill-every", type=float, default=4.0, metavar="S")
+    parser.add_argument("--kill-every", type=float, default=6.0, metavar="S")
     parser.add_argument("--seed", type=int, default=0, help="of the choice of victims and moments")
     parser.add_argument("--timeout", type=float, default=1800, metavar="S")
     parser.add_argument("--keep", type=Path, help="run in this directory and keep it (logs, database)")

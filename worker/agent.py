@@ -38,6 +38,7 @@ import logging
 import multiprocessing
 import multiprocessing.connection
 import os
+import random
 import socket
 import time
 from pathlib import Path
@@ -141,6 +142,7 @@ class Agent:
         self._heartbeat_interval_s = protocol.HEARTBEAT_INTERVAL_S
         self._registered_procs: int | None = None  # the procs announced by the last Ready, None: not registered
         self._backoff = Backoff(config.reconnect_initial_s, config.reconnect_max_s)
+        self._rng = random.Random()  # heartbeat jitter: unseeded, so that workers drift apart
         self._next_contact = 0.0  # time.monotonic() of the next request
         self._pending_failures: list[TaskFailed] = []  # crashed tasks, reported at the next contact
 
@@ -223,7 +225,7 @@ class Agent:
             self._next_contact = time.monotonic() + delay
             return
         self._backoff.reset()
-        self._next_contact = time.monotonic() + self._heartbeat_interval_s
+        self._next_contact = time.monotonic() + protocol.heartbeat_delay(self._heartbeat_interval_s, self._rng)
 
     def _request(self, msg) -> Reply | Error:
         reply = self._client.request(msg, self._reply_timeout_s())

@@ -11,7 +11,7 @@ spec (with the `game` field that only the CLI can add), then the same stored spe
 `--procs` client processes (one asyncio loop each, a coroutine per worker), talk to it as a real
 worker does: one DEALER socket each, `Ready`, then a `Heartbeat` every heartbeat interval (the
 interval the coordinator's reply to Ready gives, counted from the heartbeat's reply as
-`worker.agent` does), one request in flight at a time. Each announces one process, so a heartbeat
+`worker.agent` does, jittered as it is), one request in flight at a time. Each announces one process, so a heartbeat
 is handed at most one task; the worker answers it with `TaskDone` and the result a real train task
 sends, at once (`--task-seconds 0`, the default: every worker asks for work as fast as the
 coordinator hands it out, so the coordinator is saturated and the latency is mostly its queue) or
@@ -61,10 +61,15 @@ from sqlalchemy import event
 from coordinator.client import CoordinatorClient
 from coordinator.protocol import (
     HEARTBEAT_INTERVAL_S, HEARTBEAT_LIVENESS, Error, Heartbeat, Query, Ready, Reply, Submit, TaskDone, decode, encode,
+    heartbeat_delay,
 )
 from coordinator.server import Coordinator
 
 GOAL_P99_MS = 50.0
+JOIN_WINDOWS = 3
+"""heartbeat intervals after the load starts by which every worker has joined (Ready, then a first claim)"""
+LATENCY_WINDOW_S = 5.0
+"""the p99 is also printed per window of this many seconds of send time"""
 ENV = "laser_tag"
 TIMESTEPS = 20_000  # one paper-preset iteration: the smallest valid self-play job
 DRAIN_S = 30.0
@@ -194,6 +199,7 @@ class ClientStats:
 
     def __init__(self):
         self.latencies: dict[str, list[float]] = collections.defaultdict(list)  # message type -> seconds
+        self.sent_at: dict[str, list[float]] = collections.defaultdict(list)  # message type -> time.time()
         self.errors: collections.Counter = collections.Counter()
         self.sent = 0
         self.in_flight = 0  # at the end: the requests never answered
@@ -208,6 +214,7 @@ class ClientStats:
         reply = decode(await sock.recv_multipart())
         self.in_flight -= 1
         self.latencies[kind].append(time.perf_counter() - sent_at)
+        self.sent_at[kind].append(time.time() - (time.perf_counter() - sent_at))
         if isinstance(reply, Error):
             self.errors[f"{kind}: {reply.code}"] += 1
         return reply
@@ -223,7 +230,7 @@ async def wait_until(deadline: float, stopping: asyncio.Event) -> bool:
 
 
 async def simulate_worker(worker_id: str, sock: zmq.asyncio.Socket, join_at: float, stopping: asyncio.Event,
-                          tasks_done, stats: ClientStats, task_s: float) -> None:
+                          tasks_done, stats: ClientStats, task_s: float, rng: random.Random) -> None:
     """One worker's side of the protocol, as `worker.agent` talks it: Ready, then a heartbeat every
     interval counted from the heartbeat's reply, one request in flight at a time. A task assigned
     "runs" for `task_s` seconds, during which the worker's heartbeats carry its lease, and is then
@@ -250,11 +257,11 @@ async def simulate_worker(worker_id: str, sock: zmq.asyncio.Socket, join_at: flo
             if stopping.is_set():
                 break
             if task_s == 0:  # answered right after the heartbeat that brought it: the beat is spent
-                next_contact = time.perf_counter() + interval_s
+                next_contact = time.perf_counter() + heartbeat_delay(interval_s, rng)
                 continue
         held = [] if running is None else [(running[0]["task_id"], running[0]["lease_epoch"])]
         reply = await stats.request(sock, Heartbeat(worker_id, held))
-        next_contact = time.perf_counter() + interval_s
+        next_contact = time.perf_counter() + heartbeat_delay(interval_s, rng)
         if isinstance(reply, Error):
             registered = reply.code != "unknown_worker"
             continue
@@ -284,7 +291,7 @@ async def run_client(index: int, count: int, endpoint: str, stop, tasks_done, ta
     first_contact = time.perf_counter()
     # Workers join spread over the first heartbeat interval, as a cluster's do, not in one burst.
     workers = [asyncio.create_task(simulate_worker(f"sim-{index}-{i}", sock, first_contact + rng.random(), stopping,
-                                                   tasks_done, stats, task_s))
+                                                   tasks_done, stats, task_s, random.Random(rng.random())))
                for i, sock in enumerate(sockets)]
     cpu_start = time.process_time()  # after the imports and the sockets: the loop's own CPU
     while not stop.is_set():
@@ -300,7 +307,8 @@ async def run_client(index: int, count: int, endpoint: str, stop, tasks_done, ta
     for sock in sockets:
         sock.close()
     context.term()
-    return {"latencies": {k: np.asarray(v) for k, v in stats.latencies.items()}, "errors": dict(stats.errors),
+    return {"latencies": {k: np.asarray(v) for k, v in stats.latencies.items()},
+            "sent_at": {k: np.asarray(v) for k, v in stats.sent_at.items()}, "errors": dict(stats.errors),
             "sent": stats.sent, "unanswered": stats.in_flight, "cpu_s": cpu_s}
 
 
@@ -405,6 +413,7 @@ def main() -> None:
                    for i, n in enumerate(shares)]
         load_average = os.getloadavg()[0]
         load_started = time.monotonic()
+        load_started_wall = time.time()
         for c in clients:
             c.start()
         deadline = load_started + args.seconds
@@ -420,14 +429,17 @@ def main() -> None:
         stats = server_results.get()
         server.join()
 
-    latencies = collections.defaultdict(list)
+    latencies, sent_at = collections.defaultdict(list), collections.defaultdict(list)
     errors: collections.Counter = collections.Counter()
     for outcome in outcomes:
         for kind, values in outcome["latencies"].items():
             latencies[kind].append(values)
+            sent_at[kind].append(outcome["sent_at"][kind] - load_started_wall)
         errors.update(outcome["errors"])
     latencies = {kind: np.concatenate(parts) for kind, parts in latencies.items()}
+    sent_at = {kind: np.concatenate(parts) for kind, parts in sent_at.items()}
     every = np.concatenate(list(latencies.values()))
+    every_sent_at = np.concatenate([sent_at[kind] for kind in latencies])
     requests = sum(o["sent"] for o in outcomes)
     unanswered = sum(o["unanswered"] for o in outcomes)
 
@@ -448,6 +460,15 @@ def main() -> None:
     for kind, values in sorted(latencies.items()):
         print(f"{kind:24s}{values.size:8d}{percentiles_ms(values)}")
     print(f"{'all':24s}{every.size:8d}{percentiles_ms(every)}")
+    # The join: every worker sends Ready within the first interval, then its first heartbeat claims;
+    # a cluster does that once. Steady state is what the coordinator then sustains.
+    joined_s = JOIN_WINDOWS * HEARTBEAT_INTERVAL_S
+    steady = every[every_sent_at >= joined_s]
+    print(f"{f'all after {joined_s:g} s (joined)':24s}{steady.size:8d}{percentiles_ms(steady)}")
+    windows = np.floor(every_sent_at / LATENCY_WINDOW_S).astype(int)
+    print("p99 by send time:     " + ", ".join(
+        f"{w * LATENCY_WINDOW_S:g}-{(w + 1) * LATENCY_WINDOW_S:g} s {np.percentile(every[windows == w], 99) * 1000:.0f} ms"
+        for w in np.unique(windows)))
     p99 = np.percentile(every, 99) * 1000 if every.size else float("inf")
     print(f"\ngoal: p99 < {GOAL_P99_MS:g} ms: p99 = {p99:.1f} ms: {'PASS' if p99 < GOAL_P99_MS else 'MISS'}")
     print(f"client CPU            {sum(o['cpu_s'] for o in outcomes):.1f} s in their loops ({args.procs} processes); "
