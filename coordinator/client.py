@@ -16,9 +16,9 @@ from __future__ import annotations
 import os
 
 import zmq
-from zmq.utils.monitor import recv_monitor_message
 
-from coordinator.protocol import DEFAULT_PORT, MAX_FRAME_BYTES, CurveKeys, Message, decode, encode
+from coordinator import transport
+from coordinator.protocol import DEFAULT_PORT, CurveKeys, Message, decode, encode
 
 DEFAULT_HOST = f"tcp://127.0.0.1:{DEFAULT_PORT}"
 HOST_ENV = "PBRL_HOST"
@@ -32,8 +32,6 @@ INSECURE_ENV = "PBRL_INSECURE"
 REQUEST_TIMEOUT_S = 10.0
 """how long a request waits for its reply by default"""
 
-_HANDSHAKE_FAILED = (zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL | zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL
-                     | zmq.EVENT_HANDSHAKE_FAILED_AUTH)
 
 
 class NoCoordinatorError(ConnectionError):
@@ -82,17 +80,7 @@ class CoordinatorClient:
         self._context.term()
 
     def _open_socket(self) -> None:
-        socket = self._context.socket(zmq.DEALER)
-        socket.setsockopt(zmq.MAXMSGSIZE, MAX_FRAME_BYTES)
-        socket.setsockopt(zmq.LINGER, 0)
-        if self._keys is not None:
-            socket.curve_serverkey = self._keys.server_public
-            socket.curve_publickey = self._keys.client_public
-            socket.curve_secretkey = self._keys.client_secret
-        self._handshakes = socket.get_monitor_socket(_HANDSHAKE_FAILED)
-        self._handshakes.linger = 0
-        socket.connect(self.address)
-        self._socket = socket
+        self._socket, self._handshakes = transport.dealer(self._context, self.address, self._keys)
 
     def _drop_socket(self) -> None:
         if self._socket is not None:
@@ -116,28 +104,24 @@ class CoordinatorClient:
             frames = self._socket.recv_multipart()
             return decode(frames[1:] if frames and frames[0] == b"" else frames)
         if self._handshakes in ready:
-            refusal = self._refusal(recv_monitor_message(self._handshakes))
+            refusal = self._explain(transport.refusal(self._handshakes, self._keys))
             self._drop_socket()
             raise HandshakeError(refusal)
         self._drop_socket()
         raise NoCoordinatorError(f"no coordinator answered at {self.address} within {timeout_s:g} s "
                                  f"(is `coordinator serve` running there? set --host or ${HOST_ENV})")
 
-    def _refusal(self, event: dict) -> str:
-        """What a failed handshake means for the user. A coordinator that cannot make sense of the
-        client's first message hangs up, so that a plaintext client, or a CURVE client with the wrong
-        server key, mostly sees the connection end with no detail."""
+    def _explain(self, refusal: transport.Refusal) -> str:
+        """What a refused handshake means for the user, and what to do."""
         where = f"the coordinator at {self.address}"
-        mismatch = (event["event"] == zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL
-                    and event["value"] == zmq.PROTOCOL_ERROR_ZMTP_MECHANISM_MISMATCH)
-        if self._keys is None:
+        if refusal is transport.Refusal.PLAINTEXT_REFUSED:
             return (f"{where} refused this plaintext (--insecure) client: it requires CURVE keys. Give --server-key "
                     f"(its server.key) and --client-key (a NAME.key_secret from `coordinator keys add-client NAME`), "
                     f"or ${SERVER_KEY_ENV} and ${CLIENT_KEY_ENV}")
-        if event["event"] == zmq.EVENT_HANDSHAKE_FAILED_AUTH:
+        if refusal is transport.Refusal.KEY_REFUSED:
             return (f"{where} refused this client's key ({self._keys.client_public.decode()}): ask its operator "
                     "to run `coordinator keys add-client NAME` and use the NAME.key_secret it writes as --client-key")
-        if mismatch:
+        if refusal is transport.Refusal.SERVER_IS_PLAINTEXT:
             return f"{where} serves plaintext (`coordinator serve --insecure`): give --insecure instead of keys"
         return (f"the server key does not match the coordinator at {self.address}: --server-key must be the "
                 "server.key of its `coordinator keys init` (or, if it serves plaintext, give --insecure)")

@@ -13,8 +13,9 @@ FORBIDDEN = {
     "worker": {"sqlalchemy"},
     "coordinator": {"torch", "envs", "policies", "worker"},
 }
-# The only coordinator modules a worker may use: the wire protocol and the blob store.
-WORKER_MAY_USE = {"coordinator.protocol", "coordinator.store"}
+# The only coordinator modules a worker may use: the wire (protocol: messages; transport: the
+# client socket) and the blob store.
+WORKER_MAY_USE = {"coordinator.protocol", "coordinator.transport", "coordinator.store"}
 
 
 def module_level_imports(path: Path) -> set[str]:

@@ -7,5 +7,5 @@
 - `worker.agent` (the `worker join` main process: registration, heartbeats, reconnects) and
   `worker.task` (what runs in a task process, under a lease).
 
-Imports: `envs`, `policies`, and from `coordinator` only its protocol and store modules.
+Imports: `envs`, `policies`, and from `coordinator` only the wire (`protocol`, `transport`) and `store`.
 """

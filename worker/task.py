@@ -38,9 +38,8 @@ import traceback
 from pathlib import Path
 
 import zmq
-from zmq.utils.monitor import recv_monitor_message
 
-from coordinator import protocol
+from coordinator import protocol, transport
 from coordinator.protocol import (
     CheckpointData, CheckpointRequest, CheckpointUpload, CurveKeys, Error, Message, MetricsReport, ProtocolError,
     TaskDone, TaskFailed,
@@ -77,8 +76,6 @@ class HandshakeRefused(CoordinatorUnavailable):
     authorize, a server key that is not its own, or plaintext on one side and CURVE on the other."""
 
 
-_HANDSHAKE_FAILED = (zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL | zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL
-                     | zmq.EVENT_HANDSHAKE_FAILED_AUTH)
 
 
 class Backoff:
@@ -116,18 +113,7 @@ class CoordinatorClient:
         self._handshakes: zmq.Socket | None = None  # the socket's monitor, for failed handshakes
 
     def _connect(self) -> None:
-        socket = self._context.socket(zmq.DEALER)
-        socket.linger = 0
-        # Refuse oversized frames before they are buffered (see protocol.MAX_FRAME_BYTES).
-        socket.setsockopt(zmq.MAXMSGSIZE, protocol.MAX_FRAME_BYTES)
-        if self._keys is not None:
-            socket.curve_serverkey = self._keys.server_public
-            socket.curve_publickey = self._keys.client_public
-            socket.curve_secretkey = self._keys.client_secret
-        self._handshakes = socket.get_monitor_socket(_HANDSHAKE_FAILED)
-        self._handshakes.linger = 0
-        socket.connect(self.endpoint)
-        self._socket = socket
+        self._socket, self._handshakes = transport.dealer(self._context, self.endpoint, self._keys)
 
     def request(self, msg: Message, timeout_s: float) -> Message:
         """Send `msg` and return the reply (`Reply`, `Error`, `CheckpointData`, ...).
@@ -149,7 +135,7 @@ class CoordinatorClient:
         ready = dict(poller.poll(timeout_s * 1000))
         if self._socket not in ready:
             if self._handshakes in ready:
-                refusal = self._refusal(recv_monitor_message(self._handshakes))
+                refusal = self._explain(transport.refusal(self._handshakes, self._keys))
                 self.close()
                 raise HandshakeRefused(refusal)
             self.close()
@@ -160,18 +146,15 @@ class CoordinatorClient:
             log.error("undecodable reply from %s to %s: %s", self.endpoint, type(msg).__name__, error)
             raise
 
-    def _refusal(self, event: dict) -> str:
-        """What a failed handshake means for the operator. A coordinator that cannot make sense of the
-        client's first message hangs up, so that a plaintext client, or a CURVE client with the wrong
-        server key, mostly sees the connection end with no detail."""
+    def _explain(self, refusal: transport.Refusal) -> str:
+        """What a refused handshake means for the operator, and what to do."""
         where = f"the coordinator at {self.endpoint}"
-        if self._keys is None:
+        if refusal is transport.Refusal.PLAINTEXT_REFUSED:
             return f"{where} refused this plaintext (--insecure) worker: join it with --server-key and --client-key"
-        if event["event"] == zmq.EVENT_HANDSHAKE_FAILED_AUTH:
+        if refusal is transport.Refusal.KEY_REFUSED:
             return (f"{where} refused this worker's key ({self._keys.client_public.decode()}): its operator must "
                     "authorize it (`coordinator keys add-client NAME` issues a key for --client-key)")
-        if (event["event"] == zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL
-                and event["value"] == zmq.PROTOCOL_ERROR_ZMTP_MECHANISM_MISMATCH):
+        if refusal is transport.Refusal.SERVER_IS_PLAINTEXT:
             return f"{where} serves plaintext: join it with --insecure"
         return (f"the server key does not match {where}: --server-key must be its server.key (or, if it serves "
                 "plaintext, give --insecure)")
