@@ -113,6 +113,18 @@ class Service:
                 proc.wait(timeout=10)
 
 
+def make_keys(tmp: Path, clients: list[str]) -> Path:
+    """A key directory with these clients authorized, made with `coordinator keys` as an operator would."""
+    keys = tmp / "keys"
+    for args in (["init"], *(["add-client", name] for name in clients)):
+        subprocess.run([str(BIN / "coordinator"), "keys", *args, "--dir", str(keys)], check=True, capture_output=True)
+    return keys
+
+
+def curve_flags(keys: Path, client: str) -> list[str]:
+    return ["--server-key", str(keys / "server.key"), "--client-key", str(keys / "clients" / f"{client}.key_secret")]
+
+
 @contextlib.contextmanager
 def service(tmp: Path):
     svc = Service(tmp)

@@ -29,6 +29,11 @@ class Host:
         """`argv` run inside this host's namespace."""
         return ["ip", "netns", "exec", self.namespace, *argv]
 
+    def set_link(self, up: bool) -> None:
+        """Plug or unplug this worker host's cable: its link to the coordinator host goes down (no
+        packet in or out, the processes run on) or comes back up."""
+        _ip("-n", self.namespace, "link", "set", "eth0", "up" if up else "down")
+
 
 def _ip(*args: str) -> None:
     subprocess.run(["ip", *args], check=True, capture_output=True, timeout=10)

@@ -4,8 +4,9 @@
   while a checkpoint set is half uploaded: the job finishes on another worker from the last
   complete checkpoint set, and the metrics the dead learner wrote after it are superseded;
 - the coordinator SIGKILLed mid-job and restarted on the same database and store;
-- a worker frozen (SIGSTOP: nothing in or out, like a cut network) until its lease expired, then
-  let go: whatever it sends late is refused, nothing is applied twice;
+- a worker cut off from the network (its network namespace's link down; SIGSTOP where namespaces
+  are unavailable) until its lease expired, then back: whatever it sends late is refused, nothing
+  is applied twice;
 - a checkpoint damaged in a worker's cache (fetched again) and in the store (the task fails,
   naming the checkpoint);
 - a task that fails the same way every time (a non-finite loss): retried `max_attempts` times,
@@ -17,12 +18,14 @@ the test kills it from outside. Heartbeat timeouts are shortened to keep each te
 
 from __future__ import annotations
 
+import contextlib
 import signal
 from pathlib import Path
 
 import pytest
 
-from harness import check_results, free_port, query, service, wait_for
+import netns
+from harness import BIN, check_results, curve_flags, free_port, make_keys, query, service, wait_for
 
 HEARTBEAT_TIMEOUT_S = "3"
 EVERY = 400
@@ -103,21 +106,53 @@ def test_the_coordinator_killed_mid_job_and_restarted_resumes_it(tmp_path):
     check_results(db, jobs, {"pbrl": 1200, "selfplay": 1200}, EVERY)
 
 
-def test_a_worker_cut_off_past_its_lease_has_its_late_results_refused(tmp_path):
+def test_a_worker_cut_off_past_its_lease_has_its_late_results_refused(tmp_path, capsys):
+    """With network namespaces the cut-off worker's link goes down: it trains on, unheard, and
+    sends what it has when the link is back. Without them its processes are frozen (SIGSTOP)
+    instead, the nearest loopback allows; the test says which it did."""
     db = tmp_path / "pbrl.db"
-    with service(tmp_path) as svc:
-        host = start(svc, tmp_path)
-        svc.worker("cut", host)
-        job = svc.submit(host, *PBRL)
+    usable, reason = netns.available()
+    with service(tmp_path) as svc, contextlib.ExitStack() as stack:
+        if usable:
+            port = free_port()
+            coordinator, hosts = stack.enter_context(netns.hosts(2))
+            keys = make_keys(tmp_path, ["cut", "other", "cli"])  # plaintext is for loopback only
+            svc.client_flags = curve_flags(keys, "cli")
+            svc.start("coordinator", coordinator.command(
+                [str(BIN / "coordinator"), "serve", "--db", str(db), "--store", str(tmp_path / "store"), "--bind",
+                 f"tcp://0.0.0.0:{port}", "--keys", str(keys), "--heartbeat-timeout", HEARTBEAT_TIMEOUT_S]))
+            host, prefix = f"127.0.0.1:{port}", coordinator.command([])
+            workers = dict(zip(["cut", "other"], hosts))
+
+            def join(name):
+                worker_host = workers[name]
+                svc.start(name, worker_host.command(
+                    [str(BIN / "worker"), "join", "--host", f"{worker_host.coordinator_address}:{port}", "--procs",
+                     "1", "--cache", str(tmp_path / f"cache-{name}"), *curve_flags(keys, name)]))
+
+            cut, heal = (lambda: workers["cut"].set_link(False)), (lambda: workers["cut"].set_link(True))
+            how = f"link of netns {workers['cut'].namespace} down"
+        else:
+            host, prefix = start(svc, tmp_path), []
+
+            def join(name):
+                svc.worker(name, host)
+
+            cut, heal = (lambda: svc.signal("cut", signal.SIGSTOP)), (lambda: svc.signal("cut", signal.SIGCONT))
+            how = f"SIGSTOP, since network namespaces are unavailable ({reason})"
+        with capsys.disabled():
+            print(f"\n[network cut] {how}")
+        join("cut")
+        job = svc.submit(host, *PBRL, prefix=prefix)
         wait_for(lambda: (query(db, "SELECT MAX(iteration) FROM metrics")[0][0] or 0) >= 3, 120, "three iterations")
-        svc.signal("cut", signal.SIGSTOP)
+        cut()
         (first_epoch,) = query(db, "SELECT lease_epoch FROM tasks WHERE job_id = ?", job)[0]
-        svc.worker("other", host)
+        join("other")
         wait_for(lambda: query(db, "SELECT lease_epoch FROM tasks WHERE job_id = ?", job)[0][0] > first_epoch, 60,
                  "the task to be leased again")
-        svc.signal("cut", signal.SIGCONT)  # the network is back: the cut-off worker sends what it has
-        svc.wait(host, job)
-        wait_for(lambda: "no longer held" in svc.log("cut"), 30, "the cut-off worker to be told its lease is gone")
+        heal()  # the cut-off worker sends what it has
+        svc.wait(host, job, prefix=prefix)
+        wait_for(lambda: "no longer held" in svc.log("cut"), 90, "the cut-off worker to be told its lease is gone")
         coordinator_log = svc.log("coordinator")
     check_results(db, {"pbrl": job}, {"pbrl": 1200}, EVERY)
     assert "no longer held" in coordinator_log

@@ -16,23 +16,9 @@ from __future__ import annotations
 import contextlib
 import json
 import sqlite3
-import subprocess
-from pathlib import Path
 
 import netns
-from harness import BIN, check_results, free_port, query, service
-
-
-def make_keys(tmp: Path, clients: list[str]) -> Path:
-    """A key directory with these clients authorized, made with `coordinator keys` as an operator would."""
-    keys = tmp / "keys"
-    for args in (["init"], *(["add-client", name] for name in clients)):
-        subprocess.run([str(BIN / "coordinator"), "keys", *args, "--dir", str(keys)], check=True, capture_output=True)
-    return keys
-
-
-def curve_flags(keys: Path, client: str) -> list[str]:
-    return ["--server-key", str(keys / "server.key"), "--client-key", str(keys / "clients" / f"{client}.key_secret")]
+from harness import BIN, check_results, curve_flags, free_port, make_keys, query, service
 
 
 def test_selfplay_pbrl_and_attack_on_loopback(tmp_path, database):
