@@ -40,6 +40,25 @@ def engine(request, tmp_path):
     engine.dispose()
 
 
+def wait_until_answering(address: str, process: subprocess.Popen, log: Path, keys=None) -> None:
+    """Return once the `coordinator serve` at `address` answers a Query; fail with its log if it exits
+    or stays silent for a minute."""
+    with CoordinatorClient(address, keys) as client:
+        for _ in range(60):
+            try:
+                assert isinstance(client.request(Query("SELECT 1"), timeout_s=1.0), Reply)
+                return
+            except NoCoordinatorError:
+                assert process.poll() is None, log.read_text()
+    pytest.fail(f"coordinator serve did not answer at {address}:\n{log.read_text()[-3000:]}")
+
+
+@pytest.fixture(scope="session")
+def answering():
+    """`wait_until_answering`, for test modules that start a coordinator of their own."""
+    return wait_until_answering
+
+
 @dataclasses.dataclass
 class Served:
     address: str
@@ -61,15 +80,7 @@ def served(tmp_path_factory):
         process = subprocess.Popen([Path(sys.executable).parent / "coordinator", "serve", "--db",
                                     str(tmp / "pbrl.db"), "--store", str(tmp / "store"), "--bind", address,
                                     "--insecure"], stdout=out, stderr=subprocess.STDOUT)
-    with CoordinatorClient(address) as client:
-        for _ in range(60):
-            try:
-                assert isinstance(client.request(Query("SELECT 1"), timeout_s=1.0), Reply)
-                break
-            except NoCoordinatorError:
-                assert process.poll() is None, log.read_text()
-        else:
-            pytest.fail("coordinator serve did not answer")
+    wait_until_answering(address, process, log)
     yield Served(address, process, tmp / "pbrl.db")
     process.terminate()
     process.wait(timeout=10)

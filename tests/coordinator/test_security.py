@@ -22,8 +22,7 @@ from pathlib import Path
 import pytest
 
 from coordinator.cli import coordinator_main
-from coordinator.client import CoordinatorClient, NoCoordinatorError
-from coordinator.protocol import HEARTBEAT_INTERVAL_S, CurveKeys, Query, Reply, is_loopback_endpoint, read_certificate
+from coordinator.protocol import HEARTBEAT_INTERVAL_S, CurveKeys, is_loopback_endpoint, read_certificate
 
 BIN = Path(sys.executable).parent
 WAIT_S = 60
@@ -156,7 +155,7 @@ def test_serve_refuses_plaintext_except_insecure_on_loopback(tmp_path, bind, fla
 
 
 @pytest.fixture(scope="module")
-def curve(tmp_path_factory):
+def curve(tmp_path_factory, answering):
     """A `coordinator serve --keys` on a loopback port; clients alice (authorized) and mallory
     (issued, then revoked), and another coordinator's key directory."""
     tmp = tmp_path_factory.mktemp("curve")
@@ -171,16 +170,7 @@ def curve(tmp_path_factory):
         process = subprocess.Popen([str(BIN / "coordinator"), "serve", "--db", str(tmp / "pbrl.db"), "--store",
                                     str(tmp / "store"), "--bind", address, "--keys", str(keys)],
                                    stdout=log, stderr=subprocess.STDOUT)
-    alice = CurveKeys.load(keys / "server.key", keys / "clients" / "alice.key_secret")
-    with CoordinatorClient(address, alice) as client:
-        for _ in range(60):
-            try:
-                assert isinstance(client.request(Query("SELECT 1"), timeout_s=1.0), Reply)
-                break
-            except NoCoordinatorError:
-                assert process.poll() is None, log_path.read_text()
-        else:
-            pytest.fail(f"coordinator serve --keys did not answer:\n{log_path.read_text()}")
+    answering(address, process, log_path, CurveKeys.load(keys / "server.key", keys / "clients" / "alice.key_secret"))
     yield types.SimpleNamespace(address=address, tmp=tmp, keys=keys, other=other, db=tmp / "pbrl.db",
                                 log=log_path, mallory_public=read_certificate(keys / "clients" / "mallory.key")[0])
     process.terminate()
