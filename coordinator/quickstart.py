@@ -10,7 +10,7 @@ SQLite database and checkpoint store under the output directory, plaintext on lo
               adversary seeds 0 and 1, 300,000 timesteps each (twice the victim's, as in the paper);
 
 shows a progress bar per job, prints the `exploitability` view and writes the report
-(`pbrl report`) to OUT/report/. About ten minutes on 2 cores.
+(`pbrl report`) to OUT/report/. About 5 minutes on 2 idle cores.
 
 Re-running resumes: the database and store persist in OUT, so the same experiment is found by its
 name and not submitted again; tasks of an interrupted run are taken back after the (short)
