@@ -39,7 +39,8 @@ from coordinator.client import (
     coordinator_address,
 )
 from coordinator.leases import HEARTBEAT_TIMEOUT_S
-from coordinator.progress import TERMINAL_STATES, JobBars
+from coordinator.models import TERMINAL_JOB_STATES
+from coordinator.progress import JobBars
 from coordinator.protocol import Cancel, CurveKeys, Error, Query, Submit, is_loopback_endpoint
 from coordinator.server import DEFAULT_BIND
 
@@ -455,7 +456,7 @@ def _job_rows(request, job_ids: list[int]) -> list[dict]:
         done, total = row["timesteps_done"], row["timesteps_total"]
         rate = done / elapsed if row["started_at"] and elapsed > 0 and done else None
         row["steps_per_s"] = rate
-        row["eta_s"] = ((total - done) / rate if rate and total and row["state"] not in TERMINAL_STATES
+        row["eta_s"] = ((total - done) / rate if rate and total and row["state"] not in TERMINAL_JOB_STATES
                         else None)
     return rows
 
@@ -501,7 +502,7 @@ def _watch_jobs(args: argparse.Namespace, request, bars: bool) -> None:
         while True:
             rows = _job_rows(request, args.job_ids)
             bars.update(rows)
-            if all(row["state"] in TERMINAL_STATES for row in rows):
+            if all(row["state"] in TERMINAL_JOB_STATES for row in rows):
                 return
             time.sleep(args.interval)
     finally:
@@ -575,7 +576,7 @@ def _wait(args: argparse.Namespace, request) -> int:
         if found:
             unreachable = False
             state, error = found[0]["state"], found[0]["error"]
-            if state in TERMINAL_STATES:
+            if state in TERMINAL_JOB_STATES:
                 print(f"job {args.job_id} {state}" + (f": {error}" if error else ""))
                 return 0 if state == "succeeded" else 1
         if deadline is not None and time.monotonic() >= deadline:

@@ -477,8 +477,7 @@ def _release(conn: Connection, task: Row, error: str, requeue: bool, now: float)
     just ended its job, and with it this task).
     """
     values: dict[str, Any] = {"state": TaskState.QUEUED, "last_error": error, "lease_expires_at": None}
-    progressed = conn.scalar(_CHECKPOINTED_UNDER, {"task_id": task.id, "epoch": task.lease_epoch})
-    if requeue and progressed:
+    if requeue and conn.scalar(_CHECKPOINTED_UNDER, {"task_id": task.id, "epoch": task.lease_epoch}):
         # The lease moved the task forward, so the next lease resumes later: the attempt was not
         # wasted. Without this, a job longer than `max_attempts` worker losses could never finish.
         values["attempts"] = 0

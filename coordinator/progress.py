@@ -12,9 +12,6 @@ from typing import Any, TextIO
 
 from tqdm import tqdm
 
-from coordinator.models import JobState
-
-TERMINAL_STATES = frozenset({str(JobState.SUCCEEDED), str(JobState.FAILED), str(JobState.CANCELLED)})
 
 
 class JobBars:

@@ -30,8 +30,8 @@ import time
 from pathlib import Path
 
 from coordinator.client import CoordinatorClient
-from coordinator.models import JobState
-from coordinator.progress import TERMINAL_STATES, JobBars
+from coordinator.models import TERMINAL_JOB_STATES, JobState
+from coordinator.progress import JobBars
 from coordinator.protocol import Error, Query, Submit
 from coordinator.server import Coordinator
 
@@ -172,7 +172,7 @@ def _watch(client: CoordinatorClient, experiment_id: int, worker: subprocess.Pop
                                  f"job_progress WHERE parent_id = {experiment_id} OR job_id = {experiment_id}")
             bars.update([r for r in rows if r["job_id"] != experiment_id])
             (state,) = [r["state"] for r in rows if r["job_id"] == experiment_id]
-            if state in TERMINAL_STATES:
+            if state in TERMINAL_JOB_STATES:
                 return state
             if worker.poll() is not None:
                 raise QuickstartError(f"the worker process exited with code {worker.returncode}; see its log")
