@@ -33,16 +33,24 @@ The lease rules
 Heartbeats
 ----------
 Every worker heartbeats every second, and a heartbeat changes only two times: the worker's
-`last_heartbeat` and the `lease_expires_at` of the leases it renews. `Heartbeats.record` reads the
-worker's processes and the leases it holds in one SELECT (what its reply needs: the stale leases,
-the room for new tasks) and keeps the two times in memory; `Heartbeats.flush` writes all that
-were received in one transaction, which the coordinator runs about once a second. Both times
-matter only to the reaper, and `reap_expired` flushes before it decides, so it never acts on a
-time older than the heartbeats received. A coordinator killed between flushes loses the heartbeats
-of at most that last second. That is safe because after a start the reaper waits one heartbeat
-timeout before its first pass (`coordinator.server`): a live worker heartbeats again within that
-wait, its heartbeat renews its leases to at least the start plus the lease time, and it is
-flushed before the first pass decides; a worker silent for the whole wait is lost anyway.
+`last_heartbeat` and the `lease_expires_at` of the leases it renews. `Heartbeats` keeps the two
+times in memory; `Heartbeats.flush` writes all that were received in one transaction, which the
+coordinator runs about once a second. Both times matter only to the reaper, and `reap_expired`
+flushes before it decides, so it never acts on a time older than the heartbeats received. A
+coordinator killed between flushes loses the heartbeats of at most that last second. That is safe
+because after a start the reaper waits one heartbeat timeout before its first pass
+(`coordinator.server`): a live worker heartbeats again within that wait, its heartbeat renews its
+leases to at least the start plus the lease time, and it is flushed before the first pass decides;
+a worker silent for the whole wait is lost anyway.
+
+What a heartbeat's reply needs, the leases the worker holds and its processes, `Heartbeats.record`
+reads in one SELECT at the worker's first heartbeat and then keeps in memory too, so that a
+heartbeat that claims nothing runs no SQL at all. The copy stays exact because the coordinator is
+the database's only writer and tells `Heartbeats` of every change to a lease: `claimed` after a
+claim commits, `ended` after a completion commits, `registered` after a registration (a new
+worker holds nothing), and `forget` (one worker, or all) for the rare changes whose reach is wider
+(a failure, a cancellation, a reap), after which the next heartbeat of each worker forgotten reads
+the database again.
 
 Statements
 ----------
@@ -286,8 +294,9 @@ _END_JOB = (
 
 
 def register_worker(session: Session, worker_id: str, hostname: str, cores: int, device: str, procs: int,
-                    now: float) -> None:
+                    now: float) -> bool:
     """Record a worker's resources and mark it alive; a worker registering again updates its row.
+    True if the worker is new (so it holds no lease).
 
     Leases it held before are not touched: a restarted worker's old leases are never renewed and
     expire, while one that only reconnected renews them with its next heartbeat.
@@ -296,18 +305,24 @@ def register_worker(session: Session, worker_id: str, hostname: str, cores: int,
               "state": WorkerState.ALIVE}
     with _transaction(session):
         conn = session.connection()
-        if conn.execute(_UPDATE_WORKER, {"worker_id": worker_id, **values}).rowcount == 0:
-            conn.execute(_INSERT_WORKER, {"id": worker_id, "registered_at": now, **values})
+        if conn.execute(_UPDATE_WORKER, {"worker_id": worker_id, **values}).rowcount:
+            return False
+        conn.execute(_INSERT_WORKER, {"id": worker_id, "registered_at": now, **values})
+        return True
 
 
 class Heartbeats:
-    """Heartbeats received and not yet written (module docstring: heartbeats)."""
+    """Heartbeats received and not yet written, and each worker's leases (module docstring: heartbeats)."""
 
     def __init__(self) -> None:
         self._heard_at: dict[str, float] = {}
         """worker id -> the time of its latest heartbeat"""
         self._lease_expiry: dict[tuple[int, int], tuple[str, float]] = {}
         """(task_id, lease_epoch) -> (the worker that renewed it, its new expiry)"""
+        self._workers: dict[str, tuple[int, set[tuple[int, int]]]] = {}
+        """worker id -> (its processes, the (task_id, lease_epoch) it holds), as in the database"""
+        self._holders: dict[tuple[int, int], str] = {}
+        """(task_id, lease_epoch) -> the worker in `_workers` that holds it"""
 
     def __len__(self) -> int:
         """How many rows the next flush writes."""
@@ -316,12 +331,19 @@ class Heartbeats:
     def record(self, session: Session, worker_id: str, leases: Iterable[tuple[int, int]], now: float,
                lease_s: float) -> HeartbeatOutcome:
         """A heartbeat: the worker is alive, and the leases it reports and still holds last until
-        `now + lease_s`. Written at the next flush; raises `UnknownWorker` for a worker that never registered."""
-        with _transaction(session):
-            rows = session.connection().execute(_WORKER_AND_ITS_LEASES, {"worker_id": worker_id}).all()
-        if not rows:
-            raise UnknownWorker(f"worker {worker_id!r} is not registered; register it before heartbeating")
-        held = {(row.task_id, row.lease_epoch) for row in rows if row.task_id is not None}
+        `now + lease_s`. Written at the next flush; raises `UnknownWorker` for a worker that never
+        registered. Reads the database only for a worker not known in memory."""
+        known = self._workers.get(worker_id)
+        if known is None:
+            with _transaction(session):
+                rows = session.connection().execute(_WORKER_AND_ITS_LEASES, {"worker_id": worker_id}).all()
+            if not rows:
+                raise UnknownWorker(f"worker {worker_id!r} is not registered; register it before heartbeating")
+            known = self._workers[worker_id] = (rows[0].procs, set())
+            for row in rows:
+                if row.task_id is not None:
+                    self.claimed(worker_id, (row.task_id, row.lease_epoch))
+        procs, held = known
         reported = list(leases)
         stale = []
         for lease in reported:
@@ -334,7 +356,36 @@ class Heartbeats:
         # process, and the worker still lists its lease; a lease whose assignment never reached
         # the worker fills one until it expires: count what either side says is busy.
         busy = max(len(held), len(reported))
-        return HeartbeatOutcome(stale, max(0, rows[0].procs - busy))
+        return HeartbeatOutcome(stale, max(0, procs - busy))
+
+    def registered(self, worker_id: str, procs: int, new: bool) -> None:
+        """`worker_id` (re)registered with `procs` processes (its registration committed); `new`: it holds no lease."""
+        self.forget(worker_id)
+        if new:  # else its leases are read at its next heartbeat
+            self._workers[worker_id] = (procs, set())
+
+    def claimed(self, worker_id: str, lease: tuple[int, int]) -> None:
+        """`worker_id` now holds `lease` (its claim committed)."""
+        known = self._workers.get(worker_id)
+        if known is not None:  # else its next heartbeat reads it
+            known[1].add(lease)
+            self._holders[lease] = worker_id
+
+    def ended(self, lease: tuple[int, int]) -> None:
+        """`lease` is held no more (its task's completion committed)."""
+        worker_id = self._holders.pop(lease, None)
+        if worker_id is not None:
+            self._workers[worker_id][1].discard(lease)
+
+    def forget(self, worker_id: str | None = None) -> None:
+        """Drop what is kept of `worker_id`'s leases, or of every worker's: read again at its next heartbeat."""
+        if worker_id is None:
+            self._workers.clear()
+            self._holders.clear()
+            return
+        _, held = self._workers.pop(worker_id, (0, set()))
+        for lease in held:
+            del self._holders[lease]
 
     def flush(self, session: Session) -> None:
         """Write every heartbeat received since the last flush, in a transaction of its own (the
@@ -437,6 +488,8 @@ def reap_expired(session: Session, heartbeats: Heartbeats, now: float,
             .order_by(Task.id)
             .with_for_update(skip_locked=True)
         ).all()
+        if expired:  # what ends here can reach beyond these leases (a job failing): read them all anew
+            heartbeats.forget()
         reaped = []
         for task in expired:
             why = ("its lease expired" if task.lease_expires_at < now

@@ -10,8 +10,8 @@ only sequences them. Imports zmq, sqlalchemy and the coordinator's own modules; 
 Message flow (every request gets exactly one reply; the loop never waits on a peer)
 ------------------------------------------------------------------------------------
 Ready              register_worker -> Reply{heartbeat_interval_s, heartbeat_timeout_s, lease_s}
-Heartbeat          Heartbeats.record (renewals kept in memory), then claim up to (procs - leases held)
-                   tasks, in one transaction ->
+Heartbeat          Heartbeats.record (renewals and leases held kept in memory), then claim up to
+                   (procs - leases held) tasks, in one transaction ->
                    Reply{stale: [[task_id, epoch]...], tasks: [{task_id, lease_epoch, job_id, kind, spec}]}
                    (Error unknown_worker for a worker that never sent Ready: it must send Ready)
 MetricsReport      record_metrics with policy ids "<job_id>:<procedure id>" -> Reply{written}
@@ -35,10 +35,11 @@ worker process) and an evaluate task as "evaluate". Claim time fills a train tas
 After a start, the reaper waits one heartbeat timeout before its first pass, so that the workers of
 a restarted coordinator can reconnect and renew their leases before silence counts against them.
 
-The heartbeat path, the most frequent request, costs one SELECT: heartbeats are kept in memory
-and written together about once a second (`HEARTBEAT_FLUSH_INTERVAL_S`), and by the reaper before
-each pass (`coordinator.leases`, "Heartbeats": why a coordinator killed between two writes loses
-nothing that matters). A heartbeat claims only while the worker has a free process and a task may
+The heartbeat path, the most frequent request, runs no SQL unless it claims: heartbeats are kept
+in memory and written together about once a second (`HEARTBEAT_FLUSH_INTERVAL_S`), and by the
+reaper before each pass, and each worker's leases are kept in memory beside them
+(`coordinator.leases`, "Heartbeats": why a coordinator killed between two writes loses nothing
+that matters, and how the copy stays exact). A heartbeat claims only while the worker has a free process and a task may
 be claimable: after a claim found none, claims are skipped until something can have made one
 claimable (`_claimable_may_exist`). On SQLite the WAL is checkpointed by a thread of its own
 (`coordinator.db.WalCheckpointer`), not by the request whose commit fills it.
@@ -315,31 +316,45 @@ class Coordinator:
 
     def _ready(self, msg: Ready) -> Message:
         with self.sessions() as session:
-            leases.register_worker(session, msg.worker_id, msg.hostname, msg.cores, msg.device, msg.procs, self.clock())
+            new = leases.register_worker(session, msg.worker_id, msg.hostname, msg.cores, msg.device, msg.procs,
+                                         self.clock())
+        self.heartbeats.registered(msg.worker_id, msg.procs, new)
         log.info("worker %s registered (%s, %d procs, %s)", msg.worker_id, msg.hostname, msg.procs, msg.device)
         return Reply(True, {"heartbeat_interval_s": self.heartbeat_interval_s,
                             "heartbeat_timeout_s": self.heartbeat_timeout_s, "lease_s": self.lease_s})
 
     def _heartbeat(self, msg: Heartbeat) -> Message:
         now = self.clock()
-        # One transaction: the read of the worker's leases, its claims and their specs.
-        with self.sessions() as session, session.begin():
+        with self.sessions() as session:
             try:
                 outcome = self.heartbeats.record(session, msg.worker_id, msg.leases, now, self.lease_s)
             except leases.UnknownWorker:
                 return _unknown_worker(msg.worker_id)
-            assigned = []
-            for _ in range(outcome.free_procs if self._claimable_may_exist else 0):
-                task = leases.claim_task(session, msg.worker_id, now, self.lease_s)
+            claims = outcome.free_procs if self._claimable_may_exist else 0
+            assigned = self._claim(session, msg.worker_id, claims, now) if claims else []
+        return Reply(True, {"stale": [[task_id, epoch] for task_id, epoch in outcome.stale], "tasks": assigned})
+
+    def _claim(self, session: Session, worker_id: str, count: int, now: float) -> list[dict[str, Any]]:
+        """Lease up to `count` tasks to `worker_id`, in one transaction; their TaskAssigned bodies."""
+        assigned, unstartable = [], False
+        with session.begin():
+            for _ in range(count):
+                task = leases.claim_task(session, worker_id, now, self.lease_s)
                 if task is None:
                     self._claimable_may_exist = False
                     break
                 assignment = self._assignment(session, task)
-                if assignment is not None:
-                    assigned.append(assignment)
-                    log.info("task %d (job %d) leased to %s under epoch %d", assignment["task_id"],
-                             assignment["job_id"], msg.worker_id, assignment["lease_epoch"])
-        return Reply(True, {"stale": [[task_id, epoch] for task_id, epoch in outcome.stale], "tasks": assigned})
+                if assignment is None:
+                    unstartable = True
+                    continue
+                assigned.append(assignment)
+                log.info("task %d (job %d) leased to %s under epoch %d", assignment["task_id"],
+                         assignment["job_id"], worker_id, assignment["lease_epoch"])
+        for assignment in assigned:
+            self.heartbeats.claimed(worker_id, (assignment["task_id"], assignment["lease_epoch"]))
+        if unstartable:  # failed for good, with its job: other leases may have ended with it
+            self.heartbeats.forget()
+        return assigned
 
     def _assignment(self, session: Session, task: leases.ClaimedTask) -> dict[str, Any] | None:
         """The TaskAssigned body of a claimed task, its spec completed; None if it cannot run (then failed).
@@ -461,6 +476,7 @@ class Coordinator:
                         _write_evaluation(session, session.get(Job, done.job_id), msg.result, now)
             except (LookupError, ValueError) as error:
                 return Error("bad_result", str(error.args[0]))
+        self.heartbeats.ended((msg.task_id, msg.lease_epoch))
         self._claimable_may_exist = True
         log.info("task %d of job %d done; job %s", msg.task_id, done.job_id, done.job_state)
         return Reply(True, {"job_state": str(done.job_state)})
@@ -471,7 +487,10 @@ class Coordinator:
         if state is None:
             return _stale(msg.task_id, msg.lease_epoch)
         if state == TaskState.QUEUED:
+            self.heartbeats.ended((msg.task_id, msg.lease_epoch))
             self._claimable_may_exist = True
+        else:  # failed for good, with its job: other leases may have ended with it
+            self.heartbeats.forget()
         log.warning("task %d failed (%s, now %s): %s", msg.task_id,
                     "retryable" if msg.retryable else "not retryable", state, msg.error[:500])
         return Reply(True, {"state": str(state)})
@@ -525,6 +544,8 @@ class Coordinator:
             if not exists:
                 return Error("not_found", f"job {msg.job_id} does not exist")
             cancelled = leases.cancel_job(session, msg.job_id, self.clock())
+            if cancelled:
+                self.heartbeats.forget()  # the leases of its tasks, and of its children's, ended
             with session.begin():
                 state = session.get(Job, msg.job_id, populate_existing=True).state
         if cancelled:

@@ -1,7 +1,7 @@
 """Coordinator load: many simulated workers heartbeating and completing short tasks.
 
     .venv/bin/python tests/benchmarks/bench_coordinator_load.py [--workers 1000] [--procs 4] [--seconds 60] [--tasks 5000]
-        [--task-seconds 0] [--profile]
+        [--task-seconds 0] [--task-spread 0.5] [--join-seconds 1] [--profile]
 
 A coordinator (`Coordinator.serve`, exactly what `coordinator serve` runs, on a SQLite file in a
 temporary directory and a loopback TCP port) runs in a process of its own. `--tasks` self-play
@@ -9,21 +9,27 @@ jobs are submitted first through the real path: one `pbrl submit` command line, 
 spec (with the `game` field that only the CLI can add), then the same stored spec again with
 `Submit` messages over `coordinator.client`. Then `--workers` simulated workers, spread over
 `--procs` client processes (one asyncio loop each, a coroutine per worker), talk to it as a real
-worker does: one DEALER socket each, `Ready`, then a `Heartbeat` every heartbeat interval (the
+worker does: one DEALER socket each, `Ready` at a uniformly drawn moment of the first
+`--join-seconds`, then a `Heartbeat` every heartbeat interval (the
 interval the coordinator's reply to Ready gives, counted from the heartbeat's reply as
 `worker.agent` does, jittered as it is), one request in flight at a time. Each announces one process, so a heartbeat
 is handed at most one task; the worker answers it with `TaskDone` and the result a real train task
 sends, at once (`--task-seconds 0`, the default: every worker asks for work as fast as the
 coordinator hands it out, so the coordinator is saturated and the latency is mostly its queue) or
-after running it for `--task-seconds`, heartbeating with its lease meanwhile (a cluster of short
-tasks: the offered load is one heartbeat per worker per second plus workers / (task seconds + 1)
-task hand-outs and completions per second). Load stops when every task is done or after `--seconds`: no new request is
+after running it for about `--task-seconds`, heartbeating with its lease meanwhile (a cluster of
+short tasks: the offered load is one heartbeat per worker per second plus workers / (task seconds
++ 1) task hand-outs and completions per second). A task's length is drawn uniformly within
+`--task-spread` of that (0.5: 2.5 to 7.5 s for 5 s), as real tasks' lengths differ; with 0 every
+task is as long, and since every worker took its first task in the same second, the whole cluster
+then completes and claims in waves, all at once, again and again. Load stops when every task is done or after `--seconds`: no new request is
 sent (a TaskDone not sent yet leaves its task leased), and the requests still in flight are
 waited for (up to 30 s), so that the slowest replies are in the figures too.
 
 Printed: workers simulated, tasks completed, the coordinator's task-completion rate (from the
-finish times it recorded), requests sent, and the reply latency measured by the clients (send to
-reply) in percentiles, per message type and overall, against the goal: p99 under 50 ms. The
+finish times it recorded), requests sent, and the reply latency measured by the clients (from the
+moment a connected socket takes the request to the reply) in percentiles, per message type, overall and per 5-s window, against the goal: p99 under
+50 ms, judged once every worker has joined (the join, when 1000 workers register and claim their
+first task within one second, is printed beside it). The
 coordinator's own side is timed as well (a subclass that wraps `handle`, `handle_frames`, `reap`
 and `flush_heartbeats`, plus SQLAlchemy's cursor events): time per message type, SQL statements
 per message, how busy its loop was and the CPU its process got, which say whether latency is
@@ -66,8 +72,8 @@ from coordinator.protocol import (
 from coordinator.server import Coordinator
 
 GOAL_P99_MS = 50.0
-JOIN_WINDOWS = 3
-"""heartbeat intervals after the load starts by which every worker has joined (Ready, then a first claim)"""
+JOIN_SLACK_S = 2.0
+"""seconds after the last worker's Ready is sent by which it has joined (Ready, then a first claim)"""
 LATENCY_WINDOW_S = 5.0
 """the p99 is also printed per window of this many seconds of send time"""
 ENV = "laser_tag"
@@ -205,12 +211,14 @@ class ClientStats:
         self.in_flight = 0  # at the end: the requests never answered
 
     async def request(self, sock: zmq.asyncio.Socket, message):
-        """Send one request and wait for its reply, timed from send to reply."""
+        """Send one request and wait for its reply, timed from the moment the socket took it to the reply."""
         kind = type(message).__name__
         self.sent += 1
         self.in_flight += 1
-        sent_at = time.perf_counter()
+        # The socket is IMMEDIATE: it takes a message once its connection is up, so that a new
+        # socket's TCP and ZMTP handshakes (a thousand at the start) are not timed as the reply's.
         await sock.send_multipart(encode(message))
+        sent_at = time.perf_counter()
         reply = decode(await sock.recv_multipart())
         self.in_flight -= 1
         self.latencies[kind].append(time.perf_counter() - sent_at)
@@ -230,10 +238,11 @@ async def wait_until(deadline: float, stopping: asyncio.Event) -> bool:
 
 
 async def simulate_worker(worker_id: str, sock: zmq.asyncio.Socket, join_at: float, stopping: asyncio.Event,
-                          tasks_done, stats: ClientStats, task_s: float, rng: random.Random) -> None:
+                          tasks_done, stats: ClientStats, task_s: float, task_spread: float,
+                          rng: random.Random) -> None:
     """One worker's side of the protocol, as `worker.agent` talks it: Ready, then a heartbeat every
     interval counted from the heartbeat's reply, one request in flight at a time. A task assigned
-    "runs" for `task_s` seconds, during which the worker's heartbeats carry its lease, and is then
+    "runs" for `task_s` seconds (times a uniform draw within `task_spread` of 1), during which the worker's heartbeats carry its lease, and is then
     answered with the TaskDone a real train task sends (at once, with the next reply, when 0)."""
     interval_s = HEARTBEAT_INTERVAL_S  # until the reply to Ready says
     registered = False
@@ -266,18 +275,20 @@ async def simulate_worker(worker_id: str, sock: zmq.asyncio.Socket, join_at: flo
             registered = reply.code != "unknown_worker"
             continue
         for task in reply.body["tasks"]:
-            running = (task, time.perf_counter() + task_s)
+            running = (task, time.perf_counter() + task_s * rng.uniform(1 - task_spread, 1 + task_spread))
         if running is not None and task_s == 0:
             next_contact = time.perf_counter()  # answer the task at once, as before the next beat
 
 
-def client(index: int, count: int, endpoint: str, stop, tasks_done, results, task_s: float) -> None:
+def client(index: int, count: int, endpoint: str, stop, tasks_done, results, task_s: float,
+           task_spread: float, join_s: float) -> None:
     """A client process: `count` simulated workers, one coroutine and one DEALER each; what they
     measured goes to `results`."""
-    results.put(asyncio.run(run_client(index, count, endpoint, stop, tasks_done, task_s)))
+    results.put(asyncio.run(run_client(index, count, endpoint, stop, tasks_done, task_s, task_spread, join_s)))
 
 
-async def run_client(index: int, count: int, endpoint: str, stop, tasks_done, task_s: float) -> dict:
+async def run_client(index: int, count: int, endpoint: str, stop, tasks_done, task_s: float,
+                     task_spread: float, join_s: float) -> dict:
     # asyncio waits on the sockets through epoll, at a cost per reply: a zmq poll costs per socket
     # polled, and with hundreds in flight it took the CPU that the coordinator on this machine needs.
     context = zmq.asyncio.Context()
@@ -286,12 +297,15 @@ async def run_client(index: int, count: int, endpoint: str, stop, tasks_done, ta
     for _ in range(count):
         sock = context.socket(zmq.DEALER)
         sock.setsockopt(zmq.LINGER, 0)
+        sock.setsockopt(zmq.IMMEDIATE, 1)
         sock.connect(endpoint)
         sockets.append(sock)
     first_contact = time.perf_counter()
-    # Workers join spread over the first heartbeat interval, as a cluster's do, not in one burst.
-    workers = [asyncio.create_task(simulate_worker(f"sim-{index}-{i}", sock, first_contact + rng.random(), stopping,
-                                                   tasks_done, stats, task_s, random.Random(rng.random())))
+    # Workers join spread over the join window, as a cluster's do, not in one burst.
+    workers = [asyncio.create_task(simulate_worker(f"sim-{index}-{i}", sock, first_contact + join_s * rng.random(),
+                                                   stopping,
+                                                   tasks_done, stats, task_s, task_spread,
+                                                   random.Random(rng.random())))
                for i, sock in enumerate(sockets)]
     cpu_start = time.process_time()  # after the imports and the sockets: the loop's own CPU
     while not stop.is_set():
@@ -389,8 +403,15 @@ def main() -> None:
     parser.add_argument("--task-seconds", type=float, default=0.0, dest="task_s",
                         help="how long each task runs before its TaskDone (default 0: at once, the coordinator "
                              "saturated by design)")
+    parser.add_argument("--task-spread", type=float, default=0.5,
+                        help="each task's length is --task-seconds times a uniform draw in [1 - this, 1 + this] "
+                             "(default 0.5; 0: all as long, so that they end in waves)")
+    parser.add_argument("--join-seconds", type=float, default=1.0, dest="join_s",
+                        help="the workers send their Ready spread over this many seconds (default 1)")
     parser.add_argument("--profile", action="store_true", help="profile the coordinator's loop with cProfile")
     args = parser.parse_args()
+    if not 0 <= args.task_spread < 1:
+        parser.error(f"--task-spread must be in [0, 1), not {args.task_spread:g}")
     mp = multiprocessing.get_context("spawn")
 
     with tempfile.TemporaryDirectory(prefix="bench-coordinator-") as tmp:
@@ -409,7 +430,8 @@ def main() -> None:
 
         client_stop, tasks_done, client_results = mp.Event(), mp.Value("l", 0), mp.Queue()
         shares = [args.workers // args.procs + (i < args.workers % args.procs) for i in range(args.procs)]
-        clients = [mp.Process(target=client, args=(i, n, endpoint, client_stop, tasks_done, client_results, args.task_s))
+        clients = [mp.Process(target=client, args=(i, n, endpoint, client_stop, tasks_done, client_results,
+                                                       args.task_s, args.task_spread, args.join_s))
                    for i, n in enumerate(shares)]
         load_average = os.getloadavg()[0]
         load_started = time.monotonic()
@@ -443,8 +465,10 @@ def main() -> None:
     requests = sum(o["sent"] for o in outcomes)
     unanswered = sum(o["unanswered"] for o in outcomes)
 
+    lengths = (f"each {args.task_s:g} s" if args.task_spread == 0 or args.task_s == 0 else
+               f"{args.task_s * (1 - args.task_spread):g}-{args.task_s * (1 + args.task_spread):g} s")
     print(f"workers simulated     {args.workers} ({args.procs} client processes), heartbeat every "
-          f"{HEARTBEAT_INTERVAL_S:g} s, one task at a time each")
+          f"{HEARTBEAT_INTERVAL_S:g} s, one task at a time each, tasks {lengths}, joining over {args.join_s:g} s")
     print(f"load phase            {load_s:.1f} s (stops at {args.tasks} tasks done or {args.seconds:g} s)")
     print(f"tasks completed       {succeeded} of {args.tasks} (recorded as succeeded by the coordinator)")
     print(f"task-completion rate  {rate:.0f} tasks/s "
@@ -460,17 +484,18 @@ def main() -> None:
     for kind, values in sorted(latencies.items()):
         print(f"{kind:24s}{values.size:8d}{percentiles_ms(values)}")
     print(f"{'all':24s}{every.size:8d}{percentiles_ms(every)}")
-    # The join: every worker sends Ready within the first interval, then its first heartbeat claims;
+    # The join: every worker sends Ready within the join window, then its first heartbeat claims;
     # a cluster does that once. Steady state is what the coordinator then sustains.
-    joined_s = JOIN_WINDOWS * HEARTBEAT_INTERVAL_S
+    joined_s = args.join_s + JOIN_SLACK_S
     steady = every[every_sent_at >= joined_s]
     print(f"{f'all after {joined_s:g} s (joined)':24s}{steady.size:8d}{percentiles_ms(steady)}")
     windows = np.floor(every_sent_at / LATENCY_WINDOW_S).astype(int)
     print("p99 by send time:     " + ", ".join(
         f"{w * LATENCY_WINDOW_S:g}-{(w + 1) * LATENCY_WINDOW_S:g} s {np.percentile(every[windows == w], 99) * 1000:.0f} ms"
         for w in np.unique(windows)))
-    p99 = np.percentile(every, 99) * 1000 if every.size else float("inf")
-    print(f"\ngoal: p99 < {GOAL_P99_MS:g} ms: p99 = {p99:.1f} ms: {'PASS' if p99 < GOAL_P99_MS else 'MISS'}")
+    p99 = np.percentile(steady, 99) * 1000 if steady.size else float("inf")
+    print(f"\ngoal: p99 < {GOAL_P99_MS:g} ms once joined: p99 = {p99:.1f} ms: "
+          f"{'PASS' if p99 < GOAL_P99_MS else 'MISS'} (with the join: {np.percentile(every, 99) * 1000:.1f} ms)")
     print(f"client CPU            {sum(o['cpu_s'] for o in outcomes):.1f} s in their loops ({args.procs} processes); "
           f"{os.cpu_count()} cores here, load average {load_average:.1f} when the load started")
     report_server(stats)

@@ -272,6 +272,7 @@ def test_a_heartbeat_counts_as_busy_what_either_side_holds(session):
     assert heartbeats.record(session, "w1", [], 1.0, LEASE_S).free_procs == 1
     # ... and so does a task that just finished, while the worker still lists it.
     leases.complete_task(session, task.id, task.lease_epoch, {}, now=2.0)
+    heartbeats.ended((task.id, task.lease_epoch))  # as the coordinator tells it
     outcome = heartbeats.record(session, "w1", [(task.id, task.lease_epoch)], 3.0, LEASE_S)
     assert outcome == leases.HeartbeatOutcome(stale=[(task.id, task.lease_epoch)], free_procs=1)
 

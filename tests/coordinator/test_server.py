@@ -6,6 +6,7 @@ No sockets here (tests/coordinator/test_cli.py runs the real server): messages g
 
 import contextlib
 import hashlib
+import random
 
 import msgpack
 import pytest
@@ -414,3 +415,61 @@ def test_random_frames_never_crash_or_write(coord, frames):
     reply = coord.handle_frames(frames)
     assert reply is None or isinstance(decode(reply), (Error, Reply))
     assert count(coord, Job) == 0
+
+
+def test_a_plain_heartbeat_runs_no_sql(coord):
+    submit(coord, kind="selfplay", env="laser_tag", game=LASER, timesteps=20000)
+    join(coord)
+    (task,) = heartbeat(coord)["tasks"]
+    with statements(coord) as seen:
+        assert heartbeat(coord, leases=[(task["task_id"], task["lease_epoch"])]) == {"stale": [], "tasks": []}
+    assert seen == []
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_heartbeat_replies_match_the_database_through_every_kind_of_lease_change(coord, clock, seed):
+    """The leases a heartbeat is answered from are kept in memory (`leases.Heartbeats`): after a
+    random walk of claims, completions, failures, cancellations, re-registrations and reaps, every
+    heartbeat's reply must still be what the database says."""
+    rng = random.Random(seed)
+    jobs = [submit(coord, kind="selfplay", env="laser_tag", game=LASER, timesteps=20000, seed=i) for i in range(40)]
+    procs = {worker_id: rng.randint(1, 3) for worker_id in ("w1", "w2", "w3")}
+    for worker_id, count in procs.items():
+        join(coord, worker_id, count)
+    given: dict[str, list[tuple[int, int]]] = {worker_id: [] for worker_id in procs}  # every lease ever handed out
+
+    def held_in_database(worker_id):
+        with coord.sessions() as session:
+            return set(map(tuple, session.execute(select(Task.id, Task.lease_epoch).where(
+                Task.lease_owner == worker_id, Task.state == "leased"))))
+
+    for _ in range(150):
+        worker_id = rng.choice(sorted(procs))
+        step = rng.random()
+        if step < 0.5:  # a heartbeat reporting some of the leases it was ever given
+            reported = [lease for lease in given[worker_id] if rng.random() < 0.7]
+            held = held_in_database(worker_id)
+            room = max(0, procs[worker_id] - max(len(held), len(reported)))
+            with coord.sessions() as session:
+                queued = session.scalar(select(func.count()).select_from(Task).where(Task.state == "queued"))
+            body = heartbeat(coord, worker_id, reported)
+            assert sorted(map(tuple, body["stale"])) == sorted(set(reported) - held)
+            assert len(body["tasks"]) == min(room, queued)
+            given[worker_id] += [(task["task_id"], task["lease_epoch"]) for task in body["tasks"]]
+        elif step < 0.65 and given[worker_id]:
+            task_id, epoch = rng.choice(given[worker_id])
+            coord.handle(TaskDone(task_id, epoch, {"timesteps": 20000, "policies": {}}))
+        elif step < 0.75 and given[worker_id]:
+            task_id, epoch = rng.choice(given[worker_id])
+            coord.handle(TaskFailed(task_id, epoch, "injected", rng.random() < 0.5))
+        elif step < 0.8:
+            coord.handle(Cancel(rng.choice(jobs)))
+        elif step < 0.85:
+            procs[worker_id] = rng.randint(1, 3)
+            join(coord, worker_id, procs[worker_id])
+        elif step < 0.9:
+            clock.now += rng.choice([1.0, TIMEOUT_S + 1])
+            for other in procs:  # all but one stay alive; the silent one's leases are reaped
+                if other != worker_id:
+                    heartbeat(coord, other, [lease for lease in given[other] if lease in held_in_database(other)])
+            coord.reap()
