@@ -210,6 +210,9 @@ def _add_client_commands(commands) -> None:
     submit.add_argument("--episodes", type=int, help=f"evaluate: episodes to play (default: {jobs.DEFAULT_EPISODES})")
     submit.add_argument("--checkpoint-every", type=int, dest="checkpoint_every",
                         help="timesteps between checkpoints (default: the worker's)")
+    submit.add_argument("--rollout-helpers", type=int, dest="rollout_helpers",
+                        help="training: rollout helpers to place on other workers, each playing a share of "
+                             "every rollout (default: 0)")
     submit.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", dest="overrides",
                         help="override a PPO setting of the preset (repeatable)")
     submit.add_argument("--env-option", action="append", default=[], metavar="OPTION=VALUE", dest="env_options",
@@ -358,7 +361,7 @@ def _submit_spec(args: argparse.Namespace) -> dict:
     if spec.setdefault("kind", args.kind) != args.kind:
         raise _Failure(f"kind: {args.file} describes a {spec['kind']!r} job, not {args.kind!r}", 2)
     for field in ("env", "timesteps", "seed", "preset", "name", "opponents", "side", "victim", "a", "b",
-                  "episodes", "checkpoint_every"):
+                  "episodes", "checkpoint_every", "rollout_helpers"):
         if getattr(args, field) is not None:
             spec[field] = getattr(args, field)
     try:

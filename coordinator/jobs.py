@@ -20,7 +20,10 @@ Spec fields (a missing optional field gets its default)
 every kind     kind, env (str), game (see above), name (str, optional), seed (int, default 0),
                env_options (dict, default {})
 selfplay       timesteps (int > 0), preset ("paper" | "fast", default "paper"), overrides (dict of
-               PPO settings, default {}), checkpoint_every (int > 0, optional)
+               PPO settings, default {}), checkpoint_every (int > 0, optional), rollout_helpers
+               (0 to `MAX_ROLLOUT_HELPERS`, default 0: rollout helpers placed on other workers,
+               each playing a share of every rollout; the shares, and so the run, are fixed by
+               this number, whether or not the helpers come)
 pbrl           as selfplay, plus opponents (int >= 1) and side (the protagonist's seat)
 attack         as selfplay, plus side (the adversary's seat) and victim: a REF "JOB:ROLE" naming a
                policy (e.g. "12:protagonist", "12:agent_0") or a 64-hex checkpoint hash
@@ -29,7 +32,8 @@ experiment     the paper's sweep; see `EXPERIMENT_FIELDS` and experiments/experi
                victim_timesteps, attack_timesteps (default 2x), preset, selfplay (bool),
                pbrl_opponents (list of n), victim_seeds, adversary_seeds, victim_side (the
                protagonist's seat, and the seat of the attacked self-play policy), attack_side
-               (default: the other seat), overrides, env_options, checkpoint_every.
+               (default: the other seat), overrides, env_options, checkpoint_every,
+               rollout_helpers (of every child).
 
 Policy ids: the Procedure's ids (`worker.training`) are the roles, and the database id of a policy
 is "<job_id>:<role>" (`policy_ref`).
@@ -45,18 +49,20 @@ PRESETS = ("paper", "fast")
 TRAINING_KINDS = ("selfplay", "pbrl", "attack")
 KINDS = TRAINING_KINDS + ("evaluate", "experiment")
 DEFAULT_EPISODES = 100
+MAX_ROLLOUT_HELPERS = 64
+"""the most rollout helpers one learner may ask for: a share each, and one socket each at the learner"""
 ENDED_BADLY = ("failed", "cancelled")
 """job states that make a job useless as a victim or as the source of an evaluated checkpoint"""
 
 _COMMON = {"kind", "env", "game", "name", "seed", "env_options"}
-_TRAINING = _COMMON | {"timesteps", "preset", "overrides", "checkpoint_every"}
+_TRAINING = _COMMON | {"timesteps", "preset", "overrides", "checkpoint_every", "rollout_helpers"}
 FIELDS: dict[str, set[str]] = {
     "selfplay": _TRAINING,
     "pbrl": _TRAINING | {"opponents", "side"},
     "attack": _TRAINING | {"side", "victim"},
     "evaluate": _COMMON | {"a", "b", "episodes"},
     "experiment": _COMMON | {"victim_timesteps", "attack_timesteps", "preset", "overrides", "checkpoint_every",
-                             "selfplay", "pbrl_opponents", "victim_seeds", "adversary_seeds", "victim_side",
+                             "rollout_helpers", "selfplay", "pbrl_opponents", "victim_seeds", "adversary_seeds", "victim_side",
                              "attack_side"},
 }
 """the fields each kind accepts; anything else is an error (a typo must not be silently ignored)"""
@@ -180,6 +186,7 @@ def validate_spec(spec: dict[str, Any], lookup: Lookup) -> tuple[dict[str, Any],
         c.take("preset", str, "paper", lambda v: v in PRESETS, f"must be one of {', '.join(PRESETS)}")
         c.take("overrides", dict, {})
         c.positive("checkpoint_every", None)
+        _check_rollout_helpers(c)
     if kind == "pbrl":
         c.take("opponents", int, check=lambda v: v >= 1, reason="the population size must be an integer >= 1")
     if kind in ("pbrl", "attack"):
@@ -197,6 +204,11 @@ def validate_spec(spec: dict[str, Any], lookup: Lookup) -> tuple[dict[str, Any],
     if kind == "experiment":
         _check_experiment(c, agents)
     return c.out, c.errors
+
+
+def _check_rollout_helpers(c: _Checker) -> None:
+    c.take("rollout_helpers", int, 0, lambda v: 0 <= v <= MAX_ROLLOUT_HELPERS,
+           f"must be an integer from 0 to {MAX_ROLLOUT_HELPERS}")
 
 
 def _check_game(c: _Checker) -> list[str] | None:
@@ -277,6 +289,7 @@ def _check_experiment(c: _Checker, agents: list[str] | None) -> None:
     c.take("preset", str, "paper", lambda v: v in PRESETS, f"must be one of {', '.join(PRESETS)}")
     c.take("overrides", dict, {})
     c.positive("checkpoint_every", None)
+    _check_rollout_helpers(c)
     selfplay = c.take("selfplay", bool, False)
     opponents = c.take("pbrl_opponents", list, [], lambda v: all(type(n) is int and n >= 1 for n in v)
                        and len(set(v)) == len(v), "must be a list of distinct population sizes >= 1")
@@ -309,7 +322,8 @@ def expand_experiment(spec: dict[str, Any]) -> list[ChildJob]:
     Victims: self-play (if asked) and PBRL-n for each n, for each victim seed; each is attacked by
     one adversary per adversary seed, on `attack_side`, for `attack_timesteps`.
     """
-    base = {key: spec[key] for key in ("env", "game", "env_options", "preset", "overrides", "checkpoint_every")}
+    base = {key: spec[key] for key in ("env", "game", "env_options", "preset", "overrides", "checkpoint_every",
+                                       "rollout_helpers")}
     label = spec.get("name") or "experiment"
     victims: list[tuple[dict[str, Any], str]] = []  # (spec, the role of its attacked policy)
     for seed in spec["victim_seeds"]:
@@ -361,6 +375,7 @@ def train_task_spec(spec: dict[str, Any]) -> dict[str, Any]:
         "side": spec.get("side"),
         "victim_sha256": None,
         "checkpoint_every": spec.get("checkpoint_every"),
+        "rollout_helpers": spec.get("rollout_helpers", 0),  # absent from specs stored before it existed
         "resume": None,
     }
 

@@ -7,12 +7,12 @@ must never import zmq, torch, sqlalchemy or any other pbrl module. Sockets are t
 business; `encode` and `decode` work on lists of byte buffers, which pyzmq's `send_multipart` and
 `recv_multipart` take and give.
 
-Frame format (protocol version 1)
+Frame format (protocol version 2)
 ---------------------------------
 A message is a list of frames, as ZeroMQ multipart carries it (a ROUTER's identity and empty
 delimiter frames are stripped by the socket code before `decode` and prepended after `encode`):
 
-    frame 0       header, one msgpack map: {"v": 1, "type": "<message class name>", "body": {...}}
+    frame 0       header, one msgpack map: {"v": 2, "type": "<message class name>", "body": {...}}
     frames 1..n   raw buffers: the content of every `bytes` and `np.ndarray` value in the body
 
 In the body, every field of the message appears under its name, with nothing missing and nothing
@@ -52,13 +52,15 @@ import os
 import random
 import types
 import typing
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 from typing import Any, Sequence, Union
 
 import msgpack
 import numpy as np
 
-PROTOCOL_VERSION = 1
+PROTOCOL_VERSION = 2
+"""2: rollout processes and helpers (`RolloutOffer`, `RolloutReady`, `RolloutRequest`, `Heartbeat.rollouts`;
+`Weights` and `TrajectoryBatch` gained fields)."""
 
 DEFAULT_PORT = 5555
 """The coordinator's TCP port unless `--bind`/`--host` say otherwise."""
@@ -201,11 +203,14 @@ class Ready:
 @dataclass(frozen=True, slots=True)
 class Heartbeat:
     """worker -> coordinator every `HEARTBEAT_INTERVAL_S`: alive, and still working on these leases.
-    Renews them; the coordinator answers with `TaskRevoked` for any lease it no longer honours."""
+    Renews them. The Reply says which leases are stale, and carries the tasks and rollout helpers
+    assigned (`coordinator.server`, "Message flow")."""
 
     worker_id: str
     leases: list[tuple[int, int]]
     """(task_id, lease_epoch) of every task the worker holds"""
+    rollouts: list[tuple[int, int]] = field(default_factory=list)
+    """(task_id, lease_epoch) of the learner each rollout helper the worker runs plays for"""
 
 
 @dataclass(frozen=True, slots=True)
@@ -336,6 +341,25 @@ class Weights:
 
 
 @dataclass(frozen=True, slots=True)
+class RolloutOffer:
+    """learner (a training task's process) -> coordinator: place up to `helpers` rollout helpers,
+    on other workers, that connect to `endpoint` and play shares of this learner's rollouts.
+
+    The keys are the learner's own, made for this socket alone (z85 text): its CURVE server key,
+    and the one client keypair it admits. They travel only over the coordinator's connections
+    (CURVE unless `--insecure` on loopback) and are kept in the coordinator's memory. Sent again
+    every iteration, so that a restarted coordinator learns the offer anew. Answered by a Reply."""
+
+    task_id: int
+    lease_epoch: int
+    endpoint: str
+    server_key: str
+    client_public: str
+    client_secret: str
+    helpers: int
+
+
+@dataclass(frozen=True, slots=True)
 class RolloutReady:
     """rollout worker -> learner, first after connecting: ready for `RolloutRequest`s. Not answered."""
 
@@ -442,8 +466,8 @@ class Error:
 
 Message = Union[
     Ready, Heartbeat, Disconnect, TaskAssigned, TaskRevoked, TaskDone, TaskFailed, MetricsReport,
-    CheckpointUpload, CheckpointRequest, CheckpointData, WeightsRequest, Weights, RolloutReady, RolloutRequest,
-    TrajectoryBatch, Submit, Cancel, Query, Reply, Error,
+    CheckpointUpload, CheckpointRequest, CheckpointData, WeightsRequest, Weights, RolloutOffer, RolloutReady,
+    RolloutRequest, TrajectoryBatch, Submit, Cancel, Query, Reply, Error,
 ]
 MESSAGE_TYPES: tuple[type, ...] = typing.get_args(Message)
 

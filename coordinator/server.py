@@ -11,9 +11,13 @@ Message flow (every request gets exactly one reply; the loop never waits on a pe
 ------------------------------------------------------------------------------------
 Ready              register_worker -> Reply{heartbeat_interval_s, heartbeat_timeout_s, lease_s}
 Heartbeat          Heartbeats.record (renewals and leases held kept in memory), then claim up to
-                   (procs - leases held) tasks, in one transaction ->
-                   Reply{stale: [[task_id, epoch]...], tasks: [{task_id, lease_epoch, job_id, kind, spec}]}
+                   (procs - leases held) tasks, in one transaction, then place rollout helpers in
+                   the procs still free ->
+                   Reply{stale: [[task_id, epoch]...], tasks: [{task_id, lease_epoch, job_id, kind, spec}],
+                         rollouts: [{task_id, lease_epoch, endpoint, server_key, client_public,
+                                     client_secret}], stale_rollouts: [[task_id, epoch]...]}
                    (Error unknown_worker for a worker that never sent Ready: it must send Ready)
+RolloutOffer       the learner's lease checked, the offer kept in memory -> Reply{helpers}
 MetricsReport      record_metrics with policy ids "<job_id>:<procedure id>" -> Reply{written}
 CheckpointUpload   hash verified, blob stored, record_checkpoint -> Reply{recorded}
 CheckpointRequest  -> CheckpointData, or Error not_found / corrupt_checkpoint
@@ -26,6 +30,16 @@ Submit             validate, then job(s), policies, tasks, dependencies in one t
 Cancel             cancel_job -> Reply{cancelled, state}
 Query              one SELECT/WITH on a read-only connection -> Reply{columns, rows, truncated}
 Disconnect         logged, not answered
+
+Rollout helpers: a training job with `rollout_helpers` H > 0 has its learner bind a CURVE socket
+and send a `RolloutOffer`; the coordinator keeps offers in memory only (like all rollout traffic,
+they are transient: a learner re-sends its offer every iteration, so a restarted coordinator
+learns it again) and places up to H helpers, one per worker, never on the learner's own worker,
+in procs that no task takes: a helper only ever uses room that would otherwise idle. When a task
+becomes claimable and a worker's procs are all taken, its helpers give way: the claim counts
+their procs as free, and one helper per task claimed is sent back in `stale_rollouts`, as is
+every helper whose learner's lease ended. A worker lists the helpers it runs in
+`Heartbeat.rollouts`, which is how the coordinator counts them.
 
 Task kinds on the wire: a learner task is sent as kind "train" (the whole Procedure of a job, one
 worker process) and an evaluate task as "evaluate". Claim time fills a train task's "resume"
@@ -55,6 +69,7 @@ construction, before the database is touched.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import os
@@ -102,6 +117,7 @@ from coordinator.protocol import (
     Query,
     Ready,
     Reply,
+    RolloutOffer,
     Submit,
     TaskDone,
     TaskFailed,
@@ -126,6 +142,16 @@ QUERY_TIMEOUT_S = 10.0
 """a query running longer is interrupted: the loop answers everyone, one request at a time"""
 
 _FIRST_KEYWORD = re.compile(r"\s*(?:(?:--[^\n]*(?:\n|$)|/\*.*?\*/)\s*)*([A-Za-z]+)", re.DOTALL)
+
+
+@dataclasses.dataclass
+class _Offer:
+    """A learner's `RolloutOffer` and the workers running a helper for it."""
+
+    message: RolloutOffer
+    learner: str
+    """the worker whose task made the offer: it gets no helper of its own learner"""
+    helpers: set[str]
 
 
 class Coordinator:
@@ -159,11 +185,13 @@ class Coordinator:
         # ended), a retryable failure or a reap (requeued tasks). This coordinator is the
         # database's only writer, so nothing else changes the queue.
         self._claimable_may_exist = True
+        self._offers: dict[tuple[int, int], _Offer] = {}
+        """(task_id, lease_epoch) of a learner -> its RolloutOffer and the workers helping it"""
         self._handlers: dict[type, Callable[[Any], Message | None]] = {
             Ready: self._ready, Heartbeat: self._heartbeat, Disconnect: self._disconnect,
             MetricsReport: self._metrics, CheckpointUpload: self._checkpoint_upload,
             CheckpointRequest: self._checkpoint_request, TaskDone: self._task_done, TaskFailed: self._task_failed,
-            Submit: self._submit, Cancel: self._cancel, Query: self._query,
+            Submit: self._submit, Cancel: self._cancel, Query: self._query, RolloutOffer: self._rollout_offer,
         }
 
     def close(self) -> None:
@@ -278,6 +306,7 @@ class Coordinator:
             reaped = leases.reap_expired(session, self.heartbeats, self.clock(), self.heartbeat_timeout_s)
         if reaped:
             self._claimable_may_exist = True
+            self._drop_offers_not_held()
             log.warning("took back the leases of tasks %s", reaped)
         return reaped
 
@@ -330,9 +359,58 @@ class Coordinator:
                 outcome = self.heartbeats.record(session, msg.worker_id, msg.leases, now, self.lease_s)
             except leases.UnknownWorker:
                 return _unknown_worker(msg.worker_id)
+            helping = [tuple(lease) for lease in msg.rollouts]
+            # A helper's proc is free for a task: helpers give way (module docstring: rollout helpers).
             claims = outcome.free_procs if self._claimable_may_exist else 0
             assigned = self._claim(session, msg.worker_id, claims, now) if claims else []
-        return Reply(True, {"stale": [[task_id, epoch] for task_id, epoch in outcome.stale], "tasks": assigned})
+            room = outcome.free_procs - len(assigned) - len(helping)
+            stale_helpers = self._helpers_to_stop(session, msg.worker_id, helping, give_way=max(0, -room))
+        body: dict[str, Any] = {"stale": [[task_id, epoch] for task_id, epoch in outcome.stale], "tasks": assigned}
+        if self._offers or helping:
+            body["stale_rollouts"] = [list(lease) for lease in stale_helpers]
+            body["rollouts"] = self._place_helpers(msg.worker_id, helping, room)
+        return Reply(True, body)
+
+    def _helpers_to_stop(self, session: Session, worker_id: str, helping: list[tuple[int, int]],
+                         give_way: int) -> list[tuple[int, int]]:
+        """The helpers `worker_id` runs that must stop: their learner's lease ended, or `give_way` of
+        them for the tasks just claimed. Also brings each offer's count of helpers up to date."""
+        stop = []
+        for lease in helping:
+            offer = self._offers.get(lease)
+            if offer is None:
+                # Unknown after a restart until the learner's next offer: stale only if its lease ended.
+                if self._held(session, *lease) is None:
+                    stop.append(lease)
+            elif give_way > 0:
+                give_way -= 1
+                offer.helpers.discard(worker_id)
+                stop.append(lease)
+            else:
+                offer.helpers.add(worker_id)
+        for lease, offer in self._offers.items():
+            if lease not in helping:
+                offer.helpers.discard(worker_id)  # its helper ended (or never started)
+        return stop
+
+    def _place_helpers(self, worker_id: str, helping: list[tuple[int, int]], room: int) -> list[dict[str, Any]]:
+        """Helpers for the offers still short of them, in `room` free procs of `worker_id`: one per offer."""
+        placed = []
+        for lease, offer in self._offers.items():
+            if room <= 0:
+                break
+            if (offer.learner == worker_id or lease in helping or worker_id in offer.helpers
+                    or len(offer.helpers) >= offer.message.helpers):
+                continue
+            offer.helpers.add(worker_id)
+            room -= 1
+            message = offer.message
+            placed.append({"task_id": message.task_id, "lease_epoch": message.lease_epoch,
+                           "endpoint": message.endpoint, "server_key": message.server_key,
+                           "client_public": message.client_public, "client_secret": message.client_secret})
+            log.info("rollout helper for task %d (lease %d) placed on %s (%d of %d)", message.task_id,
+                     message.lease_epoch, worker_id, len(offer.helpers), message.helpers)
+        return placed
 
     def _claim(self, session: Session, worker_id: str, count: int, now: float) -> list[dict[str, Any]]:
         """Lease up to `count` tasks to `worker_id`, in one transaction; their TaskAssigned bodies."""
@@ -353,7 +431,7 @@ class Coordinator:
         for assignment in assigned:
             self.heartbeats.claimed(worker_id, (assignment["task_id"], assignment["lease_epoch"]))
         if unstartable:  # failed for good, with its job: other leases may have ended with it
-            self.heartbeats.forget()
+            self._leases_ended()
         return assigned
 
     def _assignment(self, session: Session, task: leases.ClaimedTask) -> dict[str, Any] | None:
@@ -385,6 +463,42 @@ class Coordinator:
             for policy_id in superseded or _job_policy_ids(session, job_id):
                 leases.delete_metrics_after(session, policy_id, superseded.get(policy_id, 0))
         return {"task_id": task_id, "lease_epoch": epoch, "job_id": job_id, "kind": str(kind), "spec": spec}
+
+    def _lease_ended(self, lease: tuple[int, int]) -> None:
+        """`lease` is held no more (its end committed)."""
+        self.heartbeats.ended(lease)
+        self._offers.pop(lease, None)
+
+    def _leases_ended(self) -> None:
+        """Leases may have ended that the caller cannot name (a job failed or was cancelled)."""
+        self.heartbeats.forget()
+        self._drop_offers_not_held()
+
+    def _drop_offers_not_held(self) -> None:
+        if not self._offers:
+            return
+        with self.sessions() as session, session.begin():
+            held = set(map(tuple, session.execute(
+                select(Task.id, Task.lease_epoch).where(Task.id.in_([task_id for task_id, _ in self._offers]),
+                                                        Task.state == TaskState.LEASED))))
+        for lease in set(self._offers) - held:
+            del self._offers[lease]
+
+    def _rollout_offer(self, msg: RolloutOffer) -> Message:
+        if not 0 <= msg.helpers <= jobs.MAX_ROLLOUT_HELPERS:
+            return Error("bad_offer", f"helpers must be 0 to {jobs.MAX_ROLLOUT_HELPERS}, got {msg.helpers}")
+        with self.sessions() as session:
+            task = self._held(session, msg.task_id, msg.lease_epoch)
+            if task is None:
+                return _stale(msg.task_id, msg.lease_epoch)
+            learner = task.lease_owner
+        lease = (msg.task_id, msg.lease_epoch)
+        known = self._offers.get(lease)
+        if known is None:
+            log.info("task %d (lease %d) offers %d rollout helper place(s) at %s", msg.task_id, msg.lease_epoch,
+                     msg.helpers, msg.endpoint)
+        self._offers[lease] = _Offer(msg, learner, known.helpers if known else set())
+        return Reply(True, {"helpers": len(self._offers[lease].helpers)})
 
     def _disconnect(self, msg: Disconnect) -> None:
         log.info("a peer disconnected: %s", msg.reason)
@@ -476,7 +590,7 @@ class Coordinator:
                         _write_evaluation(session, session.get(Job, done.job_id), msg.result, now)
             except (LookupError, ValueError) as error:
                 return Error("bad_result", str(error.args[0]))
-        self.heartbeats.ended((msg.task_id, msg.lease_epoch))
+        self._lease_ended((msg.task_id, msg.lease_epoch))
         self._claimable_may_exist = True
         log.info("task %d of job %d done; job %s", msg.task_id, done.job_id, done.job_state)
         return Reply(True, {"job_state": str(done.job_state)})
@@ -487,10 +601,10 @@ class Coordinator:
         if state is None:
             return _stale(msg.task_id, msg.lease_epoch)
         if state == TaskState.QUEUED:
-            self.heartbeats.ended((msg.task_id, msg.lease_epoch))
+            self._lease_ended((msg.task_id, msg.lease_epoch))
             self._claimable_may_exist = True
         else:  # failed for good, with its job: other leases may have ended with it
-            self.heartbeats.forget()
+            self._leases_ended()
         log.warning("task %d failed (%s, now %s): %s", msg.task_id,
                     "retryable" if msg.retryable else "not retryable", state, msg.error[:500])
         return Reply(True, {"state": str(state)})
@@ -545,7 +659,7 @@ class Coordinator:
                 return Error("not_found", f"job {msg.job_id} does not exist")
             cancelled = leases.cancel_job(session, msg.job_id, self.clock())
             if cancelled:
-                self.heartbeats.forget()  # the leases of its tasks, and of its children's, ended
+                self._leases_ended()  # the leases of its tasks, and of its children's
             with session.begin():
                 state = session.get(Job, msg.job_id, populate_existing=True).state
         if cancelled:

@@ -4,7 +4,8 @@
 talk to the coordinator once per heartbeat interval, wait. Talking is
 
     Ready(worker_id, hostname, cores, device, procs)   -> Reply{heartbeat_interval_s, heartbeat_timeout_s, lease_s}
-    Heartbeat(worker_id, leases held by the children)  -> Reply{stale: [[task_id, epoch]...], tasks: [...]}
+    Heartbeat(worker_id, leases held by the children, rollout helpers run)
+                                                        -> Reply{stale, tasks, rollouts, stale_rollouts}
 
 and the coordinator assigns up to (procs - held) tasks in a heartbeat's reply. Each task runs in
 a process of its own (`worker.task.run_task`, spawn context) that has its own connection; this
@@ -14,6 +15,13 @@ process only starts, watches and stops them:
 - a task process that dies without having reported (killed, out of memory): `TaskFailed`,
   retryable, so the task is re-placed now rather than when its lease expires;
 - `Error(unknown_worker)` (the coordinator lost or never had our row): `Ready` again.
+
+A proc that no task takes may run a **rollout helper** instead (`worker.task.run_rollout_helper`):
+a process that connects to a learner on another worker, named in the reply's `rollouts`, and
+plays shares of its rollouts until the learner says Disconnect. Helpers hold no lease and give
+way: one the coordinator lists in `stale_rollouts` (its learner's lease ended, or a task needs
+its proc) is terminated before the reply's tasks start, and a stopping worker stops its helpers
+at once.
 
 A coordinator that does not answer within `HEARTBEAT_LIVENESS` heartbeat intervals is presumed
 gone (the zguide's Paranoid Pirate): the socket is closed and reconnected, and `Ready` re-sent
@@ -47,7 +55,9 @@ import zmq
 
 from coordinator import protocol
 from coordinator.protocol import Disconnect, Error, Heartbeat, Ready, Reply, TaskFailed
-from worker.task import Backoff, CoordinatorClient, CoordinatorUnavailable, CurveKeys, TaskOptions, run_task
+from worker.task import (
+    Backoff, CoordinatorClient, CoordinatorUnavailable, CurveKeys, TaskOptions, run_rollout_helper, run_task,
+)
 
 log = logging.getLogger(__name__)
 
@@ -99,6 +109,8 @@ class WorkerConfig:
     rollout_procs: int = DEFAULT_ROLLOUT_PROCS
     """rollout processes each training task starts (0: it plays its rollouts itself); they share
     the task's torch threads, since the task waits while they play"""
+    data_host: str = "127.0.0.1"
+    """the address of this host that other workers' rollout helpers reach its learners at"""
     reconnect_initial_s: float = protocol.RECONNECT_INITIAL_S
     reconnect_max_s: float = protocol.RECONNECT_MAX_S
 
@@ -110,6 +122,14 @@ class WorkerConfig:
 def default_worker_id() -> str:
     """hostname-pid: unique among the workers of a cluster, and the same across reconnects."""
     return f"{socket.gethostname()}-{os.getpid()}"
+
+
+@dataclasses.dataclass
+class _HelperProcess:
+    lease: tuple[int, int]
+    """(task_id, lease_epoch) of the learner it plays for"""
+    process: multiprocessing.process.BaseProcess
+    started_at: float
 
 
 @dataclasses.dataclass
@@ -134,6 +154,8 @@ class Agent:
         self._client = CoordinatorClient(config.endpoint, config.keys, context)
         self._mp = multiprocessing.get_context("spawn")
         self._tasks: dict[int, _TaskProcess] = {}
+        self._helpers: dict[tuple[int, int], _HelperProcess] = {}
+        self._helpers_started = 0  # for unique helper ids
         self._started = 0  # tasks started, for max_tasks
         self._ended = 0
         self._warm_stop = False
@@ -175,6 +197,8 @@ class Agent:
         try:
             while True:
                 self._reap()
+                if self._finished_taking():
+                    self._stop_helpers(list(self._helpers))
                 if self._cold_stop or (self._finished_taking() and not self._tasks):
                     break
                 if time.monotonic() >= self._next_contact:
@@ -197,7 +221,7 @@ class Agent:
 
     def _wait(self, timeout_s: float) -> None:
         """Sleep up to `timeout_s`, waking early when a task process ends."""
-        sentinels = [t.process.sentinel for t in self._tasks.values()]
+        sentinels = [t.process.sentinel for t in [*self._tasks.values(), *self._helpers.values()]]
         if sentinels:
             multiprocessing.connection.wait(sentinels, timeout_s)
         else:
@@ -253,7 +277,7 @@ class Agent:
         if self._registered_procs is None:
             return  # Ready was refused; it is tried again at the next contact
         leases = [(t.task_id, t.lease_epoch) for t in self._tasks.values()]
-        reply = self._request(Heartbeat(self.config.worker_id, leases))
+        reply = self._request(Heartbeat(self.config.worker_id, leases, list(self._helpers)))
         if isinstance(reply, Error):
             if reply.code == UNKNOWN_WORKER:
                 log.warning("the coordinator does not know this worker; registering again")
@@ -262,22 +286,30 @@ class Agent:
             return
         for task_id, lease_epoch in reply.body.get("stale") or []:
             self._stop_stale(task_id, lease_epoch)
+        # Before the tasks: a task may take a helper's proc.
+        self._stop_helpers([tuple(lease) for lease in reply.body.get("stale_rollouts") or []])
         for task in reply.body.get("tasks") or []:
             self._start(task)
+        for assignment in reply.body.get("rollouts") or []:
+            self._start_helper(assignment)
 
     # --- task processes ---------------------------------------------------------------------------
 
+    def _options(self) -> TaskOptions:
+        cfg = self.config
+        return TaskOptions(endpoint=cfg.endpoint, keys=cfg.keys, cache_dir=str(cfg.cache_dir), device=cfg.device,
+                           torch_threads=cfg.torch_threads, parent_pid=os.getpid(),
+                           log_level=logging.getLogger().getEffectiveLevel(), rollout_procs=cfg.rollout_procs,
+                           data_host=cfg.data_host)
+
     def _start(self, task: dict) -> None:
-        if len(self._tasks) >= self._capacity():
+        if len(self._tasks) + len(self._helpers) >= self._capacity():
             # Only a coordinator that ignored the procs announced can get here; give it back at once.
             log.warning("no room for task %s (stopping or full); giving it back", task.get("task_id"))
             self._request(TaskFailed(task["task_id"], task["lease_epoch"],
                                      f"worker {self.config.worker_id} had no room for it", retryable=True))
             return
-        cfg = self.config
-        options = TaskOptions(endpoint=cfg.endpoint, keys=cfg.keys, cache_dir=str(cfg.cache_dir), device=cfg.device,
-                              torch_threads=cfg.torch_threads, parent_pid=os.getpid(),
-                              log_level=logging.getLogger().getEffectiveLevel(), rollout_procs=cfg.rollout_procs)
+        options = self._options()
         # Not a daemon: daemonic processes may not start processes, and a task starts its rollout
         # processes. It still does not outlive this one: `_teardown` (always run) stops it, and it
         # checks its parent itself.
@@ -288,6 +320,34 @@ class Agent:
         self._started += 1
         log.info("task %d (job %d, %s, lease %d) started in process %d", task["task_id"], task["job_id"],
                  task["kind"], task["lease_epoch"], process.pid)
+
+    def _start_helper(self, assignment: dict) -> None:
+        lease = (assignment["task_id"], assignment["lease_epoch"])
+        if lease in self._helpers or self._finished_taking() or \
+                len(self._tasks) + len(self._helpers) >= self._capacity():
+            return  # not listed in the next heartbeat: the coordinator places it elsewhere
+        self._helpers_started += 1
+        helper_id = f"{self.config.worker_id}-helper{self._helpers_started}"
+        # daemon: a helper starts no process, and must not outlive this one.
+        process = self._mp.Process(target=run_rollout_helper, args=(assignment, self._options(), helper_id),
+                                   name=helper_id, daemon=True)
+        process.start()
+        self._helpers[lease] = _HelperProcess(lease, process, time.monotonic())
+        log.info("rollout helper %s (pid %d) playing for task %d (lease %d) at %s", helper_id, process.pid,
+                 lease[0], lease[1], assignment["endpoint"])
+
+    def _stop_helpers(self, leases: list[tuple[int, int]]) -> None:
+        """Terminate the helpers of these learners (their processes hold no state worth a grace period)."""
+        stopping = [self._helpers.pop(lease) for lease in leases if lease in self._helpers]
+        for helper in stopping:
+            helper.process.terminate()
+        for helper in stopping:
+            helper.process.join(TERMINATE_GRACE_S)
+            if helper.process.is_alive():
+                helper.process.kill()
+                helper.process.join()
+            log.info("rollout helper for task %d (lease %d) stopped after %.1f s", helper.lease[0], helper.lease[1],
+                     time.monotonic() - helper.started_at)
 
     def _stop_stale(self, task_id: int, lease_epoch: int) -> None:
         task = self._tasks.get(task_id)
@@ -306,7 +366,13 @@ class Agent:
         task.process.terminate()
 
     def _reap(self) -> None:
-        """Forget the task processes that ended; queue a TaskFailed for each that died unreported."""
+        """Forget the task and helper processes that ended; queue a TaskFailed for each task that died unreported."""
+        for lease, helper in list(self._helpers.items()):
+            if not helper.process.is_alive():
+                helper.process.join()
+                del self._helpers[lease]
+                log.info("rollout helper for task %d (lease %d) ended after %.1f s (exit code %s)", lease[0], lease[1],
+                         time.monotonic() - helper.started_at, helper.process.exitcode)
         for task_id, task in list(self._tasks.items()):
             if task.process.is_alive():
                 continue
@@ -326,6 +392,7 @@ class Agent:
 
     def _teardown(self) -> None:
         """Terminate what still runs, give its tasks back, say goodbye."""
+        self._stop_helpers(list(self._helpers))
         running = [t for t in self._tasks.values() if t.process.is_alive()]
         for task in running:
             task.stopped_by_us = True

@@ -11,6 +11,7 @@ import argparse
 import logging
 import os
 import signal
+import socket
 import sys
 from pathlib import Path
 
@@ -67,6 +68,20 @@ def parse_host(host: str) -> str:
     return f"tcp://{name}:{port or protocol.DEFAULT_PORT}"
 
 
+def route_address(endpoint: str) -> str:
+    """The address of this host on the route to `endpoint` (tcp://HOST:PORT): where the coordinator's
+    other workers can reach it too. No packet is sent: connecting a UDP socket only picks the route."""
+    host, _, port = endpoint.removeprefix("tcp://").rpartition(":")
+    host = host.strip("[]")
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    try:
+        with socket.socket(family, socket.SOCK_DGRAM) as probe:
+            probe.connect((host, int(port)))
+            return probe.getsockname()[0]
+    except OSError as error:
+        raise ValueError(f"no route to the coordinator at {endpoint} ({error}); give --data-host") from None
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="worker", description="A pbrl worker: runs training and evaluation tasks for a coordinator.")
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -80,6 +95,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add(join, "max-tasks", "exit after this many tasks ended (default: run until stopped)", type=int)
     _add(join, "rollout-procs", "rollout processes per training task, which play its rollouts while it learns "
          "(default: 0, the task plays them itself: faster on few cores; K > 0 pays off on many cores)", type=int)
+    _add(join, "data-host", "the address of this host at which rollout helpers on other workers reach its learners "
+         "(default: this host's address on the route to the coordinator)")
     _add(join, "server-key", "the coordinator's public key file (from `coordinator keys init`)")
     _add(join, "client-key", "this worker's secret key file (from `coordinator keys add-client NAME`)")
     join.add_argument("--insecure", action="store_true", default=_flag_from_env("insecure"),
@@ -100,6 +117,10 @@ def _join(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         parser.error("join needs --host (or PBRL_HOST)")
     try:
         endpoint = parse_host(args.host)
+    except ValueError as error:
+        parser.error(str(error))
+    try:
+        data_host = args.data_host or route_address(endpoint)
     except ValueError as error:
         parser.error(str(error))
     cores = available_cores()
@@ -132,7 +153,7 @@ def _join(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
             return 1
     config = WorkerConfig(endpoint=endpoint, worker_id=args.name or default_worker_id(), procs=procs, cores=cores,
                           device=args.device, cache_dir=Path(args.cache) if args.cache else default_cache_dir(),
-                          max_tasks=args.max_tasks, keys=keys,
+                          max_tasks=args.max_tasks, keys=keys, data_host=data_host,
                           rollout_procs=DEFAULT_ROLLOUT_PROCS if args.rollout_procs is None else args.rollout_procs)
     agent = Agent(config)
     for signum in (signal.SIGTERM, signal.SIGINT):

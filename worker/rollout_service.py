@@ -1,5 +1,6 @@
 """Rollout processes for a learner: the learner keeps its policies, optimizer state and checkpoints;
-K rollout processes play its rollouts and send the trajectories back over ZeroMQ.
+rollout processes on this host, and rollout helpers on others, play its rollouts and send the
+trajectories back over ZeroMQ.
 
     with RolloutService("simple_push_comm50", {}, procs=2) as rollouts:
         procedure = Procedure(run, collector=rollouts)        # worker.training
@@ -7,39 +8,63 @@ K rollout processes play its rollouts and send the trajectories back over ZeroMQ
 
 The learner's side, `RolloutService`, lives in the task process. It owns one ROUTER socket, bound
 to an ipc:// path in a private temporary directory unless told otherwise (a loopback tcp://
-address works too), and the K rollout processes it starts (multiprocessing, spawn). Each call to
-`collect` is one rollout:
+address works too, and helpers need a tcp:// one), and the `procs` rollout processes it starts
+(multiprocessing, spawn). Helpers are rollout processes that another worker agent starts on its
+host (`run_rollout_process` with `RolloutProcessConfig.curve`); each announces itself with
+`RolloutReady` and is an executor like a local process from then on. Each call to `collect` is
+one rollout:
 
-1. its env copies are cut into at most K shares (`share_copies`): every seat keeps its plan, and
-   each model's block of copies is split among the shares, so every share plays every model;
-2. share k goes to rollout process k as a `RolloutRequest` (as soon as it has said `RolloutReady`);
-3. the process fetches the weights it does not hold at the version asked for (`WeightsRequest` ->
+1. its env copies are cut into at most `shares = procs + helpers` shares (`share_copies`): every
+   seat keeps its plan, and each model's block of copies is split among the shares, so every
+   share plays every model. The count is the constructor's, never the number of helpers
+   connected, so that a run does not depend on which executors happen to be there;
+2. each ready, idle executor is sent the next unplayed share as a `RolloutRequest`, so an executor
+   plays several shares one after another when shares outnumber executors. Share k < procs waits
+   for local process k (so without helpers, share k is process k's) unless that process
+   fails; the others go to whoever is idle, helpers first;
+3. the executor fetches the weights it does not hold at the version asked for (`WeightsRequest` ->
    `Weights`: a frozen victim or opponent is fetched once and then cached), plays the share with
    `worker.rollout.InProcessCollector` (the library's own rollout code) and sends a
    `TrajectoryBatch` per trained (seat, policy);
 4. the learner concatenates each (seat, model)'s trajectories of all shares along the copy axis,
-   episode statistics included, in share order.
+   episode statistics included, in share order; `last_played_by` says who played each share.
 
 Seeds: share 0 plays from the rollout's own seeds, share k > 0 from seeds derived from them and k
-(`share_seeds`). A run is therefore deterministic for a fixed K, and with K = 1 it is the
-in-process run bit for bit: the same seeds, the same code, the weights copied exactly.
+(`share_seeds`). A share's result depends only on its seeds and copies, not on who plays it, so a
+run is deterministic for a fixed number of shares, and with one share it is the in-process run
+bit for bit: the same seeds, the same code, the weights copied exactly.
 
-Failures: a rollout process that dies (its sentinel fires) or says nothing for `share_timeout_s`
-(it is then killed) is restarted under a new worker id and its share re-issued; same seeds, same
-result. A share whose process has to be restarted more than `MAX_RESTARTS` times in one rollout
-fails it with `RolloutError`, as does an `Error` from a rollout process (an exception while
-playing, which would only recur). `TrajectoryInbox` takes a batch only from the process its share
-was sent to, once per (seat, policy), and drops batches already seen by (worker_id, sequence),
-batches of another rollout and batches of another policy version, logging each drop.
+Failures: every failure below re-issues the share to another executor (or the same one, restarted):
+same seeds, same result. A local rollout process that dies (its sentinel fires) or says nothing for
+`share_timeout_s` (it is then killed) is restarted under a new worker id. A share whose process
+has to be restarted more than `MAX_RESTARTS` times in one rollout fails it with `RolloutError`, as
+does an `Error` from a local process (an exception while playing, which would only recur: a bad
+share fails on a local process too, after any helper it went to). A helper is not our child and
+has no sentinel: one that owes a share and says nothing for `helper_timeout_s`, or that sends an
+`Error`, is dropped (and told `Disconnect`, in case it still listens); a helper that vanishes while
+idle is noticed at its next share. As `procs >= 1`, some executor is always left, so a rollout
+completes without any helper. `TrajectoryInbox` takes a batch only from the executor its share was
+last sent to, once per (seat, policy), and drops batches already seen by (worker_id, sequence),
+batches of another rollout and batches of another policy version, logging each drop; a dropped
+helper's id is never admitted again, since a new process under it would restart its sequences.
+
+Security: the traffic carries the learner's weights and what it learns from, so only its own
+executors may reach the socket. Without helpers the socket is reachable only from this host (`check_bind`: ipc://
+in a directory only this user may enter, or loopback tcp://). With helpers it is a tcp:// CURVE
+server with a fresh keypair, and a ZAP handler admits exactly one client key, also fresh, which the
+local processes use as well; `helper_credentials` holds both, for whoever starts helpers to pass
+on over an authenticated channel. Nothing else can connect, so any peer that says `RolloutReady`
+is one of ours.
 
 Nothing that travels is pickled: arrays go as raw frames (`coordinator.protocol`) and the received
 trajectories are `torch.from_numpy` views of the frames. (spawn pickles `RolloutProcessConfig` to
 start a process, which is local and ours.)
 
-When K > 0 pays off: the learner waits while its rollouts are played, so with few cores a
+When more executors pay off: the learner waits while its rollouts are played, so with few cores a
 rollout process only adds the transfer (on 2 cores `worker join` keeps rollouts in the task
 process, see `DEFAULT_ROLLOUT_PROCS` in `worker.agent`); on a host with many cores, K processes
-step K shares at once where a single process would step every copy alone.
+step K shares at once where a single process would step every copy alone, and helpers add the
+cores of other hosts.
 
 Imports from `coordinator` only `protocol`.
 """
@@ -47,6 +72,7 @@ Imports from `coordinator` only `protocol`.
 from __future__ import annotations
 
 import dataclasses
+import hmac
 import json
 import logging
 import math
@@ -63,6 +89,7 @@ import warnings
 import numpy as np
 import torch
 import zmq
+import zmq.auth.thread
 
 from coordinator.protocol import (
     MAX_FRAME_BYTES, Disconnect, Error, Message, ProtocolError, RolloutReady, RolloutRequest, TrajectoryBatch, Weights,
@@ -90,6 +117,14 @@ PARENT_CHECK_S = 1.0
 
 STOP_GRACE_S = 5.0
 """How long a rollout process gets to exit after `Disconnect` before it is killed (seconds)."""
+
+HELPER_TIMEOUT_S = 60.0
+"""How long a rollout helper may say nothing while it owes a share before it is dropped and its
+share played by another executor (seconds). A helper is not our child: a lost host or network
+shows only as this silence, which the rollout waits out, so it is far below `SHARE_TIMEOUT_S`.
+Still three times the largest share's playing time (the 20 s of `SHARE_TIMEOUT_S`, for a whole
+group in one process), for a slower host; a helper dropped wrongly costs only the replay of its
+share elsewhere, with the same result."""
 
 ERROR_CHARS = 4000
 """How much of a rollout process's traceback its `Error` carries."""
@@ -266,6 +301,10 @@ class TrajectoryInbox:
     def done(self) -> bool:
         return all(self.share_done(share) for share in range(len(self._copies)))
 
+    def played_by(self) -> dict[int, str]:
+        """share -> the worker its batches are taken from (each share's, once `done`)."""
+        return dict(self._sent_to)
+
     def trajectories(self) -> dict[tuple[str, int], Trajectory]:
         """`collect`'s result: each (seat, model index)'s trajectory, its shares concatenated."""
         return {(seat, expected.model_index): _concatenate([received[(seat, policy_id)] for received in self._received])
@@ -280,9 +319,37 @@ def check_bind(endpoint: str) -> None:
     if not endpoint.startswith(("ipc://", "tcp://")):
         raise ValueError(f"rollout endpoint {endpoint!r}: give an ipc:// path or a tcp:// address")
     if not is_loopback_endpoint(endpoint):
-        # Rollout traffic is not authenticated yet: CURVE comes with rollout workers on other hosts.
+        # Without helpers the socket is plaintext: CURVE comes with them (`check_helper_bind`).
         raise ValueError(f"rollout endpoint {endpoint!r}: rollout traffic is plaintext, so bind it to ipc:// "
-                         "or a loopback address (tcp://127.0.0.1:*)")
+                         "or a loopback address (tcp://127.0.0.1:*), or serve helpers (CURVE)")
+
+
+def check_helper_bind(endpoint: str | None) -> None:
+    """ValueError unless `endpoint` is a tcp://HOST:PORT address, which helpers on other hosts can reach."""
+    host, sep, port = (endpoint or "").removeprefix("tcp://").rpartition(":")
+    if not (endpoint or "").startswith("tcp://") or not sep or not host or not port:
+        raise ValueError(f"rollout endpoint {endpoint!r}: rollout helpers connect from other hosts over tcp:// "
+                         "with CURVE, so give bind='tcp://HOST:PORT' (an interface of this host or *; the port "
+                         "may be *)")
+
+
+def _local_endpoint(endpoint: str) -> str:
+    """Where a local process connects to a socket bound at `endpoint` (a wildcard is no address to connect to)."""
+    for wildcard, loopback in (("tcp://0.0.0.0:", "tcp://127.0.0.1:"), ("tcp://[::]:", "tcp://[::1]:")):
+        if endpoint.startswith(wildcard):
+            return loopback + endpoint.removeprefix(wildcard)
+    return endpoint
+
+
+@dataclasses.dataclass(frozen=True)
+class HelperCredentials:
+    """The CURVE keys a rollout helper connects with, as Z85 text: the learner's public key and the
+    one client keypair its socket admits. Fresh for every `RolloutService`."""
+
+    server_public: str
+    client_public: str
+    client_secret: str = dataclasses.field(repr=False)
+    """kept out of repr: configs and credentials get logged"""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -292,60 +359,119 @@ class RolloutProcessConfig:
     endpoint: str
     """the learner's socket"""
     worker_id: str
+    """also its ZeroMQ routing id: unique among the learner's executors, and never reused"""
     device: str
     torch_threads: int
     parent_pid: int
-    """the learner's process: a rollout process whose learner is gone exits"""
+    """the learner's process, or a helper's agent: a rollout process whose parent is gone exits"""
     log_level: int = logging.INFO
+    curve: HelperCredentials | None = None
+    """the keys to connect with, when the learner serves helpers (CURVE); None for plaintext"""
+
+
+class _OneClientKey:
+    """The ZAP check of a service's socket (`zmq.auth` credentials provider): admits its one client key."""
+
+    MAX_LOGGED = 64
+    """Refused keys remembered, at most: a client retrying at every reconnect interval (100 ms) is
+    logged once, and a flood of keys cannot grow the set."""
+
+    def __init__(self, client_public: str):
+        self._key = client_public.encode("ascii")
+        self._refused: set[bytes] = set()
+
+    def callback(self, domain: str, key: bytes) -> bool:
+        if hmac.compare_digest(key, self._key):
+            return True
+        if key not in self._refused and len(self._refused) < self.MAX_LOGGED:
+            self._refused.add(key)
+            log.warning("refused a rollout helper with the unknown CURVE key %s", key.decode(errors="replace"))
+        return False
 
 
 @dataclasses.dataclass
-class _RolloutProcess:
-    """One of the learner's K rollout processes, as the learner sees it; `index` is its share."""
+class _Executor:
+    """Something that plays shares, as the learner sees it: a local rollout process or a helper."""
 
-    index: int
-    incarnation: int = 0
-    process: multiprocessing.process.BaseProcess | None = None
     worker_id: str = ""
     ready: bool = False
     """it said RolloutReady: requests sent to it now reach it"""
-    owes_share: bool = False
+    share: int | None = None
+    """the share of this rollout it was sent and has not sent back in full"""
     last_heard: float = 0.0
-    """time.monotonic() of its start or its last message"""
+    """time.monotonic() of its start, of its last message, or of the last share sent to it"""
+
+
+@dataclasses.dataclass
+class _RolloutProcess(_Executor):
+    """One of the learner's local rollout processes; `index` is its own share."""
+
+    index: int = 0
+    incarnation: int = 0
+    process: multiprocessing.process.BaseProcess | None = None
+
+
+@dataclasses.dataclass
+class _Helper(_Executor):
+    """A rollout helper: a rollout process on another host, known only by what it says."""
+
+    ready: bool = True
 
 
 class RolloutService:
-    """A learner's rollout processes and its socket to them; a `worker.rollout.Collector`."""
+    """A learner's rollout processes and helpers and its socket to them; a `worker.rollout.Collector`."""
 
     def __init__(self, env_name: str, env_options: dict, procs: int, device: str = "cpu",
                  torch_threads: int | None = None, bind: str | None = None, name: str = "learner",
-                 share_timeout_s: float = SHARE_TIMEOUT_S, context: zmq.Context | None = None):
-        """Start `procs` rollout processes for rollouts of `env_name`.
+                 share_timeout_s: float = SHARE_TIMEOUT_S, context: zmq.Context | None = None,
+                 helpers: int = 0, helper_timeout_s: float = HELPER_TIMEOUT_S):
+        """Start `procs` rollout processes for rollouts of `env_name`, and admit helpers if `helpers`.
 
         They share the learner's `torch_threads` (default: this process's), which waits while
-        they play. `bind` defaults to an ipc:// path in a private temporary directory; `name`
-        prefixes the processes' worker ids (the task, say)."""
+        they play. `bind` defaults to an ipc:// path in a private temporary directory, and must be
+        a tcp:// address with helpers; `name` prefixes the processes' worker ids (the task, say).
+        Every rollout is cut into `procs + helpers` shares, however many helpers connect."""
         if procs < 1:
             raise ValueError(f"a rollout service needs at least one rollout process, got {procs}")
+        if helpers < 0:
+            raise ValueError(f"helpers must be at least 0, got {helpers}")
         self.env_name, self.env_options, self.device = env_name, dict(env_options), device
+        self.shares = procs + helpers
+        self._helpers = helpers
         self._name = name
         self._torch_threads = max(1, (torch_threads or torch.get_num_threads()) // procs)
-        self._share_timeout_s = share_timeout_s
+        self._share_timeout_s, self._helper_timeout_s = share_timeout_s, helper_timeout_s
         self._private_dir: str | None = None
-        if bind is None:
-            # A directory only this user may enter: the socket inside it is reachable by nobody else.
-            self._private_dir = tempfile.mkdtemp(prefix="pbrl-rollouts-")
-            bind = f"ipc://{self._private_dir}/learner"
-        check_bind(bind)
-        self._socket = (context or zmq.Context.instance()).socket(zmq.ROUTER)
+        if helpers:
+            check_helper_bind(bind)
+        else:
+            if bind is None:
+                # A directory only this user may enter: the socket inside it is reachable by nobody else.
+                self._private_dir = tempfile.mkdtemp(prefix="pbrl-rollouts-")
+                bind = f"ipc://{self._private_dir}/learner"
+            check_bind(bind)
+        # A context answers ZAP requests with one handler for all its sockets: ours gets a context of its own.
+        self._own_context = zmq.Context() if helpers and context is None else None
+        context = self._own_context or context or zmq.Context.instance()
+        self._socket = context.socket(zmq.ROUTER)
         self._socket.linger = 0
         self._socket.setsockopt(zmq.MAXMSGSIZE, MAX_FRAME_BYTES)
+        self._authenticator: zmq.auth.thread.ThreadAuthenticator | None = None
+        self.helper_credentials: HelperCredentials | None = None
         self._mp = multiprocessing.get_context("spawn")
-        self._processes = [_RolloutProcess(index) for index in range(procs)]
+        self._processes = [_RolloutProcess(index=index) for index in range(procs)]
+        self._connected: list[_Helper] = []
+        self._admitted: set[str] = set()  # every helper id ever admitted, connected or dropped
         self._inbox = TrajectoryInbox()
         self._rollouts = 0
         self._weights: dict[str, tuple[int, ActorCritic]] = {}  # policy id -> (version, model) of this rollout
+        self._unsent: set[int] = set()
+        self._open: set[int] = set()  # shares of this rollout that any executor may take
+        self.last_played_by: dict[int, str] = {}
+        """share -> worker id of the executor whose batches the last `collect` took"""
         try:
+            if helpers:
+                self._serve_curve(context)
             self._socket.bind(bind)
             self.endpoint = self._socket.getsockopt_string(zmq.LAST_ENDPOINT)
             for rollout_process in self._processes:
@@ -353,6 +479,19 @@ class RolloutService:
         except BaseException:
             self.close()
             raise
+
+    def _serve_curve(self, context: zmq.Context) -> None:
+        """Make the socket a CURVE server that admits one fresh client key."""
+        server_public, server_secret = zmq.curve_keypair()
+        client_public, client_secret = zmq.curve_keypair()
+        self.helper_credentials = HelperCredentials(server_public.decode("ascii"), client_public.decode("ascii"),
+                                                    client_secret.decode("ascii"))
+        # Started before the socket binds: without a ZAP handler, libzmq admits every CURVE client.
+        self._authenticator = zmq.auth.thread.ThreadAuthenticator(context)
+        self._authenticator.start()
+        self._authenticator.configure_curve_callback("*", _OneClientKey(self.helper_credentials.client_public))
+        self._socket.curve_secretkey, self._socket.curve_publickey = server_secret, server_public
+        self._socket.curve_server = True
 
     def __enter__(self) -> "RolloutService":
         return self
@@ -369,9 +508,9 @@ class RolloutService:
 
     def collect(self, plans: dict[str, SeatPlan], num_envs: int, num_steps: int,
                 seeds: RolloutSeeds) -> dict[tuple[str, int], Trajectory]:
-        """Have the rollout processes play the rollout; `worker.rollout.collect`'s result."""
+        """Have the executors play the rollout; `worker.rollout.collect`'s result."""
         self._weights = _weights_by_policy(plans)
-        copies = share_copies(plans, num_envs, len(self._processes))
+        copies = share_copies(plans, num_envs, self.shares)
         self._rollouts += 1
         rollout_id = self._rollouts
         self._inbox.begin(rollout_id, plans, copies, num_steps)
@@ -380,21 +519,17 @@ class RolloutService:
         requests = [RolloutRequest(rollout_id, share, self.env_name, self.env_options, num_envs=n, num_steps=num_steps,
                                    seats=seats, env_seed=seeds.env_seed, generator_seed=seeds.generator_seed,
                                    rng_seed=seeds.rng_seed) for share, n in enumerate(copies)]
-        unsent = set(range(len(requests)))
+        self._unsent = set(range(len(requests)))
+        self._open = set(range(len(self._processes), len(requests)))
         restarts = {p.index: 0 for p in self._processes}
-        for rollout_process in self._processes:
-            rollout_process.owes_share = False  # a rollout that failed leaves shares it will never take
+        for executor in self._executors():
+            executor.share = None  # a rollout that failed leaves shares it will never take
         while not self._inbox.done():
-            for share in sorted(unsent):
-                rollout_process = self._processes[share]
-                if rollout_process.ready:
-                    self._send(rollout_process, requests[share])
-                    self._inbox.sent(share, rollout_process.worker_id)
-                    rollout_process.owes_share = True
-                    rollout_process.last_heard = time.monotonic()
-                    unsent.discard(share)
+            self._assign(requests)
             self._wait()
             self._receive_all()
+            for helper in list(self._connected):
+                self._drop_if_silent(helper)
             for rollout_process in self._processes:
                 if rollout_process.process.is_alive():
                     self._kill_if_silent(rollout_process)
@@ -403,22 +538,55 @@ class RolloutService:
                 if restarts[rollout_process.index] > MAX_RESTARTS:
                     raise RolloutError(f"rollout process {rollout_process.worker_id} died "
                                        f"{restarts[rollout_process.index]} times in rollout {rollout_id}")
+                share = rollout_process.share
                 self._restart(rollout_process)
-                share = rollout_process.index
-                if share < len(requests) and not self._inbox.share_done(share):
+                # Its own share would wait for a fresh process to import torch: anyone idle may take it.
+                self._open.add(rollout_process.index)
+                if share is not None:
                     log.warning("re-issuing share %d of rollout %d", share, rollout_id)
-                    unsent.add(share)
+                    self._unsent.add(share)
+        self.last_played_by = self._inbox.played_by()
+        if self._helpers:
+            log.info("rollout %d: helpers played %d of %d shares (%d connected)", rollout_id,
+                     sum(worker_id in self._admitted for worker_id in self.last_played_by.values()), len(requests),
+                     len(self._connected))
         return self._inbox.trajectories()
 
+    def _executors(self) -> list[_Executor]:
+        return [*self._processes, *self._connected]
+
+    def _assign(self, requests: list[RolloutRequest]) -> None:
+        """Send each idle executor a share it may take, if any is left."""
+        idle = [e for e in self._executors() if e.ready and e.share is None]
+        for executor in idle:
+            if isinstance(executor, _RolloutProcess) and executor.index in self._unsent:
+                self._issue(executor, requests[executor.index])
+        # Helpers first: the open shares are what they are there for, while a local process that
+        # is idle now has just played its own.
+        for executor in sorted((e for e in idle if e.share is None), key=lambda e: isinstance(e, _RolloutProcess)):
+            share = min(self._unsent & self._open, default=None)
+            if share is None:
+                return
+            self._issue(executor, requests[share])
+
+    def _issue(self, executor: _Executor, request: RolloutRequest) -> None:
+        self._send(executor, request)
+        self._inbox.sent(request.share, executor.worker_id)
+        executor.share = request.share
+        executor.last_heard = time.monotonic()
+        self._unsent.discard(request.share)
+        log.debug("issued share %d of rollout %d to %s", request.share, request.rollout_id, executor.worker_id)
+
     def _wait(self) -> None:
-        """Until a message arrives, a rollout process ends, or one that is awaited has been silent
-        for `share_timeout_s`."""
+        """Until a message arrives, a rollout process ends, or an executor that is awaited has been
+        silent for its timeout."""
         poller = zmq.Poller()
         poller.register(self._socket, zmq.POLLIN)
         for rollout_process in self._processes:
             poller.register(rollout_process.process.sentinel, zmq.POLLIN)
-        awaited = [p.last_heard for p in self._processes if self._awaited(p)]
-        timeout_s = min(awaited) + self._share_timeout_s - time.monotonic() if awaited else self._share_timeout_s
+        deadlines = [p.last_heard + self._share_timeout_s for p in self._processes if self._awaited(p)]
+        deadlines += [h.last_heard + self._helper_timeout_s for h in self._connected if h.share is not None]
+        timeout_s = min(deadlines) - time.monotonic() if deadlines else self._share_timeout_s
         poller.poll(math.ceil(max(0.0, timeout_s) * 1000))
 
     def _receive_all(self) -> None:
@@ -431,20 +599,28 @@ class RolloutService:
             self._handle(identity.bytes.decode(errors="replace"), frames)
 
     def _handle(self, worker_id: str, frames: list) -> None:
-        rollout_process = next((p for p in self._processes if p.worker_id == worker_id), None)
-        if rollout_process is None:
+        executor = next((e for e in self._executors() if e.worker_id == worker_id), None)
+        if executor is None and not self._helpers:
             log.debug("dropped a message from %s, which is no rollout process of this learner (any more)", worker_id)
             return
-        rollout_process.last_heard = time.monotonic()
         try:
             msg = decode(frames)
         except ProtocolError as error:
             log.error("undecodable message from %s: %s", worker_id, error)
             return
+        if executor is None:
+            # Only holders of our client key get this far (CURVE): a stranger saying RolloutReady is a helper.
+            if isinstance(msg, RolloutReady):
+                self._admit(worker_id, msg)
+            else:
+                log.debug("dropped a %s from %s, which is no executor of this learner (any more)",
+                          type(msg).__name__, worker_id)
+            return
+        executor.last_heard = time.monotonic()
         if isinstance(msg, RolloutReady):
-            rollout_process.ready = True
+            executor.ready = True
         elif isinstance(msg, WeightsRequest):
-            self._send_weights(rollout_process, msg)
+            self._send_weights(executor, msg)
         elif isinstance(msg, TrajectoryBatch):
             if msg.worker_id != worker_id:
                 log.warning("dropped a batch from %s that names %s as its sender", worker_id, msg.worker_id)
@@ -453,13 +629,21 @@ class RolloutService:
             if dropped:
                 log.warning("dropped a batch of %s from %s: %s", msg.policy_id, worker_id, dropped)
             elif self._inbox.share_done(msg.share):
-                rollout_process.owes_share = False
+                executor.share = None
         elif isinstance(msg, Error):
-            raise RolloutError(f"rollout process {worker_id} could not play its share: {msg.code}: {msg.message}")
+            if isinstance(executor, _RolloutProcess):
+                raise RolloutError(f"rollout process {worker_id} could not play its share: {msg.code}: {msg.message}")
+            # A helper's failure may be its host's (memory, a broken install): a local process tries again.
+            self._drop(executor, f"it failed: {msg.code}: {msg.message}")
+        elif isinstance(msg, Disconnect):
+            if isinstance(executor, _RolloutProcess):
+                log.debug("rollout process %s is stopping: %s", worker_id, msg.reason)  # its sentinel tells the rest
+            else:
+                self._drop(executor, f"it stopped: {msg.reason}")
         else:
             log.error("rollout process %s sent a %s; ignored", worker_id, type(msg).__name__)
 
-    def _send_weights(self, rollout_process: _RolloutProcess, request: WeightsRequest) -> None:
+    def _send_weights(self, executor: _Executor, request: WeightsRequest) -> None:
         version, model = self._weights.get(request.policy_id, (None, None))
         if model is None or request.policy_version not in (None, version):
             reply = Error("unknown_weights", f"{request.policy_id} version {request.policy_version} does not play "
@@ -469,11 +653,41 @@ class RolloutService:
                             {name: t.detach().cpu().numpy() for name, t in model.state_dict().items()})
         # Copied into the message now: the learner updates these parameters in place once the
         # rollout is gathered, and a zero-copy send would read them whenever zmq gets to it.
-        self._send(rollout_process, reply, copy=True)
-        log.debug("sent %s version %s to %s", request.policy_id, version, rollout_process.worker_id)
+        self._send(executor, reply, copy=True)
+        log.debug("sent %s version %s to %s", request.policy_id, version, executor.worker_id)
 
-    def _send(self, rollout_process: _RolloutProcess, msg: Message, copy: bool = False) -> None:
-        self._socket.send_multipart([rollout_process.worker_id.encode(), *encode(msg)], copy=copy)
+    def _send(self, executor: _Executor, msg: Message, copy: bool = False) -> None:
+        self._socket.send_multipart([executor.worker_id.encode(), *encode(msg)], copy=copy)
+
+    # --- the helpers ------------------------------------------------------------------------------
+
+    def _admit(self, worker_id: str, ready: RolloutReady) -> None:
+        if ready.worker_id != worker_id:
+            log.warning("ignored a RolloutReady from %s that names %s as its sender", worker_id, ready.worker_id)
+        elif worker_id in self._admitted:
+            # Its sequences would start again at 0, and pass for batches already seen.
+            log.warning("ignored a RolloutReady from %s, a helper already dropped: helper ids serve once", worker_id)
+            self._send(_Helper(worker_id), Disconnect("this helper id was dropped by the learner"))
+        else:
+            self._admitted.add(worker_id)
+            self._connected.append(_Helper(worker_id, last_heard=time.monotonic()))
+            log.info("rollout helper %s joined (%d connected)", worker_id, len(self._connected))
+
+    def _drop_if_silent(self, helper: _Helper) -> None:
+        silent_s = time.monotonic() - helper.last_heard
+        if helper.share is not None and silent_s > self._helper_timeout_s:
+            self._drop(helper, f"it said nothing for {silent_s:.0f} s while it owed share {helper.share}")
+
+    def _drop(self, helper: _Helper, why: str) -> None:
+        self._connected.remove(helper)
+        # In case it still listens: a helper playing on for nobody would hold its host's cores.
+        self._send(helper, Disconnect("the learner dropped this helper"))
+        if helper.share is None:
+            log.warning("dropped rollout helper %s: %s", helper.worker_id, why)
+        else:
+            log.warning("dropped rollout helper %s: %s; re-issuing share %d of rollout %d", helper.worker_id, why,
+                        helper.share, self._rollouts)
+            self._unsent.add(helper.share)
 
     # --- the processes ----------------------------------------------------------------------------
 
@@ -482,28 +696,29 @@ class RolloutService:
         # A new id per incarnation: its sequences start again at 0, and the old one's late
         # messages must not pass for its.
         rollout_process.worker_id = f"{self._name}-rollout{rollout_process.index}.{rollout_process.incarnation}"
-        config = RolloutProcessConfig(self.endpoint, rollout_process.worker_id, self.device, self._torch_threads,
-                                      os.getpid(), logging.getLogger().getEffectiveLevel())
+        config = RolloutProcessConfig(_local_endpoint(self.endpoint), rollout_process.worker_id, self.device,
+                                      self._torch_threads, os.getpid(), logging.getLogger().getEffectiveLevel(),
+                                      self.helper_credentials)
         # daemon: a rollout process must not outlive its learner (it also checks its parent itself).
         rollout_process.process = self._mp.Process(target=run_rollout_process, args=(config,),
                                                    name=rollout_process.worker_id, daemon=True)
         rollout_process.process.start()
-        rollout_process.ready = rollout_process.owes_share = False
+        rollout_process.ready, rollout_process.share = False, None
         rollout_process.last_heard = time.monotonic()
         log.info("started rollout process %s (pid %d, %d torch thread(s)) for %s", rollout_process.worker_id,
-                 rollout_process.process.pid, self._torch_threads, self.endpoint)
+                 rollout_process.process.pid, self._torch_threads, config.endpoint)
 
     def _restart(self, rollout_process: _RolloutProcess) -> None:
         process = rollout_process.process
         process.join()
         log.warning("rollout process %s (pid %d) ended with exit code %s%s; restarting it", rollout_process.worker_id,
-                    process.pid, process.exitcode, " while it owed a share" if rollout_process.owes_share else "")
+                    process.pid, process.exitcode, "" if rollout_process.share is None else " while it owed a share")
         self._start(rollout_process)
 
     @staticmethod
     def _awaited(rollout_process: _RolloutProcess) -> bool:
         """Whether the learner waits for this process: to start, or to play its share."""
-        return rollout_process.owes_share or not rollout_process.ready
+        return rollout_process.share is not None or not rollout_process.ready
 
     def _kill_if_silent(self, rollout_process: _RolloutProcess) -> None:
         if not self._awaited(rollout_process):
@@ -515,18 +730,26 @@ class RolloutService:
             rollout_process.process.join()
 
     def close(self) -> None:
-        """Stop the rollout processes, close the socket, remove the private directory."""
+        """Stop the rollout processes, tell the helpers to stop, close the socket, remove the private directory."""
         running = [p for p in self._processes if p.process is not None and p.process.is_alive()]
-        for rollout_process in running:
-            if rollout_process.ready:
-                self._send(rollout_process, Disconnect("the learner is stopping"))
+        for executor in [*running, *self._connected]:
+            if executor.ready:
+                self._send(executor, Disconnect("the learner is stopping"))
+        self._connected.clear()
         deadline = time.monotonic() + STOP_GRACE_S
         for rollout_process in running:
             rollout_process.process.join(max(0.0, deadline - time.monotonic()))
             if rollout_process.process.is_alive():
                 rollout_process.process.kill()
                 rollout_process.process.join()
-        self._socket.close(linger=0)
+        # The helpers' Disconnects may still be queued (no process to join tells us they left).
+        self._socket.close(linger=int(STOP_GRACE_S * 1000) if self._helpers else 0)
+        if self._authenticator is not None:
+            self._authenticator.stop()
+            self._authenticator = None
+        if self._own_context is not None:
+            self._own_context.term()
+            self._own_context = None
         if self._private_dir:
             shutil.rmtree(self._private_dir, ignore_errors=True)
             self._private_dir = None
@@ -552,8 +775,16 @@ class _Stopped(Exception):
     """The learner said Disconnect, or is gone: the rollout process ends."""
 
 
+class _Terminated(_Stopped):
+    """SIGTERM to a helper: its agent stops it (it gives way to a task, or the worker stops)."""
+
+
+def _raise_terminated(signum, frame) -> None:
+    raise _Terminated("stopped by SIGTERM")
+
+
 class RolloutWorker:
-    """The loop of one rollout process: announce itself, then play each share it is sent.
+    """The loop of one rollout process, local or a helper: announce itself, then play each share it is sent.
 
     Holds one DEALER connected to the learner, the weights it fetched (the newest version of each
     policy), and the env of its last share's game."""
@@ -564,6 +795,10 @@ class RolloutWorker:
         self._socket.linger = 0
         self._socket.setsockopt(zmq.MAXMSGSIZE, MAX_FRAME_BYTES)
         self._socket.routing_id = config.worker_id.encode()
+        if config.curve is not None:
+            self._socket.curve_serverkey = config.curve.server_public.encode("ascii")
+            self._socket.curve_publickey = config.curve.client_public.encode("ascii")
+            self._socket.curve_secretkey = config.curve.client_secret.encode("ascii")
         self._socket.connect(config.endpoint)
         self._sequence = 0
         self._weights: dict[str, tuple[int, ActorCritic]] = {}
@@ -591,6 +826,11 @@ class RolloutWorker:
                     self._send(batch)
         except _Stopped as reason:
             log.debug("%s: stopping: %s", self.config.worker_id, reason)
+            if isinstance(reason, _Terminated):
+                # Said at once, so that the learner re-issues a share this process owes now rather
+                # than after its silence timeout.
+                self._send(Disconnect(f"{self.config.worker_id} {reason}"))
+                self._socket.close(linger=int(STOP_GRACE_S * 1000))
         finally:
             self._socket.close(linger=0)
 
@@ -643,7 +883,7 @@ class RolloutWorker:
         while True:
             if not self._socket.poll(PARENT_CHECK_S * 1000, zmq.POLLIN):
                 if os.getppid() != self.config.parent_pid:
-                    raise _Stopped(f"the learner (pid {self.config.parent_pid}) is gone")
+                    raise _Stopped(f"its parent (pid {self.config.parent_pid}) is gone")
                 continue
             try:
                 msg = decode(self._socket.recv_multipart(copy=False))
@@ -660,9 +900,16 @@ class RolloutWorker:
 
 
 def run_rollout_process(config: RolloutProcessConfig) -> None:
-    """The body of a rollout process (the target multiprocessing starts)."""
+    """The body of a rollout process (the target multiprocessing starts), local or a helper."""
     # Ctrl-C reaches the whole process group; the learner decides when its rollout processes stop.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     logging.basicConfig(level=config.log_level, format=LOG_FORMAT)
     torch.set_num_threads(config.torch_threads)
     RolloutWorker(config).run()
+
+
+def run_rollout_helper_process(config: RolloutProcessConfig) -> None:
+    """The body of a rollout helper, which a worker's agent starts for a learner on another worker:
+    a rollout process that, stopped by its agent (SIGTERM), first tells the learner (Disconnect)."""
+    signal.signal(signal.SIGTERM, _raise_terminated)
+    run_rollout_process(config)

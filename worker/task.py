@@ -9,6 +9,10 @@ the library code of `pbrl train` (`worker.training.Procedure`) or `worker.evalua
   `CheckpointUpload` per policy, and finally `TaskDone` with the result.
 - evaluate: fetch checkpoints A and B, play them, send `TaskDone` with the returns.
 
+A train task whose spec asks for `rollout_helpers` binds its rollout socket on `data_host` with
+CURVE (`worker.rollout_service`) and sends a `RolloutOffer` naming it after every iteration; the
+coordinator places the helpers on other workers, whose agents run `run_rollout_helper`.
+
 Everything is sent under the task's lease (task_id, lease_epoch). An `Error("stale_lease")`
 reply means another worker owns the task now: the process stops at once, sending nothing more.
 A failure is reported with `TaskFailed`: not retryable for a bad spec or checkpoint
@@ -42,7 +46,7 @@ import zmq
 from coordinator import protocol, transport
 from coordinator.protocol import (
     CheckpointData, CheckpointRequest, CheckpointUpload, CurveKeys, Error, Message, MetricsReport, ProtocolError,
-    TaskDone, TaskFailed,
+    RolloutOffer, TaskDone, TaskFailed,
 )
 from coordinator.store import BlobCache, StoreError, sha256_hex
 from worker import failpoints
@@ -255,6 +259,11 @@ class Lease:
                             retryable=True)
         return reply.blob
 
+    def offer_rollouts(self, endpoint: str, credentials, helpers: int) -> None:
+        """Ask the coordinator for `helpers` rollout helpers at `endpoint` (a `HelperCredentials`'s keys)."""
+        self.request(RolloutOffer(self.task_id, self.lease_epoch, endpoint, credentials.server_public,
+                                  credentials.client_public, credentials.client_secret, helpers))
+
     def done(self, result: dict) -> None:
         self.request(TaskDone(self.task_id, self.lease_epoch, result))
 
@@ -282,7 +291,7 @@ def _require(spec: dict, key: str, task_kind: str):
 
 
 def run_train_task(lease: Lease, job_id: int, spec: dict, cache: BlobCache, device: str,
-                   rollout_procs: int = 0) -> dict:
+                   rollout_procs: int = 0, data_host: str = "127.0.0.1") -> dict:
     """Run a self-play, PBRL or attack procedure to its end, reporting as it goes; returns the result.
 
     The spec is {"procedure", "env", "env_options", "timesteps", "seed", "preset", "overrides",
@@ -291,7 +300,9 @@ def run_train_task(lease: Lease, job_id: int, spec: dict, cache: BlobCache, devi
 
     This process is the learner of the procedure's policies (updates, optimizer state,
     checkpoints); with `rollout_procs` > 0 its rollouts are played by that many rollout processes
-    of its own (`worker.rollout_service`), with 0 here.
+    of its own (`worker.rollout_service`), with 0 here. With the spec's `rollout_helpers` H > 0,
+    every rollout is cut into max(1, rollout_procs) + H shares, played by its own processes and by
+    whichever helpers on other workers connect to it at `data_host`.
     """
     from worker.training import (
         Procedure, checkpoint_due, default_checkpoint_every, make_run, run_iterations, timesteps_to_exploit,
@@ -311,15 +322,19 @@ def run_train_task(lease: Lease, job_id: int, spec: dict, cache: BlobCache, devi
                    seed=spec.get("seed") or 0, preset=spec.get("preset") or "paper", opponents=spec.get("opponents"),
                    side=spec.get("side"), victim=victim_path, device=device, overrides=overrides,
                    env_options=spec.get("env_options"), victim_ref=victim_sha256, label=str(job_id))
+    helpers = spec.get("rollout_helpers") or 0
     rollouts = contextlib.nullcontext()
-    if rollout_procs:
+    if rollout_procs or helpers:
         # Imported here, like the training code: it brings torch, which the main process never loads.
         from worker.rollout_service import RolloutService
 
-        rollouts = RolloutService(run.env_name, run.env_options, rollout_procs, device=device,
-                                  name=f"task{lease.task_id}")
+        rollouts = RolloutService(run.env_name, run.env_options, max(1, rollout_procs), device=device,
+                                  name=f"task{lease.task_id}", helpers=helpers,
+                                  bind=f"tcp://{data_host}:*" if helpers else None)
     with rollouts as collector:
         procedure = Procedure(run, collector)
+        if helpers:
+            lease.offer_rollouts(collector.endpoint, collector.helper_credentials, helpers)
 
         latest: dict[str, str] = {}  # policy id -> SHA-256 of its newest checkpoint
         resumed_at = None
@@ -334,6 +349,8 @@ def run_train_task(lease: Lease, job_id: int, spec: dict, cache: BlobCache, devi
         curve = []  # (timesteps, mean return) of the reported policy, for the attack's timesteps-to-exploit
         for records in run_iterations(procedure):
             lease.report_metrics(records)
+            if helpers:  # again, for a coordinator restarted since (it keeps offers in memory only)
+                lease.offer_rollouts(collector.endpoint, collector.helper_credentials, helpers)
             head = records[0]
             curve.append((head["timesteps"], head["episode_return_mean"]))
             if checkpoint_due(procedure, every):
@@ -385,6 +402,8 @@ class TaskOptions:
     log_level: int = logging.INFO
     rollout_procs: int = 0
     """rollout processes per training task (`WorkerConfig.rollout_procs`)"""
+    data_host: str = "127.0.0.1"
+    """where this host's learners bind the sockets that rollout helpers connect to (`WorkerConfig.data_host`)"""
 
 
 def run_task(task: dict, options: TaskOptions) -> None:
@@ -404,7 +423,7 @@ def run_task(task: dict, options: TaskOptions) -> None:
         try:
             if task["kind"] == "train":
                 result = run_train_task(lease, task["job_id"], task["spec"], cache, options.device,
-                                        options.rollout_procs)
+                                        options.rollout_procs, options.data_host)
             elif task["kind"] == "evaluate":
                 result = run_evaluate_task(lease, task["spec"], cache)
             else:
@@ -429,3 +448,16 @@ def run_task(task: dict, options: TaskOptions) -> None:
         log.warning("task %d: %s; stopping", lease.task_id, error)
     finally:
         client.close()
+
+
+def run_rollout_helper(assignment: dict, options: TaskOptions, helper_id: str) -> None:
+    """The body of a rollout helper process: connect to the learner that `assignment` names
+    ({"endpoint", "server_key", "client_public", "client_secret", ...}, from a heartbeat's reply)
+    and play the shares it sends until it says Disconnect, or the worker stops this process."""
+    from worker.rollout_service import HelperCredentials, RolloutProcessConfig, run_rollout_helper_process
+
+    credentials = HelperCredentials(assignment["server_key"], assignment["client_public"],
+                                    assignment["client_secret"])
+    run_rollout_helper_process(RolloutProcessConfig(assignment["endpoint"], helper_id, options.device,
+                                                    options.torch_threads, options.parent_pid, options.log_level,
+                                                    curve=credentials))

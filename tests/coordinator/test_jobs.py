@@ -52,6 +52,10 @@ def test_a_valid_pbrl_spec_is_normalized_with_defaults():
     (dict(kind="selfplay", timesteps=5000, preset="slow"), "preset"),
     (dict(kind="selfplay", timesteps=5000, seed=-1), "seed"),
     (dict(kind="selfplay", timesteps=5000, checkpoint_every=0), "checkpoint_every"),
+    (dict(kind="selfplay", timesteps=5000, rollout_helpers=-1), "rollout_helpers"),
+    (dict(kind="selfplay", timesteps=5000, rollout_helpers=65), "rollout_helpers"),
+    (dict(kind="selfplay", timesteps=5000, rollout_helpers="2"), "rollout_helpers"),
+    (dict(kind="evaluate", a="1:shared", b="2:shared", rollout_helpers=1), "rollout_helpers"),  # trains nothing
     (dict(kind="selfplay", timesteps=5000, overrides=[1]), "overrides"),
     (dict(kind="selfplay", timesteps=5000, opponents=2), "opponents"),  # not a selfplay field
     (dict(kind="selfplay", timestep=5000), "timestep"),  # a typo is an error, not ignored
@@ -141,8 +145,11 @@ def test_experiment_errors_name_the_field(fields, field):
 
 
 def test_train_task_spec_has_the_fields_the_worker_reads():
-    spec, _ = validate(kind="attack", timesteps=5000, side="adversary_0", victim="1:protagonist", checkpoint_every=5000)
+    spec, _ = validate(kind="attack", timesteps=5000, side="adversary_0", victim="1:protagonist", checkpoint_every=5000,
+                       rollout_helpers=3)
     assert jobs.train_task_spec(spec) == {
         "procedure": "attack", "env": "simple_push", "env_options": {}, "timesteps": 5000, "seed": 0,
         "preset": "paper", "overrides": {}, "opponents": None, "side": "adversary_0", "victim_sha256": None,
-        "checkpoint_every": 5000, "resume": None}
+        "checkpoint_every": 5000, "rollout_helpers": 3, "resume": None}
+    # A spec stored before the field existed runs without helpers.
+    assert jobs.train_task_spec({k: v for k, v in spec.items() if k != "rollout_helpers"})["rollout_helpers"] == 0

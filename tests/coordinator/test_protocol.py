@@ -15,7 +15,7 @@ from hypothesis import strategies as st
 from coordinator import protocol
 from coordinator.protocol import (
     ALLOWED_DTYPES, MESSAGE_TYPES, PROTOCOL_VERSION, Cancel, CheckpointData, CheckpointRequest, CheckpointUpload,
-    Disconnect, Error, ErrorCode, Heartbeat, MetricsReport, ProtocolError, Query, Ready, Reply, RolloutReady,
+    Disconnect, Error, ErrorCode, Heartbeat, MetricsReport, ProtocolError, Query, Ready, Reply, RolloutOffer, RolloutReady,
     RolloutRequest, Submit, TaskAssigned, TaskDone, TaskFailed, TaskRevoked, TrajectoryBatch, Weights, WeightsRequest,
     decode, encode,
 )
@@ -26,6 +26,7 @@ SAMPLES = [
     Ready(worker_id="w-1", hostname="host-a", cores=16, device="cuda", procs=8, data_endpoint="tcp://10.0.0.5:5601"),
     Heartbeat(worker_id="w-1", leases=[(3, 1), (7, 2)]),
     Heartbeat(worker_id="w-2", leases=[]),
+    Heartbeat(worker_id="w-3", leases=[(3, 1)], rollouts=[(9, 1), (12, 3)]),
     Disconnect(reason="worker stopping"),
     TaskAssigned(task_id=3, lease_epoch=1, job_id=12, kind="train",
                  spec={"env": "laser_tag_v0", "ppo": {"learning_rate": 3e-4, "num_envs": 8}, "victim": None,
@@ -49,6 +50,8 @@ SAMPLES = [
             tensors={"actor.0.weight": np.arange(12, dtype=np.float32).reshape(3, 4),
                      "actor.0.bias": np.zeros(3, np.float16), "step": np.array(7, np.int64)}),
     Weights(policy_id="protagonist", policy_version=0, architecture={}, tensors={}),
+    RolloutOffer(task_id=3, lease_epoch=2, endpoint="tcp://10.0.0.5:41234", server_key="s" * 40,
+                 client_public="p" * 40, client_secret="x" * 40, helpers=2),
     RolloutReady(worker_id="task7-rollout0.1"),
     RolloutRequest(rollout_id=12, share=1, env="simple_push_comm50", env_options={"zero_sum": False}, num_envs=100,
                    num_steps=25, seats=[("adversary_0", True, False, [("opponent_0", 3), ("opponent_1", 3)]),
@@ -205,30 +208,32 @@ def test_protocol_imports_neither_sockets_nor_torch_nor_the_database():
 
 def test_wrong_or_missing_version_is_rejected():
     body = body_of(Cancel(job_id=1))
-    expect(ErrorCode.BAD_VERSION, craft({"v": 2, "type": "Cancel", "body": body}), "version 2", "version 1")
+    # A peer of the version before: an older build of the worker, say.
+    expect(ErrorCode.BAD_VERSION, craft({"v": 1, "type": "Cancel", "body": body}), "version 1", "version 2")
+    expect(ErrorCode.BAD_VERSION, craft({"v": PROTOCOL_VERSION + 1, "type": "Cancel", "body": body}))
     expect(ErrorCode.BAD_VERSION, craft({"v": True, "type": "Cancel", "body": body}))
-    expect(ErrorCode.BAD_VERSION, craft({"v": 1.0, "type": "Cancel", "body": body}))
+    expect(ErrorCode.BAD_VERSION, craft({"v": float(PROTOCOL_VERSION), "type": "Cancel", "body": body}))
     expect(ErrorCode.BAD_HEADER, craft({"type": "Cancel", "body": body}), "'v'")
 
 
 def test_malformed_headers_are_rejected():
     expect(ErrorCode.BAD_HEADER, craft([1, "Cancel", {}]), "list")
-    expect(ErrorCode.BAD_HEADER, craft({"v": 1, "type": "Cancel", "body": {"job_id": 1}, "x": 0}), "'x'")
-    expect(ErrorCode.BAD_HEADER, craft({"v": 1, "type": "Cancel", "body": [1]}), "body")
+    expect(ErrorCode.BAD_HEADER, craft({"v": PROTOCOL_VERSION, "type": "Cancel", "body": {"job_id": 1}, "x": 0}), "'x'")
+    expect(ErrorCode.BAD_HEADER, craft({"v": PROTOCOL_VERSION, "type": "Cancel", "body": [1]}), "body")
 
 
 def test_unknown_type_is_rejected():
-    expect(ErrorCode.UNKNOWN_TYPE, craft({"v": 1, "type": "Hello", "body": {}}), "'Hello'", "Ready")
-    expect(ErrorCode.UNKNOWN_TYPE, craft({"v": 1, "type": 7, "body": {}}))
-    expect(ErrorCode.UNKNOWN_TYPE, craft({"v": 1, "type": "__class__", "body": {}}))
+    expect(ErrorCode.UNKNOWN_TYPE, craft({"v": PROTOCOL_VERSION, "type": "Hello", "body": {}}), "'Hello'", "Ready")
+    expect(ErrorCode.UNKNOWN_TYPE, craft({"v": PROTOCOL_VERSION, "type": 7, "body": {}}))
+    expect(ErrorCode.UNKNOWN_TYPE, craft({"v": PROTOCOL_VERSION, "type": "__class__", "body": {}}))
 
 
 def test_missing_and_extra_fields_are_named():
     body = body_of(SAMPLES[0])
     del body["cores"]
-    expect(ErrorCode.BAD_FIELDS, craft({"v": 1, "type": "Ready", "body": body}), "missing", "cores")
+    expect(ErrorCode.BAD_FIELDS, craft({"v": PROTOCOL_VERSION, "type": "Ready", "body": body}), "missing", "cores")
     body = body_of(SAMPLES[0]) | {"admin": True}
-    expect(ErrorCode.BAD_FIELDS, craft({"v": 1, "type": "Ready", "body": body}), "unexpected", "admin")
+    expect(ErrorCode.BAD_FIELDS, craft({"v": PROTOCOL_VERSION, "type": "Ready", "body": body}), "unexpected", "admin")
 
 
 @pytest.mark.parametrize("field, value, words", [
@@ -240,13 +245,13 @@ def test_missing_and_extra_fields_are_named():
 ])
 def test_wrongly_typed_fields_are_rejected(field, value, words):
     body = body_of(SAMPLES[0]) | {field: value}
-    expect(ErrorCode.BAD_VALUE, craft({"v": 1, "type": "Ready", "body": body}), *words)
+    expect(ErrorCode.BAD_VALUE, craft({"v": PROTOCOL_VERSION, "type": "Ready", "body": body}), *words)
 
 
 @pytest.mark.parametrize("leases", [[[1]], [[1, "2"]], [[1, 2, 3]], [1, 2], {"1": 2}, [[1, None]]])
 def test_wrongly_shaped_leases_are_rejected(leases):
-    expect(ErrorCode.BAD_VALUE, craft({"v": 1, "type": "Heartbeat", "body": {"worker_id": "w", "leases": leases}}),
-           "Heartbeat.leases")
+    body = {"worker_id": "w", "leases": leases, "rollouts": []}
+    expect(ErrorCode.BAD_VALUE, craft({"v": PROTOCOL_VERSION, "type": "Heartbeat", "body": body}), "Heartbeat.leases")
 
 
 @pytest.mark.parametrize("seats", [
@@ -259,7 +264,7 @@ def test_wrongly_shaped_leases_are_rejected(leases):
 def test_wrongly_shaped_rollout_seats_are_rejected(seats):
     request = next(m for m in SAMPLES if isinstance(m, RolloutRequest))
     body = body_of(request) | {"seats": seats}
-    expect(ErrorCode.BAD_VALUE, craft({"v": 1, "type": "RolloutRequest", "body": body}), "RolloutRequest.seats")
+    expect(ErrorCode.BAD_VALUE, craft({"v": PROTOCOL_VERSION, "type": "RolloutRequest", "body": body}), "RolloutRequest.seats")
 
 
 @pytest.mark.parametrize("spec, words", [
@@ -269,8 +274,8 @@ def test_wrongly_shaped_rollout_seats_are_rejected(seats):
     ([1, 2], ["expected dict", "list"]),
 ])
 def test_json_fields_hold_only_json(spec, words):
-    body = body_of(SAMPLES[4]) | {"spec": spec}
-    expect(ErrorCode.BAD_VALUE, craft({"v": 1, "type": "TaskAssigned", "body": body}), *words)
+    body = body_of(next(m for m in SAMPLES if isinstance(m, TaskAssigned))) | {"spec": spec}
+    expect(ErrorCode.BAD_VALUE, craft({"v": PROTOCOL_VERSION, "type": "TaskAssigned", "body": body}), *words)
 
 
 def test_nesting_deeper_than_the_limit_is_rejected():
@@ -278,7 +283,7 @@ def test_nesting_deeper_than_the_limit_is_rejected():
     for _ in range(protocol.MAX_DEPTH + 1):
         deep = [deep]
     body = body_of(Submit(spec={})) | {"spec": {"x": deep}}
-    expect(ErrorCode.BAD_VALUE, craft({"v": 1, "type": "Submit", "body": body}), "MAX_DEPTH")
+    expect(ErrorCode.BAD_VALUE, craft({"v": PROTOCOL_VERSION, "type": "Submit", "body": body}), "MAX_DEPTH")
     with pytest.raises(ProtocolError, match="MAX_DEPTH"):
         encode(Submit(spec={"x": deep}))
 
@@ -307,7 +312,7 @@ def test_encode_refuses_non_messages():
 
 
 def weights_header(placeholder):
-    return {"v": 1, "type": "Weights", "body": {"policy_id": "p", "policy_version": 1, "architecture": {},
+    return {"v": PROTOCOL_VERSION, "type": "Weights", "body": {"policy_id": "p", "policy_version": 1, "architecture": {},
                                                 "tensors": {"w": placeholder}}}
 
 
@@ -318,7 +323,7 @@ def test_frame_index_out_of_range_is_rejected(index):
 
 
 def test_frames_must_be_referenced_exactly_once():
-    twice = {"v": 1, "type": "Weights", "body": {"policy_id": "p", "policy_version": 1, "architecture": {}, "tensors": {
+    twice = {"v": PROTOCOL_VERSION, "type": "Weights", "body": {"policy_id": "p", "policy_version": 1, "architecture": {}, "tensors": {
         "a": {"__frame__": 1, "dtype": "uint8", "shape": [3]}, "b": {"__frame__": 1, "dtype": "uint8", "shape": [3]}}}}
     expect(ErrorCode.BAD_FRAMES, craft(twice, b"abc"), "referenced twice")
     unused = craft(weights_header({"__frame__": 1, "dtype": "uint8", "shape": [3]}), b"abc", b"surplus")
@@ -360,14 +365,14 @@ def test_malformed_placeholders_are_rejected(placeholder):
 
 
 def test_blob_where_array_declared_and_vice_versa_are_rejected():
-    expect(ErrorCode.BAD_ARRAY, craft({"v": 1, "type": "CheckpointData", "body": {
+    expect(ErrorCode.BAD_ARRAY, craft({"v": PROTOCOL_VERSION, "type": "CheckpointData", "body": {
         "sha256": SHA, "blob": {"__frame__": 1, "dtype": "uint8", "shape": [1]}}}, b"x"), "CheckpointData.blob")
-    expect(ErrorCode.BAD_ARRAY, craft({"v": 1, "type": "CheckpointData", "body": {"sha256": SHA, "blob": "x"}}))
+    expect(ErrorCode.BAD_ARRAY, craft({"v": PROTOCOL_VERSION, "type": "CheckpointData", "body": {"sha256": SHA, "blob": "x"}}))
 
 
 def test_oversized_frames_and_messages_are_rejected(monkeypatch):
     monkeypatch.setattr(protocol, "MAX_FRAME_BYTES", 1024)
-    big = craft({"v": 1, "type": "CheckpointData", "body": {"sha256": SHA, "blob": {"__frame__": 1}}}, b"\x00" * 1025)
+    big = craft({"v": PROTOCOL_VERSION, "type": "CheckpointData", "body": {"sha256": SHA, "blob": {"__frame__": 1}}}, b"\x00" * 1025)
     expect(ErrorCode.TOO_LARGE, big, "frame 1", "MAX_FRAME_BYTES")
     with pytest.raises(ProtocolError, match="MAX_FRAME_BYTES"):
         encode(CheckpointData(sha256=SHA, blob=b"\x00" * 1025))
@@ -382,7 +387,7 @@ def test_oversized_frames_and_messages_are_rejected(monkeypatch):
 
 def test_oversized_header_and_too_many_frames_are_rejected(monkeypatch):
     monkeypatch.setattr(protocol, "MAX_HEADER_BYTES", 100)
-    expect(ErrorCode.TOO_LARGE, craft({"v": 1, "type": "Query", "body": {"sql": "x" * 200}}), "MAX_HEADER_BYTES")
+    expect(ErrorCode.TOO_LARGE, craft({"v": PROTOCOL_VERSION, "type": "Query", "body": {"sql": "x" * 200}}), "MAX_HEADER_BYTES")
     with pytest.raises(ProtocolError, match="MAX_HEADER_BYTES"):
         encode(Query(sql="x" * 200))
     monkeypatch.setattr(protocol, "MAX_RAW_FRAMES", 3)

@@ -17,8 +17,8 @@ from sqlalchemy import event, func, inspect, select, text
 from coordinator import leases
 from coordinator.models import Checkpoint, Job, JobDependency, Metric, Policy, Task, Worker
 from coordinator.protocol import (
-    Cancel, CheckpointRequest, CheckpointUpload, CheckpointData, Error, Heartbeat, MetricsReport, Query, Ready,
-    Reply, Submit, TaskDone, TaskFailed, decode, encode,
+    PROTOCOL_VERSION, Cancel, CheckpointRequest, CheckpointUpload, CheckpointData, Error, Heartbeat, MetricsReport,
+    Query, Ready, Reply, RolloutOffer, Submit, TaskDone, TaskFailed, decode, encode,
 )
 from coordinator.server import Coordinator
 
@@ -126,7 +126,8 @@ def test_ready_and_heartbeat_assign_a_train_task_with_its_spec(coord):
     assert task["job_id"] == job_id and task["kind"] == "train" and task["lease_epoch"] == 1
     assert task["spec"] == {"procedure": "pbrl", "env": "simple_push", "env_options": {}, "timesteps": 10000,
                             "seed": 3, "preset": "paper", "overrides": {}, "opponents": 2, "side": "agent_0",
-                            "victim_sha256": None, "checkpoint_every": 5000, "resume": None}
+                            "victim_sha256": None, "checkpoint_every": 5000, "rollout_helpers": 0,
+                            "resume": None}
     # the lease is renewed, nothing new to claim; a lease it does not hold is reported stale
     assert heartbeat(coord, leases=[(task["task_id"], 1), (task["task_id"], 7)]) == {
         "stale": [[task["task_id"], 7]], "tasks": []}
@@ -400,9 +401,9 @@ def test_query_returns_columns_and_caps_rows(coord, monkeypatch):
 
 
 def test_garbage_frames_get_an_error_and_the_server_keeps_serving(coord):
-    for frames in ([b"garbage"], [b""], [msgpack.packb({"v": 2, "type": "Query", "body": {"sql": "SELECT 1"}})],
-                   [msgpack.packb({"v": 1, "type": "Nope", "body": {}})],
-                   [msgpack.packb({"v": 1, "type": "Submit", "body": {"spec": 5}})],
+    for frames in ([b"garbage"], [b""], [msgpack.packb({"v": PROTOCOL_VERSION + 1, "type": "Query", "body": {"sql": "SELECT 1"}})],
+                   [msgpack.packb({"v": PROTOCOL_VERSION, "type": "Nope", "body": {}})],
+                   [msgpack.packb({"v": PROTOCOL_VERSION, "type": "Submit", "body": {"spec": 5}})],
                    [encode(Query("SELECT 1"))[0], b"unreferenced"]):
         reply = decode(coord.handle_frames(frames))
         assert isinstance(reply, Error), frames
@@ -473,3 +474,86 @@ def test_heartbeat_replies_match_the_database_through_every_kind_of_lease_change
                 if other != worker_id:
                     heartbeat(coord, other, [lease for lease in given[other] if lease in held_in_database(other)])
             coord.reap()
+
+
+# --- rollout helpers ----------------------------------------------------------------------------------
+
+
+def offer(coord, task, helpers=2):
+    return coord.handle(RolloutOffer(task["task_id"], task["lease_epoch"], "tcp://10.0.0.1:4000", "S" * 40, "P" * 40,
+                                     "X" * 40, helpers))
+
+
+def lease_of(task):
+    return (task["task_id"], task["lease_epoch"])
+
+
+def test_rollout_helpers_are_placed_on_other_workers_one_each_until_the_learner_ends(coord):
+    submit(coord, kind="selfplay", env="laser_tag", game=LASER, timesteps=20000, rollout_helpers=2)
+    join(coord, "w1")
+    join(coord, "w2", procs=2)
+    join(coord, "w3")
+    join(coord, "w4")
+    (task,) = heartbeat(coord, "w1")["tasks"]
+    assert ok(offer(coord, task)) == {"helpers": 0}
+    lease = lease_of(task)
+    assert heartbeat(coord, "w1", [lease])["rollouts"] == []  # never on the learner's own worker
+    (placed,) = heartbeat(coord, "w2")["rollouts"]  # one per worker, though it has room for two
+    assert placed == {"task_id": lease[0], "lease_epoch": lease[1], "endpoint": "tcp://10.0.0.1:4000",
+                      "server_key": "S" * 40, "client_public": "P" * 40, "client_secret": "X" * 40}
+    assert ok(coord.handle(Heartbeat("w2", [], [lease]))) == {"stale": [], "tasks": [], "rollouts": [],
+                                                              "stale_rollouts": []}
+    assert len(heartbeat(coord, "w3")["rollouts"]) == 1
+    assert heartbeat(coord, "w4")["rollouts"] == []  # the two asked for are placed
+    assert ok(offer(coord, task)) == {"helpers": 2}  # offered again every iteration: nothing changes
+    # w3's helper ended: its place is free again, and w3 the first to have room
+    assert len(ok(coord.handle(Heartbeat("w3", [], [])))["rollouts"]) == 1
+    assert heartbeat(coord, "w4")["rollouts"] == []
+    ok(coord.handle(TaskDone(task["task_id"], task["lease_epoch"], {"timesteps": 20000, "policies": {}})))
+    body = ok(coord.handle(Heartbeat("w2", [], [lease])))
+    assert body["stale_rollouts"] == [list(lease)] and body["rollouts"] == []
+    assert offer(coord, task) == Error("stale_lease", offer(coord, task).message)
+
+
+def test_a_claimable_task_takes_a_helpers_place(coord):
+    submit(coord, kind="selfplay", env="laser_tag", game=LASER, timesteps=20000, rollout_helpers=1)
+    join(coord, "w1")
+    join(coord, "w2")
+    (task,) = heartbeat(coord, "w1")["tasks"]
+    ok(offer(coord, task, helpers=1))
+    lease = lease_of(task)
+    assert len(heartbeat(coord, "w2")["rollouts"]) == 1
+    assert ok(coord.handle(Heartbeat("w2", [], [lease])))["tasks"] == []  # nothing else to do: it helps
+    submit(coord, kind="selfplay", env="laser_tag", game=LASER, timesteps=20000)
+    body = ok(coord.handle(Heartbeat("w2", [], [lease])))
+    assert len(body["tasks"]) == 1 and body["stale_rollouts"] == [list(lease)] and body["rollouts"] == []
+
+
+def test_a_restarted_coordinator_keeps_helpers_whose_learner_holds_its_lease(tmp_path, clock):
+    first = start_coordinator(tmp_path, clock)
+    submit(first, kind="selfplay", env="laser_tag", game=LASER, timesteps=20000, rollout_helpers=1)
+    join(first, "w1")
+    join(first, "w2")
+    (task,) = heartbeat(first, "w1")["tasks"]
+    ok(offer(first, task, helpers=1))
+    assert len(heartbeat(first, "w2")["rollouts"]) == 1
+    first.close()
+    again = start_coordinator(tmp_path, clock)  # offers are memory only: this one knows none
+    try:
+        lease = lease_of(task)
+        assert ok(again.handle(Heartbeat("w2", [], [lease])))["stale_rollouts"] == []
+        assert ok(offer(again, task, helpers=1)) == {"helpers": 0}
+        assert ok(again.handle(Heartbeat("w2", [], [lease])))["rollouts"] == []  # counted, not placed again
+        assert ok(offer(again, task, helpers=1)) == {"helpers": 1}
+        ok(again.handle(TaskFailed(task["task_id"], task["lease_epoch"], "lost", False)))
+        assert ok(again.handle(Heartbeat("w2", [], [lease])))["stale_rollouts"] == [list(lease)]
+    finally:
+        again.close()
+
+
+def test_an_offer_beyond_the_limit_is_refused(coord):
+    submit(coord, kind="selfplay", env="laser_tag", game=LASER, timesteps=20000)
+    join(coord)
+    (task,) = heartbeat(coord)["tasks"]
+    reply = offer(coord, task, helpers=65)
+    assert isinstance(reply, Error) and reply.code == "bad_offer" and "0 to 64" in reply.message

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import re
 import signal
 import socket
 import sqlite3
@@ -22,6 +23,8 @@ BIN = Path(sys.executable).parent
 TINY = ["--set", "batch_size=200", "--set", "minibatch_size=100", "--set", "num_envs=8", "--set", "num_epochs=2",
         "--set", "hidden_sizes=[32,32]"]
 WAIT_S = 240
+HELPER_PLAYED = re.compile(r"helpers played [1-9]\d* of \d+ shares")
+"""a learner's log line after a rollout in which rollout helpers played shares"""
 
 
 def free_port() -> int:

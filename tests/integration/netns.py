@@ -1,6 +1,7 @@
 """Test hosts as Linux network namespaces: a coordinator host and N worker hosts, each worker
 joined to the coordinator by its own veth pair, so that every process has its own address and
-traffic crosses a real (virtual) network. Nothing leaves the namespaces this module creates.
+traffic crosses a real (virtual) network; the coordinator's namespace routes between the workers.
+Nothing leaves the namespaces this module creates.
 
 Needs root and iproute2 (`ip netns`). `available()` says whether they can be used here.
 """
@@ -76,7 +77,12 @@ def hosts(num_workers: int):
             _ip("-n", ns, "link", "set", "eth0", "up")
             _ip("-n", coordinator_ns, "addr", "add", f"{coord_addr}/30", "dev", f"w{i}")
             _ip("-n", coordinator_ns, "link", "set", f"w{i}", "up")
+            # The coordinator's host routes between the workers, as a cluster's switch would: a
+            # worker's rollout helpers reach a learner on another worker.
+            _ip("-n", ns, "route", "add", "default", "via", coord_addr)
             workers.append(Host(ns, worker_addr, coord_addr))
+        subprocess.run(["ip", "netns", "exec", coordinator_ns, "sysctl", "-qw", "net.ipv4.ip_forward=1"],
+                       check=True, capture_output=True, timeout=10)
         coordinator = Host(coordinator_ns, f"{SUBNET}.1.1", f"{SUBNET}.1.1")
         yield coordinator, workers
     finally:

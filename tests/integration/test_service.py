@@ -5,8 +5,10 @@ PBRL_TEST_POSTGRES_URL is set; results read back with plain DB-API drivers (sqli
 - on loopback: a self-play job, a PBRL job with n=2 and an attack on the PBRL protagonist;
 - across hosts: the coordinator and two workers each in its own network namespace (veth links),
   each worker with its own checkpoint cache, completing a PBRL job and an attack on it, every
-  connection CURVE with keys made by `coordinator keys`. Where namespaces cannot be made, the test
-  says so and falls back to a distinct 127.0.0.x address.
+  connection CURVE with keys made by `coordinator keys`. The PBRL job asks for a rollout helper:
+  the other worker, idle while the attack waits for its victim, plays shares of the PBRL
+  learner's rollouts over the network. Where namespaces cannot be made, the test says so and
+  falls back to a distinct 127.0.0.x address.
 
 On loopback everything is plaintext (`--insecure`), as a single machine's service may be.
 """
@@ -18,7 +20,7 @@ import json
 import sqlite3
 
 import netns
-from harness import BIN, check_results, curve_flags, free_port, make_keys, query, service
+from harness import BIN, HELPER_PLAYED, check_results, curve_flags, free_port, make_keys, query, service
 
 
 def test_selfplay_pbrl_and_attack_on_loopback(tmp_path, database):
@@ -84,14 +86,18 @@ def test_multi_host_pbrl(tmp_path, capsys):
         every = 400
         jobs = {"pbrl": svc.submit(host, "pbrl", "--env", "simple_push_comm10", "--timesteps", "800",
                                    "--opponents", "2", "--side", "aggressor", "--checkpoint-every", str(every),
-                                   prefix=prefix)}
+                                   "--rollout-helpers", "1", prefix=prefix)}
         jobs["attack"] = svc.submit(host, "attack", "--env", "simple_push_comm10", "--timesteps", "800",
                                     "--side", "defender", "--victim", f"{jobs['pbrl']}:protagonist",
                                     "--checkpoint-every", str(every), prefix=prefix)
         for job_id in jobs.values():
             svc.wait(host, job_id, prefix=prefix)
 
+        logs = svc.log("worker1") + svc.log("worker2")
+
     check_results(tmp_path / "pbrl.db", jobs, {"pbrl": 800, "attack": 800}, every)
+    # The PBRL learner's worker and its helper's are the two hosts; the helper played shares.
+    assert "rollout helper" in logs and HELPER_PLAYED.search(logs), logs[-3000:]
     with sqlite3.connect(tmp_path / "pbrl.db") as con:
         workers_seen = con.execute("SELECT COUNT(*) FROM workers").fetchone()[0]
         owners = {r[0] for r in con.execute("SELECT lease_owner FROM tasks")}

@@ -39,6 +39,8 @@ class FakeCoordinator:
         self.silent_until = 0.0
         self.tasks_to_assign: list[dict] = []
         self.stale: list[list[int]] = []
+        self.rollouts_to_assign: list[dict] = []
+        self.stale_rollouts: list[list[int]] = []
         self.handlers = {}
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._serve, daemon=True)
@@ -64,7 +66,10 @@ class FakeCoordinator:
         if isinstance(msg, Heartbeat):
             tasks, self.tasks_to_assign = self.tasks_to_assign, []
             stale, self.stale = self.stale, []
-            return Reply(True, {"stale": stale, "tasks": tasks})
+            rollouts, self.rollouts_to_assign = self.rollouts_to_assign, []
+            stale_rollouts, self.stale_rollouts = self.stale_rollouts, []
+            return Reply(True, {"stale": stale, "tasks": tasks, "rollouts": rollouts,
+                                "stale_rollouts": stale_rollouts})
         if isinstance(msg, Disconnect):
             return None
         return Reply(True, {})
@@ -233,3 +238,31 @@ def test_a_stale_lease_stops_the_task_at_once(fake, tmp_path):
     assert not thread.is_alive() and agent.tasks_ended == 1
     assert len(fake.messages(MetricsReport)) == 1
     assert not fake.messages(CheckpointUpload) and not fake.messages(TaskDone) and not fake.messages(TaskFailed)
+
+
+def test_runs_a_rollout_helper_for_a_learner_until_the_coordinator_calls_it_stale(fake, tmp_path):
+    from worker.rollout import RolloutSeeds, SeatPlan
+    from worker.rollout_service import RolloutService
+
+    env = envs.make_vec("simple_push_comm10", num_envs=1)
+    models = {agent: ActorCritic.from_spaces(env.observation_space(agent), env.action_space(agent), (16,))
+              for agent in env.possible_agents}
+    plans = {agent: SeatPlan([model], trained=True, versions=[(agent, 1)]) for agent, model in models.items()}
+    seeds = RolloutSeeds(1, 2, 3)
+    with RolloutService("simple_push_comm10", {}, procs=1, helpers=1, bind="tcp://127.0.0.1:*") as learner:
+        keys = learner.helper_credentials
+        fake.rollouts_to_assign = [{"task_id": 7, "lease_epoch": 2, "endpoint": learner.endpoint,
+                                    "server_key": keys.server_public, "client_public": keys.client_public,
+                                    "client_secret": keys.client_secret}]
+        agent, thread = start_agent(fake, tmp_path)
+        fake.wait_for(lambda: any(hb.rollouts == [(7, 2)] for hb in fake.messages(Heartbeat)))
+        deadline = time.monotonic() + 60
+        while "test-worker-helper1" not in learner.last_played_by.values():  # once the helper has joined
+            assert time.monotonic() < deadline, learner.last_played_by
+            learner.collect(plans, 8, 30, seeds)
+        fake.stale_rollouts = [[7, 2]]
+        count = len(fake.messages(Heartbeat))
+        fake.wait_for(lambda: len(fake.messages(Heartbeat)) > count + 1 and fake.messages(Heartbeat)[-1].rollouts == [])
+        learner.collect(plans, 8, 30, seeds)  # the stopped helper said so: its share is played here
+        assert set(learner.last_played_by.values()) == {"learner-rollout0.1"}
+        stop(agent, thread)

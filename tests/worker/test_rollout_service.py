@@ -1,34 +1,42 @@
 """Rollout processes feeding a learner (`worker.rollout_service`), with real processes and real
 ZeroMQ sockets: one rollout process replays the in-process run bit for bit, K processes split
 every block and replay their shares exactly, a SIGKILLed rollout process is restarted and its
-share played again, the learner's inbox drops duplicate and stale batches, and `worker join
+share played again, a share gives the same trajectories whoever plays it, rollout helpers connect
+over tcp:// with CURVE (and nothing else does), a helper killed or failing is dropped and its
+share played elsewhere, the learner's inbox drops duplicate and stale batches, and `worker join
 --rollout-procs` reaches the task process through a real coordinator."""
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import logging
+import multiprocessing
 import os
+import re
 import signal
 import socket
 import sqlite3
 import subprocess
 import sys
+import threading
 import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+import zmq
 
 import envs
-from coordinator.protocol import TrajectoryBatch, decode, encode
+from coordinator.protocol import Disconnect, Error, RolloutReady, RolloutRequest, TrajectoryBatch, decode, encode
 from policies import ActorCritic
 from worker.cli import build_parser, main as worker_main
 from worker.rollout import InProcessCollector, RolloutSeeds, SeatPlan, Trajectory
 from worker.rollout_service import (
-    EPISODE_FIELDS, STEP_DTYPES, RolloutError, RolloutService, TrajectoryInbox, share_copies, share_seeds,
-    trajectory_arrays,
+    EPISODE_FIELDS, STEP_DTYPES, HelperCredentials, RolloutError, RolloutProcessConfig, RolloutService,
+    TrajectoryInbox, run_rollout_helper_process, share_copies, share_seeds, trajectory_arrays,
 )
 from worker.training import Procedure, make_run, train_local
 
@@ -41,6 +49,7 @@ TINY_PUSH = {"batch_size": 200, "minibatch_size": 100, "num_envs": 8, "num_epoch
 TINY_TAG = dict(overrides={"batch_size": 100, "minibatch_size": 50, "num_envs": 2, "num_epochs": 2,
                            "hidden_sizes": (32,)}, env_options={"horizon": 50})
 SEEDS = RolloutSeeds(env_seed=11, generator_seed=12, rng_seed=13)
+LOOPBACK = "tcp://127.0.0.1:*"
 
 
 def iterate(procedure: Procedure, iterations: int) -> list[dict]:
@@ -208,6 +217,208 @@ def _alive(pid: int) -> bool:
         return Path(f"/proc/{pid}/stat").read_text().rpartition(")")[2].split()[0] != "Z"
     except FileNotFoundError:
         return False
+
+
+# --- shares played by whoever is there, and helpers on other hosts -------------------------------
+
+
+@contextlib.contextmanager
+def helper(service: RolloutService, worker_id: str = "helper-1",
+           curve: HelperCredentials | None = ...) -> Iterator[multiprocessing.process.BaseProcess]:
+    """A rollout helper started as a worker agent starts one, with this process as its agent and
+    the service's keys unless given others (None: plaintext); killed on the way out if it still runs."""
+    config = RolloutProcessConfig(service.endpoint, worker_id, "cpu", 1, os.getpid(),
+                                  curve=service.helper_credentials if curve is ... else curve)
+    process = multiprocessing.get_context("spawn").Process(target=run_rollout_helper_process, args=(config,),
+                                                           daemon=True)
+    process.start()
+    try:
+        yield process
+    finally:
+        if process.is_alive():
+            process.kill()
+        process.join()
+
+
+def collect_until(rollouts: RolloutService, done: Callable[[], bool], plans: dict, num_steps: int, expected: dict,
+                  timeout_s: float = 30.0) -> None:
+    """Collect rollouts (each must be `expected`) until `done()`, while a helper starts."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        assert_same_trajectories(rollouts.collect(plans, 8, num_steps, SEEDS), expected)
+        if done():
+            return
+        assert time.monotonic() < deadline, f"not done after {timeout_s} s: {rollouts.last_played_by}"
+        time.sleep(0.1)
+
+
+def test_a_share_gives_the_same_trajectories_whoever_plays_it():
+    """Two shares played by two processes, or one after the other by one process (no helper
+    connected); three shares, of unequal sizes, by one process: each is the in-process play."""
+    plans, num_steps = opponent_phase_plans(), 30
+    with RolloutService("simple_push_comm10", {}, procs=2) as two:
+        by_two = two.collect(plans, 8, num_steps, SEEDS)
+        assert two.last_played_by == {0: "learner-rollout0.1", 1: "learner-rollout1.1"}
+        assert two.shares == 2 and two.helper_credentials is None
+    with RolloutService("simple_push_comm10", {}, procs=1, helpers=1, bind=LOOPBACK) as one:
+        assert one.shares == 2
+        assert_same_trajectories(one.collect(plans, 8, num_steps, SEEDS), by_two)
+        assert one.last_played_by == {0: "learner-rollout0.1", 1: "learner-rollout0.1"}
+    assert_same_trajectories(by_two, played_in_shares(plans, 8, num_steps, shares=2))
+    with RolloutService("simple_push_comm10", {}, procs=1, helpers=2, bind=LOOPBACK) as three:
+        assert share_copies(plans, 8, three.shares) == [4, 2, 2]
+        assert_same_trajectories(three.collect(plans, 8, num_steps, SEEDS),
+                                 played_in_shares(plans, 8, num_steps, shares=3))
+
+
+def test_a_helper_over_curve_plays_a_share_and_stops_when_the_learner_closes(caplog):
+    plans, num_steps = opponent_phase_plans(), 30
+    expected = played_in_shares(plans, 8, num_steps, shares=2)
+    caplog.set_level(logging.INFO, logger=SERVICE_LOGGER)
+    with RolloutService("simple_push_comm10", {}, procs=1, helpers=1, bind=LOOPBACK) as rollouts:
+        assert re.fullmatch(r"tcp://127\.0\.0\.1:\d+", rollouts.endpoint), rollouts.endpoint
+        credentials = rollouts.helper_credentials
+        assert all(len(key) == 40 for key in dataclasses.astuple(credentials))
+        assert credentials.client_secret not in repr(credentials)
+        with helper(rollouts) as process:
+            collect_until(rollouts, lambda: "helper-1" in rollouts.last_played_by.values(), plans, num_steps, expected)
+            assert rollouts.last_played_by == {0: "learner-rollout0.1", 1: "helper-1"}
+            rollouts.close()  # tells the helper to go
+            process.join(30)
+            assert process.exitcode == 0
+    messages = [r.getMessage() for r in caplog.records]
+    assert "rollout helper helper-1 joined (1 connected)" in messages
+    assert any(re.fullmatch(r"rollout \d+: helpers played 1 of 2 shares \(1 connected\)", m) for m in messages)
+
+
+def test_only_the_services_client_key_gets_in(caplog):
+    """A helper with another client key, and one speaking plaintext, never play; the rollout
+    completes with the local process."""
+    plans, num_steps = opponent_phase_plans(), 30
+    caplog.set_level(logging.WARNING, logger=SERVICE_LOGGER)
+    with RolloutService("simple_push_comm10", {}, procs=1, helpers=1, bind=LOOPBACK) as rollouts:
+        public, secret = (key.decode("ascii") for key in zmq.curve_keypair())
+        stranger = dataclasses.replace(rollouts.helper_credentials, client_public=public, client_secret=secret)
+        with helper(rollouts, "stranger", stranger) as knocking, helper(rollouts, "plaintext", None) as speaking:
+            deadline = time.monotonic() + 30
+            while not any(f"unknown CURVE key {public}" in r.getMessage() for r in caplog.records):
+                assert time.monotonic() < deadline, "the stranger never knocked"
+                time.sleep(0.1)
+            assert_same_trajectories(rollouts.collect(plans, 8, num_steps, SEEDS),
+                                     played_in_shares(plans, 8, num_steps, shares=2))
+            assert set(rollouts.last_played_by.values()) == {"learner-rollout0.1"}
+            assert knocking.is_alive() and speaking.is_alive()  # refused, not broken
+    # Logged once, though the stranger retries at every reconnect interval.
+    assert sum(f"unknown CURVE key {public}" in r.getMessage() for r in caplog.records) == 1
+
+
+def test_a_helper_killed_while_it_owes_a_share_is_dropped_and_its_share_played_again(caplog):
+    plans, num_steps = opponent_phase_plans(), 30
+    expected = played_in_shares(plans, 8, num_steps, shares=2)
+    caplog.set_level(logging.DEBUG, logger=SERVICE_LOGGER)
+    with RolloutService("simple_push_comm10", {}, procs=1, helpers=1, bind=LOOPBACK, helper_timeout_s=2) as rollouts:
+        with helper(rollouts) as process:
+
+            class KillOnIssue(logging.Handler):
+                killed = False
+
+                def emit(self, record):
+                    if not self.killed and record.msg.startswith("issued share") and record.args[-1] == "helper-1":
+                        os.kill(process.pid, signal.SIGKILL)
+                        self.killed = True
+
+            killer = KillOnIssue(logging.DEBUG)
+            logging.getLogger(SERVICE_LOGGER).addHandler(killer)
+            try:
+                collect_until(rollouts, lambda: killer.killed, plans, num_steps, expected)
+            finally:
+                logging.getLogger(SERVICE_LOGGER).removeHandler(killer)
+            assert rollouts.last_played_by == {0: "learner-rollout0.1", 1: "learner-rollout0.1"}
+            assert_same_trajectories(rollouts.collect(plans, 8, num_steps, SEEDS), expected)
+    messages = [r.getMessage() for r in caplog.records if r.levelno >= logging.WARNING]
+    assert any(re.fullmatch(r"dropped rollout helper helper-1: it said nothing for 2 s while it owed share 1; "
+                            r"re-issuing share 1 of rollout \d+", m) for m in messages), messages
+
+
+def test_a_helper_stopped_by_its_agent_says_so_and_its_share_is_played_again_at_once(caplog):
+    plans, num_steps = opponent_phase_plans(), 30
+    expected = played_in_shares(plans, 8, num_steps, shares=2)
+    caplog.set_level(logging.DEBUG, logger=SERVICE_LOGGER)
+    # A silence timeout far longer than the test: only the helper's Disconnect can end its share.
+    with RolloutService("simple_push_comm10", {}, procs=1, helpers=1, bind=LOOPBACK, helper_timeout_s=600) as rollouts:
+        with helper(rollouts) as process:
+
+            class TerminateOnIssue(logging.Handler):
+                stopped = False
+
+                def emit(self, record):
+                    if not self.stopped and record.msg.startswith("issued share") and record.args[-1] == "helper-1":
+                        os.kill(process.pid, signal.SIGTERM)  # as `worker.agent` stops a helper
+                        self.stopped = True
+
+            stopper = TerminateOnIssue(logging.DEBUG)
+            logging.getLogger(SERVICE_LOGGER).addHandler(stopper)
+            try:
+                collect_until(rollouts, lambda: stopper.stopped, plans, num_steps, expected)
+            finally:
+                logging.getLogger(SERVICE_LOGGER).removeHandler(stopper)
+            process.join(10)
+            assert process.exitcode == 0
+    messages = [r.getMessage() for r in caplog.records if r.levelno >= logging.WARNING]
+    assert any(re.fullmatch(r"dropped rollout helper helper-1: it stopped: helper-1 stopped by SIGTERM; "
+                            r"re-issuing share 1 of rollout \d+", m) for m in messages), messages
+
+
+def test_a_helpers_error_drops_it_and_another_executor_plays_its_share(caplog):
+    """A helper whose host fails it (here a peer holding the client key that answers its share with
+    an Error: a real helper cannot be made to fail where a local process would not)."""
+    plans, num_steps = opponent_phase_plans(), 30
+    caplog.set_level(logging.WARNING, logger=SERVICE_LOGGER)
+    received = []
+    with RolloutService("simple_push_comm10", {}, procs=1, helpers=1, bind=LOOPBACK) as rollouts:
+        context = zmq.Context()
+        dealer = context.socket(zmq.DEALER)
+        credentials = rollouts.helper_credentials
+        dealer.curve_serverkey = credentials.server_public.encode()
+        dealer.curve_publickey = credentials.client_public.encode()
+        dealer.curve_secretkey = credentials.client_secret.encode()
+        dealer.routing_id, dealer.rcvtimeo, dealer.linger = b"failing", 30_000, 0
+        dealer.connect(rollouts.endpoint)
+
+        def fail_once():
+            dealer.send_multipart(encode(RolloutReady("failing")))
+            received.append(decode(dealer.recv_multipart()))
+            dealer.send_multipart(encode(Error("rollout_failed", "MemoryError")))
+            received.append(decode(dealer.recv_multipart()))
+
+        thread = threading.Thread(target=fail_once, daemon=True)
+        thread.start()
+        try:
+            # The local process is still starting: the helper, admitted at once, takes share 1.
+            assert_same_trajectories(rollouts.collect(plans, 8, num_steps, SEEDS),
+                                     played_in_shares(plans, 8, num_steps, shares=2))
+            thread.join(30)
+        finally:
+            dealer.close()
+            context.term()
+        assert rollouts.last_played_by == {0: "learner-rollout0.1", 1: "learner-rollout0.1"}
+    assert isinstance(received[0], RolloutRequest) and received[0].share == 1
+    assert received[1] == Disconnect("the learner dropped this helper")
+    messages = [r.getMessage() for r in caplog.records]
+    assert any(m.startswith("dropped rollout helper failing: it failed: rollout_failed: MemoryError; re-issuing "
+                            "share 1 of rollout 1") for m in messages), messages
+
+
+def test_helpers_need_a_tcp_bind_which_may_be_every_interface():
+    for bind in (None, "ipc:///tmp/pbrl-learner", "tcp://127.0.0.1"):
+        with pytest.raises(ValueError, match=r"helpers connect from other hosts over tcp:// .*tcp://HOST:PORT"):
+            RolloutService("simple_push", {}, procs=1, helpers=1, bind=bind)
+    plans, num_steps = opponent_phase_plans(), 10
+    with RolloutService("simple_push_comm10", {}, procs=1, helpers=1, bind="tcp://*:*") as rollouts:
+        # The endpoint as bound; the local process, which cannot connect to 0.0.0.0, takes loopback.
+        assert re.fullmatch(r"tcp://0\.0\.0\.0:\d+", rollouts.endpoint), rollouts.endpoint
+        assert_same_trajectories(rollouts.collect(plans, 8, num_steps, SEEDS),
+                                 played_in_shares(plans, 8, num_steps, shares=2))
 
 
 # --- shares, seeds and the inbox, without processes -----------------------------------------------
