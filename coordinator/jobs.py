@@ -62,7 +62,8 @@ FIELDS: dict[str, set[str]] = {
     "attack": _TRAINING | {"side", "victim"},
     "evaluate": _COMMON | {"a", "b", "episodes"},
     "experiment": _COMMON | {"victim_timesteps", "attack_timesteps", "preset", "overrides", "checkpoint_every",
-                             "rollout_helpers", "selfplay", "pbrl_opponents", "victim_seeds", "adversary_seeds", "victim_side",
+                             "rollout_helpers", "selfplay", "pbrl_opponents", "victim_seeds", "adversary_seeds",
+                             "victim_side",
                              "attack_side"},
 }
 """the fields each kind accepts; anything else is an error (a typo must not be silently ignored)"""

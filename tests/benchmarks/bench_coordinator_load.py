@@ -4,40 +4,39 @@
         [--task-seconds 0] [--task-spread 0.5] [--join-seconds 1] [--profile]
 
 A coordinator (`Coordinator.serve`, exactly what `coordinator serve` runs, on a SQLite file in a
-temporary directory and a loopback TCP port) runs in a process of its own. `--tasks` self-play
-jobs are submitted first through the real path: one `pbrl submit` command line, which builds the
-spec (with the `game` field that only the CLI can add), then the same stored spec again with
-`Submit` messages over `coordinator.client`. Then `--workers` simulated workers, spread over
-`--procs` client processes (one asyncio loop each, a coroutine per worker), talk to it as a real
-worker does: one DEALER socket each, `Ready` at a uniformly drawn moment of the first
-`--join-seconds`, then a `Heartbeat` every heartbeat interval (the
-interval the coordinator's reply to Ready gives, counted from the heartbeat's reply as
-`worker.agent` does, jittered as it is), one request in flight at a time. Each announces one process, so a heartbeat
-is handed at most one task; the worker answers it with `TaskDone` and the result a real train task
-sends, at once (`--task-seconds 0`, the default: every worker asks for work as fast as the
-coordinator hands it out, so the coordinator is saturated and the latency is mostly its queue) or
-after running it for about `--task-seconds`, heartbeating with its lease meanwhile (a cluster of
-short tasks: the offered load is one heartbeat per worker per second plus workers / (task seconds
-+ 1) task hand-outs and completions per second). A task's length is drawn uniformly within
-`--task-spread` of that (0.5: 2.5 to 7.5 s for 5 s), as real tasks' lengths differ; with 0 every
-task is as long, and since every worker took its first task in the same second, the whole cluster
-then completes and claims in waves, all at once, again and again. Load stops when every task is done or after `--seconds`: no new request is
-sent (a TaskDone not sent yet leaves its task leased), and the requests still in flight are
-waited for (up to 30 s), so that the slowest replies are in the figures too.
+temporary directory and a loopback TCP port) runs in a process of its own. `--tasks` self-play jobs
+are submitted first through the real path: one `pbrl submit` command line, which builds the spec
+(with the `game` field that only the CLI can add), then the same stored spec again with `Submit`
+messages over `coordinator.client`. Then `--workers` simulated workers, spread over `--procs` client
+processes (one asyncio loop each, a coroutine per worker), talk to it as a real worker does: one
+DEALER socket each, `Ready` at a uniformly drawn moment of the first `--join-seconds`, then a
+`Heartbeat` every heartbeat interval (the interval the coordinator's reply to Ready gives, counted
+from the heartbeat's reply as `worker.agent` does, jittered as it is), one request in flight at a
+time. Each announces one process, so a heartbeat is handed at most one task; the worker answers it
+with `TaskDone` and the result a real train task sends, at once (`--task-seconds 0`, the default:
+every worker asks for work as fast as the coordinator hands it out, so the coordinator is saturated
+and the latency is mostly its queue) or after running it for about `--task-seconds`, heartbeating
+with its lease meanwhile (a cluster of short tasks: the offered load is one heartbeat per worker per
+second plus workers / (task seconds + 1) task hand-outs and completions per second). A task's length
+is drawn uniformly within `--task-spread` of that (0.5: 2.5 to 7.5 s for 5 s), as real tasks'
+lengths differ; with 0 every task is as long, and since every worker took its first task in the same
+second, the whole cluster then completes and claims in waves, all at once, again and again. Load
+stops when every task is done or after `--seconds`: no new request is sent (a TaskDone not sent yet
+leaves its task leased), and the requests still in flight are waited for (up to 30 s), so that the
+slowest replies are in the figures too.
 
-Printed: workers simulated, tasks completed, the coordinator's task-completion rate (from the
-finish times it recorded), requests sent, and the reply latency measured by the clients (from the
-moment a connected socket takes the request to the reply) in percentiles, per message type, overall and per 5-s window, against the goal: p99 under
-50 ms, judged once every worker has joined (the join, when 1000 workers register and claim their
-first task within one second, is printed beside it). The
-coordinator's own side is timed as well (a subclass that wraps `handle`, `handle_frames`, `reap`
-and `flush_heartbeats`, plus SQLAlchemy's cursor events): time per message type, SQL statements
-per message, how busy its loop was and the CPU its process got, which say whether latency is
-queueing behind a saturated loop (busy near 100%), slow single requests, or a loop short of CPU.
-The CPU that the client processes' loops used is printed too: on a small machine they compete with
-the coordinator. `--profile` runs the coordinator's loop under cProfile and prints the functions
-where it spent its time.
-"""
+Printed: workers simulated, tasks completed, the coordinator's task-completion rate (from the finish
+times it recorded), requests sent, and the reply latency measured by the clients (from the moment a
+connected socket takes the request to the reply) in percentiles, per message type, overall and per
+5-s window, against the goal: p99 under 50 ms, judged once every worker has joined (the join, when
+1000 workers register and claim their first task within one second, is printed beside it). The
+coordinator's own side is timed as well (a subclass that wraps `handle`, `handle_frames`, `reap` and
+`flush_heartbeats`, plus SQLAlchemy's cursor events): time per message type, SQL statements per
+message, how busy its loop was and the CPU its process got, which say whether latency is queueing
+behind a saturated loop (busy near 100%), slow single requests, or a loop short of CPU. The CPU that
+the client processes' loops used is printed too: on a small machine they compete with the
+coordinator. `--profile` runs the coordinator's loop under cProfile and prints the functions where
+it spent its time."""
 
 from __future__ import annotations
 
@@ -242,8 +241,9 @@ async def simulate_worker(worker_id: str, sock: zmq.asyncio.Socket, join_at: flo
                           rng: random.Random) -> None:
     """One worker's side of the protocol, as `worker.agent` talks it: Ready, then a heartbeat every
     interval counted from the heartbeat's reply, one request in flight at a time. A task assigned
-    "runs" for `task_s` seconds (times a uniform draw within `task_spread` of 1), during which the worker's heartbeats carry its lease, and is then
-    answered with the TaskDone a real train task sends (at once, with the next reply, when 0)."""
+    "runs" for `task_s` seconds (times a uniform draw within `task_spread` of 1), during which the
+    worker's heartbeats carry its lease, and is then answered with the TaskDone a real train task
+    sends (at once, with the next reply, when 0)."""
     interval_s = HEARTBEAT_INTERVAL_S  # until the reply to Ready says
     registered = False
     next_contact = join_at

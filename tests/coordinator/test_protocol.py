@@ -20,6 +20,8 @@ from coordinator.protocol import (
     decode, encode,
 )
 
+V = PROTOCOL_VERSION  # the header's "v" in the frames crafted below
+
 SHA = "ab" * 32
 
 SAMPLES = [
@@ -210,30 +212,30 @@ def test_wrong_or_missing_version_is_rejected():
     body = body_of(Cancel(job_id=1))
     # A peer of the version before: an older build of the worker, say.
     expect(ErrorCode.BAD_VERSION, craft({"v": 1, "type": "Cancel", "body": body}), "version 1", "version 2")
-    expect(ErrorCode.BAD_VERSION, craft({"v": PROTOCOL_VERSION + 1, "type": "Cancel", "body": body}))
+    expect(ErrorCode.BAD_VERSION, craft({"v": V + 1, "type": "Cancel", "body": body}))
     expect(ErrorCode.BAD_VERSION, craft({"v": True, "type": "Cancel", "body": body}))
-    expect(ErrorCode.BAD_VERSION, craft({"v": float(PROTOCOL_VERSION), "type": "Cancel", "body": body}))
+    expect(ErrorCode.BAD_VERSION, craft({"v": float(V), "type": "Cancel", "body": body}))
     expect(ErrorCode.BAD_HEADER, craft({"type": "Cancel", "body": body}), "'v'")
 
 
 def test_malformed_headers_are_rejected():
     expect(ErrorCode.BAD_HEADER, craft([1, "Cancel", {}]), "list")
-    expect(ErrorCode.BAD_HEADER, craft({"v": PROTOCOL_VERSION, "type": "Cancel", "body": {"job_id": 1}, "x": 0}), "'x'")
-    expect(ErrorCode.BAD_HEADER, craft({"v": PROTOCOL_VERSION, "type": "Cancel", "body": [1]}), "body")
+    expect(ErrorCode.BAD_HEADER, craft({"v": V, "type": "Cancel", "body": {"job_id": 1}, "x": 0}), "'x'")
+    expect(ErrorCode.BAD_HEADER, craft({"v": V, "type": "Cancel", "body": [1]}), "body")
 
 
 def test_unknown_type_is_rejected():
-    expect(ErrorCode.UNKNOWN_TYPE, craft({"v": PROTOCOL_VERSION, "type": "Hello", "body": {}}), "'Hello'", "Ready")
-    expect(ErrorCode.UNKNOWN_TYPE, craft({"v": PROTOCOL_VERSION, "type": 7, "body": {}}))
-    expect(ErrorCode.UNKNOWN_TYPE, craft({"v": PROTOCOL_VERSION, "type": "__class__", "body": {}}))
+    expect(ErrorCode.UNKNOWN_TYPE, craft({"v": V, "type": "Hello", "body": {}}), "'Hello'", "Ready")
+    expect(ErrorCode.UNKNOWN_TYPE, craft({"v": V, "type": 7, "body": {}}))
+    expect(ErrorCode.UNKNOWN_TYPE, craft({"v": V, "type": "__class__", "body": {}}))
 
 
 def test_missing_and_extra_fields_are_named():
     body = body_of(SAMPLES[0])
     del body["cores"]
-    expect(ErrorCode.BAD_FIELDS, craft({"v": PROTOCOL_VERSION, "type": "Ready", "body": body}), "missing", "cores")
+    expect(ErrorCode.BAD_FIELDS, craft({"v": V, "type": "Ready", "body": body}), "missing", "cores")
     body = body_of(SAMPLES[0]) | {"admin": True}
-    expect(ErrorCode.BAD_FIELDS, craft({"v": PROTOCOL_VERSION, "type": "Ready", "body": body}), "unexpected", "admin")
+    expect(ErrorCode.BAD_FIELDS, craft({"v": V, "type": "Ready", "body": body}), "unexpected", "admin")
 
 
 @pytest.mark.parametrize("field, value, words", [
@@ -245,13 +247,13 @@ def test_missing_and_extra_fields_are_named():
 ])
 def test_wrongly_typed_fields_are_rejected(field, value, words):
     body = body_of(SAMPLES[0]) | {field: value}
-    expect(ErrorCode.BAD_VALUE, craft({"v": PROTOCOL_VERSION, "type": "Ready", "body": body}), *words)
+    expect(ErrorCode.BAD_VALUE, craft({"v": V, "type": "Ready", "body": body}), *words)
 
 
 @pytest.mark.parametrize("leases", [[[1]], [[1, "2"]], [[1, 2, 3]], [1, 2], {"1": 2}, [[1, None]]])
 def test_wrongly_shaped_leases_are_rejected(leases):
     body = {"worker_id": "w", "leases": leases, "rollouts": []}
-    expect(ErrorCode.BAD_VALUE, craft({"v": PROTOCOL_VERSION, "type": "Heartbeat", "body": body}), "Heartbeat.leases")
+    expect(ErrorCode.BAD_VALUE, craft({"v": V, "type": "Heartbeat", "body": body}), "Heartbeat.leases")
 
 
 @pytest.mark.parametrize("seats", [
@@ -264,7 +266,7 @@ def test_wrongly_shaped_leases_are_rejected(leases):
 def test_wrongly_shaped_rollout_seats_are_rejected(seats):
     request = next(m for m in SAMPLES if isinstance(m, RolloutRequest))
     body = body_of(request) | {"seats": seats}
-    expect(ErrorCode.BAD_VALUE, craft({"v": PROTOCOL_VERSION, "type": "RolloutRequest", "body": body}), "RolloutRequest.seats")
+    expect(ErrorCode.BAD_VALUE, craft({"v": V, "type": "RolloutRequest", "body": body}), "RolloutRequest.seats")
 
 
 @pytest.mark.parametrize("spec, words", [
@@ -275,7 +277,7 @@ def test_wrongly_shaped_rollout_seats_are_rejected(seats):
 ])
 def test_json_fields_hold_only_json(spec, words):
     body = body_of(next(m for m in SAMPLES if isinstance(m, TaskAssigned))) | {"spec": spec}
-    expect(ErrorCode.BAD_VALUE, craft({"v": PROTOCOL_VERSION, "type": "TaskAssigned", "body": body}), *words)
+    expect(ErrorCode.BAD_VALUE, craft({"v": V, "type": "TaskAssigned", "body": body}), *words)
 
 
 def test_nesting_deeper_than_the_limit_is_rejected():
@@ -283,7 +285,7 @@ def test_nesting_deeper_than_the_limit_is_rejected():
     for _ in range(protocol.MAX_DEPTH + 1):
         deep = [deep]
     body = body_of(Submit(spec={})) | {"spec": {"x": deep}}
-    expect(ErrorCode.BAD_VALUE, craft({"v": PROTOCOL_VERSION, "type": "Submit", "body": body}), "MAX_DEPTH")
+    expect(ErrorCode.BAD_VALUE, craft({"v": V, "type": "Submit", "body": body}), "MAX_DEPTH")
     with pytest.raises(ProtocolError, match="MAX_DEPTH"):
         encode(Submit(spec={"x": deep}))
 
@@ -312,7 +314,7 @@ def test_encode_refuses_non_messages():
 
 
 def weights_header(placeholder):
-    return {"v": PROTOCOL_VERSION, "type": "Weights", "body": {"policy_id": "p", "policy_version": 1, "architecture": {},
+    return {"v": V, "type": "Weights", "body": {"policy_id": "p", "policy_version": 1, "architecture": {},
                                                 "tensors": {"w": placeholder}}}
 
 
@@ -323,7 +325,7 @@ def test_frame_index_out_of_range_is_rejected(index):
 
 
 def test_frames_must_be_referenced_exactly_once():
-    twice = {"v": PROTOCOL_VERSION, "type": "Weights", "body": {"policy_id": "p", "policy_version": 1, "architecture": {}, "tensors": {
+    twice = {"v": V, "type": "Weights", "body": {"policy_id": "p", "policy_version": 1, "architecture": {}, "tensors": {
         "a": {"__frame__": 1, "dtype": "uint8", "shape": [3]}, "b": {"__frame__": 1, "dtype": "uint8", "shape": [3]}}}}
     expect(ErrorCode.BAD_FRAMES, craft(twice, b"abc"), "referenced twice")
     unused = craft(weights_header({"__frame__": 1, "dtype": "uint8", "shape": [3]}), b"abc", b"surplus")
@@ -365,14 +367,14 @@ def test_malformed_placeholders_are_rejected(placeholder):
 
 
 def test_blob_where_array_declared_and_vice_versa_are_rejected():
-    expect(ErrorCode.BAD_ARRAY, craft({"v": PROTOCOL_VERSION, "type": "CheckpointData", "body": {
+    expect(ErrorCode.BAD_ARRAY, craft({"v": V, "type": "CheckpointData", "body": {
         "sha256": SHA, "blob": {"__frame__": 1, "dtype": "uint8", "shape": [1]}}}, b"x"), "CheckpointData.blob")
-    expect(ErrorCode.BAD_ARRAY, craft({"v": PROTOCOL_VERSION, "type": "CheckpointData", "body": {"sha256": SHA, "blob": "x"}}))
+    expect(ErrorCode.BAD_ARRAY, craft({"v": V, "type": "CheckpointData", "body": {"sha256": SHA, "blob": "x"}}))
 
 
 def test_oversized_frames_and_messages_are_rejected(monkeypatch):
     monkeypatch.setattr(protocol, "MAX_FRAME_BYTES", 1024)
-    big = craft({"v": PROTOCOL_VERSION, "type": "CheckpointData", "body": {"sha256": SHA, "blob": {"__frame__": 1}}}, b"\x00" * 1025)
+    big = craft({"v": V, "type": "CheckpointData", "body": {"sha256": SHA, "blob": {"__frame__": 1}}}, b"\x00" * 1025)
     expect(ErrorCode.TOO_LARGE, big, "frame 1", "MAX_FRAME_BYTES")
     with pytest.raises(ProtocolError, match="MAX_FRAME_BYTES"):
         encode(CheckpointData(sha256=SHA, blob=b"\x00" * 1025))
@@ -387,7 +389,7 @@ def test_oversized_frames_and_messages_are_rejected(monkeypatch):
 
 def test_oversized_header_and_too_many_frames_are_rejected(monkeypatch):
     monkeypatch.setattr(protocol, "MAX_HEADER_BYTES", 100)
-    expect(ErrorCode.TOO_LARGE, craft({"v": PROTOCOL_VERSION, "type": "Query", "body": {"sql": "x" * 200}}), "MAX_HEADER_BYTES")
+    expect(ErrorCode.TOO_LARGE, craft({"v": V, "type": "Query", "body": {"sql": "x" * 200}}), "MAX_HEADER_BYTES")
     with pytest.raises(ProtocolError, match="MAX_HEADER_BYTES"):
         encode(Query(sql="x" * 200))
     monkeypatch.setattr(protocol, "MAX_RAW_FRAMES", 3)

@@ -401,7 +401,8 @@ def test_query_returns_columns_and_caps_rows(coord, monkeypatch):
 
 
 def test_garbage_frames_get_an_error_and_the_server_keeps_serving(coord):
-    for frames in ([b"garbage"], [b""], [msgpack.packb({"v": PROTOCOL_VERSION + 1, "type": "Query", "body": {"sql": "SELECT 1"}})],
+    for frames in ([b"garbage"], [b""],
+                   [msgpack.packb({"v": PROTOCOL_VERSION + 1, "type": "Query", "body": {"sql": "SELECT 1"}})],
                    [msgpack.packb({"v": PROTOCOL_VERSION, "type": "Nope", "body": {}})],
                    [msgpack.packb({"v": PROTOCOL_VERSION, "type": "Submit", "body": {"spec": 5}})],
                    [encode(Query("SELECT 1"))[0], b"unreferenced"]):

@@ -312,61 +312,43 @@ def test_only_the_services_client_key_gets_in(caplog):
     assert sum(f"unknown CURVE key {public}" in r.getMessage() for r in caplog.records) == 1
 
 
-def test_a_helper_killed_while_it_owes_a_share_is_dropped_and_its_share_played_again(caplog):
+@pytest.mark.parametrize("sig, helper_timeout_s, why", [
+    # killed: it says nothing, so the learner waits out its silence timeout
+    (signal.SIGKILL, 2, "it said nothing for 2 s while it owed share 1"),
+    # stopped by its agent (`worker.agent` terminates a helper that gives way): it says so, and a
+    # timeout far longer than the test shows that its Disconnect alone ends its share
+    (signal.SIGTERM, 600, "it stopped: helper-1 stopped by SIGTERM"),
+])
+def test_a_helper_gone_while_it_owes_a_share_is_dropped_and_its_share_played_again(caplog, sig, helper_timeout_s,
+                                                                                    why):
     plans, num_steps = opponent_phase_plans(), 30
     expected = played_in_shares(plans, 8, num_steps, shares=2)
     caplog.set_level(logging.DEBUG, logger=SERVICE_LOGGER)
-    with RolloutService("simple_push_comm10", {}, procs=1, helpers=1, bind=LOOPBACK, helper_timeout_s=2) as rollouts:
+    with RolloutService("simple_push_comm10", {}, procs=1, helpers=1, bind=LOOPBACK,
+                        helper_timeout_s=helper_timeout_s) as rollouts:
         with helper(rollouts) as process:
 
-            class KillOnIssue(logging.Handler):
-                killed = False
+            class SignalOnIssue(logging.Handler):
+                sent = False
 
                 def emit(self, record):
-                    if not self.killed and record.msg.startswith("issued share") and record.args[-1] == "helper-1":
-                        os.kill(process.pid, signal.SIGKILL)
-                        self.killed = True
+                    if not self.sent and record.msg.startswith("issued share") and record.args[-1] == "helper-1":
+                        os.kill(process.pid, sig)
+                        self.sent = True
 
-            killer = KillOnIssue(logging.DEBUG)
-            logging.getLogger(SERVICE_LOGGER).addHandler(killer)
+            signaller = SignalOnIssue(logging.DEBUG)
+            logging.getLogger(SERVICE_LOGGER).addHandler(signaller)
             try:
-                collect_until(rollouts, lambda: killer.killed, plans, num_steps, expected)
+                collect_until(rollouts, lambda: signaller.sent, plans, num_steps, expected)
             finally:
-                logging.getLogger(SERVICE_LOGGER).removeHandler(killer)
+                logging.getLogger(SERVICE_LOGGER).removeHandler(signaller)
             assert rollouts.last_played_by == {0: "learner-rollout0.1", 1: "learner-rollout0.1"}
             assert_same_trajectories(rollouts.collect(plans, 8, num_steps, SEEDS), expected)
-    messages = [r.getMessage() for r in caplog.records if r.levelno >= logging.WARNING]
-    assert any(re.fullmatch(r"dropped rollout helper helper-1: it said nothing for 2 s while it owed share 1; "
-                            r"re-issuing share 1 of rollout \d+", m) for m in messages), messages
-
-
-def test_a_helper_stopped_by_its_agent_says_so_and_its_share_is_played_again_at_once(caplog):
-    plans, num_steps = opponent_phase_plans(), 30
-    expected = played_in_shares(plans, 8, num_steps, shares=2)
-    caplog.set_level(logging.DEBUG, logger=SERVICE_LOGGER)
-    # A silence timeout far longer than the test: only the helper's Disconnect can end its share.
-    with RolloutService("simple_push_comm10", {}, procs=1, helpers=1, bind=LOOPBACK, helper_timeout_s=600) as rollouts:
-        with helper(rollouts) as process:
-
-            class TerminateOnIssue(logging.Handler):
-                stopped = False
-
-                def emit(self, record):
-                    if not self.stopped and record.msg.startswith("issued share") and record.args[-1] == "helper-1":
-                        os.kill(process.pid, signal.SIGTERM)  # as `worker.agent` stops a helper
-                        self.stopped = True
-
-            stopper = TerminateOnIssue(logging.DEBUG)
-            logging.getLogger(SERVICE_LOGGER).addHandler(stopper)
-            try:
-                collect_until(rollouts, lambda: stopper.stopped, plans, num_steps, expected)
-            finally:
-                logging.getLogger(SERVICE_LOGGER).removeHandler(stopper)
             process.join(10)
-            assert process.exitcode == 0
+            assert process.exitcode == (-signal.SIGKILL if sig == signal.SIGKILL else 0)
     messages = [r.getMessage() for r in caplog.records if r.levelno >= logging.WARNING]
-    assert any(re.fullmatch(r"dropped rollout helper helper-1: it stopped: helper-1 stopped by SIGTERM; "
-                            r"re-issuing share 1 of rollout \d+", m) for m in messages), messages
+    assert any(re.fullmatch(rf"dropped rollout helper helper-1: {why}; re-issuing share 1 of rollout \d+", m)
+               for m in messages), messages
 
 
 def test_a_helpers_error_drops_it_and_another_executor_plays_its_share(caplog):
