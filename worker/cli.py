@@ -79,7 +79,7 @@ def route_address(endpoint: str) -> str:
             probe.connect((host, int(port)))
             return probe.getsockname()[0]
     except OSError as error:
-        raise ValueError(f"no route to the coordinator at {endpoint} ({error}); give --data-host") from None
+        raise ValueError(f"no route to the coordinator at {endpoint} ({error}): give --data-host") from None
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -119,10 +119,14 @@ def _join(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         endpoint = parse_host(args.host)
     except ValueError as error:
         parser.error(str(error))
-    try:
-        data_host = args.data_host or route_address(endpoint)
-    except ValueError as error:
-        parser.error(str(error))
+    data_host = args.data_host
+    if not data_host:
+        try:
+            data_host = route_address(endpoint)
+        except ValueError as error:
+            # The coordinator may be unreachable for now (the worker retries); helpers only need this later.
+            data_host = socket.gethostbyname(socket.gethostname())
+            logging.getLogger("worker").warning("%s; learners here take %s as their address", error, data_host)
     cores = available_cores()
     procs = args.procs if args.procs is not None else cores
     if procs < 1:

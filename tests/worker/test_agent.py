@@ -19,7 +19,7 @@ from coordinator.protocol import (
 from coordinator.store import BlobCache, sha256_hex
 from policies import ActorCritic, PPOConfig, PPOLearner, save_checkpoint
 from worker.agent import Agent, WorkerConfig
-from worker.cli import parse_host
+from worker.cli import parse_host, route_address
 from worker.task import Backoff
 
 INTERVAL_S = 0.05  # the fake's heartbeat interval: a missed reply is noticed after 3 of them
@@ -128,6 +128,12 @@ def test_backoff_doubles_up_to_its_maximum_and_resets():
                                             ("tcp://10.0.0.1:7", "tcp://10.0.0.1:7"), ("[::1]", "tcp://[::1]:5555")])
 def test_host_forms(host, endpoint):
     assert parse_host(host) == endpoint
+
+
+def test_the_data_host_is_this_hosts_address_on_the_route_to_the_coordinator():
+    assert route_address("tcp://127.0.0.1:5555") == "127.0.0.1"
+    with pytest.raises(ValueError, match="--data-host"):
+        route_address("tcp://no-such-host.invalid:5555")
 
 
 def test_registers_then_heartbeats_and_says_goodbye(fake, tmp_path):
