@@ -39,7 +39,8 @@ in procs that no task takes: a helper only ever uses room that would otherwise i
 becomes claimable and a worker's procs are all taken, its helpers give way: the claim counts
 their procs as free, and one helper per task claimed is sent back in `stale_rollouts`, as is
 every helper whose learner's lease ended. A worker lists the helpers it runs in
-`Heartbeat.rollouts`, which is how the coordinator counts them.
+`Heartbeat.rollouts`, which is how the coordinator counts them; the helper of a worker silent for
+the heartbeat timeout no longer counts, so that a lost worker's place goes to another.
 
 Task kinds on the wire: a learner task is sent as kind "train" (the whole Procedure of a job, one
 worker process) and an evaluate task as "evaluate". Claim time fills a train task's "resume"
@@ -151,7 +152,15 @@ class _Offer:
     message: RolloutOffer
     learner: str
     """the worker whose task made the offer: it gets no helper of its own learner"""
-    helpers: set[str]
+    helpers: dict[str, float]
+    """worker id -> when it last said it runs a helper for this offer (or was given one)"""
+
+    def live_helpers(self, now: float, timeout_s: float) -> int:
+        """How many helpers run, forgetting those of workers silent for `timeout_s` (lost ones)."""
+        for worker_id, seen in list(self.helpers.items()):
+            if now - seen > timeout_s:
+                del self.helpers[worker_id]
+        return len(self.helpers)
 
 
 class Coordinator:
@@ -364,15 +373,15 @@ class Coordinator:
             claims = outcome.free_procs if self._claimable_may_exist else 0
             assigned = self._claim(session, msg.worker_id, claims, now) if claims else []
             room = outcome.free_procs - len(assigned) - len(helping)
-            stale_helpers = self._helpers_to_stop(session, msg.worker_id, helping, give_way=max(0, -room))
+            stale_helpers = self._helpers_to_stop(session, msg.worker_id, helping, max(0, -room), now)
         body: dict[str, Any] = {"stale": [[task_id, epoch] for task_id, epoch in outcome.stale], "tasks": assigned}
         if self._offers or helping:
             body["stale_rollouts"] = [list(lease) for lease in stale_helpers]
-            body["rollouts"] = self._place_helpers(msg.worker_id, helping, room)
+            body["rollouts"] = self._place_helpers(msg.worker_id, helping, room, now)
         return Reply(True, body)
 
     def _helpers_to_stop(self, session: Session, worker_id: str, helping: list[tuple[int, int]],
-                         give_way: int) -> list[tuple[int, int]]:
+                         give_way: int, now: float) -> list[tuple[int, int]]:
         """The helpers `worker_id` runs that must stop: their learner's lease ended, or `give_way` of
         them for the tasks just claimed. Also brings each offer's count of helpers up to date."""
         stop = []
@@ -384,25 +393,26 @@ class Coordinator:
                     stop.append(lease)
             elif give_way > 0:
                 give_way -= 1
-                offer.helpers.discard(worker_id)
+                offer.helpers.pop(worker_id, None)
                 stop.append(lease)
             else:
-                offer.helpers.add(worker_id)
+                offer.helpers[worker_id] = now
         for lease, offer in self._offers.items():
             if lease not in helping:
-                offer.helpers.discard(worker_id)  # its helper ended (or never started)
+                offer.helpers.pop(worker_id, None)  # its helper ended (or never started)
         return stop
 
-    def _place_helpers(self, worker_id: str, helping: list[tuple[int, int]], room: int) -> list[dict[str, Any]]:
+    def _place_helpers(self, worker_id: str, helping: list[tuple[int, int]], room: int,
+                       now: float) -> list[dict[str, Any]]:
         """Helpers for the offers still short of them, in `room` free procs of `worker_id`: one per offer."""
         placed = []
         for lease, offer in self._offers.items():
             if room <= 0:
                 break
             if (offer.learner == worker_id or lease in helping or worker_id in offer.helpers
-                    or len(offer.helpers) >= offer.message.helpers):
+                    or offer.live_helpers(now, self.heartbeat_timeout_s) >= offer.message.helpers):
                 continue
-            offer.helpers.add(worker_id)
+            offer.helpers[worker_id] = now
             room -= 1
             message = offer.message
             placed.append({"task_id": message.task_id, "lease_epoch": message.lease_epoch,
@@ -497,7 +507,7 @@ class Coordinator:
         if known is None:
             log.info("task %d (lease %d) offers %d rollout helper place(s) at %s", msg.task_id, msg.lease_epoch,
                      msg.helpers, msg.endpoint)
-        self._offers[lease] = _Offer(msg, learner, known.helpers if known else set())
+        self._offers[lease] = _Offer(msg, learner, known.helpers if known else {})
         return Reply(True, {"helpers": len(self._offers[lease].helpers)})
 
     def _disconnect(self, msg: Disconnect) -> None:

@@ -558,3 +558,17 @@ def test_an_offer_beyond_the_limit_is_refused(coord):
     (task,) = heartbeat(coord)["tasks"]
     reply = offer(coord, task, helpers=65)
     assert isinstance(reply, Error) and reply.code == "bad_offer" and "0 to 64" in reply.message
+
+
+def test_a_silent_workers_helper_place_goes_to_another_worker(coord, clock):
+    submit(coord, kind="selfplay", env="laser_tag", game=LASER, timesteps=20000, rollout_helpers=1)
+    for worker_id in ("w1", "w2", "w3"):
+        join(coord, worker_id)
+    (task,) = heartbeat(coord, "w1")["tasks"]
+    ok(offer(coord, task, helpers=1))
+    assert len(heartbeat(coord, "w2")["rollouts"]) == 1
+    assert heartbeat(coord, "w3")["rollouts"] == []
+    clock.now += TIMEOUT_S / 2
+    assert heartbeat(coord, "w3")["rollouts"] == []  # w2 is still in time
+    clock.now += TIMEOUT_S  # w2 is lost, with the helper it ran
+    assert len(heartbeat(coord, "w3")["rollouts"]) == 1
