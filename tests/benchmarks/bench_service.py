@@ -1,6 +1,6 @@
 """The same PBRL job through the service (one worker) and in-process, side by side.
 
-    .venv/bin/python tests/benchmarks/bench_service.py [--timesteps 50000] [--opponents 2] [--rollout-procs 0,1,2]
+    .venv/bin/python tests/benchmarks/bench_service.py [--timesteps 300000] [--opponents 2] [--rollout-procs 0,1,2]
                                                        [--repeat 1]
 
 1. the library: `train_local("pbrl", ...)` in this process (torch on all cores);
@@ -15,6 +15,10 @@
 Env steps count every agent's: the protagonist's timesteps plus each opponent's. Prints every
 rate and its share of the library's (goal: at least 90 %), end to end (the service's includes
 starting the task and rollout processes) and over the iterations alone (from the metrics rows).
+The default job is 300k timesteps, about 2.5 min here: the service's start costs a fixed ~7 s (the
+`pbrl submit` process, the claim at the worker's next heartbeat, the task process importing
+torch), 5 % of such a job, 10 % of a 150k one and more of anything shorter, where the ratio then
+measures start-up rather than throughput; a real job runs for hours.
 On a shared machine, `--repeat N` runs every case N times, round-robin so that a busy spell slows
 all cases alike, and keeps each case's fastest run.
 """
@@ -107,7 +111,7 @@ def rollout_cost(ks: list[int], opponents: int, iterations: int = 4) -> dict[int
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--timesteps", type=int, default=50_000, help="the protagonist's timesteps (default 50k)")
+    parser.add_argument("--timesteps", type=int, default=300_000, help="the protagonist's timesteps (default 300k)")
     parser.add_argument("--opponents", type=int, default=2)
     cores = len(os.sched_getaffinity(0))
     parser.add_argument("--rollout-procs", default="0,1" + (",2" if cores >= 2 else ""),
