@@ -488,8 +488,6 @@ def reap_expired(session: Session, heartbeats: Heartbeats, now: float,
             .order_by(Task.id)
             .with_for_update(skip_locked=True)
         ).all()
-        if expired:  # what ends here can reach beyond these leases (a job failing): read them all anew
-            heartbeats.forget()
         reaped = []
         for task in expired:
             why = ("its lease expired" if task.lease_expires_at < now

@@ -54,7 +54,8 @@ The heartbeat path, the most frequent request, runs no SQL unless it claims: hea
 in memory and written together about once a second (`HEARTBEAT_FLUSH_INTERVAL_S`), and by the
 reaper before each pass, and each worker's leases are kept in memory beside them
 (`coordinator.leases`, "Heartbeats": why a coordinator killed between two writes loses nothing
-that matters, and how the copy stays exact). A heartbeat claims only while the worker has a free process and a task may
+that matters, and how the copy stays exact: this module tells it of every lease change). A
+heartbeat claims only while the worker has a free process and a task may
 be claimable: after a claim found none, claims are skipped until something can have made one
 claimable (`_claimable_may_exist`). On SQLite the WAL is checkpointed by a thread of its own
 (`coordinator.db.WalCheckpointer`), not by the request whose commit fills it.
@@ -315,7 +316,7 @@ class Coordinator:
             reaped = leases.reap_expired(session, self.heartbeats, self.clock(), self.heartbeat_timeout_s)
         if reaped:
             self._claimable_may_exist = True
-            self._drop_offers_not_held()
+            self._leases_ended()  # a reaped task out of attempts fails its job, and may end other leases
             log.warning("took back the leases of tasks %s", reaped)
         return reaped
 
