@@ -56,7 +56,8 @@ import zmq
 from coordinator import protocol
 from coordinator.protocol import Disconnect, Error, Heartbeat, Ready, Reply, TaskFailed
 from worker.task import (
-    Backoff, CoordinatorClient, CoordinatorUnavailable, CurveKeys, TaskOptions, run_rollout_helper, run_task,
+    Backoff, CoordinatorClient, CoordinatorUnavailable, CurveKeys, TaskOptions, join_or_kill, run_rollout_helper,
+    run_task,
 )
 
 log = logging.getLogger(__name__)
@@ -337,15 +338,12 @@ class Agent:
                  lease[0], lease[1], assignment["endpoint"])
 
     def _stop_helpers(self, leases: list[tuple[int, int]]) -> None:
-        """Terminate the helpers of these learners (their processes hold no state worth a grace period)."""
+        """Terminate the helpers of these learners (a terminated helper first tells its learner)."""
         stopping = [self._helpers.pop(lease) for lease in leases if lease in self._helpers]
         for helper in stopping:
             helper.process.terminate()
+        join_or_kill([helper.process for helper in stopping], TERMINATE_GRACE_S)
         for helper in stopping:
-            helper.process.join(TERMINATE_GRACE_S)
-            if helper.process.is_alive():
-                helper.process.kill()
-                helper.process.join()
             log.info("rollout helper for task %d (lease %d) stopped after %.1f s", helper.lease[0], helper.lease[1],
                      time.monotonic() - helper.started_at)
 
@@ -397,12 +395,7 @@ class Agent:
         for task in running:
             task.stopped_by_us = True
             task.process.terminate()
-        deadline = time.monotonic() + TERMINATE_GRACE_S
-        for task in running:
-            task.process.join(max(0.0, deadline - time.monotonic()))
-            if task.process.is_alive():
-                task.process.kill()
-                task.process.join()
+        join_or_kill([task.process for task in running], TERMINATE_GRACE_S)
         # Given back now, the tasks resume elsewhere from their last checkpoint without waiting for
         # their leases to expire. Best effort: a silent coordinator lets them expire.
         failures = self._pending_failures + [

@@ -97,7 +97,7 @@ from coordinator.protocol import (
 )
 from policies import ActorCritic
 from worker.rollout import InProcessCollector, RolloutSeeds, SeatPlan, Trajectory
-from worker.task import LOG_FORMAT
+from worker.task import LOG_FORMAT, join_or_kill
 from worker.training import seed_for
 
 log = logging.getLogger(__name__)
@@ -736,12 +736,7 @@ class RolloutService:
             if executor.ready:
                 self._send(executor, Disconnect("the learner is stopping"))
         self._connected.clear()
-        deadline = time.monotonic() + STOP_GRACE_S
-        for rollout_process in running:
-            rollout_process.process.join(max(0.0, deadline - time.monotonic()))
-            if rollout_process.process.is_alive():
-                rollout_process.process.kill()
-                rollout_process.process.join()
+        join_or_kill([rollout_process.process for rollout_process in running], STOP_GRACE_S)
         # The helpers' Disconnects may still be queued (no process to join tells us they left).
         self._socket.close(linger=int(STOP_GRACE_S * 1000) if self._helpers else 0)
         if self._authenticator is not None:

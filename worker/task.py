@@ -82,6 +82,17 @@ class HandshakeRefused(CoordinatorUnavailable):
 
 
 
+def join_or_kill(processes, grace_s: float) -> None:
+    """Wait for `processes` (multiprocessing) to exit, all within one `grace_s`; kill and reap
+    whichever still runs then, so that no stop can hang on a stuck process."""
+    deadline = time.monotonic() + grace_s
+    for process in processes:
+        process.join(max(0.0, deadline - time.monotonic()))
+        if process.is_alive():
+            process.kill()
+            process.join()
+
+
 class Backoff:
     """Exponential reconnect delays: `initial_s`, doubled after each failure up to `max_s` (seconds)."""
 
