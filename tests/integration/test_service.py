@@ -84,7 +84,9 @@ def test_multi_host_pbrl(tmp_path, capsys):
                                           "--cache", str(tmp_path / f"cache{i}"), *curve_flags(keys, f"worker{i}")]))
         prefix, host = cli
         every = 400
-        jobs = {"pbrl": svc.submit(host, "pbrl", "--env", "simple_push_comm10", "--timesteps", "800",
+        # Long enough (40 rollouts, ~12 s) for the other worker's helper to start (spawn, torch) and
+        # play: it is placed about a second after the learner starts, and gives way to the attack.
+        jobs = {"pbrl": svc.submit(host, "pbrl", "--env", "simple_push_comm10", "--timesteps", "4000",
                                    "--opponents", "2", "--side", "aggressor", "--checkpoint-every", str(every),
                                    "--rollout-helpers", "1", prefix=prefix)}
         jobs["attack"] = svc.submit(host, "attack", "--env", "simple_push_comm10", "--timesteps", "800",
@@ -95,7 +97,7 @@ def test_multi_host_pbrl(tmp_path, capsys):
 
         logs = svc.log("worker1") + svc.log("worker2")
 
-    check_results(tmp_path / "pbrl.db", jobs, {"pbrl": 800, "attack": 800}, every)
+    check_results(tmp_path / "pbrl.db", jobs, {"pbrl": 4000, "attack": 800}, every)
     # The PBRL learner's worker and its helper's are the two hosts; the helper played shares.
     assert "rollout helper" in logs and HELPER_PLAYED.search(logs), logs[-3000:]
     with sqlite3.connect(tmp_path / "pbrl.db") as con:
