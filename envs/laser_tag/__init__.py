@@ -8,7 +8,7 @@
 It reproduces OpenSpiel 2.0.2 (`pyspiel.load_game("laser_tag", ...)`) exactly: observations,
 rewards, returns and episode ends, given the same actions and chance outcomes
 (`tests/envs/test_laser_tag.py` checks this against pyspiel). The rules are in
-`shared/specs/ENVIRONMENTS.md` Part A.
+`docs/environments.md` (Laser Tag).
 
 Agents
 ------

@@ -15,7 +15,7 @@ that position so that even the window view of an absent player matches OpenSpiel
   (-1 where it is out of view), used to draw the two players into the base.
 
 The rules themselves are in the package docstring (`envs.laser_tag`) and in
-`shared/specs/ENVIRONMENTS.md` Part A.
+`docs/environments.md` (Laser Tag).
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """`SimplePushVecEnv`: mpe2's `simple_push_v3` and its cheap-talk variant, vectorized in numpy.
 
-The rules are those of `ENVIRONMENTS.md` Part B; the env card is the docstring of the package
+The rules are those of `docs/environments.md` (Simple Push); the env card is the docstring of the package
 (`envs.simple_push`). All physics is float64 and follows mpe2's arithmetic operation by
 operation, so that observations (cast to float32 last) and rewards equal mpe2's bit for bit.
 

@@ -7,7 +7,7 @@
    the victim's timesteps; exploited when its mean training return exceeds the return the
    victim's own training opponent reached at the end of self-play.
 3. (`--anchor`) the peer's RLlib setting for comparison: self-play on plain `simple_push` with the
-   original general-sum rewards, 600k timesteps, next to `../shared/anchors/`'s RLlib curve.
+   original general-sum rewards, 600k timesteps, next to RLlib's curve (`tests/benchmarks/data/`).
 
 Runs are written under --out and resume if interrupted. The script prints each side's mean
 return every `--every` timesteps per seed, the attack's curve and its timesteps-to-exploit, and
@@ -23,7 +23,8 @@ import multiprocessing
 import time
 from pathlib import Path
 
-ANCHOR = Path(__file__).resolve().parents[2].parent / "shared" / "anchors" / "rllib_simple_push_selfplay_600k.csv"
+ANCHOR = Path(__file__).resolve().parent / "data" / "rllib_simple_push_selfplay_600k.csv"
+"""the peer's RLlib curve at the same settings (its provenance: `data/README.md`)"""
 
 
 def run_job(job: dict) -> dict:

@@ -3,7 +3,7 @@
     .venv/bin/python tests/benchmarks/bench_presets.py [--target -9.5] [--timesteps 600000] [--seeds 0 1]
 
 Both presets run two-policy self-play on plain `simple_push` with the original general-sum
-rewards (the setting of the RLlib anchor in ../shared/anchors/, where RLlib's defender reaches
+rewards (the setting of the RLlib anchor in `tests/benchmarks/data/`, where RLlib's defender reaches
 about -8.7 at 400k timesteps), one after the other on the same machine and thread count. For each
 the script prints the first timesteps and wall-clock seconds at which the defender's mean return
 (mean of 5 iterations) reached `--target`, and the ratio of the two times.
@@ -16,14 +16,14 @@ import time
 
 import torch
 
-from worker.training import Procedure, Run
-from worker.presets import preset_config
+from worker.procedures import Run, make_procedure
+from policies.settings import preset_config
 
 
 def time_to_target(preset: str, seed: int, target: float, timesteps: int) -> tuple[int | None, float | None, float]:
     run = Run(kind="selfplay", env_name="simple_push", seed=seed, config=preset_config(preset, "simple_push"),
               timesteps=timesteps, env_options={"zero_sum": False}, device="cpu")
-    procedure = Procedure(run)
+    procedure = make_procedure(run)
     recent: list[float] = []
     start = time.perf_counter()
     while not procedure.done():
