@@ -2,9 +2,11 @@
 
 `pbrl train|envs|quickstart` run the library in this process; `pbrl submit|jobs|show|cancel|wait|query`
 talk to a coordinator (`--host`, default $PBRL_HOST) through `coordinator.client`; `pbrl report`
-reads the database itself (`coordinator.report`). Module level imports no torch and no `envs`:
-`train` and `submit` import the library lazily (submit checks a spec against the env registry and
-the PPO presets before sending it), so `coordinator serve` runs without them.
+reads the database itself (`coordinator.report`). Nothing here needs torch: `train` imports the
+library lazily, and `submit` only assembles a spec from --file and the flags and sends it; the
+coordinator checks it (`coordinator.jobs.validate_spec`, against the env registry and the PPO
+presets) and refuses a bad one naming each field, which is printed (exit 2). So `coordinator
+serve` and every client command but `train` run where torch is not installed.
 
 Every connection is CURVE (`coordinator serve --keys DIR`; clients `--server-key` and
 `--client-key`, from `coordinator keys`) unless both ends say `--insecure`, which is plaintext on
@@ -20,6 +22,7 @@ import argparse
 import csv
 import json
 import os
+import re
 import sys
 import time
 
@@ -33,15 +36,18 @@ from coordinator.client import (
     INSECURE_ENV,
     REQUEST_TIMEOUT_S,
     SERVER_KEY_ENV,
+    USER,
     CoordinatorClient,
-    HandshakeError,
-    NoCoordinatorError,
+    CoordinatorUnavailable,
+    NoReply,
     coordinator_address,
 )
 from coordinator.leases import HEARTBEAT_TIMEOUT_S
 from coordinator.models import TERMINAL_JOB_STATES
 from coordinator.progress import JobBars
-from coordinator.protocol import Cancel, CurveKeys, Error, Query, Submit, is_loopback_endpoint
+from coordinator.protocol import (
+    Cancel, Cancelled, CurveKeys, Error, ErrorCode, Query, QueryResult, Submit, Submitted, is_loopback_endpoint,
+)
 from coordinator.server import DEFAULT_BIND
 
 
@@ -60,11 +66,12 @@ def build_pbrl_parser() -> argparse.ArgumentParser:
         help="run one procedure in this process (no coordinator): the local debugging mode",
         description="Run self-play, PBRL or an attack in this one process, writing checkpoints and metrics.jsonl to --out.",
     )
-    train.add_argument("kind", choices=["selfplay", "pbrl", "attack"], help="the procedure to run")
+    train.add_argument("kind", choices=jobs.TRAINING_KINDS, help="the procedure to run")
     train.add_argument("--env", required=True, help="environment name (see `pbrl envs`)")
     train.add_argument("--timesteps", type=int, required=True, help="env steps for the trained policy (PBRL: the protagonist's)")
     train.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
-    train.add_argument("--preset", choices=["paper", "fast"], default="paper", help="PPO settings (default: paper)")
+    train.add_argument("--preset", choices=jobs.PRESETS, default=jobs.DEFAULT_PRESET,
+                       help=f"PPO settings (default: {jobs.DEFAULT_PRESET})")
     train.add_argument("--opponents", type=int, default=None, help="pbrl: population size n")
     train.add_argument("--side", default=None, help="pbrl/attack: the trained side, an agent name or aggressor/defender")
     train.add_argument("--victim", default=None, help="attack: path of the victim's checkpoint (.safetensors)")
@@ -115,7 +122,8 @@ def parse_assignments(items: list[str], flag: str) -> dict:
 
 def _train(args: argparse.Namespace) -> int:
     # Lazy: the coordinator and the other subcommands must not need torch.
-    from worker.training import TrainingError, train_local
+    from worker.procedures import TrainingError
+    from worker.training import train_local
 
     try:
         overrides = parse_assignments(args.overrides, "--set")
@@ -195,12 +203,12 @@ def _add_client_commands(commands) -> None:
         "submit", parents=[host], help="submit a job to a coordinator",
         description="Submit a job. Fields come from --file (TOML, see experiments/) and the flags, the flags "
                     "winning. The new job's id is printed alone on the last line.")
-    submit.add_argument("kind", choices=["selfplay", "pbrl", "attack", "evaluate", "experiment"])
+    submit.add_argument("kind", choices=jobs.KINDS)
     submit.add_argument("--file", help="a TOML job file (its `kind`, if any, must match)")
-    submit.add_argument("--env", help="environment name (see `pbrl envs`)")
+    submit.add_argument("--env", help="environment name (see `pbrl envs`); attack: default, the victim's")
     submit.add_argument("--timesteps", type=int, help="env steps of the trained policy (PBRL: the protagonist's)")
     submit.add_argument("--seed", type=int, help="run seed (default: 0)")
-    submit.add_argument("--preset", help="PPO settings: paper or fast (default: paper)")
+    submit.add_argument("--preset", help=f"PPO settings: {' or '.join(jobs.PRESETS)} (default: {jobs.DEFAULT_PRESET})")
     submit.add_argument("--name", help="a label for people")
     submit.add_argument("--opponents", type=int, help="pbrl: population size n")
     submit.add_argument("--side", help="pbrl: the protagonist's seat; attack: the adversary's seat")
@@ -299,12 +307,12 @@ def _client_command(func):
     def run(args: argparse.Namespace) -> int:
         try:
             address = coordinator_address(args.host)
-            with CoordinatorClient(address, _client_keys(args, address)) as client:
+            with CoordinatorClient(address, _client_keys(args, address), peer=USER) as client:
                 return func(args, lambda msg: client.request(msg, args.request_timeout))
         except ValueError as error:  # a bad --host
             print(f"pbrl {args.command}: {error}", file=sys.stderr)
             return 2
-        except (NoCoordinatorError, HandshakeError) as error:
+        except CoordinatorUnavailable as error:
             print(f"pbrl {args.command}: {error}", file=sys.stderr)
             return 1
         except _Failure as failure:
@@ -330,12 +338,25 @@ def _client_keys(args: argparse.Namespace, address: str) -> CurveKeys | None:
         raise _Failure(f"cannot read the keys: {error}") from None
 
 
+def _answer(reply, answer: type):
+    """`reply` if it is an `answer`; an `Error` ends the command (bad_query, invalid_spec and
+    not_found are the user's: exit 2), and so does a reply of another type."""
+    if isinstance(reply, answer):
+        return reply
+    if isinstance(reply, Error):
+        usage = reply.code in (ErrorCode.BAD_QUERY, ErrorCode.INVALID_SPEC, ErrorCode.NOT_FOUND)
+        raise _Failure(f"{reply.code}: {reply.message}", 2 if usage else 1)
+    raise _Failure(f"the coordinator answered with a {type(reply).__name__}, not a {answer.__name__}")
+
+
+def _query_result(request, sql: str) -> QueryResult:
+    return _answer(request(Query(sql)), QueryResult)
+
+
 def _rows(request, sql: str) -> list[dict]:
     """The rows of a query as dicts; bad_query is a bug of ours or a user's SQL: exit 2."""
-    reply = request(Query(sql))
-    if isinstance(reply, Error):
-        raise _Failure(f"{reply.code}: {reply.message}", 2 if reply.code == "bad_query" else 1)
-    return [dict(zip(reply.body["columns"], row)) for row in reply.body["rows"]]
+    result = _query_result(request, sql)
+    return [dict(zip(result.columns, row)) for row in result.rows]
 
 
 # --- submit ---
@@ -356,7 +377,7 @@ def _load_toml(path: str) -> dict:
 
 
 def _submit_spec(args: argparse.Namespace) -> dict:
-    """The job spec from --file and the flags, checked against the env registry and the presets."""
+    """The job spec from --file and the flags, the flags winning; the coordinator checks it."""
     spec = _load_toml(args.file) if args.file else {}
     if spec.setdefault("kind", args.kind) != args.kind:
         raise _Failure(f"kind: {args.file} describes a {spec['kind']!r} job, not {args.kind!r}", 2)
@@ -372,57 +393,18 @@ def _submit_spec(args: argparse.Namespace) -> dict:
                                                          for k, v in given.items()}}
     except ValueError as error:
         raise _Failure(str(error), 2) from None
-    errors = check_against_env(spec)
-    if errors:
-        raise _Failure("invalid job spec:\n  " + "\n  ".join(errors), 2)
     return spec
 
 
-def check_against_env(spec: dict) -> list[str]:
-    """What only the library knows: the env exists, its seats, batch multiples. Adds "game" and
-    resolves side aliases (e.g. "defender") to agent names, as the coordinator expects them."""
-    env_name = spec.get("env")
-    if not isinstance(env_name, str):
-        return []  # missing or mistyped: the coordinator's validation names it
-    # Lazy: only submitting needs the library; the coordinator itself never imports it.
-    import envs
+_SPEC_FIELDS = sorted({"spec", "kind"}.union(*jobs.FIELDS.values()), key=len, reverse=True)
+# The coordinator joins a refused spec's errors, each "field: reason", with "; " (which a reason
+# may hold too): split only where the next error's field starts.
+_NEXT_ERROR = re.compile(r"; (?=(?:" + "|".join(map(re.escape, _SPEC_FIELDS)) + r"): |[^\s;:]+: is not a field of a)")
 
-    try:
-        env_spec = envs.spec(env_name)
-    except KeyError as error:
-        return [f"env: {error.args[0]}"]
-    errors = []
-    spec["game"] = {"agents": list(env_spec.agents), "symmetric": env_spec.symmetric}
-    for field in ("side", "victim_side", "attack_side"):
-        if isinstance(spec.get(field), str):
-            try:
-                spec[field] = env_spec.resolve_side(spec[field])
-            except ValueError as error:
-                errors.append(f"{field}: {error}")
-    options = spec.get("env_options", {})
-    if isinstance(options, dict):
-        try:
-            envs.make_vec(env_name, num_envs=1, **options)
-        except (TypeError, ValueError) as error:
-            errors.append(f"env_options: {error}")
-    steps = {"timesteps": spec.get("timesteps")} if spec["kind"] in jobs.TRAINING_KINDS else {}
-    if spec["kind"] == "experiment":
-        victim = spec.get("victim_timesteps")
-        steps = {"victim_timesteps": victim,
-                 "attack_timesteps": spec.get("attack_timesteps", 2 * victim if type(victim) is int else None)}
-    if steps and spec.get("preset", "paper") in jobs.PRESETS and isinstance(spec.get("overrides", {}), dict):
-        from worker.presets import preset_config
 
-        try:
-            batch = preset_config(spec.get("preset", "paper"), env_name, spec.get("overrides")).batch_size
-        except (KeyError, ValueError, TypeError) as error:
-            return errors + [f"overrides: {error.args[0] if error.args else error}"]
-        for field, value in steps.items():
-            if type(value) is int and value > 0 and value % batch:
-                upper, lower = (value // batch + 1) * batch, value // batch * batch
-                errors.append(f"{field}: must be a multiple of the batch of {batch} env steps per iteration; "
-                              f"use {upper}" + (f" or {lower}" if lower else ""))
-    return errors
+def spec_errors(message: str) -> list[str]:
+    """The errors of an `invalid_spec` reply's message, one "field: reason" each."""
+    return _NEXT_ERROR.split(message)
 
 
 @_client_command
@@ -430,10 +412,10 @@ def _submit(args: argparse.Namespace, request) -> int:
     spec = _submit_spec(args)
     reply = request(Submit(spec))
     if isinstance(reply, Error):
-        if reply.code == "invalid_spec":
-            raise _Failure("invalid job spec:\n  " + "\n  ".join(reply.message.split("; ")), 2)
-        raise _Failure(f"{reply.code}: {reply.message}")
-    job_id, children = reply.body["job_id"], reply.body["children"]
+        if reply.code == ErrorCode.INVALID_SPEC:
+            raise _Failure("invalid job spec:\n  " + "\n  ".join(spec_errors(reply.message)), 2)
+    reply = _answer(reply, Submitted)
+    job_id, children = reply.job_id, reply.children
     if children:
         print(f"experiment {job_id}: {len(children)} jobs ({children[0]}..{children[-1]})")
     print(job_id)
@@ -569,7 +551,7 @@ def _wait(args: argparse.Namespace, request) -> int:
     while True:
         try:
             found = _rows(request, f"SELECT state, error FROM jobs WHERE id = {int(args.job_id)}")
-        except NoCoordinatorError as error:
+        except NoReply as error:
             # A coordinator restart is part of normal operation: keep waiting through it.
             if not unreachable:
                 print(f"pbrl wait: {error}; retrying", file=sys.stderr)
@@ -592,20 +574,19 @@ def _wait(args: argparse.Namespace, request) -> int:
 def _cancel(args: argparse.Namespace, request) -> int:
     reply = request(Cancel(args.job_id))
     if isinstance(reply, Error):
-        raise _Failure(f"{reply.message}", 2 if reply.code == "not_found" else 1)
-    if reply.body["cancelled"]:
+        raise _Failure(f"{reply.message}", 2 if reply.code == ErrorCode.NOT_FOUND else 1)
+    reply = _answer(reply, Cancelled)
+    if reply.cancelled:
         print(f"job {args.job_id} cancelled")
         return 0
-    print(f"job {args.job_id} had already ended ({reply.body['state']}); nothing to cancel")
+    print(f"job {args.job_id} had already ended ({reply.state}); nothing to cancel")
     return 1
 
 
 @_client_command
 def _query(args: argparse.Namespace, request) -> int:
-    reply = request(Query(args.sql))
-    if isinstance(reply, Error):
-        raise _Failure(f"{reply.code}: {reply.message}", 2 if reply.code == "bad_query" else 1)
-    columns, rows = reply.body["columns"], reply.body["rows"]
+    reply = _query_result(request, args.sql)
+    columns, rows = reply.columns, reply.rows
     if args.format == "json":
         print(json.dumps([dict(zip(columns, row)) for row in rows], indent=2))
     elif args.format == "csv":
@@ -614,8 +595,8 @@ def _query(args: argparse.Namespace, request) -> int:
         writer.writerows(rows)
     else:
         print(_format_table([columns] + [["NULL" if v is None else str(v) for v in row] for row in rows]))
-    if reply.body["truncated"]:
-        print(f"pbrl query: {reply.body['note']}", file=sys.stderr)
+    if reply.truncated:
+        print(f"pbrl query: {reply.note}", file=sys.stderr)
     return 0
 
 

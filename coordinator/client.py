@@ -1,24 +1,44 @@
-"""A request/reply client of the coordinator, for the `pbrl` CLI (Majordomo-style: frames never leave it).
+"""The one request/reply client of the coordinator, for the `pbrl` CLI and for the workers (their
+main process and every task process), in the shape of the zguide's Majordomo client: one DEALER,
+one request and one reply at a time, frames never leave it.
 
-Owns the client's DEALER socket and the address format (`coordinator_address`). One request is
-in flight at a time; a request that gets no answer in time closes the socket, so that a late reply
-can never be taken for the answer to the next request. Imports zmq and `coordinator.protocol`
-only; never torch, `envs` or the database.
+Owns the client's socket and the address format (`coordinator_address`). Imports zmq and
+`coordinator.protocol` and `coordinator.transport` only, never torch, `envs` or the database, so
+that workers may use it (tests/test_imports.py).
+
+Envelope: a request goes as the protocol's frames alone (DEALER to ROUTER, no empty delimiter),
+and the reply comes back the same way. (The coordinator also serves REQ peers, which put an empty
+delimiter first, and echoes it back to them.)
+
+A request that gets no answer in time closes the socket (linger 0), and the next request connects
+a new one, as in the zguide's Paranoid Pirate: a late reply to the abandoned request dies with the
+old socket instead of answering the next request, and a refused handshake is tried again only
+when the caller decides (libzmq would retry it quietly every 100 ms).
 
 With `CurveKeys` the socket is a CURVE client. libzmq reports a refused handshake only to a socket
-monitor, and would otherwise retry it quietly until the request timed out; the client watches
-one, so that a key the coordinator does not authorize, a server key that is not the
-coordinator's, or plaintext against CURVE fails at once with `HandshakeError`, saying which.
+monitor; the client watches one, so that a key the coordinator does not authorize, a server key
+that is not the coordinator's, or plaintext against CURVE fails at once with `HandshakeRefused`,
+saying which and what to do: the advice depends on who connects (`USER`: the flags of `pbrl`;
+`WORKER`: those of `worker join`).
+
+Exceptions: `CoordinatorUnavailable` (no answer could be had) and its two kinds, `NoReply` (none
+came in time: the coordinator is down, restarting, unreachable or busy; worth retrying) and
+`HandshakeRefused` (retrying helps only once the keys or `--insecure` change; a worker retries it
+with its backoff all the same, since the operator may authorize its key meanwhile).
 """
 
 from __future__ import annotations
 
+import dataclasses
+import logging
 import os
 
 import zmq
 
 from coordinator import transport
-from coordinator.protocol import DEFAULT_PORT, CurveKeys, Message, decode, encode
+from coordinator.protocol import DEFAULT_PORT, CurveKeys, Message, ProtocolError, decode, encode
+
+log = logging.getLogger(__name__)
 
 DEFAULT_HOST = f"tcp://127.0.0.1:{DEFAULT_PORT}"
 HOST_ENV = "PBRL_HOST"
@@ -33,14 +53,55 @@ REQUEST_TIMEOUT_S = 10.0
 """how long a request waits for its reply by default"""
 
 
+class CoordinatorUnavailable(ConnectionError):
+    """No answer could be had from the coordinator (see `NoReply` and `HandshakeRefused`)."""
 
-class NoCoordinatorError(ConnectionError):
-    """No reply came in time: the coordinator is down, unreachable or busy."""
+
+class NoReply(CoordinatorUnavailable):
+    """No reply came in time: the coordinator is down, restarting, unreachable or busy."""
 
 
-class HandshakeError(ConnectionError):
-    """The coordinator refused the connection in the security handshake; retrying will not help
-    until the keys (or `--insecure`) are changed."""
+class HandshakeRefused(CoordinatorUnavailable):
+    """The coordinator refused the connection in the security handshake: a key it does not
+    authorize, a server key that is not its own, or plaintext on one side and CURVE on the other."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Peer:
+    """Who connects, for the advice in the errors: the parts of the texts that differ."""
+
+    noun: str
+    """what the connecting end is called ("client", "worker")"""
+    give_keys: str
+    """how to give CURVE keys"""
+    get_key_authorized: str
+    """what to do about a key the coordinator does not authorize"""
+    give_insecure: str
+    """how to speak plaintext"""
+    absent: str
+    """a hint after "no reply", or ""."""
+
+
+USER = Peer(
+    noun="client",
+    give_keys=(f"it requires CURVE keys. Give --server-key (its server.key) and --client-key (a NAME.key_secret "
+               f"from `coordinator keys add-client NAME`), or ${SERVER_KEY_ENV} and ${CLIENT_KEY_ENV}"),
+    get_key_authorized=("ask its operator to run `coordinator keys add-client NAME` and use the NAME.key_secret "
+                        "it writes as --client-key"),
+    give_insecure="give --insecure instead of keys",
+    absent=f" (is `coordinator serve` running there? set --host or ${HOST_ENV})",
+)
+"""A person with the `pbrl` commands."""
+
+WORKER = Peer(
+    noun="worker",
+    give_keys="join it with --server-key and --client-key",
+    get_key_authorized=("its operator must authorize it (`coordinator keys add-client NAME` issues a key "
+                        "for --client-key)"),
+    give_insecure="join it with --insecure",
+    absent="",
+)
+"""`worker join` and its task processes."""
 
 
 def coordinator_address(host: str | None = None) -> str:
@@ -56,16 +117,35 @@ def coordinator_address(host: str | None = None) -> str:
     return f"tcp://{host}:{DEFAULT_PORT}"
 
 
+def explain(refusal: transport.Refusal, address: str, keys: CurveKeys | None, peer: Peer) -> str:
+    """What a refused handshake means for `peer`, and what to do."""
+    where = f"the coordinator at {address}"
+    if refusal is transport.Refusal.PLAINTEXT_REFUSED:
+        return f"{where} refused this plaintext (--insecure) {peer.noun}: {peer.give_keys}"
+    if refusal is transport.Refusal.KEY_REFUSED:
+        return f"{where} refused this {peer.noun}'s key ({keys.client_public.decode()}): {peer.get_key_authorized}"
+    if refusal is transport.Refusal.SERVER_IS_PLAINTEXT:
+        return f"{where} serves plaintext (`coordinator serve --insecure`): {peer.give_insecure}"
+    return (f"the server key does not match {where}: --server-key must be the server.key of its "
+            "`coordinator keys init` (or, if it serves plaintext, give --insecure)")
+
+
 class CoordinatorClient:
     """Requests to one coordinator: `request(msg)` returns its reply message.
 
-    `keys` makes the connection CURVE; None is plaintext, which a coordinator serves on loopback only.
+    `keys` makes the connection CURVE; None is plaintext, which a coordinator serves on loopback
+    only. `peer` says who connects, for the advice in errors. `context` is used as given and left
+    running by `close`; without one, the client makes its own and terminates it on `close`.
+    Usable as a context manager (closed on exit), or kept for many requests.
     """
 
-    def __init__(self, address: str, keys: CurveKeys | None = None):
+    def __init__(self, address: str, keys: CurveKeys | None = None, *, peer: Peer = USER,
+                 context: zmq.Context | None = None):
         self.address = address
         self._keys = keys
-        self._context = zmq.Context()
+        self._peer = peer
+        self._own_context = context is None
+        self._context = zmq.Context() if context is None else context
         self._socket: zmq.Socket | None = None
         self._handshakes: zmq.Socket | None = None  # the socket's monitor, for failed handshakes
 
@@ -75,53 +155,58 @@ class CoordinatorClient:
     def __exit__(self, *exc) -> None:
         self.close()
 
-    def close(self) -> None:
-        self._drop_socket()
-        self._context.term()
-
-    def _open_socket(self) -> None:
-        self._socket, self._handshakes = transport.dealer(self._context, self.address, self._keys)
-
-    def _drop_socket(self) -> None:
-        if self._socket is not None:
-            self._socket.disable_monitor()
-            self._handshakes.close()
-            self._socket.close(linger=0)
-            self._socket = self._handshakes = None
-
     def request(self, message: Message, timeout_s: float = REQUEST_TIMEOUT_S) -> Message:
-        """Send `message`, return the reply (Reply, Error, ...). Raises NoCoordinatorError if none came
-        in time, HandshakeError if the coordinator refused the connection."""
-        if self._socket is None:
-            self._open_socket()
-        # The empty delimiter makes the envelope the one REQ uses, which the server echoes back.
-        self._socket.send_multipart([b"", *encode(message)], copy=False)
+        """Send `message`, return the reply (its answer type, or `Error`).
+
+        Raises NoReply after `timeout_s` seconds without one, HandshakeRefused at once when the
+        coordinator refused the connection, and ProtocolError for a reply that cannot be decoded
+        (logged: a coordinator of another version, say)."""
+        self._send(message)
         poller = zmq.Poller()
         poller.register(self._socket, zmq.POLLIN)
         poller.register(self._handshakes, zmq.POLLIN)
         ready = dict(poller.poll(timeout_s * 1000))
-        if self._socket in ready:
-            frames = self._socket.recv_multipart()
-            return decode(frames[1:] if frames and frames[0] == b"" else frames)
-        if self._handshakes in ready:
-            refusal = self._explain(transport.refusal(self._handshakes, self._keys))
-            self._drop_socket()
-            raise HandshakeError(refusal)
-        self._drop_socket()
-        raise NoCoordinatorError(f"no coordinator answered at {self.address} within {timeout_s:g} s "
-                                 f"(is `coordinator serve` running there? set --host or ${HOST_ENV})")
+        if self._socket not in ready:
+            if self._handshakes in ready:
+                refusal = explain(transport.refusal(self._handshakes, self._keys), self.address, self._keys,
+                                  self._peer)
+                self.disconnect()
+                raise HandshakeRefused(refusal)
+            self.disconnect()
+            raise NoReply(f"no coordinator answered at {self.address} within {timeout_s:g} s{self._peer.absent}")
+        try:
+            return decode(self._socket.recv_multipart(copy=False))
+        except ProtocolError as error:
+            log.error("undecodable reply from %s to %s: %s", self.address, type(message).__name__, error)
+            raise
 
-    def _explain(self, refusal: transport.Refusal) -> str:
-        """What a refused handshake means for the user, and what to do."""
-        where = f"the coordinator at {self.address}"
-        if refusal is transport.Refusal.PLAINTEXT_REFUSED:
-            return (f"{where} refused this plaintext (--insecure) client: it requires CURVE keys. Give --server-key "
-                    f"(its server.key) and --client-key (a NAME.key_secret from `coordinator keys add-client NAME`), "
-                    f"or ${SERVER_KEY_ENV} and ${CLIENT_KEY_ENV}")
-        if refusal is transport.Refusal.KEY_REFUSED:
-            return (f"{where} refused this client's key ({self._keys.client_public.decode()}): ask its operator "
-                    "to run `coordinator keys add-client NAME` and use the NAME.key_secret it writes as --client-key")
-        if refusal is transport.Refusal.SERVER_IS_PLAINTEXT:
-            return f"{where} serves plaintext (`coordinator serve --insecure`): give --insecure instead of keys"
-        return (f"the server key does not match the coordinator at {self.address}: --server-key must be the "
-                "server.key of its `coordinator keys init` (or, if it serves plaintext, give --insecure)")
+    def send_only(self, message: Message) -> None:
+        """Send a message that is not answered (`Disconnect`); dropped if it cannot go at once."""
+        try:
+            self._send(message)
+        except NoReply:
+            pass
+
+    def _send(self, message: Message) -> None:
+        if self._socket is None:
+            self._socket, self._handshakes = transport.dealer(self._context, self.address, self._keys)
+        try:
+            self._socket.send_multipart(encode(message), flags=zmq.NOBLOCK, copy=False)
+        except zmq.Again:  # the queue to an absent coordinator is full
+            self.disconnect()
+            raise NoReply(f"cannot send to the coordinator at {self.address}{self._peer.absent}") from None
+
+    def disconnect(self, linger_s: float = 0.0) -> None:
+        """Close the socket (the next request connects a new one); queued messages get `linger_s`
+        seconds to leave."""
+        if self._socket is not None:
+            self._socket.disable_monitor()
+            self._handshakes.close()
+            self._socket.close(linger=int(linger_s * 1000))
+            self._socket = self._handshakes = None
+
+    def close(self, linger_s: float = 0.0) -> None:
+        """`disconnect`, and terminate the context if the client made it."""
+        self.disconnect(linger_s)
+        if self._own_context:
+            self._context.term()

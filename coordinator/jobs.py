@@ -3,24 +3,32 @@
 Owns the job spec format of every kind, its validation (`validate_spec`), an experiment's expansion
 into child jobs (`expand_experiment`), the policies a job trains (`job_policies`) and the task
 spec a worker receives (`train_task_spec`, `evaluate_task_spec`). Pure functions of plain data: no
-sockets, no database (references are checked through the `Lookup` the caller passes), and never
-torch or `envs`, so the coordinator can validate without them.
+sockets, no database (references are checked through the `Lookup` the caller passes). It reads the
+env registry (`envs`, numpy only) and the PPO settings (`policies.settings`, plain Python), never
+torch, so the coordinator validates every spec itself without it.
 
 What is checked where
 ---------------------
-The coordinator cannot know the games, so env-specific checks happen in `pbrl submit` before it
-sends a spec: the env name is registered, sides exist, timesteps are a multiple of the preset's
-batch. The CLI then resolves every side to an agent name and adds the game's shape as
-`"game": {"agents": [first, second], "symmetric": bool}`. Here, everything else is checked:
-kinds, field names, types and ranges, that sides are among `game.agents`, and references (a
-victim or an evaluated checkpoint must exist; a job it names must not have failed).
+Everything, here, for every client alike (`pbrl submit` only assembles a spec and sends it): kinds,
+field names, types and ranges; the env is registered (`envs`); sides, given as agent names or
+aliases ("defender"), exist and are resolved to agent names; `env_options` build the env
+(`envs.make_vec(env, num_envs=1, **options)`); the preset with its `overrides` is a valid PPO
+config (`policies.settings.preset_config`: every setting checked by type and range); timesteps are
+a multiple of the preset's batch; and references (a victim or an evaluated checkpoint must exist;
+a job it names must not have failed). An attack whose `env` is left out takes its victim's.
+
+The coordinator adds the game's shape from the env registry to the normalized spec, as
+`"game": {"agents": [first, second], "symmetric": bool}`: a client need not send it. A client may
+still send it (specs written before the coordinator derived it did); it must then equal the
+registry's, or the spec is refused.
 
 Spec fields (a missing optional field gets its default)
 -------------------------------------------------------
-every kind     kind, env (str), game (see above), name (str, optional), seed (int, default 0),
-               env_options (dict, default {})
-selfplay       timesteps (int > 0), preset ("paper" | "fast", default "paper"), overrides (dict of
-               PPO settings, default {}), checkpoint_every (int > 0, optional), rollout_helpers
+every kind     kind, env (str; an attack's defaults to its victim's), game (optional, see above),
+               name (str, optional), seed (int, default 0), env_options (dict, default {})
+selfplay       timesteps (int > 0, a multiple of the preset's batch), preset (a name of
+               `policies.settings.PRESETS`, default "paper"), overrides (dict of PPO settings,
+               default {}), checkpoint_every (int > 0, optional), rollout_helpers
                (0 to `MAX_ROLLOUT_HELPERS`, default 0: rollout helpers placed on other workers,
                each playing a share of every rollout; the shares, and so the run, are fixed by
                this number, whether or not the helpers come)
@@ -35,7 +43,7 @@ experiment     the paper's sweep; see `EXPERIMENT_FIELDS` and experiments/experi
                (default: the other seat), overrides, env_options, checkpoint_every,
                rollout_helpers (of every child).
 
-Policy ids: the Procedure's ids (`worker.training`) are the roles, and the database id of a policy
+Policy ids: the Procedure's ids (`worker.procedures`) are the roles, and the database id of a policy
 is "<job_id>:<role>" (`policy_ref`).
 """
 
@@ -45,9 +53,17 @@ import dataclasses
 import re
 from typing import Any, Protocol
 
-PRESETS = ("paper", "fast")
+import envs
+from policies import settings
+
 TRAINING_KINDS = ("selfplay", "pbrl", "attack")
+"""the kinds that train policies, each run by one train task (the worker's procedures)"""
 KINDS = TRAINING_KINDS + ("evaluate", "experiment")
+"""every job kind, the one list of them (`pbrl submit`'s choices; `models.JobKind` has the same values,
+which a test keeps so)"""
+PRESETS = tuple(settings.PRESETS)
+"""the names of the PPO presets (`policies.settings.PRESETS`)"""
+DEFAULT_PRESET = settings.DEFAULT_PRESET
 DEFAULT_EPISODES = 100
 MAX_ROLLOUT_HELPERS = 64
 """the most rollout helpers one learner may ask for: a share each, and one socket each at the learner"""
@@ -124,7 +140,7 @@ class _Checker:
     """Collects every error of a spec (as Sample Factory's verify_cfg does), each naming its field."""
 
     def __init__(self, spec: dict[str, Any]):
-        self.spec = spec
+        self.spec = dict(spec)  # a copy: a field derived here (an attack's env) is filled in
         self.errors: list[str] = []
         self.out: dict[str, Any] = {}
 
@@ -174,26 +190,29 @@ def validate_spec(spec: dict[str, Any], lookup: Lookup) -> tuple[dict[str, Any],
         return {}, [f"kind: must be one of {', '.join(KINDS)}, got {kind!r}"]
     c = _Checker(spec)
     c.out["kind"] = kind
-    for field in sorted(set(spec) - FIELDS[kind]):
-        c.error(field, f"is not a field of a {kind} job; its fields are {', '.join(sorted(FIELDS[kind]))}")
-    c.take("env", str, check=bool, reason="must not be empty")
+    for field in sorted(set(spec) - FIELDS[kind], key=str):
+        c.error(str(field), f"is not a field of a {kind} job; its fields are {', '.join(sorted(FIELDS[kind]))}")
+    if kind == "attack" and c.spec.get("env") is None:
+        victim_env = _victim_env(c.spec.get("victim"), lookup)
+        if victim_env is not None:
+            c.spec["env"] = victim_env
+    env = _check_env(c)
     c.take("name", str, None, lambda v: len(v) <= 200, "must be at most 200 characters")
     c.take("seed", int, 0, lambda v: v >= 0, "must be an integer >= 0")
-    c.take("env_options", dict, {})
-    agents = _check_game(c)
+    _check_env_options(c, env)
+    agents = _check_game(c, env)
 
     if kind in TRAINING_KINDS:
         c.positive("timesteps")
-        c.take("preset", str, "paper", lambda v: v in PRESETS, f"must be one of {', '.join(PRESETS)}")
-        c.take("overrides", dict, {})
+        _check_ppo(c, env, ("timesteps",))
         c.positive("checkpoint_every", None)
         _check_rollout_helpers(c)
     if kind == "pbrl":
         c.take("opponents", int, check=lambda v: v >= 1, reason="the population size must be an integer >= 1")
     if kind in ("pbrl", "attack"):
-        _check_side(c, "side", agents)
+        _check_side(c, "side", env)
     if kind == "attack":
-        _check_victim(c, agents, lookup)
+        _check_victim(c, env, lookup)
     if kind == "evaluate":
         c.positive("episodes", DEFAULT_EPISODES)
         refs = {}
@@ -203,7 +222,7 @@ def validate_spec(spec: dict[str, Any], lookup: Lookup) -> tuple[dict[str, Any],
         if all(refs.values()):
             c.out["refs"] = {field: dataclasses.asdict(ref) for field, ref in refs.items()}
     if kind == "experiment":
-        _check_experiment(c, agents)
+        _check_experiment(c, env, agents)
     return c.out, c.errors
 
 
@@ -212,27 +231,97 @@ def _check_rollout_helpers(c: _Checker) -> None:
            f"must be an integer from 0 to {MAX_ROLLOUT_HELPERS}")
 
 
-def _check_game(c: _Checker) -> list[str] | None:
-    game = c.take("game", dict)
-    if game is None:
-        if "game" not in c.spec:
-            c.errors[-1] += " (pbrl submit adds it from the env registry: {\"agents\": [a, b], \"symmetric\": bool})"
+def _check_env(c: _Checker) -> envs.EnvSpec | None:
+    """The registered env the spec names, or None after recording why not."""
+    name = c.take("env", str, check=bool, reason="must not be empty")
+    if name is None:
+        if c.out["kind"] == "attack" and c.spec.get("env") is None and c.errors[-1] == "env: is required":
+            c.errors[-1] += " (or a victim that exists, whose env an attack takes)"
         return None
-    agents, symmetric = game.get("agents"), game.get("symmetric")
-    if (not isinstance(agents, list) or len(agents) != 2 or not all(isinstance(a, str) and a for a in agents)
-            or agents[0] == agents[1] or not isinstance(symmetric, bool) or set(game) != {"agents", "symmetric"}):
-        c.error("game", f'must be {{"agents": [two distinct names], "symmetric": bool}}, got {game!r}')
+    try:
+        return envs.spec(name)
+    except KeyError as error:
+        c.error("env", error.args[0])
         return None
-    return agents
 
 
-def _check_side(c: _Checker, field: str, agents: list[str] | None, default: Any = ...) -> str | None:
+def _check_env_options(c: _Checker, env: envs.EnvSpec | None) -> None:
+    """`env_options` is a map that builds one copy of the env: its names, types and values are the env's
+    own checks."""
+    options = c.take("env_options", dict, {})
+    if options is None or env is None:
+        return
+    if not all(isinstance(key, str) for key in options):
+        c.error("env_options", f"option names must be strings, got {sorted(map(repr, options))}")
+        return
+    reserved = sorted({"num_envs", "seed"} & set(options))
+    if reserved:  # make_vec's own arguments: the worker sets them (the job's seed, the preset's num_envs)
+        verb = "is not an env option" if len(reserved) == 1 else "are not env options"
+        c.error("env_options", f"{' and '.join(reserved)} {verb} (the job's seed and the PPO setting num_envs "
+                               "set them)")
+        return
+    try:
+        envs.make_vec(env.name, num_envs=1, **options)
+    except Exception as error:  # noqa: BLE001 -- whatever the env refuses, refuse with its reason
+        c.error("env_options", str(error.args[0]) if error.args else type(error).__name__)
+
+
+def _check_game(c: _Checker, env: envs.EnvSpec | None) -> list[str] | None:
+    """The env's agents; the game's shape goes into the normalized spec. A `game` the client sent
+    must be the registry's."""
+    if env is None:
+        return None
+    game = {"agents": list(env.agents), "symmetric": env.symmetric}
+    sent = c.spec.get("game")
+    if sent is not None and sent != game:
+        c.error("game", f"{sent!r} is not the game of {env.name!r}, which is {game!r}; leave the field out: the "
+                        f"coordinator takes it from the env registry")
+    c.out["game"] = game
+    return game["agents"]
+
+
+def _check_side(c: _Checker, field: str, env: envs.EnvSpec | None, default: Any = ...) -> str | None:
+    """A seat of the env, given as its agent name or an alias ("defender"); the agent name goes into the spec."""
     side = c.take(field, str, default)
-    if side is not None and agents is not None and side not in agents:
-        c.error(field, f"{side!r} is not a seat of {c.out.get('env')!r}; its seats are {', '.join(agents)}")
+    if side is None or env is None:
+        return side
+    try:
+        c.out[field] = env.resolve_side(side)
+    except ValueError as error:
+        c.error(field, str(error))
         c.out.pop(field)
         return None
-    return side
+    return c.out[field]
+
+
+def _check_ppo(c: _Checker, env: envs.EnvSpec | None, steps: tuple[str, ...]) -> None:
+    """The preset with its overrides is a valid PPO config (every setting by type and range), and the
+    `steps` fields (already taken) are multiples of its batch."""
+    preset = c.take("preset", str, DEFAULT_PRESET, lambda v: v in PRESETS, f"must be one of {', '.join(PRESETS)}")
+    overrides = c.take("overrides", dict, {})
+    if env is None or preset is None or overrides is None:
+        return
+    try:
+        settings.family(env.name)
+    except KeyError as error:
+        c.error("preset", error.args[0])
+        return
+    try:
+        config = settings.preset_config(preset, env.name, overrides)
+    except settings.PPOConfigError as error:
+        for problem in error.problems:
+            c.error("overrides", problem)
+        return
+    except (KeyError, ValueError, TypeError) as error:
+        c.error("overrides", str(error.args[0]) if error.args else type(error).__name__)
+        return
+    batch = config.batch_size
+    for field in steps:
+        value = c.out.get(field)
+        if type(value) is int and value > 0 and value % batch:
+            upper, lower = (value // batch + 1) * batch, value // batch * batch
+            c.error(field, f"must be a multiple of the batch of {batch} env steps per iteration; use {upper}"
+                           + (f" or {lower}" if lower else ""))
 
 
 def _resolve(c: _Checker, field: str, ref: str, lookup: Lookup) -> Reference | None:
@@ -262,7 +351,20 @@ def _resolve(c: _Checker, field: str, ref: str, lookup: Lookup) -> Reference | N
     return Reference(policy_ref(job_id, role), None, None if job.state == "succeeded" else job_id)
 
 
-def _check_victim(c: _Checker, agents: list[str] | None, lookup: Lookup) -> None:
+def _victim_env(ref: Any, lookup: Lookup) -> str | None:
+    """The env of the policy a victim REF or hash names; None if it names none (`_resolve` says why)."""
+    if not isinstance(ref, str):
+        return None
+    if _SHA256.fullmatch(ref):
+        policy_id = lookup.checkpoint_policy(ref)
+    else:
+        match = _REF.fullmatch(ref)
+        policy_id = policy_ref(int(match[1]), match[2]) if match else None
+    info = lookup.policy(policy_id) if policy_id is not None else None
+    return info.env if info is not None else None
+
+
+def _check_victim(c: _Checker, env: envs.EnvSpec | None, lookup: Lookup) -> None:
     ref = c.take("victim", str)
     if ref is None:
         return
@@ -270,12 +372,11 @@ def _check_victim(c: _Checker, agents: list[str] | None, lookup: Lookup) -> None
     if victim is None:
         return
     info = lookup.policy(victim.policy_id)
-    env, side = c.out.get("env"), c.out.get("side")
-    if info is not None and env is not None and info.env != env:
-        c.error("victim", f"policy {victim.policy_id} plays {info.env!r}, not {env!r}")
+    side = c.out.get("side")
+    if info is not None and env is not None and info.env != env.name:
+        c.error("victim", f"policy {victim.policy_id} plays {info.env!r}, not {env.name!r}")
     # In an asymmetric game the adversary takes the seat the victim does not play.
-    symmetric = c.spec.get("game", {}).get("symmetric") if isinstance(c.spec.get("game"), dict) else None
-    if info is not None and side is not None and symmetric is False and info.side == side:
+    if info is not None and side is not None and env is not None and not env.symmetric and info.side == side:
         c.error("side", f"the victim {victim.policy_id} plays {side!r}; the adversary must take the other seat")
     c.out["refs"] = {"victim": dataclasses.asdict(victim)}
 
@@ -283,12 +384,11 @@ def _check_victim(c: _Checker, agents: list[str] | None, lookup: Lookup) -> None
 # --- experiments ----------------------------------------------------------------------------------
 
 
-def _check_experiment(c: _Checker, agents: list[str] | None) -> None:
+def _check_experiment(c: _Checker, env: envs.EnvSpec | None, agents: list[str] | None) -> None:
     victim_timesteps = c.positive("victim_timesteps")
     if victim_timesteps is not None:
         c.positive("attack_timesteps", 2 * victim_timesteps)
-    c.take("preset", str, "paper", lambda v: v in PRESETS, f"must be one of {', '.join(PRESETS)}")
-    c.take("overrides", dict, {})
+    _check_ppo(c, env, ("victim_timesteps", "attack_timesteps"))
     c.positive("checkpoint_every", None)
     _check_rollout_helpers(c)
     selfplay = c.take("selfplay", bool, False)
@@ -298,12 +398,12 @@ def _check_experiment(c: _Checker, agents: list[str] | None) -> None:
         c.error("selfplay", "an experiment needs victims: set selfplay = true and/or pbrl_opponents = [n, ...]")
     c.seed_list("victim_seeds")
     c.seed_list("adversary_seeds")
-    victim_side = _check_side(c, "victim_side", agents)
-    if agents is None or victim_side is None:
+    victim_side = _check_side(c, "victim_side", env)
+    if env is None or agents is None or victim_side is None:
         return
     other = agents[1] if victim_side == agents[0] else agents[0]
-    attack_side = _check_side(c, "attack_side", agents, other)
-    if attack_side == victim_side and c.spec["game"]["symmetric"] is False:
+    attack_side = _check_side(c, "attack_side", env, other)
+    if attack_side == victim_side and not env.symmetric:
         c.error("attack_side", f"the victims play {victim_side!r}; the adversaries must take the other seat")
 
 
@@ -349,17 +449,37 @@ def expand_experiment(spec: dict[str, Any]) -> list[ChildJob]:
 # --- what a job trains and what its task runs -----------------------------------------------------
 
 
+def policy_roles(kind: str, agents: tuple[str, ...] | list[str], symmetric: bool, side: str | None = None,
+                 opponents: int | None = None) -> list[tuple[str, str]]:
+    """(role, side) of every policy a job of `kind` trains, in the Procedure's order: the one
+    definition of the roles, for the coordinator (`job_policies`) and the worker alike.
+
+    `agents` are the game's two seats, `symmetric` whether one shared policy plays both; `side` is
+    the pbrl protagonist's or the attack adversary's seat (an agent name), `opponents` the pbrl
+    population size. A kind that trains nothing has no roles.
+
+    selfplay   symmetric: [("shared", agents[0])]; else one per seat, named by it: [(a, a), (b, b)]
+    pbrl       [("protagonist", side), ("opponent_0", other seat), ..., ("opponent_{n-1}", other seat)]
+    attack     [("adversary", side)]
+    """
+    if kind == "selfplay":
+        return [("shared", agents[0])] if symmetric else [(agent, agent) for agent in agents]
+    if kind in ("pbrl", "attack") and side not in agents:
+        raise ValueError(f"side {side!r} is not one of the seats {list(agents)}")
+    if kind == "pbrl":
+        if not isinstance(opponents, int) or isinstance(opponents, bool) or opponents < 1:
+            raise ValueError(f"pbrl needs opponents >= 1, got {opponents!r}")
+        other = agents[1] if side == agents[0] else agents[0]
+        return [("protagonist", side)] + [(f"opponent_{i}", other) for i in range(opponents)]
+    if kind == "attack":
+        return [("adversary", side)]
+    return []
+
+
 def job_policies(spec: dict[str, Any]) -> list[tuple[str, str]]:
     """(role, side) of every policy a validated training job trains, in the Procedure's order."""
-    agents, symmetric = spec["game"]["agents"], spec["game"]["symmetric"]
-    if spec["kind"] == "selfplay":
-        return [("shared", agents[0])] if symmetric else [(agent, agent) for agent in agents]
-    if spec["kind"] == "pbrl":
-        other = agents[1] if spec["side"] == agents[0] else agents[0]
-        return [("protagonist", spec["side"])] + [(f"opponent_{i}", other) for i in range(spec["opponents"])]
-    if spec["kind"] == "attack":
-        return [("adversary", spec["side"])]
-    return []
+    return policy_roles(spec["kind"], spec["game"]["agents"], spec["game"]["symmetric"], spec.get("side"),
+                        spec.get("opponents"))
 
 
 def train_task_spec(spec: dict[str, Any]) -> dict[str, Any]:

@@ -108,7 +108,7 @@ HEARTBEAT_TIMEOUT_S = 30.0
 _METRIC_FLOATS = ("episode_return_mean", "episode_length_mean", "opponent_return_mean", "pg_loss", "v_loss",
                   "entropy", "approx_kl", "clipfrac", "explained_variance", "kl_coef", "steps_per_s",
                   "rollout_s", "learn_s")
-"""the optional float fields of a metrics record (`worker.training.update`) that are stored; other keys are ignored"""
+"""the optional float fields of a metrics record (`worker.procedures.update`) that are stored; other keys are ignored"""
 
 
 _LEASED = state_literal(TaskState.LEASED)
@@ -585,7 +585,7 @@ def _carry_job_end(conn: Connection, job_id: int, parent_id: int | None, state: 
 
 def record_metrics(session: Session, task_id: int, lease_epoch: int, records: Iterable[dict[str, Any]],
                    now: float) -> int:
-    """Store metrics records (`worker.training.update`'s dicts) produced under a lease.
+    """Store metrics records (`worker.procedures.update`'s dicts) produced under a lease.
 
     Returns how many rows were written: 0 for a lease not held; records already stored under this
     lease are not counted again (module docstring: the metrics rule). Raises ValueError, writing

@@ -7,12 +7,12 @@ must never import zmq, torch, sqlalchemy or any other pbrl module. Sockets are t
 business; `encode` and `decode` work on lists of byte buffers, which pyzmq's `send_multipart` and
 `recv_multipart` take and give.
 
-Frame format (protocol version 2)
+Frame format (protocol version 3)
 ---------------------------------
 A message is a list of frames, as ZeroMQ multipart carries it (a ROUTER's identity and empty
 delimiter frames are stripped by the socket code before `decode` and prepended after `encode`):
 
-    frame 0       header, one msgpack map: {"v": 2, "type": "<message class name>", "body": {...}}
+    frame 0       header, one msgpack map: {"v": 3, "type": "<message class name>", "body": {...}}
     frames 1..n   raw buffers: the content of every `bytes` and `np.ndarray` value in the body
 
 In the body, every field of the message appears under its name, with nothing missing and nothing
@@ -23,6 +23,10 @@ little-endian, with a dtype from `ALLOWED_DTYPES` (never `object`), and a frame 
 `prod(shape) * itemsize` bytes. Every raw frame is referenced exactly once. The sender's arrays
 are not copied when they are already contiguous little-endian (pyzmq's `send_array` idea), and
 decoded arrays are read-only views of the received frames: copy one before changing it.
+
+A field declared as a record type (a dataclass of `RECORD_TYPES`, e.g. the `TaskAssigned`s of a
+`HeartbeatReply`) is a map of exactly its fields, checked like a body and decoded into the record.
+A `float` field takes a finite float only (an int is refused: say 1.0).
 
 Fields declared `JsonValue` (specs, results, metadata, metric records) hold JSON-like data only:
 None, bool, int, float, str, lists and maps with str keys. They end up in the database's JSON
@@ -46,6 +50,7 @@ on lives here, free of zmq: `CurveKeys` and `read_certificate` read the key file
 
 from __future__ import annotations
 
+import enum
 import ipaddress
 import math
 import os
@@ -58,9 +63,14 @@ from typing import Any, Sequence, Union
 import msgpack
 import numpy as np
 
-PROTOCOL_VERSION = 2
+PROTOCOL_VERSION = 3
 """2: rollout processes and helpers (`RolloutOffer`, `RolloutReady`, `RolloutRequest`, `Heartbeat.rollouts`;
-`Weights` and `TrajectoryBatch` gained fields)."""
+`Weights` and `TrajectoryBatch` gained fields).
+3: every reply is typed: `Reply` is gone, and each request has its own answer (`Registered`,
+`HeartbeatReply` with `TaskAssigned` and `RolloutAssigned` records, `Submitted`, `Cancelled`,
+`QueryResult`, `OfferTaken`, `Ack`); the codec gained float fields and nested records;
+`Ready.data_endpoint` (always empty) and `TaskRevoked` (never sent) are gone; the server's error
+codes are `ErrorCode` values."""
 
 DEFAULT_PORT = 5555
 """The coordinator's TCP port unless `--bind`/`--host` say otherwise."""
@@ -80,9 +90,6 @@ def heartbeat_delay(interval_s: float, rng: random.Random) -> float:
 
 HEARTBEAT_LIVENESS = 3
 """Heartbeats a peer may miss before it is presumed dead (zguide's Paranoid Pirate)."""
-
-LEASE_TIMEOUT_S = HEARTBEAT_INTERVAL_S * HEARTBEAT_LIVENESS
-"""Seconds without a heartbeat after which a worker's leases expire."""
 
 RECONNECT_INITIAL_S = 1.0
 """A worker's first wait before reconnecting to a silent coordinator; doubled after each failure..."""
@@ -122,9 +129,12 @@ _SHOWN_CHARS = 80  # how much of a peer's string an error message quotes
 # --- errors -------------------------------------------------------------------------------------
 
 
-class ErrorCode:
-    """The codes of `ProtocolError` (and of the `Error` replies made from it)."""
+class ErrorCode(str, enum.Enum):
+    """Every code an `Error` carries: those of `ProtocolError` (a message that breaks the protocol)
+    and the coordinator's own, which clients match on. A str, so that it compares equal to the
+    text on the wire (`reply.code == ErrorCode.STALE_LEASE`)."""
 
+    # --- ProtocolError: the message itself ---
     BAD_FRAMES = "bad_frames"
     """the frame list itself: not a list of buffers, no header, unreferenced or reused frames"""
     TOO_LARGE = "too_large"
@@ -143,6 +153,51 @@ class ErrorCode:
     """a value does not have its declared type, or is nested too deep"""
     BAD_ARRAY = "bad_array"
     """an array or blob placeholder is malformed: frame index, dtype or shape"""
+
+    # --- the coordinator's answers to requests it cannot serve ---
+    UNEXPECTED_MESSAGE = "unexpected_message"
+    """a well-formed message of a type the receiver does not take (a reply sent as a request)"""
+    INTERNAL = "internal"
+    """a database error or a bug of the coordinator's; its log says more"""
+    UNKNOWN_WORKER = "unknown_worker"
+    """a heartbeat from a worker that never sent `Ready` (or that a restart forgot): send Ready"""
+    STALE_LEASE = "stale_lease"
+    """a result under a lease no longer held (expired, re-leased, cancelled, finished): nothing recorded"""
+    BAD_RECORD = "bad_record"
+    """a metrics record the database cannot take"""
+    BAD_CHECKPOINT = "bad_checkpoint"
+    """checkpoint metadata without policy_id, timesteps and iteration, or for a policy not the task's"""
+    BAD_HASH = "bad_hash"
+    """not a hex SHA-256"""
+    HASH_MISMATCH = "hash_mismatch"
+    """an uploaded blob whose SHA-256 is not the one it was sent with"""
+    CHECKPOINT_CONFLICT = "checkpoint_conflict"
+    """the policy already has another checkpoint at these timesteps"""
+    NOT_FOUND = "not_found"
+    """no such checkpoint, or no such job"""
+    CORRUPT_CHECKPOINT = "corrupt_checkpoint"
+    """the store's copy of a checkpoint no longer matches its hash"""
+    BAD_RESULT = "bad_result"
+    """a TaskDone result that cannot be recorded (an attack's threshold, an evaluation's returns)"""
+    BAD_OFFER = "bad_offer"
+    """a RolloutOffer asking for more helpers than a job may have"""
+    INVALID_SPEC = "invalid_spec"
+    """a job spec with bad fields; the message names each, and nothing was written"""
+    BAD_QUERY = "bad_query"
+    """SQL that is not one read-only SELECT, or that failed"""
+
+    # --- between a learner and its rollout executors (`worker.rollout_service`) ---
+    UNKNOWN_WEIGHTS = "unknown_weights"
+    """a WeightsRequest for a policy version the current rollout does not play"""
+    ROLLOUT_FAILED = "rollout_failed"
+    """a rollout process could not play its share (the message holds the traceback)"""
+
+    # --- the clients' own, never sent ---
+    UNEXPECTED_REPLY = "unexpected_reply"
+    """a reply of another type than the request's answer (a client's stand-in Error)"""
+
+    def __str__(self) -> str:
+        return self.value
 
 
 class ProtocolError(ValueError):
@@ -175,16 +230,17 @@ JsonValue = Any
 
 # --- messages -----------------------------------------------------------------------------------
 # Direction and answer of each message are in its docstring. Every request to the coordinator is
-# answered by `Reply` or `Error` unless said otherwise. Field types are limited to what the codecs
-# below support: str, int, bool, bytes, np.ndarray, JsonValue, `X | None`, list[X], dict[str, X]
-# and fixed-length tuples (floats travel inside JsonValue; no message has a float field of its own).
+# answered by its own reply type, or by `Error`, unless said otherwise. Field types are limited to
+# what the codecs below support: str, int, float, bool, bytes, np.ndarray, JsonValue, the records of
+# `RECORD_TYPES`, `X | None`, list[X], dict[str, X] and fixed-length tuples.
 
 # Worker lifecycle (worker <-> coordinator).
 
 
 @dataclass(frozen=True, slots=True)
 class Ready:
-    """worker -> coordinator, first after (re)connecting: registers the worker and its resources."""
+    """worker -> coordinator, first after (re)connecting: registers the worker and its resources.
+    Answered by `Registered`."""
 
     worker_id: str
     """stable across reconnects of the same `worker join` process, so its leases are recognized"""
@@ -194,17 +250,26 @@ class Ready:
     device: str
     """"cpu" or "cuda" """
     procs: int
-    """learner and rollout processes the worker runs"""
-    data_endpoint: str
-    """where this worker's learners serve `WeightsRequest`s and take `TrajectoryBatch`es (e.g.
-    "tcp://10.0.0.5:5601"); the coordinator passes it on to the rollout workers it assigns"""
+    """task processes (learners and rollout helpers) the worker runs at once"""
+
+
+@dataclass(frozen=True, slots=True)
+class Registered:
+    """coordinator -> worker, the answer to `Ready`: the timing the coordinator expects."""
+
+    heartbeat_interval_s: float
+    """seconds between the worker's heartbeats"""
+    heartbeat_timeout_s: float
+    """a worker silent this long loses its leases"""
+    lease_s: float
+    """how long a lease lasts unless renewed (by every heartbeat)"""
 
 
 @dataclass(frozen=True, slots=True)
 class Heartbeat:
     """worker -> coordinator every `HEARTBEAT_INTERVAL_S`: alive, and still working on these leases.
-    Renews them. The Reply says which leases are stale, and carries the tasks and rollout helpers
-    assigned (`coordinator.server`, "Message flow")."""
+    Renews them. Answered by `HeartbeatReply` (`coordinator.scheduler`, "Message flow"), or by
+    `Error(unknown_worker)` for a worker that must send `Ready` first."""
 
     worker_id: str
     leases: list[tuple[int, int]]
@@ -227,7 +292,8 @@ class Disconnect:
 
 @dataclass(frozen=True, slots=True)
 class TaskAssigned:
-    """coordinator -> worker: run this task under this lease."""
+    """A record of `HeartbeatReply.tasks`: run this task under this lease. Picklable: the worker
+    hands it to the task process as it is."""
 
     task_id: int
     lease_epoch: int
@@ -240,18 +306,36 @@ class TaskAssigned:
 
 
 @dataclass(frozen=True, slots=True)
-class TaskRevoked:
-    """coordinator -> worker: stop this task and drop its lease (the job was cancelled, or the lease
-    expired and the task went elsewhere). Not answered; anything sent later under it is discarded."""
+class RolloutAssigned:
+    """A record of `HeartbeatReply.rollouts`: run a rollout helper for the learner of this lease,
+    connecting to `endpoint` with the keys of its `RolloutOffer` (z85 text)."""
 
     task_id: int
     lease_epoch: int
-    reason: str
+    endpoint: str
+    server_key: str
+    client_public: str
+    client_secret: str
+
+
+@dataclass(frozen=True, slots=True)
+class HeartbeatReply:
+    """coordinator -> worker, the answer to `Heartbeat`."""
+
+    stale: list[tuple[int, int]]
+    """(task_id, lease_epoch) of the leases reported that are no longer the worker's: stop their tasks"""
+    tasks: list[TaskAssigned]
+    """tasks newly leased to the worker, at most its free procs"""
+    rollouts: list[RolloutAssigned]
+    """rollout helpers to start in procs no task takes"""
+    stale_rollouts: list[tuple[int, int]]
+    """(task_id, lease_epoch) of learners whose helpers on this worker must stop: the learner's lease
+    ended, or a task needs the helper's proc (stopped before `tasks` start)"""
 
 
 @dataclass(frozen=True, slots=True)
 class TaskDone:
-    """worker -> coordinator: the task finished under this lease."""
+    """worker -> coordinator: the task finished under this lease. Answered by `Ack`."""
 
     task_id: int
     lease_epoch: int
@@ -260,7 +344,7 @@ class TaskDone:
 
 @dataclass(frozen=True, slots=True)
 class TaskFailed:
-    """worker -> coordinator: the task failed under this lease."""
+    """worker -> coordinator: the task failed under this lease. Answered by `Ack`."""
 
     task_id: int
     lease_epoch: int
@@ -272,7 +356,8 @@ class TaskFailed:
 
 @dataclass(frozen=True, slots=True)
 class MetricsReport:
-    """worker (learner) -> coordinator: per-iteration training metrics, recorded in the database."""
+    """worker (learner) -> coordinator: per-iteration training metrics, recorded in the database.
+    Answered by `Ack`."""
 
     task_id: int
     lease_epoch: int
@@ -285,7 +370,7 @@ class MetricsReport:
 
 @dataclass(frozen=True, slots=True)
 class CheckpointUpload:
-    """worker (learner) -> coordinator: store this checkpoint blob and record it."""
+    """worker (learner) -> coordinator: store this checkpoint blob and record it. Answered by `Ack`."""
 
     task_id: int
     lease_epoch: int
@@ -348,7 +433,7 @@ class RolloutOffer:
     The keys are the learner's own, made for this socket alone (z85 text): its CURVE server key,
     and the one client keypair it admits. They travel only over the coordinator's connections
     (CURVE unless `--insecure` on loopback) and are kept in the coordinator's memory. Sent again
-    every iteration, so that a restarted coordinator learns the offer anew. Answered by a Reply."""
+    every iteration, so that a restarted coordinator learns the offer anew. Answered by `OfferTaken`."""
 
     task_id: int
     lease_epoch: int
@@ -357,6 +442,14 @@ class RolloutOffer:
     client_public: str
     client_secret: str
     helpers: int
+
+
+@dataclass(frozen=True, slots=True)
+class OfferTaken:
+    """coordinator -> learner, the answer to `RolloutOffer`."""
+
+    helpers: int
+    """how many helpers the coordinator counts as playing for the offer now"""
 
 
 @dataclass(frozen=True, slots=True)
@@ -422,36 +515,67 @@ class TrajectoryBatch:
 
 @dataclass(frozen=True, slots=True)
 class Submit:
-    """Submit a job. Answered by `Reply(ok=True, body={"job_id": id})` or `Error` naming the field."""
+    """Submit a job. Answered by `Submitted`, or `Error(invalid_spec)` naming each bad field."""
 
     spec: dict[str, JsonValue]
     """the job spec: "kind" plus the kind's fields, as `pbrl submit` resolved them"""
 
 
 @dataclass(frozen=True, slots=True)
+class Submitted:
+    """coordinator -> client, the answer to `Submit`."""
+
+    job_id: int
+    children: list[int]
+    """an experiment's child jobs, in the order of its expansion; empty for other kinds"""
+
+
+@dataclass(frozen=True, slots=True)
 class Cancel:
-    """Cancel a job and its unfinished children. Answered by `Reply` or `Error`."""
+    """Cancel a job and its unfinished children. Answered by `Cancelled`, or `Error(not_found)`."""
 
     job_id: int
 
 
 @dataclass(frozen=True, slots=True)
+class Cancelled:
+    """coordinator -> client, the answer to `Cancel`."""
+
+    cancelled: bool
+    """False when the job had already ended"""
+    state: str
+    """the job's state now"""
+
+
+@dataclass(frozen=True, slots=True)
 class Query:
-    """Run a read-only SQL query. Answered by `Reply(ok=True, body={"columns": [...], "rows": [...]})`."""
+    """Run a read-only SQL query. Answered by `QueryResult`, or `Error(bad_query)`."""
 
     sql: str
+
+
+@dataclass(frozen=True, slots=True)
+class QueryResult:
+    """coordinator -> client, the answer to `Query`."""
+
+    columns: list[str]
+    rows: list[list[JsonValue]]
+    truncated: bool
+    """True when the rows were cut short (`coordinator.queries` limits); `note` then says how"""
+    note: str | None
 
 
 # Generic answers.
 
 
 @dataclass(frozen=True, slots=True)
-class Reply:
-    """The answer to a request."""
+class Ack:
+    """coordinator -> worker, the answer to a result sent under a lease (`MetricsReport`,
+    `CheckpointUpload`, `TaskDone`, `TaskFailed`): it was recorded."""
 
-    ok: bool
-    body: dict[str, JsonValue]
-    """what the request returns (see each request)"""
+    state: str
+    """the task's state after it: "leased" while it runs, "succeeded", "queued" (to be retried),
+    "failed" """
 
 
 @dataclass(frozen=True, slots=True)
@@ -459,17 +583,21 @@ class Error:
     """The answer to a request that could not be served, or to a message that could not be decoded."""
 
     code: str
-    """an `ErrorCode` value for protocol errors; the server's own codes otherwise"""
+    """an `ErrorCode` value (a peer of another version may send one this process does not know)"""
     message: str
     """what is wrong, for people"""
 
 
 Message = Union[
-    Ready, Heartbeat, Disconnect, TaskAssigned, TaskRevoked, TaskDone, TaskFailed, MetricsReport,
-    CheckpointUpload, CheckpointRequest, CheckpointData, WeightsRequest, Weights, RolloutOffer, RolloutReady,
-    RolloutRequest, TrajectoryBatch, Submit, Cancel, Query, Reply, Error,
+    Ready, Registered, Heartbeat, HeartbeatReply, Disconnect, TaskDone, TaskFailed, MetricsReport,
+    CheckpointUpload, CheckpointRequest, CheckpointData, WeightsRequest, Weights, RolloutOffer, OfferTaken,
+    RolloutReady, RolloutRequest, TrajectoryBatch, Submit, Submitted, Cancel, Cancelled, Query, QueryResult, Ack,
+    Error,
 ]
 MESSAGE_TYPES: tuple[type, ...] = typing.get_args(Message)
+
+RECORD_TYPES: tuple[type, ...] = (TaskAssigned, RolloutAssigned)
+"""Records: the dataclasses that travel only inside a message, as the value of a field."""
 
 
 # --- codecs: one per declared field type ---------------------------------------------------------
@@ -571,6 +699,49 @@ class _Int(_Codec):
         return value
 
     from_wire = to_wire
+
+
+class _Float(_Codec):
+    """A finite float; an int is refused like any other mismatch (send 1.0, not 1)."""
+
+    def to_wire(self, value, out, path, depth):
+        if not isinstance(value, float):
+            raise _mismatch(path, "float", value)
+        if not math.isfinite(value):
+            raise ProtocolError(ErrorCode.BAD_VALUE, f"{path}: {value} is not a finite float")
+        return value
+
+    from_wire = to_wire
+
+
+class _Record(_Codec):
+    """A record (`RECORD_TYPES`): a map of exactly its fields on the wire, each checked by its own
+    codec, the record again once decoded."""
+
+    def __init__(self, cls: type):
+        self.cls = cls
+        self.fields: list[tuple[str, _Codec]] = []  # filled in by `_codec_for`, after the cache holds this
+        self.names: frozenset[str] = frozenset()
+
+    def to_wire(self, value, out, path, depth):
+        if type(value) is not self.cls:
+            raise _mismatch(path, self.cls.__name__, value)
+        _check_depth(path, depth)
+        return {name: codec.to_wire(getattr(value, name), out, f"{path}.{name}", depth + 1)
+                for name, codec in self.fields}
+
+    def from_wire(self, value, inp, path, depth):
+        if not isinstance(value, dict):
+            raise _mismatch(path, f"a {self.cls.__name__} map", value)
+        _check_depth(path, depth)
+        if value.keys() != self.names:
+            missing, extra = self.names - value.keys(), value.keys() - self.names
+            problems = [f"missing {sorted(missing)}"] if missing else []
+            if extra:
+                problems.append(f"unexpected {_show(sorted(map(str, extra)))}")
+            raise ProtocolError(ErrorCode.BAD_FIELDS, f"{path}: {self.cls.__name__} fields {'; '.join(problems)}")
+        return self.cls(**{name: codec.from_wire(value[name], inp, f"{path}.{name}", depth + 1)
+                           for name, codec in self.fields})
 
 
 class _Json(_Codec):
@@ -745,14 +916,22 @@ class _Dict(_Codec):
 
 
 _SCALAR_CODECS: dict[object, _Codec] = {
-    str: _Str(), bool: _Bool(), int: _Int(), bytes: _Blob(), np.ndarray: _Array(), Any: _Json(),
+    str: _Str(), bool: _Bool(), int: _Int(), float: _Float(), bytes: _Blob(), np.ndarray: _Array(), Any: _Json(),
 }
+_RECORD_CODECS: dict[type, _Record] = {}
 
 
 def _codec_for(annotation: object) -> _Codec:
     """The codec of a declared field type; TypeError for a type the protocol cannot carry."""
     if annotation in _SCALAR_CODECS:
         return _SCALAR_CODECS[annotation]
+    if annotation in RECORD_TYPES:
+        if annotation not in _RECORD_CODECS:
+            record = _RECORD_CODECS[annotation] = _Record(annotation)
+            hints = typing.get_type_hints(annotation)
+            record.fields = [(f.name, _codec_for(hints[f.name])) for f in fields(annotation)]
+            record.names = frozenset(name for name, _ in record.fields)
+        return _RECORD_CODECS[annotation]
     origin, args = typing.get_origin(annotation), typing.get_args(annotation)
     if origin in (Union, types.UnionType) and len(args) == 2 and type(None) in args:
         (inner,) = (a for a in args if a is not type(None))

@@ -142,7 +142,7 @@ def _rows(client: CoordinatorClient, sql: str) -> list[dict]:
     reply = client.request(Query(sql))
     if isinstance(reply, Error):
         raise QuickstartError(f"{reply.code}: {reply.message}")
-    return [dict(zip(reply.body["columns"], row)) for row in reply.body["rows"]]
+    return [dict(zip(reply.columns, row)) for row in reply.rows]
 
 
 def _submit_once(client: CoordinatorClient, experiment: dict) -> int:
@@ -151,16 +151,11 @@ def _submit_once(client: CoordinatorClient, experiment: dict) -> int:
                           f"ORDER BY id DESC")
     if found:
         return found[0]["id"]
-    from coordinator.cli import check_against_env
-
-    spec = dict(experiment)
-    errors = check_against_env(spec)
-    if errors:
-        raise QuickstartError("the quickstart's own spec is invalid (a bug): " + "; ".join(errors))
-    reply = client.request(Submit(spec))
+    # The coordinator checks the spec, as it does every client's (`coordinator.jobs.validate_spec`).
+    reply = client.request(Submit(dict(experiment)))
     if isinstance(reply, Error):
         raise QuickstartError(f"the coordinator refused the quickstart experiment: {reply.code}: {reply.message}")
-    return reply.body["job_id"]
+    return reply.job_id
 
 
 def _watch(client: CoordinatorClient, experiment_id: int, worker: subprocess.Popen, progress: bool) -> str:

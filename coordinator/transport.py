@@ -1,6 +1,7 @@
-"""The client end of a connection to the coordinator, shared by the `pbrl` CLI and the workers:
-a DEALER socket with the protocol's frame limit and, with keys, CURVE; and a monitor of its
-handshake, so that a refused connection fails at once with its reason instead of timing out.
+"""The client end of a connection to the coordinator, the socket of `coordinator.client` (which
+the `pbrl` CLI and the workers share): a DEALER socket with the protocol's frame limit and, with
+keys, CURVE; and a monitor of its handshake, so that a refused connection fails at once with its
+reason instead of timing out (`refusal` says which; `coordinator.client.explain` what to do).
 
 Imports zmq and `coordinator.protocol` only: workers may use it (tests/test_imports.py).
 """

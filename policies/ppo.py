@@ -1,10 +1,13 @@
-"""Proximal Policy Optimization: config, GAE, the loss, and the learner that runs the update.
+"""Proximal Policy Optimization: GAE, the loss, and the learner that runs the update.
 
 The algorithm is PPO with the clipped surrogate objective (Schulman et al. 2017,
 https://arxiv.org/abs/1707.06347) plus the adaptive KL penalty that RLlib's PPO adds on top of it,
 written the way CleanRL's `cleanrl/ppo.py` writes it: the paper's names, one idea per line,
 section comments in the update loop. The defaults mirror RLlib's PPO defaults, the implementation
 the reproduced papers trained with.
+
+The config, `PPOConfig`, lives in `policies.settings` (no torch there, so that the coordinator can
+validate a job's settings); it is imported here under its old name as well.
 
 `compute_gae` and `ppo_loss` are pure functions of tensors; `PPOLearner` owns the optimizer, the
 adaptive KL coefficient and the iteration count, and nothing else: no rollouts, no files, no
@@ -13,139 +16,16 @@ sockets, no databases (the worker wraps it in a process shell; `policies.checkpo
 
 from __future__ import annotations
 
-import dataclasses
-import math
-from dataclasses import dataclass
 from typing import Any, Mapping
 
 import torch
 from torch import Tensor
 
-from policies.models import ACTIVATIONS, ActorCritic
+from policies.models import ActorCritic
+from policies.settings import PPOConfig
 
 BATCH_KEYS = ("obs", "actions", "logprobs", "advantages", "returns", "values")
 """What a training batch holds, every entry flat over samples: `(B, ...)`."""
-
-
-# --- config ------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class PPOConfig:
-    """PPO hyperparameters for one policy. Defaults are RLlib's PPO defaults."""
-
-    learning_rate: float = 5e-5
-    """the Adam learning rate (constant; RLlib `lr`)"""
-    num_epochs: int = 10
-    """passes over each batch per update (RLlib `num_sgd_iter`)"""
-    batch_size: int = 5000
-    """samples collected per policy per iteration (RLlib `train_batch_size`)"""
-    minibatch_size: int = 1000
-    """samples per gradient step; a last, smaller minibatch takes the remainder (RLlib `sgd_minibatch_size`)"""
-    gamma: float = 0.99
-    """the discount factor"""
-    gae_lambda: float = 1.0
-    """the lambda of generalized advantage estimation (1.0: Monte-Carlo returns with a value baseline)"""
-    clip_coef: float = 0.3
-    """the surrogate clipping coefficient epsilon (RLlib `clip_param`)"""
-    clip_vloss: bool = True
-    """clip the value prediction to within `vf_clip` of the old value (PPO2 / CleanRL `clip_vloss`)"""
-    vf_clip: float = 10.0
-    """how far the value prediction may move from the old value when `clip_vloss` (RLlib `vf_clip_param`)"""
-    vf_coef: float = 1.0
-    """the weight of the value loss, which carries CleanRL's factor 0.5 (RLlib's has none: its
-    `vf_loss_coeff` c is vf_coef 2c here; with separate networks under Adam the scale barely matters)"""
-    ent_coef: float = 0.0
-    """the weight of the entropy bonus (RLlib `entropy_coeff`)"""
-    kl_coef: float = 0.2
-    """the initial coefficient of the KL penalty, adapted after every update; 0 disables it (RLlib `kl_coeff`)"""
-    kl_target: float = 0.01
-    """the KL the adaptive penalty steers towards (RLlib `kl_target`)"""
-    norm_adv: bool = True
-    """standardize advantages over the whole batch before the epochs (RLlib `standardize_fields`)"""
-    max_grad_norm: float | None = None
-    """clip the global gradient norm to this value; None: no clipping (RLlib `grad_clip`)"""
-    adam_eps: float = 1e-8
-    """Adam's epsilon: torch's default, which RLlib's torch PPO uses (CleanRL uses 1e-5)"""
-    hidden_sizes: tuple[int, ...] = (256, 256)
-    """widths of the hidden layers of the actor and of the critic (RLlib `fcnet_hiddens`)"""
-    activation: str = "tanh"
-    """the hidden-layer nonlinearity (RLlib `fcnet_activation`)"""
-    num_envs: int = 100
-    """environment copies stepped together by the rollout code (not used by PPO itself)"""
-
-    def validate(self) -> None:
-        """Raise ValueError listing every bad field, not just the first."""
-        errors = []
-
-        def number(name: str, low: float, high: float = math.inf, low_open: bool = False) -> None:
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-                errors.append(f"{name} must be a finite number, got {value!r}")
-            elif value < low or (low_open and value == low) or value > high:
-                interval = f"{'(' if low_open else '['}{low}, {high}]"
-                errors.append(f"{name} must be in {interval}, got {value!r}")
-
-        def integer(name: str, low: int) -> None:
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < low:
-                errors.append(f"{name} must be an integer >= {low}, got {value!r}")
-
-        def boolean(name: str) -> None:
-            if not isinstance(getattr(self, name), bool):
-                errors.append(f"{name} must be a bool, got {getattr(self, name)!r}")
-
-        number("learning_rate", 0.0, low_open=True)
-        integer("num_epochs", 1)
-        integer("batch_size", 1)
-        integer("minibatch_size", 1)
-        if isinstance(self.minibatch_size, int) and isinstance(self.batch_size, int):
-            if self.minibatch_size > self.batch_size:
-                errors.append(f"minibatch_size ({self.minibatch_size}) must be <= batch_size ({self.batch_size})")
-        number("gamma", 0.0, 1.0)
-        number("gae_lambda", 0.0, 1.0)
-        number("clip_coef", 0.0, low_open=True)
-        boolean("clip_vloss")
-        number("vf_clip", 0.0, low_open=True)
-        number("vf_coef", 0.0)
-        number("ent_coef", 0.0)
-        number("kl_coef", 0.0)
-        number("kl_target", 0.0, low_open=True)
-        boolean("norm_adv")
-        if self.max_grad_norm is not None:
-            number("max_grad_norm", 0.0, low_open=True)
-        number("adam_eps", 0.0, low_open=True)
-        if (
-            not isinstance(self.hidden_sizes, tuple)
-            or not all(isinstance(h, int) and not isinstance(h, bool) and h >= 1 for h in self.hidden_sizes)
-        ):
-            errors.append(f"hidden_sizes must be a tuple of positive integers, got {self.hidden_sizes!r}")
-        if self.activation not in ACTIVATIONS:
-            errors.append(f"activation must be one of {sorted(ACTIVATIONS)}, got {self.activation!r}")
-        integer("num_envs", 1)
-        if errors:
-            raise ValueError("invalid PPOConfig:\n  " + "\n  ".join(errors))
-
-    def to_dict(self) -> dict[str, Any]:
-        """A JSON-able dict (tuples become lists); `from_dict` inverts it."""
-        d = dataclasses.asdict(self)
-        d["hidden_sizes"] = list(self.hidden_sizes)
-        return d
-
-    @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> "PPOConfig":
-        """Build from a (JSON) dict; missing keys take their defaults, unknown keys are an error.
-
-        The result is not validated; call `validate()`.
-        """
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise ValueError(f"unknown PPOConfig keys {unknown}; known keys are {sorted(known)}")
-        kwargs = dict(d)
-        if isinstance(kwargs.get("hidden_sizes"), list):
-            kwargs["hidden_sizes"] = tuple(kwargs["hidden_sizes"])
-        return cls(**kwargs)
 
 
 # --- generalized advantage estimation ----------------------------------------------------------

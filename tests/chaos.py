@@ -9,8 +9,11 @@ adversary seeds: 12 jobs), and until it ends: every `--kill-every` seconds SIGKI
 with its task processes and starts a fresh one in its place; once, 20 to 40 s in, SIGKILLs
 the coordinator and restarts it on the same database and store.
 Prints kills survived, jobs completed, and rows lost or duplicated (the service's promise is 0):
-the same audit (`harness.audit_policy`) that the fault tests assert on.
-Exit code 0 only if the experiment succeeded with nothing lost or duplicated.
+the same audit (`harness.audit_policy`) that the fault tests assert on; and, for every finished
+attack, whether its stored timesteps-to-exploit is the first `learning_curves` row above its
+threshold (attacks are resumed after kills, often after their crossing).
+Exit code 0 only if the experiment succeeded with nothing lost or duplicated and every
+timesteps-to-exploit right.
 """
 
 from __future__ import annotations
@@ -65,6 +68,11 @@ def audit(db: Path, experiment_id: int) -> dict:
                 if any(problems.values()):
                     totals["problems"].append((policy_id, problems))
         (state,) = con.execute("SELECT state FROM jobs WHERE id = ?", (experiment_id,)).fetchone()
+        totals["exploitability"] = con.execute(
+            "SELECT e.attack_job_id, e.timesteps_to_exploit, (SELECT MIN(c.timesteps) FROM learning_curves c "
+            "WHERE c.job_id = e.attack_job_id AND c.episode_return_mean > e.threshold), "
+            "(SELECT MAX(t.lease_epoch) FROM tasks t WHERE t.job_id = e.attack_job_id) "
+            "FROM exploitability e WHERE e.experiment_id = ? ORDER BY 1", (experiment_id,)).fetchall()
     totals["experiment"] = state
     return totals
 
@@ -127,8 +135,14 @@ def main() -> int:
     print(f"  checkpoint gaps/extras  {result['checkpoint_errors']}")
     for policy_id, problems in result["problems"]:
         print(f"  {policy_id}: {problems}")
+    wrong = [(job, stored, first) for job, stored, first, _ in result["exploitability"] if stored != first]
+    resumed = sum(epochs > 1 for *_, epochs in result["exploitability"])
+    print(f"  timesteps-to-exploit    {len(result['exploitability']) - len(wrong)} / {len(result['exploitability'])} "
+          f"attacks equal to their curve's first crossing ({resumed} of them leased more than once)")
+    for job, stored, first in wrong:
+        print(f"    attack {job}: stored {stored}, first crossing {first}")
     clean = (result["experiment"] == "succeeded" and not result["lost"] and not result["duplicated"]
-             and not result["checkpoint_errors"])
+             and not result["checkpoint_errors"] and not wrong)
     return 0 if clean else 1
 
 

@@ -3,13 +3,13 @@
 `Agent.run` is one loop (rq's `Worker.work`): check for a stop, reap finished task processes,
 talk to the coordinator once per heartbeat interval, wait. Talking is
 
-    Ready(worker_id, hostname, cores, device, procs)   -> Reply{heartbeat_interval_s, heartbeat_timeout_s, lease_s}
+    Ready(worker_id, hostname, cores, device, procs)   -> Registered(heartbeat_interval_s, heartbeat_timeout_s, lease_s)
     Heartbeat(worker_id, leases held by the children, rollout helpers run)
-                                                        -> Reply{stale, tasks, rollouts, stale_rollouts}
+                                                        -> HeartbeatReply(stale, tasks, rollouts, stale_rollouts)
 
 and the coordinator assigns up to (procs - held) tasks in a heartbeat's reply. Each task runs in
-a process of its own (`worker.task.run_task`, spawn context) that has its own connection; this
-process only starts, watches and stops them:
+a process of its own (`worker.task.run_task`, spawn context, handed its `TaskAssigned`) that has
+its own connection; this process only starts, watches and stops them:
 
 - a lease the coordinator calls stale: its process is terminated (its results would be discarded);
 - a task process that dies without having reported (killed, out of memory): `TaskFailed`,
@@ -35,8 +35,8 @@ coordinator assigns nothing that would not be run. Stopping follows rq: the firs
 `request_stop` is a warm stop (finish running tasks, take no new ones), the second, or
 `request_force_stop`, a cold one (terminate the task processes, give their tasks back).
 
-Imports from `coordinator` only `protocol` (through `worker.task`'s client) and no torch: this
-process never trains.
+Imports from `coordinator` only `client` (the one coordinator client, as a `WORKER`) and
+`protocol`, and no torch: this process never trains.
 """
 
 from __future__ import annotations
@@ -54,16 +54,16 @@ from pathlib import Path
 import zmq
 
 from coordinator import protocol
-from coordinator.protocol import Disconnect, Error, Heartbeat, Ready, Reply, TaskFailed
-from worker.task import (
-    Backoff, CoordinatorClient, CoordinatorUnavailable, CurveKeys, TaskOptions, join_or_kill, run_rollout_helper,
-    run_task,
+from coordinator.client import WORKER, CoordinatorClient, CoordinatorUnavailable
+from coordinator.protocol import (
+    CurveKeys, Disconnect, Error, ErrorCode, Heartbeat, HeartbeatReply, Message, Ready, Registered, RolloutAssigned,
+    TaskAssigned, TaskFailed,
 )
+from worker.lease import Backoff
+from worker.processes import join_or_kill
+from worker.task import TaskOptions, run_rollout_helper, run_task
 
 log = logging.getLogger(__name__)
-
-UNKNOWN_WORKER = "unknown_worker"
-"""The coordinator's error code for a heartbeat from a worker it has no record of."""
 
 POLL_S = 0.2
 """The longest the loop sleeps between looks at stop requests and task processes (seconds)."""
@@ -152,7 +152,7 @@ class Agent:
 
     def __init__(self, config: WorkerConfig, context: zmq.Context | None = None):
         self.config = config
-        self._client = CoordinatorClient(config.endpoint, config.keys, context)
+        self._client = CoordinatorClient(config.endpoint, config.keys, peer=WORKER, context=context)
         self._mp = multiprocessing.get_context("spawn")
         self._tasks: dict[int, _TaskProcess] = {}
         self._helpers: dict[tuple[int, int], _HelperProcess] = {}
@@ -252,23 +252,24 @@ class Agent:
         self._backoff.reset()
         self._next_contact = time.monotonic() + protocol.heartbeat_delay(self._heartbeat_interval_s, self._rng)
 
-    def _request(self, msg) -> Reply | Error:
+    def _request(self, msg: Message, answer: type | None = None) -> Message:
+        """The coordinator's reply to `msg`: an `answer` (any type when None) or an `Error`, logged
+        (a reply of another type stands as `Error(unexpected_reply)`)."""
         reply = self._client.request(msg, self._reply_timeout_s())
-        if not isinstance(reply, (Reply, Error)):
+        if not isinstance(reply, Error) and answer is not None and not isinstance(reply, answer):
             log.error("the coordinator answered %s with a %s; ignored", type(msg).__name__, type(reply).__name__)
-            return Error("unexpected_reply", type(reply).__name__)
-        if isinstance(reply, Error) and reply.code != UNKNOWN_WORKER:
+            return Error(ErrorCode.UNEXPECTED_REPLY, type(reply).__name__)
+        if isinstance(reply, Error) and reply.code != ErrorCode.UNKNOWN_WORKER:
             log.error("the coordinator refused %s: %s: %s", type(msg).__name__, reply.code, reply.message)
         return reply
 
     def _register(self) -> None:
         procs = self._capacity()
         cfg = self.config
-        reply = self._request(Ready(cfg.worker_id, socket.gethostname(), cfg.cores, cfg.device, procs, ""))
-        if isinstance(reply, Reply) and reply.ok:
-            interval = reply.body.get("heartbeat_interval_s")
-            if isinstance(interval, (int, float)) and interval > 0:
-                self._heartbeat_interval_s = float(interval)
+        reply = self._request(Ready(cfg.worker_id, socket.gethostname(), cfg.cores, cfg.device, procs), Registered)
+        if isinstance(reply, Registered):
+            if reply.heartbeat_interval_s > 0:
+                self._heartbeat_interval_s = reply.heartbeat_interval_s
             if self._registered_procs is None:
                 log.info("registered with %s as %s (heartbeat every %g s)", cfg.endpoint, cfg.worker_id,
                          self._heartbeat_interval_s)
@@ -278,20 +279,20 @@ class Agent:
         if self._registered_procs is None:
             return  # Ready was refused; it is tried again at the next contact
         leases = [(t.task_id, t.lease_epoch) for t in self._tasks.values()]
-        reply = self._request(Heartbeat(self.config.worker_id, leases, list(self._helpers)))
+        reply = self._request(Heartbeat(self.config.worker_id, leases, list(self._helpers)), HeartbeatReply)
         if isinstance(reply, Error):
-            if reply.code == UNKNOWN_WORKER:
+            if reply.code == ErrorCode.UNKNOWN_WORKER:
                 log.warning("the coordinator does not know this worker; registering again")
                 self._registered_procs = None
                 self._next_contact = 0.0
             return
-        for task_id, lease_epoch in reply.body.get("stale") or []:
+        for task_id, lease_epoch in reply.stale:
             self._stop_stale(task_id, lease_epoch)
         # Before the tasks: a task may take a helper's proc.
-        self._stop_helpers([tuple(lease) for lease in reply.body.get("stale_rollouts") or []])
-        for task in reply.body.get("tasks") or []:
+        self._stop_helpers(reply.stale_rollouts)
+        for task in reply.tasks:
             self._start(task)
-        for assignment in reply.body.get("rollouts") or []:
+        for assignment in reply.rollouts:
             self._start_helper(assignment)
 
     # --- task processes ---------------------------------------------------------------------------
@@ -303,27 +304,27 @@ class Agent:
                            log_level=logging.getLogger().getEffectiveLevel(), rollout_procs=cfg.rollout_procs,
                            data_host=cfg.data_host)
 
-    def _start(self, task: dict) -> None:
+    def _start(self, task: TaskAssigned) -> None:
         if len(self._tasks) + len(self._helpers) >= self._capacity():
             # Only a coordinator that ignored the procs announced can get here; give it back at once.
-            log.warning("no room for task %s (stopping or full); giving it back", task.get("task_id"))
-            self._request(TaskFailed(task["task_id"], task["lease_epoch"],
+            log.warning("no room for task %d (stopping or full); giving it back", task.task_id)
+            self._request(TaskFailed(task.task_id, task.lease_epoch,
                                      f"worker {self.config.worker_id} had no room for it", retryable=True))
             return
         options = self._options()
         # Not a daemon: daemonic processes may not start processes, and a task starts its rollout
         # processes. It still does not outlive this one: `_teardown` (always run) stops it, and it
         # checks its parent itself.
-        process = self._mp.Process(target=run_task, args=(task, options), name=f"task-{task['task_id']}")
+        process = self._mp.Process(target=run_task, args=(task, options), name=f"task-{task.task_id}")
         process.start()
-        self._tasks[task["task_id"]] = _TaskProcess(task["task_id"], task["lease_epoch"], task["job_id"],
-                                                    task["kind"], process, time.monotonic())
+        self._tasks[task.task_id] = _TaskProcess(task.task_id, task.lease_epoch, task.job_id, task.kind, process,
+                                                 time.monotonic())
         self._started += 1
-        log.info("task %d (job %d, %s, lease %d) started in process %d", task["task_id"], task["job_id"],
-                 task["kind"], task["lease_epoch"], process.pid)
+        log.info("task %d (job %d, %s, lease %d) started in process %d", task.task_id, task.job_id, task.kind,
+                 task.lease_epoch, process.pid)
 
-    def _start_helper(self, assignment: dict) -> None:
-        lease = (assignment["task_id"], assignment["lease_epoch"])
+    def _start_helper(self, assignment: RolloutAssigned) -> None:
+        lease = (assignment.task_id, assignment.lease_epoch)
         if lease in self._helpers or self._finished_taking() or \
                 len(self._tasks) + len(self._helpers) >= self._capacity():
             return  # not listed in the next heartbeat: the coordinator places it elsewhere
@@ -335,7 +336,7 @@ class Agent:
         process.start()
         self._helpers[lease] = _HelperProcess(lease, process, time.monotonic())
         log.info("rollout helper %s (pid %d) playing for task %d (lease %d) at %s", helper_id, process.pid,
-                 lease[0], lease[1], assignment["endpoint"])
+                 lease[0], lease[1], assignment.endpoint)
 
     def _stop_helpers(self, leases: list[tuple[int, int]]) -> None:
         """Terminate the helpers of these learners (a terminated helper first tells its learner)."""

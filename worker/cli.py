@@ -110,7 +110,7 @@ def build_parser() -> argparse.ArgumentParser:
 def _join(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     # Imported here: `worker --help` should not pay for zmq and multiprocessing.
     from worker.agent import DEFAULT_ROLLOUT_PROCS, Agent, WorkerConfig, default_worker_id
-    from worker.task import LOG_FORMAT
+    from worker.processes import LOG_FORMAT
 
     logging.basicConfig(level=args.log_level, format=LOG_FORMAT)
     if not args.host:

@@ -23,7 +23,7 @@ import torch
 import envs
 from policies import ActorCritic, load_checkpoint
 from policies.checkpoint import Checkpoint
-from worker.training import seed_for
+from worker.procedures import seed_for
 
 MAX_EVAL_ENVS = 256
 """the most env copies stepped at once; more costs memory and buys little speed on a CPU"""

@@ -3,8 +3,8 @@ rollout processes on this host, and rollout helpers on others, play its rollouts
 trajectories back over ZeroMQ.
 
     with RolloutService("simple_push_comm50", {}, procs=2) as rollouts:
-        procedure = Procedure(run, collector=rollouts)        # worker.training
-        for records in run_iterations(procedure): ...
+        procedure = make_procedure(run, collector=rollouts)   # worker.procedures
+        while not procedure.done(): procedure.iterate()
 
 The learner's side, `RolloutService`, lives in the task process. It owns one ROUTER socket, bound
 to an ipc:// path in a private temporary directory unless told otherwise (a loopback tcp://
@@ -92,13 +92,13 @@ import zmq
 import zmq.auth.thread
 
 from coordinator.protocol import (
-    MAX_FRAME_BYTES, Disconnect, Error, Message, ProtocolError, RolloutReady, RolloutRequest, TrajectoryBatch, Weights,
-    WeightsRequest, decode, encode, is_loopback_endpoint,
+    MAX_FRAME_BYTES, Disconnect, Error, ErrorCode, Message, ProtocolError, RolloutReady, RolloutRequest,
+    TrajectoryBatch, Weights, WeightsRequest, decode, encode, is_loopback_endpoint,
 )
 from policies import ActorCritic
 from worker.rollout import InProcessCollector, RolloutSeeds, SeatPlan, Trajectory
-from worker.task import LOG_FORMAT, join_or_kill
-from worker.training import seed_for
+from worker.processes import LOG_FORMAT, join_or_kill
+from worker.procedures import seed_for
 
 log = logging.getLogger(__name__)
 
@@ -646,8 +646,8 @@ class RolloutService:
     def _send_weights(self, executor: _Executor, request: WeightsRequest) -> None:
         version, model = self._weights.get(request.policy_id, (None, None))
         if model is None or request.policy_version not in (None, version):
-            reply = Error("unknown_weights", f"{request.policy_id} version {request.policy_version} does not play "
-                                             f"in rollout {self._rollouts}")
+            reply = Error(ErrorCode.UNKNOWN_WEIGHTS, f"{request.policy_id} version {request.policy_version} "
+                                                     f"does not play in rollout {self._rollouts}")
         else:
             reply = Weights(request.policy_id, version, model.architecture,
                             {name: t.detach().cpu().numpy() for name, t in model.state_dict().items()})
@@ -815,7 +815,7 @@ class RolloutWorker:
                 except Exception:
                     log.exception("%s: share %d of rollout %d failed", self.config.worker_id, request.share,
                                   request.rollout_id)
-                    self._send(Error("rollout_failed", traceback.format_exc()[-ERROR_CHARS:]))
+                    self._send(Error(ErrorCode.ROLLOUT_FAILED, traceback.format_exc()[-ERROR_CHARS:]))
                     continue
                 for batch in batches:
                     self._send(batch)

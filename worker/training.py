@@ -1,480 +1,50 @@
-"""The three procedures of the paper — self-play, PBRL and attack — as one-process library code.
+"""The one training loop around a procedure, for `pbrl train` and for the service alike.
 
-Every procedure is a loop of *iterations*. In each, one or more rollouts are collected and the
-policies being trained get exactly one PPO update on `batch_size` samples of their own:
+`train(procedure, sink)` resumes from the sink's newest complete set of checkpoints, runs
+iterations until the reported policy reached its timesteps, hands the sink every iteration's
+metrics records, and checkpoints every policy at each interval and at the end. Where those go is
+the sink's business:
 
-- `selfplay`: both seats learn at once. A symmetric game (Laser Tag) has one shared policy that
-  learns from both seats (its batch is both seats' samples of `batch_size` env steps); an
-  asymmetric game (Simple Push) has one policy per seat.
-- `pbrl`: n opponents each train one iteration against the frozen protagonist (all n in one
-  vectorized rollout, each on its own block of copies), then the protagonist trains one iteration
-  against the frozen population (each copy samples its opponent per episode). Every agent gets
-  the same timesteps; the protagonist's are the ones reported.
-- `attack`: a fresh adversary trains against a frozen victim checkpoint; the curve of its mean
-  training return and the first timestep at which it exceeds the exploitation threshold are kept.
+- `FileSink` (`pbrl train`, `train_local`): `metrics.jsonl`, `checkpoints/<policy>-<timesteps>.safetensors`
+  and `run.json` in a directory; resuming drops the records newer than the checkpoint resumed from.
+- `worker.task.LeaseSink` (the service): `MetricsReport`s and `CheckpointUpload`s under the task's
+  lease; the coordinator drops the superseded records itself when it leases the task again.
 
-Reproducibility: the env seed, the action-sampling generator and the minibatch shuffling of
-iteration i are derived from (seed, policy, i) alone, and every rollout starts from a reset, so a
-run resumed from checkpoints continues exactly as the uninterrupted run would have.
-
-A `Procedure` hands its rollouts to a collector (`worker.rollout.Collector`): by default it plays
-them in this process; the service may give it a `worker.rollout_service.RolloutService`, whose
-rollout processes play them while the procedure stays the long-lived learner of its policies
-(PPO updates, optimizer state, checkpoints). Models are named to a collector by
-(policy_id, iteration): the iteration counts a policy's updates, so it is its weights' version.
+Neither computes an attack's timesteps-to-exploit while it runs: a resumed run sees only the
+iterations after its resume point. It is computed from the whole stored curve, by
+`coordinator.exploitability` (`train_local` on `metrics.jsonl`, the coordinator on its rows).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import os
-import time
 from pathlib import Path
-from typing import Callable, Iterator
+from typing import Callable, Protocol
 
-import numpy as np
-import torch
-
-import envs
-from policies import ActorCritic, PPOConfig, PPOLearner, compute_gae, load_checkpoint, save_checkpoint
-from policies.checkpoint import CheckpointError
-from worker import failpoints
-from worker.presets import preset_config
-from worker.rollout import Collector, InProcessCollector, RolloutSeeds, SeatPlan, Trajectory
-
-KINDS = ("selfplay", "pbrl", "attack")
-VICTIM_ID = "victim"
-"""How rollouts name an attack's frozen victim (never a trained policy's id); its version is always 0."""
-OPPONENTS_PER_ROLLOUT = 16
-"""PBRL opponents trained in one vectorized rollout; more are trained in groups of this many
-(PBRL-80 on Laser Tag: 16 x 20 copies x 1000 steps, ~260 MB of rollout buffers, not ~1.2 GB)."""
+from coordinator.exploitability import timesteps_to_exploit
+from worker.procedures import Policy, Procedure, make_procedure, make_run
 
 
-class TrainingError(ValueError):
-    """A procedure was asked for something it cannot do; the message says what and how to fix it."""
+class Sink(Protocol):
+    """Where a training run's checkpoints and metrics go, and where it resumes from."""
 
+    def resume(self, procedure: Procedure) -> dict[str, bytes] | None:
+        """The blobs (policy_id -> checkpoint) of the newest complete set of `procedure`'s policies
+        to continue from; None: start afresh."""
 
-@dataclasses.dataclass
-class Policy:
-    """One policy being trained, and its counters."""
+    def start(self, procedure: Procedure) -> None:
+        """Called once before the first iteration, after any resume."""
 
-    policy_id: str
-    """unique in the run: the role, e.g. "protagonist", "opponent_3", "adversary", "adversary_0" """
-    role: str
-    side: str
-    """the seat it plays (for a shared self-play policy: the first seat; it plays both)"""
-    learner: PPOLearner
-    timesteps: int = 0
-    iteration: int = 0
-    opponent_return_mean: float = math.nan
-    """mean return of its opponents in its last iteration (the attack threshold, asymmetric games)"""
-    parents: list[str] = dataclasses.field(default_factory=list)
+    def record(self, records: list[dict]) -> None:
+        """The metrics records of one iteration."""
 
-    @property
-    def model(self) -> ActorCritic:
-        return self.learner.model
+    def save(self, procedure: Procedure) -> None:
+        """A checkpoint of every policy, at the timesteps they have now."""
 
-
-@dataclasses.dataclass
-class Run:
-    """Everything a procedure needs, fixed before the first iteration."""
-
-    kind: str
-    env_name: str
-    seed: int
-    config: PPOConfig
-    timesteps: int
-    env_options: dict
-    device: str
-    side: str | None = None
-    opponents: int | None = None
-    victim_path: str | None = None
-    victim_ref: str | None = None
-    """how the adversary's checkpoints name the victim in `parents` (default: `victim_path`); the
-    service gives the victim's SHA-256, since its path is only a worker's cache file"""
-    label: str | None = None
-    """what the service calls this run (its job id): checkpoints record their policy as
-    "<label>:<policy_id>" (`policy_ref`), so two jobs that train byte-identical policies (the same
-    spec submitted twice) still write distinct, content-addressed checkpoints"""
-
-    @property
-    def env_spec(self) -> envs.EnvSpec:
-        return envs.spec(self.env_name)
-
-    @property
-    def num_steps(self) -> int:
-        return self.config.batch_size // self.config.num_envs
-
-
-def seed_for(*parts: int) -> int:
-    """A 63-bit seed derived from integer parts; distinct parts give independent streams."""
-    return int(np.random.SeedSequence([int(p) & 0xFFFFFFFF for p in parts]).generate_state(2, np.uint32).view(np.uint64)[0] >> 1)
-
-
-def policy_number(policy_id: str) -> int:
-    """A stable integer for a policy id, used in seed derivation (not Python's salted hash)."""
-    return int.from_bytes(policy_id.encode()[:8].ljust(8, b"\0"), "little") ^ len(policy_id)
-
-
-# --- building a run -----------------------------------------------------------------------------
-
-
-def validate_run(run: Run) -> list[str]:
-    """Every problem with a run's settings, as messages for the user (empty when it can start)."""
-    errors = []
-    if run.kind not in KINDS:
-        errors.append(f"unknown procedure {run.kind!r}; choose one of {', '.join(KINDS)}")
-    try:
-        spec = run.env_spec
-    except KeyError as error:
-        return errors + [str(error.args[0])]
-    try:
-        run.config.validate()
-    except ValueError as error:
-        errors.append(str(error))
-    try:
-        envs.make_vec(run.env_name, num_envs=1, **run.env_options)
-    except (TypeError, ValueError) as error:
-        errors.append(f"environment options: {error}")
-    batch = run.config.batch_size
-    if run.timesteps <= 0:
-        errors.append(f"timesteps must be positive, got {run.timesteps}")
-    elif batch > 0 and run.timesteps % batch:
-        lower, upper = (run.timesteps // batch) * batch, (run.timesteps // batch + 1) * batch
-        errors.append(
-            f"timesteps must be a multiple of the batch of {batch} env steps per iteration; "
-            f"use {upper}" + (f" or {lower}" if lower else "")
-        )
-    if run.config.num_envs > 0 and batch % run.config.num_envs:
-        errors.append(f"batch_size {batch} must be a multiple of num_envs {run.config.num_envs}")
-    if run.side is not None:
-        try:
-            spec.resolve_side(run.side)
-        except ValueError as error:
-            errors.append(str(error))
-    if run.kind == "pbrl":
-        if run.opponents is None or run.opponents < 1:
-            errors.append(f"pbrl needs --opponents N with N >= 1, got {run.opponents}")
-        if run.side is None:
-            errors.append(f"pbrl needs --side: the protagonist's seat, one of {list(spec.agents) + list(spec.side_aliases)}")
-    if run.kind == "attack":
-        if run.side is None:
-            errors.append(f"attack needs --side: the adversary's seat, one of {list(spec.agents) + list(spec.side_aliases)}")
-        if not run.victim_path:
-            errors.append("attack needs --victim: the path of the victim's checkpoint")
-        elif not Path(run.victim_path).is_file():
-            errors.append(f"victim checkpoint {run.victim_path} does not exist")
-    if run.kind == "selfplay" and run.opponents is not None:
-        errors.append("selfplay takes no --opponents (that is pbrl)")
-    return errors
-
-
-def new_policy(run: Run, policy_id: str, role: str, side: str) -> Policy:
-    """A freshly initialised policy whose weights depend only on the run's seed and its id."""
-    env = envs.make_vec(run.env_name, num_envs=1, **run.env_options)
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(seed_for(run.seed, policy_number(policy_id), 0))
-        model = ActorCritic.from_spaces(
-            env.observation_space(side), env.action_space(side), run.config.hidden_sizes, run.config.activation
-        )
-    learner = PPOLearner(model, run.config, seed=seed_for(run.seed, policy_number(policy_id)), device=run.device)
-    return Policy(policy_id=policy_id, role=role, side=side, learner=learner)
-
-
-def load_victim(run: Run, victim_side: str) -> tuple[ActorCritic, dict]:
-    """The frozen victim model and its checkpoint metadata, checked against the run."""
-    try:
-        checkpoint = load_checkpoint(Path(run.victim_path).read_bytes())
-    except CheckpointError as error:
-        raise TrainingError(f"victim checkpoint {run.victim_path}: {error}") from None
-    meta = checkpoint.metadata
-    if meta.get("env") != run.env_name:
-        raise TrainingError(f"victim {run.victim_path} was trained on {meta.get('env')!r}, not {run.env_name!r}")
-    if meta.get("agent") != victim_side and not (run.env_spec.symmetric and meta.get("agent") in run.env_spec.agents):
-        raise TrainingError(
-            f"victim {run.victim_path} plays {meta.get('agent')!r}, but an adversary on {run.side!r} "
-            f"needs a victim on {victim_side!r}"
-        )
-    model = checkpoint.build_model().to(run.device)
-    model.eval()
-    return model, meta
-
-
-# --- iterations ---------------------------------------------------------------------------------
-
-
-def update(policy: Policy, trajectories: list[Trajectory], run: Run, phase: int, rollout_s: float) -> dict:
-    """One PPO update of `policy` on its trajectories; returns its metrics record.
-
-    `rollout_s` is the time spent collecting this policy's samples; with the update's own time it
-    gives the record's `steps_per_s`, `rollout_s` and `learn_s` (where an iteration's time went).
-    """
-    failpoints.reached("update")
-    start = time.perf_counter()
-    cfg = run.config
-    flat = {key: [] for key in ("obs", "actions", "logprobs", "values", "advantages", "returns")}
-    for traj in trajectories:
-        advantages, returns = compute_gae(
-            traj.rewards, traj.values, traj.next_values, traj.terminated, traj.episode_end, cfg.gamma, cfg.gae_lambda
-        )
-        for key, value in (("obs", traj.obs), ("actions", traj.actions), ("logprobs", traj.logprobs),
-                           ("values", traj.values), ("advantages", advantages), ("returns", returns)):
-            flat[key].append(value.reshape((-1,) + value.shape[2:]))
-    batch = {key: torch.cat(values) for key, values in flat.items()}
-    # The learner shuffles on the CPU whatever the device, so a seed shuffles alike everywhere.
-    generator = torch.Generator().manual_seed(seed_for(run.seed, policy_number(policy.policy_id), policy.iteration, phase, 1))
-    # Non-finite diagnostics (explained variance of a constant return) are stored as null.
-    stats = {k: (v if math.isfinite(v) else None) for k, v in policy.learner.update(batch, generator).items()}
-
-    env_steps = trajectories[0].num_samples
-    returns = np.concatenate([t.episode_returns for t in trajectories])
-    lengths = np.concatenate([t.episode_lengths for t in trajectories])
-    opponent_returns = np.concatenate([t.opponent_returns for t in trajectories])
-    policy.timesteps += env_steps
-    policy.iteration += 1
-    policy.opponent_return_mean = float(opponent_returns.mean()) if opponent_returns.size else math.nan
-    return {
-        "policy_id": policy.policy_id,
-        "role": policy.role,
-        "side": policy.side,
-        "iteration": policy.iteration,
-        "timesteps": policy.timesteps,
-        "episode_return_mean": float(returns.mean()) if returns.size else None,
-        "episode_count": int(returns.size),
-        "episode_length_mean": float(lengths.mean()) if lengths.size else None,
-        "opponent_return_mean": policy.opponent_return_mean if opponent_returns.size else None,
-        **stats,
-        "rollout_s": rollout_s,
-        "learn_s": (learn_s := time.perf_counter() - start),
-        "steps_per_s": env_steps / (rollout_s + learn_s),
-    }
-
-
-class Procedure:
-    """The policies of one run and how one iteration of the run trains them.
-
-    `collector` plays its rollouts; None plays them in this process."""
-
-    def __init__(self, run: Run, collector: Collector | None = None):
-        errors = validate_run(run)
-        if errors:
-            raise TrainingError("; ".join(errors))
-        self.run = run
-        self._in_process = InProcessCollector(run.env_name, run.env_options, run.device)
-        self.collector: Collector = collector or self._in_process
-        spec = run.env_spec
-        self.threshold: float | None = None
-        self.victim_meta: dict | None = None
-        if run.kind == "selfplay":
-            if spec.symmetric:
-                self.policies = [new_policy(run, "shared", "shared", spec.agents[0])]
-            else:
-                self.policies = [new_policy(run, agent, agent, agent) for agent in spec.agents]
-        elif run.kind == "pbrl":
-            side = spec.resolve_side(run.side)
-            self.policies = [new_policy(run, "protagonist", "protagonist", side)] + [
-                new_policy(run, f"opponent_{i}", "opponent", spec.other_side(side)) for i in range(run.opponents)
-            ]
-        else:
-            side = spec.resolve_side(run.side)
-            self.victim, self.victim_meta = load_victim(run, spec.other_side(side))
-            self.policies = [new_policy(run, "adversary", "adversary", side)]
-            self.policies[0].parents = [self.victim_meta.get("policy_ref") or run.victim_ref or str(run.victim_path)]
-            if spec.symmetric:
-                self.threshold = 0.0
-            else:
-                self.threshold = self.victim_meta.get("final_opponent_return")
-                if self.threshold is None:
-                    raise TrainingError(
-                        f"victim {run.victim_path} records no final_opponent_return, the attack threshold of an "
-                        "asymmetric game; train the victim with pbrl (selfplay or pbrl) to get one"
-                    )
-
-    @property
-    def reported(self) -> Policy:
-        """The policy whose timesteps the run reports (protagonist, adversary, or the first)."""
-        return self.policies[0]
-
-    def env(self, num_envs: int) -> envs.VecEnv:
-        """The run's game with `num_envs` copies, as an in-process rollout plays it (built once)."""
-        return self._in_process.env(num_envs)
-
-    def _collect(self, plans: dict[str, SeatPlan], num_envs: int, phase: int):
-        failpoints.reached("rollout")
-        run = self.run
-        it = self.reported.iteration
-        seeds = RolloutSeeds(env_seed=seed_for(run.seed, it, phase, 4), generator_seed=seed_for(run.seed, it, phase, 2),
-                             rng_seed=seed_for(run.seed, it, phase, 3))
-        start = time.perf_counter()
-        trajectories = self.collector.collect(plans, num_envs, run.num_steps, seeds)
-        return trajectories, time.perf_counter() - start
-
-    @staticmethod
-    def _seat(players: list[Policy], trained: bool, per_episode: bool = False) -> SeatPlan:
-        return SeatPlan([p.model for p in players], trained=trained, per_episode=per_episode,
-                        versions=[(p.policy_id, p.iteration) for p in players])
-
-    def _victim_seat(self) -> SeatPlan:
-        return SeatPlan([self.victim], trained=False, versions=[(VICTIM_ID, 0)])
-
-    def iterate(self) -> list[dict]:
-        """One iteration; returns a metrics record per policy trained in it."""
-        run, spec = self.run, self.run.env_spec
-        n = run.config.num_envs
-        if run.kind == "selfplay":
-            if spec.symmetric:
-                (shared,) = self.policies
-                plans = {agent: self._seat([shared], trained=True) for agent in spec.agents}
-                traj, rollout_s = self._collect(plans, n, phase=0)
-                return [update(shared, [traj[(agent, 0)] for agent in spec.agents], run, 0, rollout_s)]
-            plans = {p.side: self._seat([p], trained=True) for p in self.policies}
-            traj, rollout_s = self._collect(plans, n, phase=0)
-            # One rollout serves both policies: each is charged half of it.
-            return [update(p, [traj[(p.side, 0)]], run, 0, rollout_s / 2) for p in self.policies]
-
-        if run.kind == "pbrl":
-            records = self.opponent_phase()
-            records.insert(0, self.protagonist_phase())
-            # The protagonist's opponents are the whole population: its threshold is their mean.
-            protagonist = self.policies[0]
-            opponent_means = [r["episode_return_mean"] for r in records[1:] if r["episode_return_mean"] is not None]
-            protagonist.opponent_return_mean = float(np.mean(opponent_means)) if opponent_means else math.nan
-            records[0]["opponent_return_mean"] = protagonist.opponent_return_mean if opponent_means else None
-            return records
-
-        (adversary,) = self.policies
-        plans = {adversary.side: self._seat([adversary], trained=True),
-                 spec.other_side(adversary.side): self._victim_seat()}
-        traj, rollout_s = self._collect(plans, n, phase=0)
-        record = update(adversary, [traj[(adversary.side, 0)]], run, 0, rollout_s)
-        record["threshold"] = self.threshold
-        return [record]
-
-    def opponent_phase(self) -> list[dict]:
-        """PBRL phase 1: every opponent one iteration against the frozen protagonist; their
-        metrics records.
-
-        Up to `OPPONENTS_PER_ROLLOUT` opponents share one vectorized rollout, a block of copies
-        each; a larger population is trained in several such groups, one after the other, so
-        that the rollout buffers stay bounded (the protagonist is frozen throughout, so the
-        order changes nothing)."""
-        protagonist, *opponents = self.policies
-        records = []
-        for group_start in range(0, len(opponents), OPPONENTS_PER_ROLLOUT):
-            group = opponents[group_start:group_start + OPPONENTS_PER_ROLLOUT]
-            plans = {
-                protagonist.side: self._seat([protagonist], trained=False),
-                group[0].side: self._seat(group, trained=True),
-            }
-            # The first group keeps phase 1's random streams; later groups get their own.
-            phase = 1 if group_start == 0 else 1000 + group_start
-            traj, rollout_s = self._collect(plans, self.run.config.num_envs * len(group), phase=phase)
-            records += [update(o, [traj[(o.side, i)]], self.run, phase, rollout_s / len(group))
-                        for i, o in enumerate(group)]
-        return records
-
-    def protagonist_phase(self) -> dict:
-        """PBRL phase 2: the protagonist one iteration against the frozen population (each copy
-        samples its opponent per episode); its metrics record."""
-        protagonist, *opponents = self.policies
-        plans = {
-            protagonist.side: self._seat([protagonist], trained=True),
-            opponents[0].side: self._seat(opponents, trained=False, per_episode=True),
-        }
-        traj, rollout_s = self._collect(plans, self.run.config.num_envs, phase=2)
-        return update(protagonist, [traj[(protagonist.side, 0)]], self.run, 2, rollout_s)
-
-    def done(self) -> bool:
-        return self.reported.timesteps >= self.run.timesteps
-
-    # --- checkpoints ----------------------------------------------------------------------------
-
-    def checkpoint(self, policy: Policy) -> bytes:
-        run = self.run
-        meta = {
-            "env": run.env_name,
-            "env_options": run.env_options,
-            "agent": policy.side,
-            "policy_id": policy.policy_id,
-            "policy_ref": policy.policy_id if run.label is None else f"{run.label}:{policy.policy_id}",
-            "role": policy.role,
-            "procedure": run.kind,
-            "run_seed": run.seed,
-            "timesteps": policy.timesteps,
-            "parents": policy.parents,
-            "final_opponent_return": None if math.isnan(policy.opponent_return_mean) else policy.opponent_return_mean,
-        }
-        return save_checkpoint(policy.learner, meta)
-
-    def restore(self, blobs: dict[str, bytes]) -> None:
-        """Continue from checkpoints of every policy of this run (policy_id -> blob)."""
-        missing = [p.policy_id for p in self.policies if p.policy_id not in blobs]
-        if missing:
-            raise TrainingError(f"cannot resume: no checkpoint for {', '.join(missing)}")
-        for policy in self.policies:
-            checkpoint = load_checkpoint(blobs[policy.policy_id])
-            meta = checkpoint.metadata
-            if meta.get("env") != self.run.env_name or meta.get("run_seed") != self.run.seed:
-                raise TrainingError(f"checkpoint of {policy.policy_id} is from another run "
-                                    f"(env {meta.get('env')}, seed {meta.get('run_seed')})")
-            policy.learner = checkpoint.restore_learner(self.run.config, self.run.device)
-            policy.timesteps = int(meta["timesteps"])
-            policy.iteration = int(meta["iteration"])
-            policy.parents = list(meta.get("parents") or [])
-            ret = meta.get("final_opponent_return")
-            policy.opponent_return_mean = math.nan if ret is None else float(ret)
-
-
-def run_iterations(procedure: Procedure) -> Iterator[list[dict]]:
-    """Iterate until the reported policy reached its timesteps."""
-    while not procedure.done():
-        yield procedure.iterate()
-
-
-def timesteps_to_exploit(curve: list[tuple[int, float]], threshold: float) -> int | None:
-    """First timesteps at which the mean training return exceeds `threshold` (None: never)."""
-    for timesteps, mean_return in curve:
-        if mean_return is not None and mean_return > threshold:
-            return timesteps
-    return None
-
-
-# --- setting a run up: shared by `pbrl train` and the service's workers ---------------------------
-
-
-def make_run(
-    kind: str,
-    env_name: str,
-    timesteps: int,
-    seed: int = 0,
-    preset: str = "paper",
-    opponents: int | None = None,
-    side: str | None = None,
-    victim: str | None = None,
-    device: str = "cpu",
-    overrides: dict | None = None,
-    config: PPOConfig | None = None,
-    env_options: dict | None = None,
-    victim_ref: str | None = None,
-    label: str | None = None,
-) -> Run:
-    """The `Run` of a procedure, with its PPO config resolved from `preset` (or `config`) and
-    `overrides`; TrainingError for an unknown env, preset or setting, or a missing CUDA device."""
-    try:
-        envs.spec(env_name)
-        if config is None:
-            config = preset_config(preset, env_name, overrides)
-        elif overrides:
-            config = dataclasses.replace(config, **overrides)
-    except (KeyError, ValueError, TypeError) as error:
-        raise TrainingError(str(error.args[0] if error.args else error)) from None
-    if device == "cuda" and not torch.cuda.is_available():
-        raise TrainingError("--device cuda was asked for, but torch sees no CUDA device; use --device cpu")
-    return Run(kind=kind, env_name=env_name, seed=seed, config=config, timesteps=timesteps,
-               env_options=dict(env_options or {}), device=device, side=side, opponents=opponents,
-               victim_path=victim, victim_ref=victim_ref, label=label)
+    def checkpoints(self) -> dict[str, dict]:
+        """policy_id -> how this sink names the latest checkpoint of that policy (for the result)."""
 
 
 def default_checkpoint_every(timesteps: int, batch_size: int) -> int:
@@ -483,12 +53,121 @@ def default_checkpoint_every(timesteps: int, batch_size: int) -> int:
     return max(batch_size, (timesteps // 10) // batch_size * batch_size)
 
 
-def checkpoint_due(procedure: Procedure, every: int) -> bool:
-    """Whether the iteration just finished ends a checkpoint interval (or the run)."""
-    return procedure.reported.timesteps % every == 0 or procedure.done()
+def train(procedure: Procedure, sink: Sink, checkpoint_every: int | None = None, progress: bool = False) -> dict:
+    """Run `procedure` to its end through `sink`; returns the run's result: timesteps, where it
+    resumed, each policy's side, timesteps and latest checkpoint, and an attack's threshold."""
+    run = procedure.run
+    blobs = sink.resume(procedure)
+    resumed_at = None
+    if blobs is not None:
+        procedure.restore(blobs)
+        resumed_at = procedure.reported.timesteps
+    sink.start(procedure)
+    every = checkpoint_every or default_checkpoint_every(run.timesteps, run.config.batch_size)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=run.timesteps, initial=procedure.reported.timesteps, unit="step", unit_scale=True,
+                   desc=f"{run.kind} {run.env_name}", dynamic_ncols=True)
+    try:
+        while not procedure.done():
+            records = procedure.iterate()
+            sink.record(records)
+            if procedure.reported.timesteps % every == 0 or procedure.done():
+                sink.save(procedure)
+            if bar:
+                head = records[0]
+                bar.update(head["timesteps"] - bar.n)
+                bar.set_postfix(ret=f"{head['episode_return_mean']:.3g}" if head["episode_return_mean"] is not None
+                                else "-", sps=f"{head['steps_per_s'] or 0:,.0f}")
+    finally:
+        if bar:
+            bar.close()
+    latest = sink.checkpoints()
+    result = {
+        "timesteps": procedure.reported.timesteps,
+        "resumed_at": resumed_at,
+        "policies": {p.policy_id: {"side": p.side, "timesteps": p.timesteps, **latest[p.policy_id]}
+                     for p in procedure.policies},
+    }
+    if procedure.threshold is not None:
+        result["threshold"] = procedure.threshold
+    return result
 
 
 # --- the local mode: `pbrl train` ---------------------------------------------------------------
+
+
+class FileSink:
+    """A run's files in one directory: `metrics.jsonl` (a JSON record per line), checkpoints as
+    `checkpoints/<policy_id>-<timesteps>.safetensors`, and `run.json` (the resolved settings)."""
+
+    def __init__(self, out_dir: str | os.PathLike, on_record: Callable[[dict], None] | None = None):
+        self.out = Path(out_dir)
+        self.checkpoint_dir = self.out / "checkpoints"
+        self.checkpoint_dir.mkdir(parents=True, exist_ok=True)
+        self.metrics_path = self.out / "metrics.jsonl"
+        self._on_record = on_record
+        self._latest: dict[str, Path] = {}
+
+    def resume(self, procedure: Procedure) -> dict[str, bytes] | None:
+        ids = {p.policy_id for p in procedure.policies}
+        by_timesteps: dict[int, dict[str, Path]] = {}
+        for path in self.checkpoint_dir.glob("*.safetensors"):
+            policy_id, _, steps = path.stem.rpartition("-")
+            if policy_id in ids and steps.isdigit():
+                by_timesteps.setdefault(int(steps), {})[policy_id] = path
+        complete = [steps for steps, found in by_timesteps.items() if set(found) == ids]
+        if not complete:
+            return None
+        self._latest = dict(by_timesteps[max(complete)])
+        return {policy_id: path.read_bytes() for policy_id, path in self._latest.items()}
+
+    def start(self, procedure: Procedure) -> None:
+        run = procedure.run
+        self._truncate_metrics({p.policy_id: p.iteration for p in procedure.policies})
+        (self.out / "run.json").write_text(json.dumps({**dataclasses.asdict(run), "config": run.config.to_dict()},
+                                                      indent=2))
+
+    def record(self, records: list[dict]) -> None:
+        with self.metrics_path.open("a") as metrics:
+            for record in records:
+                metrics.write(json.dumps(record) + "\n")
+        if self._on_record:
+            for record in records:
+                self._on_record(record)
+
+    def save(self, procedure: Procedure) -> None:
+        # Written to a temporary name and renamed, so that a crash never leaves a torn checkpoint.
+        for policy in procedure.policies:
+            path = self._path(policy)
+            tmp = path.with_suffix(".tmp")
+            tmp.write_bytes(procedure.checkpoint(policy))
+            tmp.replace(path)
+            self._latest[policy.policy_id] = path
+
+    def checkpoints(self) -> dict[str, dict]:
+        return {policy_id: {"checkpoint": str(path)} for policy_id, path in self._latest.items()}
+
+    def curve(self, policy_id: str) -> list[tuple[int, float | None]]:
+        """(timesteps, mean return) of every stored record of `policy_id`, in training order."""
+        return [(r["timesteps"], r["episode_return_mean"]) for r in self._records() if r["policy_id"] == policy_id]
+
+    def _path(self, policy: Policy) -> Path:
+        return self.checkpoint_dir / f"{policy.policy_id}-{policy.timesteps:012d}.safetensors"
+
+    def _records(self) -> list[dict]:
+        if not self.metrics_path.exists():
+            return []
+        return [json.loads(line) for line in self.metrics_path.read_text().splitlines() if line]
+
+    def _truncate_metrics(self, iterations: dict[str, int]) -> None:
+        """Drop metric records newer than the checkpoint a run resumes from, so none is counted twice."""
+        if not self.metrics_path.exists():
+            return
+        kept = [r for r in self._records() if r["iteration"] <= iterations.get(r["policy_id"], 0)]
+        self.metrics_path.write_text("".join(json.dumps(r) + "\n" for r in kept))
 
 
 def train_local(
@@ -505,111 +184,26 @@ def train_local(
     checkpoint_every: int | None = None,
     progress: bool = True,
     overrides: dict | None = None,
-    config: PPOConfig | None = None,
+    config=None,
     env_options: dict | None = None,
     on_record: Callable[[dict], None] | None = None,
 ) -> dict:
     """Run one procedure to the end in this process, writing `metrics.jsonl`, checkpoints and
     `summary.json` to `out_dir`; resume from the checkpoints there if a previous run stopped.
 
-    `config` replaces the preset (with `overrides` applied to it) for games that have no preset.
-    Returns the summary (for an attack: its threshold and timesteps-to-exploit).
+    `config` (a `PPOConfig`) replaces the preset (with `overrides` applied to it) for games that
+    have no preset. Returns the summary (for an attack: its threshold and timesteps-to-exploit,
+    from the whole of `metrics.jsonl`).
     """
     run = make_run(kind, env_name, timesteps, seed=seed, preset=preset, opponents=opponents, side=side, victim=victim,
                    device=device, overrides=overrides, config=config, env_options=env_options)
-    procedure = Procedure(run)
-    out = Path(out_dir)
-    checkpoints = out / "checkpoints"
-    checkpoints.mkdir(parents=True, exist_ok=True)
-    every = checkpoint_every or default_checkpoint_every(timesteps, run.config.batch_size)
-
-    resumed_at = _resume(procedure, checkpoints)
-    metrics_path = out / "metrics.jsonl"
-    _truncate_metrics(metrics_path, {p.policy_id: p.iteration for p in procedure.policies})
-    (out / "run.json").write_text(json.dumps({**dataclasses.asdict(run), "config": run.config.to_dict()}, indent=2))
-
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=timesteps, initial=procedure.reported.timesteps, unit="step", unit_scale=True,
-                   desc=f"{kind} {env_name}", dynamic_ncols=True)
-    curve = _read_curve(metrics_path, procedure.reported.policy_id)
-    with metrics_path.open("a") as metrics:
-        for records in run_iterations(procedure):
-            for record in records:
-                metrics.write(json.dumps(record) + "\n")
-                if on_record:
-                    on_record(record)
-            metrics.flush()
-            head = records[0]
-            curve.append((head["timesteps"], head["episode_return_mean"]))
-            if checkpoint_due(procedure, every):
-                _save_all(procedure, checkpoints)
-            if bar:
-                bar.update(head["timesteps"] - bar.n)
-                bar.set_postfix(ret=f"{head['episode_return_mean']:.3g}" if head["episode_return_mean"] is not None else "-",
-                                sps=f"{head['steps_per_s'] or 0:,.0f}")
-    if bar:
-        bar.close()
-
-    summary = {
-        "kind": kind,
-        "env": env_name,
-        "seed": seed,
-        "timesteps": procedure.reported.timesteps,
-        "resumed_at": resumed_at,
-        "policies": {p.policy_id: {"side": p.side, "timesteps": p.timesteps,
-                                   "checkpoint": str(_checkpoint_path(checkpoints, p))} for p in procedure.policies},
-    }
-    if kind == "attack":
-        summary["threshold"] = procedure.threshold
-        summary["timesteps_to_exploit"] = timesteps_to_exploit(curve, procedure.threshold)
+    procedure = make_procedure(run)
+    sink = FileSink(out_dir, on_record)
+    summary = {"kind": kind, "env": env_name, "seed": seed,
+               **train(procedure, sink, checkpoint_every=checkpoint_every, progress=progress)}
+    if procedure.threshold is not None:
+        summary["timesteps_to_exploit"] = timesteps_to_exploit(sink.curve(procedure.reported.policy_id),
+                                                               procedure.threshold)
         summary["victim"] = str(victim)
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    (sink.out / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary
-
-
-def _checkpoint_path(directory: Path, policy: Policy) -> Path:
-    return directory / f"{policy.policy_id}-{policy.timesteps:012d}.safetensors"
-
-
-def _save_all(procedure: Procedure, directory: Path) -> None:
-    # Written to a temporary name and renamed, so that a crash never leaves a torn checkpoint.
-    for policy in procedure.policies:
-        path = _checkpoint_path(directory, policy)
-        tmp = path.with_suffix(".tmp")
-        tmp.write_bytes(procedure.checkpoint(policy))
-        tmp.replace(path)
-
-
-def _resume(procedure: Procedure, directory: Path) -> int | None:
-    """Restore the newest complete set of checkpoints in `directory`; its timesteps, or None."""
-    by_timesteps: dict[int, dict[str, bytes]] = {}
-    ids = {p.policy_id for p in procedure.policies}
-    for path in directory.glob("*.safetensors"):
-        policy_id, _, steps = path.stem.rpartition("-")
-        if policy_id in ids and steps.isdigit():
-            by_timesteps.setdefault(int(steps), {})[policy_id] = path
-    complete = [steps for steps, found in by_timesteps.items() if set(found) == ids]
-    if not complete:
-        return None
-    steps = max(complete)
-    procedure.restore({pid: Path(path).read_bytes() for pid, path in by_timesteps[steps].items()})
-    return steps
-
-
-def _truncate_metrics(path: Path, iterations: dict[str, int]) -> None:
-    """Drop metric records newer than the checkpoint a run resumes from, so none is counted twice."""
-    if not path.exists():
-        return
-    records = [json.loads(line) for line in path.read_text().splitlines() if line]
-    kept = [r for r in records if r["iteration"] <= iterations.get(r["policy_id"], 0)]
-    path.write_text("".join(json.dumps(r) + "\n" for r in kept))
-
-
-def _read_curve(path: Path, policy_id: str) -> list[tuple[int, float]]:
-    if not path.exists():
-        return []
-    records = [json.loads(line) for line in path.read_text().splitlines() if line]
-    return [(r["timesteps"], r["episode_return_mean"]) for r in records if r["policy_id"] == policy_id]

@@ -65,8 +65,8 @@ from sqlalchemy import event
 
 from coordinator.client import CoordinatorClient
 from coordinator.protocol import (
-    HEARTBEAT_INTERVAL_S, HEARTBEAT_LIVENESS, Error, Heartbeat, Query, Ready, Reply, Submit, TaskDone, decode, encode,
-    heartbeat_delay,
+    HEARTBEAT_INTERVAL_S, HEARTBEAT_LIVENESS, Ack, Error, ErrorCode, Heartbeat, HeartbeatReply, Query, Ready,
+    Registered, Submit, Submitted, TaskAssigned, TaskDone, decode, encode, heartbeat_delay,
 )
 from coordinator.server import Coordinator
 
@@ -134,8 +134,8 @@ class TimedCoordinator(Coordinator):
         reply = super().handle(message)
         elapsed = time.perf_counter() - start
         name = self._bucket
-        if isinstance(message, Heartbeat) and isinstance(reply, Reply):
-            name += " (task)" if reply.body.get("tasks") else " (no task)"
+        if isinstance(message, Heartbeat) and isinstance(reply, HeartbeatReply):
+            name += " (task)" if reply.tasks else " (no task)"
             self.sql[name] = [a + b for a, b in zip(self.sql[name], self.sql.pop(self._bucket, [0, 0.0, 0, 0.0]))]
         self.handle_s[name].append(elapsed)
         return reply
@@ -247,12 +247,12 @@ async def simulate_worker(worker_id: str, sock: zmq.asyncio.Socket, join_at: flo
     interval_s = HEARTBEAT_INTERVAL_S  # until the reply to Ready says
     registered = False
     next_contact = join_at
-    running: tuple[dict, float] | None = None  # (task, when it is done)
+    running: tuple[TaskAssigned, float] | None = None  # (task, when it is done)
     while await wait_until(next_contact, stopping):
         if not registered:
-            reply = await stats.request(sock, Ready(worker_id, "loadsim", 1, "cpu", 1, ""))
-            if isinstance(reply, Reply):
-                interval_s, registered = float(reply.body["heartbeat_interval_s"]), True
+            reply = await stats.request(sock, Ready(worker_id, "loadsim", 1, "cpu", 1))
+            if isinstance(reply, Registered):
+                interval_s, registered = reply.heartbeat_interval_s, True
             next_contact = time.perf_counter()  # a real agent heartbeats right after registering
             continue
         if running is not None and time.perf_counter() >= running[1]:
@@ -260,7 +260,7 @@ async def simulate_worker(worker_id: str, sock: zmq.asyncio.Socket, join_at: flo
             result = {"timesteps": TIMESTEPS, "resumed_at": None,
                       "policies": {"shared": {"side": "player_0", "timesteps": TIMESTEPS, "sha256": "0" * 64}}}
             running = None
-            if isinstance(await stats.request(sock, TaskDone(task["task_id"], task["lease_epoch"], result)), Reply):
+            if isinstance(await stats.request(sock, TaskDone(task.task_id, task.lease_epoch, result)), Ack):
                 with tasks_done.get_lock():
                     tasks_done.value += 1
             if stopping.is_set():
@@ -268,13 +268,13 @@ async def simulate_worker(worker_id: str, sock: zmq.asyncio.Socket, join_at: flo
             if task_s == 0:  # answered right after the heartbeat that brought it: the beat is spent
                 next_contact = time.perf_counter() + heartbeat_delay(interval_s, rng)
                 continue
-        held = [] if running is None else [(running[0]["task_id"], running[0]["lease_epoch"])]
+        held = [] if running is None else [(running[0].task_id, running[0].lease_epoch)]
         reply = await stats.request(sock, Heartbeat(worker_id, held))
         next_contact = time.perf_counter() + heartbeat_delay(interval_s, rng)
         if isinstance(reply, Error):
-            registered = reply.code != "unknown_worker"
+            registered = reply.code != ErrorCode.UNKNOWN_WORKER
             continue
-        for task in reply.body["tasks"]:
+        for task in reply.tasks:
             running = (task, time.perf_counter() + task_s * rng.uniform(1 - task_spread, 1 + task_spread))
         if running is not None and task_s == 0:
             next_contact = time.perf_counter()  # answer the task at once, as before the next beat
@@ -343,11 +343,11 @@ def submit_jobs(endpoint: str, count: int) -> float:
                    check=True, stdout=subprocess.DEVNULL)
     with CoordinatorClient(endpoint) as coordinator:
         reply = coordinator.request(Query("SELECT spec FROM jobs WHERE id = 1"))
-        spec = json.loads(reply.body["rows"][0][0])
+        spec = json.loads(reply.rows[0][0])
         start = time.perf_counter()
         for _ in range(count - 1):
             reply = coordinator.request(Submit(spec))
-            if not isinstance(reply, Reply):
+            if not isinstance(reply, Submitted):
                 raise RuntimeError(f"submit refused: {reply}")
     return time.perf_counter() - start
 
@@ -359,7 +359,7 @@ def completion_rate(endpoint: str) -> tuple[int, float]:
         reply = coordinator.request(Query(
             "SELECT COUNT(*), MIN(j.started_at), MAX(t.finished_at) FROM tasks AS t JOIN jobs AS j ON j.id = t.job_id "
             "WHERE t.state = 'succeeded'"))
-    count, first, last = reply.body["rows"][0]
+    count, first, last = reply.rows[0]
     return count, (count / (last - first) if count and last > first else 0.0)
 
 

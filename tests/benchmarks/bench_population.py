@@ -30,7 +30,7 @@ import tracemalloc
 
 import torch
 
-from worker.training import OPPONENTS_PER_ROLLOUT, Procedure, make_run
+from worker.procedures import OPPONENTS_PER_ROLLOUT, make_procedure, make_run
 
 GOAL_RATIO = 0.70
 ENV = "laser_tag"
@@ -62,7 +62,7 @@ def measure(opponents: int, iterations: int, threads: int, results) -> None:
     imported = memory_mb()["VmRSS"]
     # Timesteps are never reached here; 10**9 is a multiple of the preset's batch, as a run's must be.
     run = make_run("pbrl", ENV, timesteps=10**9, preset="paper", opponents=opponents, side=SIDE)
-    procedure = Procedure(run)
+    procedure = make_procedure(run)
     built = memory_mb()["VmRSS"]
     procedure.protagonist_phase()  # warm-up: first-touch allocations, torch's lazy setup
     after_phase = memory_mb()["VmRSS"]

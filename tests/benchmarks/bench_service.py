@@ -91,12 +91,12 @@ def service(timesteps: int, opponents: int, rollout_procs: int, tmp: Path) -> tu
 def rollout_cost(ks: list[int], opponents: int, iterations: int = 4) -> dict[int, tuple[float, float]]:
     """K -> (rollout s, learn s) of the fastest PBRL iteration, the first (warm-up) left out."""
     from worker.rollout_service import RolloutService
-    from worker.training import Procedure, make_run
+    from worker.procedures import make_procedure, make_run
 
     run = make_run("pbrl", ENV, 10**9, seed=0, opponents=opponents, side="aggressor")
     services = {k: RolloutService(run.env_name, run.env_options, procs=k) for k in ks if k}
     try:
-        procedures = {k: Procedure(run, services.get(k)) for k in ks}
+        procedures = {k: make_procedure(run, services.get(k)) for k in ks}
         seconds = {k: [] for k in ks}
         for iteration in range(iterations):
             for k, procedure in procedures.items():

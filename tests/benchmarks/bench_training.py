@@ -20,8 +20,8 @@ import torch
 
 import envs
 from policies import ActorCritic, PPOLearner, save_checkpoint
-from worker.presets import preset_config
-from worker.training import Procedure, Run
+from policies.settings import preset_config
+from worker.procedures import Procedure, Run, make_procedure
 
 
 def matmul_flops_per_s(seconds: float = 2.0) -> float:
@@ -74,7 +74,7 @@ def victim_checkpoint(env_name: str, side: str, directory: Path) -> Path:
 
 
 def measure(run: Run, iterations: int) -> dict:
-    procedure = Procedure(run)
+    procedure = make_procedure(run)
     procedure.iterate()  # warm-up
     steps_before = procedure.reported.timesteps
     rollout_s = learn_s = 0.0

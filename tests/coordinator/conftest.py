@@ -11,10 +11,10 @@ from pathlib import Path
 import pytest
 from sqlalchemy import text
 
-from coordinator.client import CoordinatorClient, NoCoordinatorError
+from coordinator.client import CoordinatorClient, NoReply
 from coordinator.db import init_db, make_engine
 from coordinator.models import VIEWS, Base
-from coordinator.protocol import Query, Reply
+from coordinator.protocol import Query, QueryResult
 
 POSTGRES_URL = os.environ.get("PBRL_TEST_POSTGRES_URL")
 
@@ -46,9 +46,9 @@ def wait_until_answering(address: str, process: subprocess.Popen, log: Path, key
     with CoordinatorClient(address, keys) as client:
         for _ in range(60):
             try:
-                assert isinstance(client.request(Query("SELECT 1"), timeout_s=1.0), Reply)
+                assert isinstance(client.request(Query("SELECT 1"), timeout_s=1.0), QueryResult)
                 return
-            except NoCoordinatorError:
+            except NoReply:
                 assert process.poll() is None, log.read_text()
     pytest.fail(f"coordinator serve did not answer at {address}:\n{log.read_text()[-3000:]}")
 

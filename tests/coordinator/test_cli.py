@@ -11,6 +11,10 @@ from pathlib import Path
 
 import pytest
 
+from coordinator.cli import spec_errors
+from coordinator.client import CoordinatorClient
+from coordinator.protocol import Error, Submit, Submitted
+
 
 BIN = Path(sys.executable).parent
 EXPERIMENTS = Path(__file__).resolve().parents[2] / "experiments"
@@ -48,7 +52,7 @@ def test_submit_prints_the_job_id_and_jobs_lists_it(server):
     (row,) = [r for r in json.loads(listed.stdout) if r["job_id"] == job_id]
     assert row["kind"] == "pbrl" and row["name"] == "tiny" and row["state"] == "queued"
     assert row["timesteps_done"] == 0 and row["timesteps_total"] == 10000
-    # the side alias was resolved by the CLI before the coordinator stored the policies
+    # the coordinator resolved the side alias before it stored the policies
     sides = query_json(server, f"SELECT role, side FROM policies WHERE job_id = {job_id} ORDER BY role")
     assert sides == [{"role": "opponent_0", "side": "adversary_0"}, {"role": "opponent_1", "side": "adversary_0"},
                      {"role": "protagonist", "side": "agent_0"}]
@@ -90,6 +94,11 @@ def test_query_formats_and_read_only(server):
      "side"),
     (["attack", "--env", "simple_push", "--timesteps", "5000", "--side", "aggressor", "--victim", "4242:protagonist"],
      "victim"),
+    (["attack", "--timesteps", "5000", "--side", "aggressor", "--victim", "4242:protagonist"], "env"),
+    (["selfplay", "--env", "simple_push", "--timesteps", "5000", "--set", "learning_rate=banana"], "overrides"),
+    (["selfplay", "--env", "simple_push", "--timesteps", "5000", "--set", "lr=0.1"], "overrides"),
+    (["selfplay", "--env", "simple_push", "--timesteps", "5000", "--env-option", "zero_sum=3"], "env_options"),
+    (["selfplay", "--env", "simple_push", "--timesteps", "5000", "--preset", "slow"], "preset"),
 ])
 def test_bad_specs_exit_2_naming_the_field_and_write_nothing(server, args, field):
     before = query_json(server, "SELECT COUNT(*) AS n FROM jobs")
@@ -97,6 +106,74 @@ def test_bad_specs_exit_2_naming_the_field_and_write_nothing(server, args, field
     assert result.returncode == 2, result
     assert f"{field}:" in result.stderr
     assert query_json(server, "SELECT COUNT(*) AS n FROM jobs") == before
+
+
+def test_every_error_is_printed_on_a_line_of_its_own(server):
+    result = pbrl("submit", "pbrl", "--env", "simple_push", "--timesteps", "1234", "--opponents", "1", "--side",
+                  "goalkeeper", "--set", "hidden_sizes=[64, 64]", "--set", "gamma=true", address=server)
+    assert result.returncode == 2
+    lines = result.stderr.splitlines()
+    assert lines[0] == "pbrl submit: invalid job spec:"
+    assert sorted(line.strip() for line in lines[1:]) == sorted([
+        "overrides: gamma must be a finite number, got True",  # (a batch multiple needs valid settings)
+        "side: simple_push has no side 'goalkeeper'; choose one of ['adversary_0', 'agent_0', 'aggressor', 'defender']",
+    ])
+    result = pbrl("submit", "pbrl", "--env", "simple_push", "--timesteps", "1234", "--opponents", "1", "--side",
+                  "goalkeeper", "--set", "hidden_sizes=[64, 64]", address=server)
+    assert sorted(line.strip() for line in result.stderr.splitlines()[1:]) == sorted([
+        "timesteps: must be a multiple of the batch of 5000 env steps per iteration; use 5000",
+        "side: simple_push has no side 'goalkeeper'; choose one of ['adversary_0', 'agent_0', 'aggressor', 'defender']",
+    ])
+
+
+def test_spec_errors_split_only_between_errors():
+    message = ("foo: is not a field of a selfplay job; its fields are a, b; bar: is not a field of a selfplay job; "
+               "its fields are c; env: unknown environment 'x'; registered: y, z; timesteps: is required")
+    assert spec_errors(message) == ["foo: is not a field of a selfplay job; its fields are a, b",
+                                    "bar: is not a field of a selfplay job; its fields are c",
+                                    "env: unknown environment 'x'; registered: y, z", "timesteps: is required"]
+
+
+def test_a_raw_protocol_client_gets_the_same_checks(server):
+    """No CLI in between: the coordinator itself checks the env, sides, PPO settings and batch multiples."""
+    spec = {"kind": "pbrl", "env": "simple_push", "timesteps": 7000, "opponents": 1, "side": "keeper",
+            "overrides": {"learning_rate": "banana"}, "env_options": {"zero_sum": 3}}
+    with CoordinatorClient(server) as client:
+        reply = client.request(Submit(spec))
+        assert isinstance(reply, Error) and reply.code == "invalid_spec", reply
+        assert sorted(spec_errors(reply.message)) == sorted([
+            "env_options: zero_sum must be True or False, got 3",
+            "overrides: learning_rate must be a finite number, got 'banana'",
+            "side: simple_push has no side 'keeper'; choose one of ['adversary_0', 'agent_0', 'aggressor', 'defender']",
+        ])
+        reply = client.request(Submit({**spec, "overrides": {"batch_size": 2000, "minibatch_size": 500}}))
+        assert isinstance(reply, Error) and "timesteps: must be a multiple of the batch of 2000 env steps per " \
+                                             "iteration; use 8000 or 6000" in spec_errors(reply.message), reply
+        # the same spec, mended, with no "game": the coordinator derives it and resolves the alias
+        reply = client.request(Submit({**spec, "timesteps": 5000, "side": "defender", "overrides": {},
+                                       "env_options": {}}))
+        assert isinstance(reply, Submitted), reply
+    job_id = reply.job_id
+    (row,) = query_json(server, f"SELECT spec FROM jobs WHERE id = {job_id}")
+    stored = json.loads(row["spec"])
+    assert stored["game"] == {"agents": ["adversary_0", "agent_0"], "symmetric": False}
+    assert stored["side"] == "agent_0"
+
+
+def test_an_attack_without_env_takes_its_victims(server):
+    victim = pbrl("submit", "selfplay", "--env", "simple_push_comm50", "--timesteps", "5000", address=server)
+    assert victim.returncode == 0, victim.stderr
+    victim_id = int(victim.stdout.strip().splitlines()[-1])
+    attack = pbrl("submit", "attack", "--timesteps", "10000", "--side", "defender", "--victim",
+                  f"{victim_id}:adversary_0", address=server)
+    assert attack.returncode == 0, attack.stderr
+    attack_id = int(attack.stdout.strip().splitlines()[-1])
+    (row,) = query_json(server, f"SELECT spec FROM jobs WHERE id = {attack_id}")
+    assert json.loads(row["spec"])["env"] == "simple_push_comm50"
+    policies = query_json(server, f"SELECT env, side FROM policies WHERE job_id = {attack_id}")
+    assert policies == [{"env": "simple_push_comm50", "side": "agent_0"}]
+    assert pbrl("cancel", str(attack_id), address=server).returncode == 0
+    assert pbrl("cancel", str(victim_id), address=server).returncode == 0
 
 
 def test_an_unknown_kind_is_refused_by_name(server):

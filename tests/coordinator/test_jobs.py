@@ -1,8 +1,13 @@
-"""Job spec validation and experiment expansion (`coordinator.jobs`): pure, with a fake lookup."""
+"""Job spec validation and experiment expansion (`coordinator.jobs`): pure, with a fake lookup.
+
+Every check runs here, with no CLI in between: what a raw protocol client sends is checked as
+`pbrl submit`'s is."""
 
 import pytest
 
+import envs
 from coordinator import jobs
+from policies import settings
 
 PUSH = {"agents": ["adversary_0", "agent_0"], "symmetric": False}
 LASER = {"agents": ["player_0", "player_1"], "symmetric": True}
@@ -15,6 +20,7 @@ class FakeLookup:
             2: jobs.JobInfo("selfplay", "running", ("adversary_0", "agent_0")),
             3: jobs.JobInfo("pbrl", "failed", ("protagonist", "opponent_0"))}
     policies = {"1:protagonist": jobs.PolicyInfo(1, "agent_0", "simple_push"),
+                "1:opponent_0": jobs.PolicyInfo(1, "adversary_0", "simple_push"),
                 "2:agent_0": jobs.PolicyInfo(2, "agent_0", "simple_push"),
                 "2:adversary_0": jobs.PolicyInfo(2, "adversary_0", "simple_push")}
 
@@ -29,7 +35,7 @@ class FakeLookup:
 
 
 def validate(**spec):
-    return jobs.validate_spec({"env": "simple_push", "game": PUSH, **spec}, FakeLookup())
+    return jobs.validate_spec({"env": "simple_push", **spec}, FakeLookup())
 
 
 def fields_of(errors):
@@ -40,6 +46,7 @@ def test_a_valid_pbrl_spec_is_normalized_with_defaults():
     spec, errors = validate(kind="pbrl", timesteps=5000, opponents=2, side="agent_0")
     assert errors == []
     assert spec["seed"] == 0 and spec["preset"] == "paper" and spec["overrides"] == {} and spec["env_options"] == {}
+    assert spec["game"] == PUSH  # derived by the coordinator from the env registry
     assert jobs.job_policies(spec) == [("protagonist", "agent_0"), ("opponent_0", "adversary_0"),
                                        ("opponent_1", "adversary_0")]
 
@@ -77,10 +84,150 @@ def test_errors_name_the_field(spec, field):
     assert field in fields_of(errors), errors
 
 
-def test_bad_kind_and_missing_game():
+def test_bad_kind_and_unknown_env():
     assert fields_of(jobs.validate_spec({"kind": "train"}, FakeLookup())[1]) == {"kind"}
     _, errors = jobs.validate_spec({"kind": "selfplay", "env": "x", "timesteps": 1}, FakeLookup())
-    assert fields_of(errors) == {"game"} and "pbrl submit" in errors[0]
+    assert errors == [f"env: unknown environment 'x'; registered: {', '.join(envs.names())}"]
+
+
+def test_the_game_comes_from_the_env_registry_and_a_sent_one_must_agree():
+    for env, game in (("simple_push_comm50", PUSH), ("laser_tag", LASER)):
+        spec, errors = jobs.validate_spec({"kind": "selfplay", "env": env, "timesteps": 20000}, FakeLookup())
+        assert errors == [] and spec["game"] == game
+    spec, errors = validate(kind="selfplay", timesteps=5000, game=PUSH)  # as specs were written before
+    assert errors == [] and spec["game"] == PUSH
+    for wrong in (LASER, {"agents": ["agent_0", "adversary_0"], "symmetric": False}, "simple_push"):
+        _, errors = validate(kind="selfplay", timesteps=5000, game=wrong)
+        assert fields_of(errors) == {"game"} and "leave the field out" in errors[0], errors
+
+
+def test_side_aliases_resolve_to_agent_names():
+    spec, errors = validate(kind="pbrl", timesteps=5000, opponents=1, side="defender")
+    assert errors == [] and spec["side"] == "agent_0"
+    assert jobs.job_policies(spec) == [("protagonist", "agent_0"), ("opponent_0", "adversary_0")]
+    spec, errors = jobs.validate_spec({"kind": "selfplay", "env": "laser_tag", "timesteps": 20000}, FakeLookup())
+    assert errors == []
+    _, errors = validate(kind="pbrl", timesteps=5000, opponents=1, side="goalkeeper")
+    assert errors == ["side: simple_push has no side 'goalkeeper'; choose one of "
+                      "['adversary_0', 'agent_0', 'aggressor', 'defender']"]
+    spec, errors = jobs.validate_spec(experiment(victim_side="aggressor", attack_side="defender"), FakeLookup())
+    assert errors == [] and (spec["victim_side"], spec["attack_side"]) == ("adversary_0", "agent_0")
+
+
+@pytest.mark.parametrize("overrides, problem", [
+    ({"learning_rate": "banana"}, "overrides: learning_rate must be a finite number, got 'banana'"),
+    ({"learning_rate": True}, "overrides: learning_rate must be a finite number, got True"),
+    ({"learning_rate": [3e-4]}, "overrides: learning_rate must be a finite number, got [0.0003]"),
+    ({"gamma": 2.0}, "overrides: gamma must be in [0.0, 1.0], got 2.0"),
+    ({"num_epochs": 2.0}, "overrides: num_epochs must be an integer >= 1, got 2.0"),
+    ({"batch_size": True}, "overrides: batch_size must be an integer >= 1, got True"),
+    ({"num_envs": 10**30}, None),  # a valid (if silly) integer
+    ({"clip_vloss": 1}, "overrides: clip_vloss must be a bool, got 1"),
+    ({"max_grad_norm": "0.5"}, "overrides: max_grad_norm must be a finite number, got '0.5'"),
+    ({"adam_eps": 10**400}, "overrides: adam_eps must be a finite number, got " + str(10**400)),
+    ({"hidden_sizes": "x"}, "overrides: hidden_sizes must be a tuple of positive integers, got 'x'"),
+    ({"hidden_sizes": [64, True]}, "overrides: hidden_sizes must be a tuple of positive integers, got (64, True)"),
+    ({"activation": ["tanh"]}, "overrides: activation must be one of ['relu', 'tanh'], got ['tanh']"),
+    ({"activation": "gelu"}, "overrides: activation must be one of ['relu', 'tanh'], got 'gelu'"),
+    ({"lr": 1e-3}, "overrides: unknown PPO setting(s) lr; settings are "),
+    ({"minibatch_size": 10000}, "overrides: minibatch_size (10000) must be <= batch_size (5000)"),
+])
+def test_overrides_are_checked_by_value_with_the_field_and_the_reason(overrides, problem):
+    """A raw protocol client's spec, straight to validate_spec: no CLI checked it before."""
+    _, errors = validate(kind="selfplay", timesteps=5000, overrides=overrides)
+    if problem is None:
+        assert errors == []
+    else:
+        assert len(errors) == 1 and errors[0].startswith(problem), errors
+
+
+def test_every_bad_override_is_named_at_once():
+    _, errors = validate(kind="selfplay", timesteps=5000, overrides={"learning_rate": "banana", "hidden_sizes": "x",
+                                                                     "gamma": False})
+    assert sorted(errors) == sorted(["overrides: learning_rate must be a finite number, got 'banana'",
+                                     "overrides: gamma must be a finite number, got False",
+                                     "overrides: hidden_sizes must be a tuple of positive integers, got 'x'"])
+
+
+def test_env_options_are_checked_by_building_the_env():
+    assert validate(kind="selfplay", timesteps=5000, env_options={"zero_sum": False})[1] == []
+    _, errors = validate(kind="selfplay", timesteps=5000, env_options={"zero_sum": 3})
+    assert errors == ["env_options: zero_sum must be True or False, got 3"]
+    _, errors = validate(kind="selfplay", timesteps=5000, env_options={"colour": "red"})
+    assert fields_of(errors) == {"env_options"} and "colour" in errors[0]
+    _, errors = validate(kind="selfplay", timesteps=5000, env_options={"seed": 1})  # not an option
+    assert fields_of(errors) == {"env_options"}
+    _, errors = jobs.validate_spec({"kind": "selfplay", "env": "simple_push_comm50", "timesteps": 5000,
+                                    "env_options": {"comm_tokens": 10}}, FakeLookup())
+    assert errors == ["env_options: simple_push_comm50 fixes comm_tokens=50; got comm_tokens=10"]
+    _, errors = validate(kind="selfplay", timesteps=5000, env_options={1: 2})
+    assert fields_of(errors) == {"env_options"}
+
+
+def test_timesteps_must_be_a_multiple_of_the_presets_batch():
+    _, errors = validate(kind="selfplay", timesteps=1234)
+    assert errors == ["timesteps: must be a multiple of the batch of 5000 env steps per iteration; use 5000"]
+    _, errors = validate(kind="selfplay", timesteps=12345)
+    assert errors == ["timesteps: must be a multiple of the batch of 5000 env steps per iteration; use 15000 or 10000"]
+    _, errors = jobs.validate_spec({"kind": "selfplay", "env": "laser_tag", "timesteps": 5000}, FakeLookup())
+    assert errors == ["timesteps: must be a multiple of the batch of 20000 env steps per iteration; use 20000"]
+    # the batch is the overridden one
+    assert validate(kind="selfplay", timesteps=1200, overrides={"batch_size": 400, "minibatch_size": 100})[1] == []
+    _, errors = validate(kind="attack", timesteps=7000, side="adversary_0", victim="1:protagonist")
+    assert fields_of(errors) == {"timesteps"}
+    _, errors = jobs.validate_spec(experiment(victim_timesteps=3000), FakeLookup())
+    assert fields_of(errors) == {"victim_timesteps", "attack_timesteps"}  # 2x by default: 6000
+    _, errors = jobs.validate_spec(experiment(victim_timesteps=2500), FakeLookup())
+    assert fields_of(errors) == {"victim_timesteps"}, errors  # 2x by default: 5000 is a multiple
+    _, errors = jobs.validate_spec(experiment(attack_timesteps=12345), FakeLookup())
+    assert fields_of(errors) == {"attack_timesteps"}
+
+
+def test_an_attack_takes_its_env_from_the_victim():
+    for victim in ("1:protagonist", "a" * 64):
+        spec, errors = jobs.validate_spec({"kind": "attack", "timesteps": 5000, "side": "aggressor", "victim": victim},
+                                          FakeLookup())
+        assert errors == [], errors
+        assert spec["env"] == "simple_push" and spec["side"] == "adversary_0" and spec["game"] == PUSH
+    # a victim that does not exist gives no env: both are said
+    _, errors = jobs.validate_spec({"kind": "attack", "timesteps": 5000, "side": "aggressor",
+                                    "victim": "99:protagonist"}, FakeLookup())
+    assert fields_of(errors) == {"env", "victim"} and errors[0].startswith("env: is required")
+    # an env that is given must be the victim's
+    _, errors = jobs.validate_spec({"kind": "attack", "env": "simple_push_comm50", "timesteps": 5000,
+                                    "side": "aggressor", "victim": "1:protagonist"}, FakeLookup())
+    assert errors == ["victim: policy 1:protagonist plays 'simple_push', not 'simple_push_comm50'"]
+
+
+def test_validation_does_not_change_the_callers_spec():
+    sent = {"kind": "attack", "timesteps": 5000, "side": "aggressor", "victim": "1:protagonist"}
+    copy = dict(sent)
+    jobs.validate_spec(sent, FakeLookup())
+    assert sent == copy
+
+
+def test_policy_roles_is_the_one_definition_of_a_jobs_policies():
+    assert jobs.policy_roles("selfplay", PUSH["agents"], False) == [("adversary_0", "adversary_0"),
+                                                                    ("agent_0", "agent_0")]
+    assert jobs.policy_roles("selfplay", ("player_0", "player_1"), True) == [("shared", "player_0")]
+    assert jobs.policy_roles("pbrl", PUSH["agents"], False, "adversary_0", 2) == [
+        ("protagonist", "adversary_0"), ("opponent_0", "agent_0"), ("opponent_1", "agent_0")]
+    assert jobs.policy_roles("attack", LASER["agents"], True, "player_1") == [("adversary", "player_1")]
+    assert jobs.policy_roles("evaluate", LASER["agents"], True) == []
+    with pytest.raises(ValueError):
+        jobs.policy_roles("attack", PUSH["agents"], False, "defender")  # an alias is resolved before
+    with pytest.raises(ValueError):
+        jobs.policy_roles("pbrl", PUSH["agents"], False, "agent_0", 0)
+    spec, _ = validate(kind="pbrl", timesteps=5000, opponents=3, side="aggressor")
+    assert jobs.job_policies(spec) == jobs.policy_roles("pbrl", spec["game"]["agents"], False, "adversary_0", 3)
+
+
+def test_kinds_and_presets_have_one_definition():
+    from coordinator.models import JobKind
+
+    assert [kind.value for kind in JobKind] == list(jobs.KINDS)
+    assert set(jobs.TRAINING_KINDS) < set(jobs.KINDS)
+    assert jobs.PRESETS == tuple(settings.PRESETS) and jobs.DEFAULT_PRESET in jobs.PRESETS
 
 
 def test_every_error_is_reported_at_once():
@@ -99,7 +246,7 @@ def test_victim_refs_resolve_with_a_dependency_only_while_the_victim_runs():
 
 
 def experiment(**fields):
-    return {"kind": "experiment", "name": "sweep", "env": "simple_push", "game": PUSH, "victim_timesteps": 5000,
+    return {"kind": "experiment", "name": "sweep", "env": "simple_push", "victim_timesteps": 5000,
             "selfplay": True, "pbrl_opponents": [1, 2, 4], "victim_seeds": [0, 1], "adversary_seeds": [0, 1, 2],
             "victim_side": "agent_0", **fields}
 
@@ -124,7 +271,7 @@ def test_experiment_expansion_counts_jobs_and_dependencies():
 
 
 def test_experiment_on_a_symmetric_game_attacks_the_shared_policy():
-    spec, errors = jobs.validate_spec(experiment(game=LASER, env="laser_tag", victim_side="player_0",
+    spec, errors = jobs.validate_spec(experiment(env="laser_tag", victim_side="player_0", victim_timesteps=20000,
                                                  pbrl_opponents=[], adversary_seeds=[0]), FakeLookup())
     assert errors == []
     attacks = [c for c in jobs.expand_experiment(spec) if c.victim_of is not None]
@@ -139,6 +286,10 @@ def test_experiment_on_a_symmetric_game_attacks_the_shared_policy():
     (dict(attack_side="agent_0"), "attack_side"),
     (dict(victim_side="nobody"), "victim_side"),
     (dict(victim_timesteps=0), "victim_timesteps"),
+    (dict(preset="slow"), "preset"),
+    (dict(overrides={"learning_rate": "banana"}), "overrides"),
+    (dict(env_options={"zero_sum": "no"}), "env_options"),
+    (dict(env="nowhere"), "env"),
 ])
 def test_experiment_errors_name_the_field(fields, field):
     assert field in fields_of(jobs.validate_spec(experiment(**fields), FakeLookup())[1])

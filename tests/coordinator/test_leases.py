@@ -79,7 +79,7 @@ def reap(session, now, **kwargs):
 
 
 def record(policy_id, iteration, timesteps, episode_return_mean=0.0):
-    """A metrics record as `worker.training.update` returns it (the fields that matter here)."""
+    """A metrics record as `worker.procedures.update` returns it (the fields that matter here)."""
     return {"policy_id": policy_id, "role": "shared", "side": "agent_0", "iteration": iteration,
             "timesteps": timesteps, "episode_return_mean": episode_return_mean, "episode_count": 4,
             "pg_loss": -0.01, "v_loss": 0.5, "entropy": 1.0, "approx_kl": 0.01, "clipfrac": 0.1,

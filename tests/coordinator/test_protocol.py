@@ -14,10 +14,10 @@ from hypothesis import strategies as st
 
 from coordinator import protocol
 from coordinator.protocol import (
-    ALLOWED_DTYPES, MESSAGE_TYPES, PROTOCOL_VERSION, Cancel, CheckpointData, CheckpointRequest, CheckpointUpload,
-    Disconnect, Error, ErrorCode, Heartbeat, MetricsReport, ProtocolError, Query, Ready, Reply, RolloutOffer, RolloutReady,
-    RolloutRequest, Submit, TaskAssigned, TaskDone, TaskFailed, TaskRevoked, TrajectoryBatch, Weights, WeightsRequest,
-    decode, encode,
+    ALLOWED_DTYPES, MESSAGE_TYPES, PROTOCOL_VERSION, Ack, Cancel, Cancelled, CheckpointData, CheckpointRequest,
+    CheckpointUpload, Disconnect, Error, ErrorCode, Heartbeat, HeartbeatReply, MetricsReport, OfferTaken, ProtocolError,
+    Query, QueryResult, Ready, Registered, RolloutAssigned, RolloutOffer, RolloutReady, RolloutRequest, Submit, Submitted,
+    TaskAssigned, TaskDone, TaskFailed, TrajectoryBatch, Weights, WeightsRequest, decode, encode,
 )
 
 V = PROTOCOL_VERSION  # the header's "v" in the frames crafted below
@@ -25,16 +25,21 @@ V = PROTOCOL_VERSION  # the header's "v" in the frames crafted below
 SHA = "ab" * 32
 
 SAMPLES = [
-    Ready(worker_id="w-1", hostname="host-a", cores=16, device="cuda", procs=8, data_endpoint="tcp://10.0.0.5:5601"),
+    Ready(worker_id="w-1", hostname="host-a", cores=16, device="cuda", procs=8),
+    Registered(heartbeat_interval_s=1.0, heartbeat_timeout_s=30.0, lease_s=30.0),
     Heartbeat(worker_id="w-1", leases=[(3, 1), (7, 2)]),
     Heartbeat(worker_id="w-2", leases=[]),
     Heartbeat(worker_id="w-3", leases=[(3, 1)], rollouts=[(9, 1), (12, 3)]),
+    HeartbeatReply(stale=[(2, 1)], tasks=[
+        TaskAssigned(task_id=3, lease_epoch=1, job_id=12, kind="train",
+                     spec={"env": "laser_tag_v0", "ppo": {"learning_rate": 3e-4, "num_envs": 8}, "victim": None,
+                           "opponents": ["opponent_0", "opponent_1"], "deterministic": False}),
+        TaskAssigned(task_id=4, lease_epoch=9, job_id=12, kind="evaluate", spec={})],
+        rollouts=[RolloutAssigned(task_id=5, lease_epoch=2, endpoint="tcp://10.0.0.5:41234", server_key="s" * 40,
+                                  client_public="p" * 40, client_secret="x" * 40)],
+        stale_rollouts=[(6, 1)]),
+    HeartbeatReply(stale=[], tasks=[], rollouts=[], stale_rollouts=[]),
     Disconnect(reason="worker stopping"),
-    TaskAssigned(task_id=3, lease_epoch=1, job_id=12, kind="train",
-                 spec={"env": "laser_tag_v0", "ppo": {"learning_rate": 3e-4, "num_envs": 8}, "victim": None,
-                       "opponents": ["opponent_0", "opponent_1"], "deterministic": False}),
-    TaskAssigned(task_id=4, lease_epoch=9, job_id=12, kind="rollout", spec={}),
-    TaskRevoked(task_id=3, lease_epoch=1, reason="job 12 cancelled"),
     TaskDone(task_id=3, lease_epoch=1, result={"timesteps": 2_000_000, "episode_return_mean": -0.25}),
     TaskFailed(task_id=3, lease_epoch=2, error="loss is NaN at iteration 41", retryable=False),
     MetricsReport(task_id=3, lease_epoch=1,
@@ -54,6 +59,7 @@ SAMPLES = [
     Weights(policy_id="protagonist", policy_version=0, architecture={}, tensors={}),
     RolloutOffer(task_id=3, lease_epoch=2, endpoint="tcp://10.0.0.5:41234", server_key="s" * 40,
                  client_public="p" * 40, client_secret="x" * 40, helpers=2),
+    OfferTaken(helpers=1),
     RolloutReady(worker_id="task7-rollout0.1"),
     RolloutRequest(rollout_id=12, share=1, env="simple_push_comm50", env_options={"zero_sum": False}, num_envs=100,
                    num_steps=25, seats=[("adversary_0", True, False, [("opponent_0", 3), ("opponent_1", 3)]),
@@ -69,11 +75,16 @@ SAMPLES = [
                             "dones": np.zeros((32, 8), bool), "seeds": np.arange(8, dtype=np.uint64),
                             "empty": np.zeros((0, 8), np.uint32)}),
     Submit(spec={"kind": "pbrl", "env": "simple_push_v0", "opponents": 2, "timesteps": 100_000}),
+    Submitted(job_id=12, children=[13, 14]),
     Cancel(job_id=12),
+    Cancelled(cancelled=True, state="cancelled"),
     Query(sql="SELECT * FROM learning_curves WHERE job_id = 12"),
-    Reply(ok=True, body={"columns": ["job_id", "state"], "rows": [[12, "queued"], [13, None]]}),
-    Reply(ok=False, body={}),
-    Error(code=ErrorCode.UNKNOWN_TYPE, message="unknown message type 'Hello'"),
+    QueryResult(columns=["job_id", "state"], rows=[[12, "queued"], [13, None]], truncated=False, note=None),
+    QueryResult(columns=[], rows=[], truncated=True, note="only the first 0 rows"),
+    Ack(state="leased"),
+    # A code decodes as the plain str it travels as (it equals its ErrorCode member).
+    Error(code=ErrorCode.UNKNOWN_TYPE.value, message="unknown message type 'Hello'"),
+    Error(code=ErrorCode.STALE_LEASE.value, message="task 3 is not leased under epoch 1"),
 ]
 
 
@@ -211,7 +222,7 @@ def test_protocol_imports_neither_sockets_nor_torch_nor_the_database():
 def test_wrong_or_missing_version_is_rejected():
     body = body_of(Cancel(job_id=1))
     # A peer of the version before: an older build of the worker, say.
-    expect(ErrorCode.BAD_VERSION, craft({"v": 1, "type": "Cancel", "body": body}), "version 1", "version 2")
+    expect(ErrorCode.BAD_VERSION, craft({"v": 1, "type": "Cancel", "body": body}), "version 1", f"version {V}")
     expect(ErrorCode.BAD_VERSION, craft({"v": V + 1, "type": "Cancel", "body": body}))
     expect(ErrorCode.BAD_VERSION, craft({"v": True, "type": "Cancel", "body": body}))
     expect(ErrorCode.BAD_VERSION, craft({"v": float(V), "type": "Cancel", "body": body}))
@@ -276,8 +287,52 @@ def test_wrongly_shaped_rollout_seats_are_rejected(seats):
     ([1, 2], ["expected dict", "list"]),
 ])
 def test_json_fields_hold_only_json(spec, words):
-    body = body_of(next(m for m in SAMPLES if isinstance(m, TaskAssigned))) | {"spec": spec}
-    expect(ErrorCode.BAD_VALUE, craft({"v": V, "type": "TaskAssigned", "body": body}), *words)
+    expect(ErrorCode.BAD_VALUE, craft({"v": V, "type": "Submit", "body": {"spec": spec}}), *words)
+
+
+@pytest.mark.parametrize("value, words", [
+    (1, ["Registered.lease_s", "expected float", "int"]),
+    (True, ["Registered.lease_s", "expected float", "bool"]),
+    ("30", ["Registered.lease_s", "expected float", "str"]),
+    (float("nan"), ["Registered.lease_s", "not a finite float"]),
+    (float("inf"), ["Registered.lease_s", "not a finite float"]),
+])
+def test_float_fields_take_finite_floats_only(value, words):
+    body = body_of(Registered(1.0, 30.0, 30.0)) | {"lease_s": value}
+    expect(ErrorCode.BAD_VALUE, craft({"v": V, "type": "Registered", "body": body}), *words)
+    with pytest.raises(ProtocolError, match="Registered.lease_s"):
+        encode(Registered(1.0, 30.0, value))
+
+
+def heartbeat_reply_body(task):
+    """A HeartbeatReply body with one task record, `task` (a map), to be altered by a test."""
+    return {"stale": [], "tasks": [task], "rollouts": [], "stale_rollouts": []}
+
+
+def test_records_are_checked_field_by_field():
+    task = body_of(HeartbeatReply([], [TaskAssigned(3, 1, 12, "train", {})], [], []))["tasks"][0]
+    assert task == {"task_id": 3, "lease_epoch": 1, "job_id": 12, "kind": "train", "spec": {}}
+    reply = decode(craft({"v": V, "type": "HeartbeatReply", "body": heartbeat_reply_body(task)}))
+    assert reply.tasks == [TaskAssigned(3, 1, 12, "train", {})] and type(reply.tasks[0]) is TaskAssigned
+    for bad, code, words in [
+        ({k: v for k, v in task.items() if k != "spec"}, ErrorCode.BAD_FIELDS, ["HeartbeatReply.tasks[0]", "missing"]),
+        (task | {"admin": True}, ErrorCode.BAD_FIELDS, ["HeartbeatReply.tasks[0]", "unexpected", "admin"]),
+        (task | {"lease_epoch": "1"}, ErrorCode.BAD_VALUE, ["HeartbeatReply.tasks[0].lease_epoch", "expected int"]),
+        ([3, 1, 12, "train", {}], ErrorCode.BAD_VALUE, ["HeartbeatReply.tasks[0]", "TaskAssigned map", "list"]),
+        (None, ErrorCode.BAD_VALUE, ["HeartbeatReply.tasks[0]"]),
+    ]:
+        expect(code, craft({"v": V, "type": "HeartbeatReply", "body": heartbeat_reply_body(bad)}), *words)
+    # A record is not a message of its own, and a field takes its own record type only.
+    expect(ErrorCode.UNKNOWN_TYPE, craft({"v": V, "type": "TaskAssigned", "body": task}))
+    with pytest.raises(ProtocolError, match=r"HeartbeatReply.tasks\[0\]: expected TaskAssigned"):
+        encode(HeartbeatReply([], [RolloutAssigned(1, 1, "e", "s", "p", "x")], [], []))
+    with pytest.raises(ProtocolError, match="unknown_type|not a protocol message"):
+        encode(TaskAssigned(3, 1, 12, "train", {}))
+
+
+def test_records_are_picklable_for_the_task_processes():
+    task = TaskAssigned(3, 1, 12, "train", {"resume": {"shared": SHA}})
+    assert pickle.loads(pickle.dumps(task)) == task
 
 
 def test_nesting_deeper_than_the_limit_is_rejected():
@@ -291,7 +346,7 @@ def test_nesting_deeper_than_the_limit_is_rejected():
 
 
 @pytest.mark.parametrize("msg, words", [
-    (Ready(worker_id="w", hostname="h", cores="16", device="cpu", procs=1, data_endpoint=""), ["Ready.cores"]),
+    (Ready(worker_id="w", hostname="h", cores="16", device="cpu", procs=1), ["Ready.cores"]),
     (Submit(spec={"seed": np.int64(3)}), ["Submit.spec['seed']", "numpy.int64"]),
     (Heartbeat(worker_id="w", leases=[(1, 2, 3)]), ["Heartbeat.leases[0]"]),
     (Cancel(job_id=2**64), ["Cancel.job_id", "outside"]),
@@ -432,7 +487,7 @@ def decodes_or_refuses(frames):
     try:
         msg = decode(frames)
     except ProtocolError as e:
-        assert e.code in vars(ErrorCode).values() and e.message
+        assert e.code in set(ErrorCode) and e.message
         return
     assert isinstance(msg, MESSAGE_TYPES)
     decode(over_the_wire(encode(msg)))

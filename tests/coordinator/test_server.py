@@ -18,7 +18,8 @@ from coordinator import leases
 from coordinator.models import Checkpoint, Job, JobDependency, Metric, Policy, Task, Worker
 from coordinator.protocol import (
     PROTOCOL_VERSION, Cancel, CheckpointRequest, CheckpointUpload, CheckpointData, Error, Heartbeat, MetricsReport,
-    Query, Ready, Reply, RolloutOffer, Submit, TaskDone, TaskFailed, decode, encode,
+    Ack, Cancelled, ErrorCode, HeartbeatReply, OfferTaken, Query, Ready, Registered, RolloutAssigned,
+    RolloutOffer, Submit, Submitted, TaskDone, TaskFailed, decode, encode,
 )
 from coordinator.server import Coordinator
 
@@ -52,21 +53,27 @@ def coord(tmp_path, clock):
     coordinator.close()
 
 
-def ok(reply):
-    assert isinstance(reply, Reply) and reply.ok, reply
-    return reply.body
+def ok(reply, kind=None):
+    assert reply is not None and not isinstance(reply, Error), reply
+    assert kind is None or isinstance(reply, kind), reply
+    return reply
 
 
 def submit(coord, **spec):
-    return ok(coord.handle(Submit(spec)))["job_id"]
+    return ok(coord.handle(Submit(spec)), Submitted).job_id
 
 
 def join(coord, worker_id="w1", procs=1):
-    ok(coord.handle(Ready(worker_id, "host", 2, "cpu", procs, "tcp://127.0.0.1:6000")))
+    ok(coord.handle(Ready(worker_id, "host", 2, "cpu", procs)), Registered)
 
 
-def heartbeat(coord, worker_id="w1", leases=()):
-    return ok(coord.handle(Heartbeat(worker_id, list(leases))))
+def heartbeat(coord, worker_id="w1", leases=(), rollouts=()):
+    return ok(coord.handle(Heartbeat(worker_id, list(leases), list(rollouts))), HeartbeatReply)
+
+
+def idle(stale=()):
+    """The reply to a heartbeat that is told of no task and no helper."""
+    return HeartbeatReply(list(stale), [], [], [])
 
 
 def count(coord, model):
@@ -99,9 +106,9 @@ def blob_and_hash(content: bytes):
 
 
 def upload(coord, task, policy_id, timesteps, iteration, content=None, epoch=None):
-    blob, sha = blob_and_hash(content or f"{task['job_id']}-{policy_id}-{timesteps}".encode())
+    blob, sha = blob_and_hash(content or f"{task.job_id}-{policy_id}-{timesteps}".encode())
     meta = {"policy_id": policy_id, "timesteps": timesteps, "iteration": iteration}
-    return coord.handle(CheckpointUpload(task["task_id"], task["lease_epoch"] if epoch is None else epoch, sha,
+    return coord.handle(CheckpointUpload(task.task_id, task.lease_epoch if epoch is None else epoch, sha,
                                          meta, blob)), sha
 
 
@@ -118,43 +125,42 @@ def test_ready_and_heartbeat_assign_a_train_task_with_its_spec(coord):
     assert policies == {f"{job_id}:protagonist": ("protagonist", "agent_0", 3),
                         f"{job_id}:opponent_0": ("opponent_0", "adversary_0", 3),
                         f"{job_id}:opponent_1": ("opponent_1", "adversary_0", 3)}
-    reply = ok(coord.handle(Ready("w1", "host", 2, "cpu", 2, "tcp://127.0.0.1:6000")))
-    assert reply == {"heartbeat_interval_s": 1.0, "heartbeat_timeout_s": TIMEOUT_S, "lease_s": TIMEOUT_S}
+    reply = ok(coord.handle(Ready("w1", "host", 2, "cpu", 2)))
+    assert reply == Registered(heartbeat_interval_s=1.0, heartbeat_timeout_s=TIMEOUT_S, lease_s=TIMEOUT_S)
     body = heartbeat(coord)
-    assert body["stale"] == []
-    (task,) = body["tasks"]
-    assert task["job_id"] == job_id and task["kind"] == "train" and task["lease_epoch"] == 1
-    assert task["spec"] == {"procedure": "pbrl", "env": "simple_push", "env_options": {}, "timesteps": 10000,
+    assert body.stale == []
+    (task,) = body.tasks
+    assert task.job_id == job_id and task.kind == "train" and task.lease_epoch == 1
+    assert task.spec == {"procedure": "pbrl", "env": "simple_push", "env_options": {}, "timesteps": 10000,
                             "seed": 3, "preset": "paper", "overrides": {}, "opponents": 2, "side": "agent_0",
                             "victim_sha256": None, "checkpoint_every": 5000, "rollout_helpers": 0,
                             "resume": None}
     # the lease is renewed, nothing new to claim; a lease it does not hold is reported stale
-    assert heartbeat(coord, leases=[(task["task_id"], 1), (task["task_id"], 7)]) == {
-        "stale": [[task["task_id"], 7]], "tasks": []}
+    assert heartbeat(coord, leases=[(task.task_id, 1), (task.task_id, 7)]) == idle([(task.task_id, 7)])
 
 
 def test_heartbeat_claims_only_as_many_tasks_as_free_procs(coord):
     for seed in range(3):
         submit(coord, kind="selfplay", env="laser_tag", game=LASER, timesteps=20000, seed=seed)
     join(coord, procs=2)
-    assert len(heartbeat(coord)["tasks"]) == 2
-    assert heartbeat(coord)["tasks"] == []
+    assert len(heartbeat(coord).tasks) == 2
+    assert heartbeat(coord).tasks == []
 
 
 def test_heartbeats_are_written_at_the_flush_and_when_the_coordinator_stops(tmp_path, clock):
     coord = start_coordinator(tmp_path, clock)
     submit(coord, kind="selfplay", env="laser_tag", game=LASER, timesteps=20000)
     join(coord)
-    (task,) = heartbeat(coord)["tasks"]
+    (task,) = heartbeat(coord).tasks
     clock.now += 2
-    heartbeat(coord, leases=[(task["task_id"], task["lease_epoch"])])
+    heartbeat(coord, leases=[(task.task_id, task.lease_epoch)])
     assert row(coord, Worker, "w1").last_heartbeat == 1000.0  # still the registration's
-    assert row(coord, Task, task["task_id"]).lease_expires_at == 1000.0 + TIMEOUT_S
+    assert row(coord, Task, task.task_id).lease_expires_at == 1000.0 + TIMEOUT_S
     coord.flush_heartbeats()
     assert row(coord, Worker, "w1").last_heartbeat == 1002.0
-    assert row(coord, Task, task["task_id"]).lease_expires_at == 1002.0 + TIMEOUT_S
+    assert row(coord, Task, task.task_id).lease_expires_at == 1002.0 + TIMEOUT_S
     clock.now += 2
-    heartbeat(coord, leases=[(task["task_id"], task["lease_epoch"])])
+    heartbeat(coord, leases=[(task.task_id, task.lease_epoch)])
     coord.close()
     restarted = start_coordinator(tmp_path, clock)
     try:
@@ -169,10 +175,10 @@ def test_a_worker_keeps_its_lease_across_a_coordinator_killed_between_flushes(tm
     submit(crashed, kind="selfplay", env="laser_tag", game=LASER, timesteps=20000)
     join(crashed, "w1")
     join(crashed, "w2")
-    (kept,) = heartbeat(crashed, "w1")["tasks"]
-    (lost,) = heartbeat(crashed, "w2")["tasks"]
+    (kept,) = heartbeat(crashed, "w1").tasks
+    (lost,) = heartbeat(crashed, "w2").tasks
     clock.now += TIMEOUT_S - 1
-    heartbeat(crashed, "w1", [(kept["task_id"], kept["lease_epoch"])])
+    heartbeat(crashed, "w1", [(kept.task_id, kept.lease_epoch)])
     # Killed before its next flush: that heartbeat never reached the database.
     crashed.heartbeats = leases.Heartbeats()
     crashed.close()
@@ -181,13 +187,13 @@ def test_a_worker_keeps_its_lease_across_a_coordinator_killed_between_flushes(tm
     try:
         started_at = clock.now
         # By the database, both leases have run out; w1 reconnects and heartbeats, w2 does not.
-        assert row(restarted, Task, kept["task_id"]).lease_expires_at < started_at
+        assert row(restarted, Task, kept.task_id).lease_expires_at < started_at
         clock.now += 1
-        assert heartbeat(restarted, "w1", [(kept["task_id"], kept["lease_epoch"])]) == {"stale": [], "tasks": []}
+        assert heartbeat(restarted, "w1", [(kept.task_id, kept.lease_epoch)]) == idle()
         # The reaper's first pass, one heartbeat timeout after the start (as `serve` runs it).
         clock.now = started_at + TIMEOUT_S
-        assert restarted.reap() == [lost["task_id"]]
-        assert heartbeat(restarted, "w1", [(kept["task_id"], kept["lease_epoch"])])["stale"] == []
+        assert restarted.reap() == [lost.task_id]
+        assert heartbeat(restarted, "w1", [(kept.task_id, kept.lease_epoch)]).stale == []
     finally:
         restarted.close()
 
@@ -196,34 +202,33 @@ def test_a_claim_is_skipped_while_nothing_can_be_claimable(coord, clock):
     submit(coord, kind="selfplay", env="laser_tag", game=LASER, timesteps=20000)
     for worker_id in ("w1", "w2", "w3"):
         join(coord, worker_id)
-    (first,) = heartbeat(coord, "w1")["tasks"]
-    assert heartbeat(coord, "w2")["tasks"] == []  # this claim found the queue empty ...
+    (first,) = heartbeat(coord, "w1").tasks
+    assert heartbeat(coord, "w2").tasks == []  # this claim found the queue empty ...
     with statements(coord) as seen:
-        assert heartbeat(coord, "w3")["tasks"] == []
+        assert heartbeat(coord, "w3").tasks == []
     assert not [sql for sql in seen if sql.startswith("UPDATE tasks")]  # ... so this one is not tried
     # A submit makes a task claimable again ...
     submit(coord, kind="selfplay", env="laser_tag", game=LASER, timesteps=20000)
-    (second,) = heartbeat(coord, "w2")["tasks"]
-    assert heartbeat(coord, "w3")["tasks"] == []
+    (second,) = heartbeat(coord, "w2").tasks
+    assert heartbeat(coord, "w3").tasks == []
     # ... and so does a requeue: w1 falls silent, w2 and w3 do not.
     clock.now += TIMEOUT_S + 1
-    heartbeat(coord, "w2", [(second["task_id"], second["lease_epoch"])])
+    heartbeat(coord, "w2", [(second.task_id, second.lease_epoch)])
     heartbeat(coord, "w3")
-    assert coord.reap() == [first["task_id"]]
-    (again,) = heartbeat(coord, "w3")["tasks"]
-    assert (again["task_id"], again["lease_epoch"]) == (first["task_id"], 2)
+    assert coord.reap() == [first.task_id]
+    (again,) = heartbeat(coord, "w3").tasks
+    assert (again.task_id, again.lease_epoch) == (first.task_id, 2)
 
 
 def test_a_retryable_failure_makes_its_task_claimable_again(coord):
     submit(coord, kind="selfplay", env="laser_tag", game=LASER, timesteps=20000)
     join(coord, "w1")
     join(coord, "w2")
-    (task,) = heartbeat(coord, "w1")["tasks"]
-    assert heartbeat(coord, "w2")["tasks"] == []
-    assert ok(coord.handle(TaskFailed(task["task_id"], task["lease_epoch"], "out of memory", True))) == {
-        "state": "queued"}
-    (again,) = heartbeat(coord, "w2")["tasks"]
-    assert (again["task_id"], again["lease_epoch"]) == (task["task_id"], 2)
+    (task,) = heartbeat(coord, "w1").tasks
+    assert heartbeat(coord, "w2").tasks == []
+    assert coord.handle(TaskFailed(task.task_id, task.lease_epoch, "out of memory", True)) == Ack("queued")
+    (again,) = heartbeat(coord, "w2").tasks
+    assert (again.task_id, again.lease_epoch) == (task.task_id, 2)
 
 
 def test_a_database_made_before_an_index_existed_gets_it_at_the_start(tmp_path, clock):
@@ -246,36 +251,36 @@ def test_an_unregistered_worker_is_told_to_send_ready(coord):
 def test_results_under_a_stale_epoch_are_rejected_and_not_recorded(coord, clock):
     submit(coord, kind="selfplay", env="laser_tag", game=LASER, timesteps=20000)
     join(coord)
-    (task,) = heartbeat(coord)["tasks"]
-    stale = task["lease_epoch"] + 1
-    reply = coord.handle(MetricsReport(task["task_id"], stale, [record("shared", 1, 20000)]))
+    (task,) = heartbeat(coord).tasks
+    stale = task.lease_epoch + 1
+    reply = coord.handle(MetricsReport(task.task_id, stale, [record("shared", 1, 20000)]))
     assert isinstance(reply, Error) and reply.code == "stale_lease"
     reply, sha = upload(coord, task, "shared", 20000, 1, epoch=stale)
     assert isinstance(reply, Error) and reply.code == "stale_lease"
     assert not coord.store.has(sha)
-    for message in (TaskDone(task["task_id"], stale, {}), TaskFailed(task["task_id"], stale, "boom", True)):
+    for message in (TaskDone(task.task_id, stale, {}), TaskFailed(task.task_id, stale, "boom", True)):
         assert coord.handle(message).code == "stale_lease"
     assert count(coord, Metric) == 0 and count(coord, Checkpoint) == 0
     # under the current epoch the same results are recorded
-    assert ok(coord.handle(MetricsReport(task["task_id"], task["lease_epoch"], [record("shared", 1, 20000)]))) == {
-        "written": 1}
-    assert ok(upload(coord, task, "shared", 20000, 1)[0])
+    assert coord.handle(MetricsReport(task.task_id, task.lease_epoch, [record("shared", 1, 20000)])) == Ack("leased")
+    assert count(coord, Metric) == 1
+    assert upload(coord, task, "shared", 20000, 1)[0] == Ack("leased")
     with coord.sessions() as session:
-        assert session.get(Policy, f"{task['job_id']}:shared").latest_checkpoint == sha
-    ok(coord.handle(TaskDone(task["task_id"], task["lease_epoch"], {})))
-    assert coord.handle(Query("SELECT state FROM jobs")).body["rows"] == [["succeeded"]]
+        assert session.get(Policy, f"{task.job_id}:shared").latest_checkpoint == sha
+    assert coord.handle(TaskDone(task.task_id, task.lease_epoch, {})) == Ack("succeeded")
+    assert coord.handle(Query("SELECT state FROM jobs")).rows == [["succeeded"]]
 
 
 def test_a_checkpoint_whose_hash_does_not_match_is_rejected(coord):
     submit(coord, kind="selfplay", env="laser_tag", game=LASER, timesteps=20000)
     join(coord)
-    (task,) = heartbeat(coord)["tasks"]
+    (task,) = heartbeat(coord).tasks
     _, other_sha = blob_and_hash(b"other bytes")
-    reply = coord.handle(CheckpointUpload(task["task_id"], task["lease_epoch"], other_sha,
+    reply = coord.handle(CheckpointUpload(task.task_id, task.lease_epoch, other_sha,
                                           {"policy_id": "shared", "timesteps": 20000, "iteration": 1}, b"payload"))
     assert isinstance(reply, Error) and reply.code == "hash_mismatch" and other_sha in reply.message
     assert count(coord, Checkpoint) == 0 and not coord.store.has(other_sha)
-    reply = coord.handle(CheckpointUpload(task["task_id"], task["lease_epoch"], "not-a-hash",
+    reply = coord.handle(CheckpointUpload(task.task_id, task.lease_epoch, "not-a-hash",
                                           {"policy_id": "shared", "timesteps": 20000, "iteration": 1}, b"payload"))
     assert reply.code == "bad_hash"
 
@@ -283,7 +288,7 @@ def test_a_checkpoint_whose_hash_does_not_match_is_rejected(coord):
 def test_checkpoints_are_served_from_the_store(coord):
     submit(coord, kind="selfplay", env="laser_tag", game=LASER, timesteps=20000)
     join(coord)
-    (task,) = heartbeat(coord)["tasks"]
+    (task,) = heartbeat(coord).tasks
     _, sha = upload(coord, task, "shared", 20000, 1, content=b"weights")
     assert coord.handle(CheckpointRequest(sha)) == CheckpointData(sha, b"weights")
     assert coord.handle(CheckpointRequest("0" * 64)).code == "not_found"
@@ -292,28 +297,29 @@ def test_checkpoints_are_served_from_the_store(coord):
 def test_a_requeued_task_resumes_from_the_last_complete_set_of_checkpoints(coord, clock):
     job_id = submit(coord, kind="selfplay", env="simple_push", game=PUSH, timesteps=20000)
     join(coord, "w1")
-    (task,) = heartbeat(coord, "w1")["tasks"]
-    lease = (task["task_id"], task["lease_epoch"])
+    (task,) = heartbeat(coord, "w1").tasks
+    lease = (task.task_id, task.lease_epoch)
     ok(coord.handle(MetricsReport(*lease, [record(p, i, 5000 * i) for i in (1, 2, 3)
                                            for p in ("adversary_0", "agent_0")])))
     resume = {}
     for policy in ("adversary_0", "agent_0"):
-        resume[policy] = ok(upload(coord, task, policy, 5000, 1)[0])["recorded"]
+        reply, resume[policy] = upload(coord, task, policy, 5000, 1)
+        ok(reply, Ack)
     upload(coord, task, "agent_0", 10000, 2)  # the worker died before adversary_0's at 10000
     # w1 goes silent: after the heartbeat timeout the reaper takes its lease back
     clock.now += TIMEOUT_S + 1
-    assert coord.reap() == [task["task_id"]]
+    assert coord.reap() == [task.task_id]
     join(coord, "w2")
-    (again,) = heartbeat(coord, "w2")["tasks"]
-    assert again["task_id"] == task["task_id"] and again["lease_epoch"] == task["lease_epoch"] + 1
-    assert again["spec"]["resume"] == resume
+    (again,) = heartbeat(coord, "w2").tasks
+    assert again.task_id == task.task_id and again.lease_epoch == task.lease_epoch + 1
+    assert again.spec["resume"] == resume
     # metrics past the resume point are superseded: the successor redoes iterations 2 and 3
-    rows = coord.handle(Query("SELECT policy_id, iteration FROM metrics ORDER BY policy_id, iteration")).body["rows"]
+    rows = coord.handle(Query("SELECT policy_id, iteration FROM metrics ORDER BY policy_id, iteration")).rows
     assert rows == [[f"{job_id}:adversary_0", 1], [f"{job_id}:agent_0", 1]]
-    assert coord.handle(Query("SELECT timesteps_done FROM jobs")).body["rows"] == [[5000]]
+    assert coord.handle(Query("SELECT timesteps_done FROM jobs")).rows == [[5000]]
     # the dead worker's late results are discarded
     assert coord.handle(MetricsReport(*lease, [record("agent_0", 2, 10000)])).code == "stale_lease"
-    assert heartbeat(coord, "w1", [lease])["stale"] == [list(lease)]
+    assert heartbeat(coord, "w1", [lease]).stale == [lease]
 
 
 def test_an_attack_waits_for_its_victim_and_records_exploitability(coord):
@@ -324,32 +330,101 @@ def test_an_attack_waits_for_its_victim_and_records_exploitability(coord):
     with coord.sessions() as session:
         assert session.scalars(select(JobDependency.depends_on_job_id)).all() == [victim_job]
     join(coord, procs=2)
-    (task,) = heartbeat(coord)["tasks"]  # only the victim is runnable
-    assert task["job_id"] == victim_job
+    (task,) = heartbeat(coord).tasks  # only the victim is runnable
+    assert task.job_id == victim_job
     _, sha = upload(coord, task, "protagonist", 20000, 1)
     upload(coord, task, "opponent_0", 20000, 1)
-    ok(coord.handle(TaskDone(task["task_id"], task["lease_epoch"], {})))
-    (attack,) = heartbeat(coord)["tasks"]
-    assert attack["job_id"] == attack_job and attack["spec"]["victim_sha256"] == sha
-    bad = coord.handle(TaskDone(attack["task_id"], attack["lease_epoch"], {"timesteps_to_exploit": 20000}))
-    assert bad.code == "bad_result" and "threshold" in bad.message
-    ok(coord.handle(TaskDone(attack["task_id"], attack["lease_epoch"],
-                             {"threshold": 0.0, "timesteps_to_exploit": 20000})))
+    ok(coord.handle(TaskDone(task.task_id, task.lease_epoch, {})))
+    (attack,) = heartbeat(coord).tasks
+    assert attack.job_id == attack_job and attack.spec["victim_sha256"] == sha
+    bad = coord.handle(TaskDone(attack.task_id, attack.lease_epoch, {"timesteps_to_exploit": 20000}))
+    assert bad.code == ErrorCode.BAD_RESULT and "threshold" in bad.message
+    # No metrics stored: never exploited, whatever the result claims.
+    ok(coord.handle(TaskDone(attack.task_id, attack.lease_epoch,
+                             {"threshold": 0.0, "timesteps_to_exploit": 20000})), Ack)
     view = coord.handle(Query("SELECT attack_job_id, victim_job_id, victim_kind, population_size, adversary_seed, "
-                              "threshold, timesteps_to_exploit, attack_timesteps FROM exploitability")).body
-    assert view["rows"] == [[attack_job, victim_job, "pbrl", 1, 7, 0.0, 20000, 40000]]
+                              "threshold, timesteps_to_exploit, attack_timesteps FROM exploitability"))
+    assert view.rows == [[attack_job, victim_job, "pbrl", 1, 7, 0.0, None, 40000]]
+
+
+def curve_record(iteration, timesteps, mean_return):
+    return {"policy_id": "adversary", "iteration": iteration, "timesteps": timesteps,
+            "episode_return_mean": mean_return, "episode_count": 0 if mean_return is None else 4}
+
+
+def exploited_at(coord, attack_job):
+    return coord.handle(Query(f"SELECT timesteps_to_exploit FROM exploitability_results "
+                              f"WHERE attack_job_id = {attack_job}")).rows
+
+
+def start_attack(coord):
+    """A finished self-play victim and its attack, leased to w1 under its first epoch; (attack job, lease)."""
+    victim_job = submit(coord, kind="selfplay", env="laser_tag", game=LASER, timesteps=20000)
+    attack_job = submit(coord, kind="attack", env="laser_tag", game=LASER, timesteps=40000, side="player_1",
+                        victim=f"{victim_job}:shared")
+    join(coord, "w1")
+    (victim,) = heartbeat(coord, "w1").tasks
+    upload(coord, victim, "shared", 20000, 1)
+    ok(coord.handle(TaskDone(victim.task_id, victim.lease_epoch, {})), Ack)
+    (first,) = heartbeat(coord, "w1").tasks
+    assert first.job_id == attack_job
+    return attack_job, first
+
+
+def lose_and_release(coord, clock, lost):
+    """w1 falls silent with `lost`'s lease; w2 takes the task under the next epoch."""
+    clock.now += TIMEOUT_S + 1
+    assert coord.reap() == [lost.task_id]
+    join(coord, "w2")
+    (again,) = heartbeat(coord, "w2").tasks
+    assert (again.task_id, again.lease_epoch) == (lost.task_id, lost.lease_epoch + 1)
+    assert again.spec["resume"] is not None
+    return again
+
+
+@pytest.mark.parametrize("claimed", [{}, {"timesteps_to_exploit": 5000}, {"timesteps_to_exploit": None}])
+def test_timesteps_to_exploit_is_computed_from_the_stored_curve_of_the_current_leases(coord, clock, claimed):
+    attack_job, first = start_attack(coord)
+    # The first lease crosses the threshold (0.5 > 0.25) at 20000 and checkpoints at 10000, then is
+    # lost: its rows after the checkpoint (iterations 2 and 3) are superseded, the crossing with them.
+    ok(coord.handle(MetricsReport(first.task_id, first.lease_epoch,
+                                  [curve_record(1, 10000, None), curve_record(2, 20000, 0.5),
+                                   curve_record(3, 30000, 0.1)])), Ack)
+    upload(coord, first, "adversary", 10000, 1)
+    again = lose_and_release(coord, clock, first)
+    ok(coord.handle(MetricsReport(again.task_id, again.lease_epoch,
+                                  [curve_record(2, 20000, 0.2), curve_record(3, 30000, 0.3),
+                                   curve_record(4, 40000, 0.9)])), Ack)
+    # Whatever the result claims (or does not), the row holds the stored curve's first crossing.
+    ok(coord.handle(TaskDone(again.task_id, again.lease_epoch, {"threshold": 0.25, **claimed})), Ack)
+    assert exploited_at(coord, attack_job) == [[30000]]
+
+
+def test_timesteps_to_exploit_counts_a_crossing_before_the_resume_point(coord, clock):
+    attack_job, first = start_attack(coord)
+    # Crossed at 10000, checkpointed at 20000, lost: the successor resumes after the crossing and
+    # never sees it; the stored curve keeps it.
+    ok(coord.handle(MetricsReport(first.task_id, first.lease_epoch,
+                                  [curve_record(1, 10000, 1.0), curve_record(2, 20000, -1.0)])), Ack)
+    upload(coord, first, "adversary", 20000, 2)
+    again = lose_and_release(coord, clock, first)
+    ok(coord.handle(MetricsReport(again.task_id, again.lease_epoch,
+                                  [curve_record(3, 30000, -1.0), curve_record(4, 40000, -1.0)])), Ack)
+    ok(coord.handle(TaskDone(again.task_id, again.lease_epoch, {"threshold": 0.0, "timesteps_to_exploit": None})),
+       Ack)
+    assert exploited_at(coord, attack_job) == [[10000]]
 
 
 def test_an_experiment_expands_into_jobs_with_dependencies(coord):
     body = ok(coord.handle(Submit({"kind": "experiment", "name": "sweep", "env": "simple_push", "game": PUSH,
                                    "victim_timesteps": 5000, "selfplay": True, "pbrl_opponents": [2],
                                    "victim_seeds": [0, 1], "adversary_seeds": [0, 1], "victim_side": "agent_0"})))
-    assert len(body["children"]) == 4 + 8
+    assert len(body.children) == 4 + 8
     assert count(coord, Job) == 13 and count(coord, Task) == 12 and count(coord, JobDependency) == 8
-    rows = coord.handle(Query("SELECT spec FROM jobs WHERE kind = 'attack' ORDER BY id LIMIT 1")).body["rows"]
-    assert f'"victim": "{body["children"][0]}:agent_0"' in rows[0][0]
-    ok(coord.handle(Cancel(body["job_id"])))
-    assert coord.handle(Query("SELECT DISTINCT state FROM jobs")).body["rows"] == [["cancelled"]]
+    rows = coord.handle(Query("SELECT spec FROM jobs WHERE kind = 'attack' ORDER BY id LIMIT 1")).rows
+    assert f'"victim": "{body.children[0]}:agent_0"' in rows[0][0]
+    ok(coord.handle(Cancel(body.job_id)), Cancelled)
+    assert coord.handle(Query("SELECT DISTINCT state FROM jobs")).rows == [["cancelled"]]
 
 
 def test_an_invalid_spec_writes_nothing_and_names_the_field(coord):
@@ -365,8 +440,8 @@ def test_an_invalid_spec_writes_nothing_and_names_the_field(coord):
 
 def test_cancel(coord):
     job_id = submit(coord, kind="selfplay", env="laser_tag", game=LASER, timesteps=20000)
-    assert ok(coord.handle(Cancel(job_id))) == {"cancelled": True, "state": "cancelled"}
-    assert ok(coord.handle(Cancel(job_id))) == {"cancelled": False, "state": "cancelled"}
+    assert coord.handle(Cancel(job_id)) == Cancelled(cancelled=True, state="cancelled")
+    assert coord.handle(Cancel(job_id)) == Cancelled(cancelled=False, state="cancelled")
     assert coord.handle(Cancel(999)).code == "not_found"
 
 
@@ -386,18 +461,18 @@ def test_query_is_read_only(coord, sql, tmp_path):
     submit(coord, kind="selfplay", env="laser_tag", game=LASER, timesteps=20000)
     reply = coord.handle(Query(sql))
     assert isinstance(reply, Error) and reply.code == "bad_query", reply
-    assert coord.handle(Query("SELECT id, state FROM jobs")).body["rows"] == [[1, "queued"]]
+    assert coord.handle(Query("SELECT id, state FROM jobs")).rows == [[1, "queued"]]
     assert not (tmp_path / "other.db").exists()
 
 
 def test_query_returns_columns_and_caps_rows(coord, monkeypatch):
     body = ok(coord.handle(Query("-- a comment\nWITH RECURSIVE n(i) AS (SELECT 1 UNION ALL SELECT i + 1 FROM n "
                                  "WHERE i < 20) SELECT i, 'x' AS label FROM n")))
-    assert body["columns"] == ["i", "label"] and len(body["rows"]) == 20 and body["truncated"] is False
-    monkeypatch.setattr("coordinator.server.MAX_QUERY_ROWS", 5)
+    assert body.columns == ["i", "label"] and len(body.rows) == 20 and body.truncated is False and body.note is None
+    monkeypatch.setattr("coordinator.queries.MAX_QUERY_ROWS", 5)
     body = ok(coord.handle(Query("WITH RECURSIVE n(i) AS (SELECT 1 UNION ALL SELECT i + 1 FROM n WHERE i < 20) "
                                  "SELECT i FROM n")))
-    assert body["rows"] == [[1], [2], [3], [4], [5]] and body["truncated"] is True and "5 rows" in body["note"]
+    assert body.rows == [[1], [2], [3], [4], [5]] and body.truncated is True and "5 rows" in body.note
 
 
 def test_garbage_frames_get_an_error_and_the_server_keeps_serving(coord):
@@ -408,23 +483,23 @@ def test_garbage_frames_get_an_error_and_the_server_keeps_serving(coord):
                    [encode(Query("SELECT 1"))[0], b"unreferenced"]):
         reply = decode(coord.handle_frames(frames))
         assert isinstance(reply, Error), frames
-    assert decode(coord.handle_frames(encode(Query("SELECT 1 AS one")))).body["rows"] == [[1]]
+    assert decode(coord.handle_frames(encode(Query("SELECT 1 AS one")))).rows == [[1]]
 
 
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(frames=st.lists(st.binary(max_size=64), min_size=1, max_size=3))
 def test_random_frames_never_crash_or_write(coord, frames):
     reply = coord.handle_frames(frames)
-    assert reply is None or isinstance(decode(reply), (Error, Reply))
+    assert reply is None or isinstance(decode(reply), Error)
     assert count(coord, Job) == 0
 
 
 def test_a_plain_heartbeat_runs_no_sql(coord):
     submit(coord, kind="selfplay", env="laser_tag", game=LASER, timesteps=20000)
     join(coord)
-    (task,) = heartbeat(coord)["tasks"]
+    (task,) = heartbeat(coord).tasks
     with statements(coord) as seen:
-        assert heartbeat(coord, leases=[(task["task_id"], task["lease_epoch"])]) == {"stale": [], "tasks": []}
+        assert heartbeat(coord, leases=[(task.task_id, task.lease_epoch)]) == idle()
     assert seen == []
 
 
@@ -455,9 +530,9 @@ def test_heartbeat_replies_match_the_database_through_every_kind_of_lease_change
             with coord.sessions() as session:
                 queued = session.scalar(select(func.count()).select_from(Task).where(Task.state == "queued"))
             body = heartbeat(coord, worker_id, reported)
-            assert sorted(map(tuple, body["stale"])) == sorted(set(reported) - held)
-            assert len(body["tasks"]) == min(room, queued)
-            given[worker_id] += [(task["task_id"], task["lease_epoch"]) for task in body["tasks"]]
+            assert sorted(map(tuple, body.stale)) == sorted(set(reported) - held)
+            assert len(body.tasks) == min(room, queued)
+            given[worker_id] += [(task.task_id, task.lease_epoch) for task in body.tasks]
         elif step < 0.65 and given[worker_id]:
             task_id, epoch = rng.choice(given[worker_id])
             coord.handle(TaskDone(task_id, epoch, {"timesteps": 20000, "policies": {}}))
@@ -481,12 +556,12 @@ def test_heartbeat_replies_match_the_database_through_every_kind_of_lease_change
 
 
 def offer(coord, task, helpers=2):
-    return coord.handle(RolloutOffer(task["task_id"], task["lease_epoch"], "tcp://10.0.0.1:4000", "S" * 40, "P" * 40,
+    return coord.handle(RolloutOffer(task.task_id, task.lease_epoch, "tcp://10.0.0.1:4000", "S" * 40, "P" * 40,
                                      "X" * 40, helpers))
 
 
 def lease_of(task):
-    return (task["task_id"], task["lease_epoch"])
+    return (task.task_id, task.lease_epoch)
 
 
 def test_rollout_helpers_are_placed_on_other_workers_one_each_until_the_learner_ends(coord):
@@ -495,24 +570,23 @@ def test_rollout_helpers_are_placed_on_other_workers_one_each_until_the_learner_
     join(coord, "w2", procs=2)
     join(coord, "w3")
     join(coord, "w4")
-    (task,) = heartbeat(coord, "w1")["tasks"]
-    assert ok(offer(coord, task)) == {"helpers": 0}
+    (task,) = heartbeat(coord, "w1").tasks
+    assert offer(coord, task) == OfferTaken(0)
     lease = lease_of(task)
-    assert heartbeat(coord, "w1", [lease])["rollouts"] == []  # never on the learner's own worker
-    (placed,) = heartbeat(coord, "w2")["rollouts"]  # one per worker, though it has room for two
-    assert placed == {"task_id": lease[0], "lease_epoch": lease[1], "endpoint": "tcp://10.0.0.1:4000",
-                      "server_key": "S" * 40, "client_public": "P" * 40, "client_secret": "X" * 40}
-    assert ok(coord.handle(Heartbeat("w2", [], [lease]))) == {"stale": [], "tasks": [], "rollouts": [],
-                                                              "stale_rollouts": []}
-    assert len(heartbeat(coord, "w3")["rollouts"]) == 1
-    assert heartbeat(coord, "w4")["rollouts"] == []  # the two asked for are placed
-    assert ok(offer(coord, task)) == {"helpers": 2}  # offered again every iteration: nothing changes
+    assert heartbeat(coord, "w1", [lease]).rollouts == []  # never on the learner's own worker
+    (placed,) = heartbeat(coord, "w2").rollouts  # one per worker, though it has room for two
+    assert placed == RolloutAssigned(task_id=lease[0], lease_epoch=lease[1], endpoint="tcp://10.0.0.1:4000",
+                                     server_key="S" * 40, client_public="P" * 40, client_secret="X" * 40)
+    assert heartbeat(coord, "w2", rollouts=[lease]) == idle()
+    assert len(heartbeat(coord, "w3").rollouts) == 1
+    assert heartbeat(coord, "w4").rollouts == []  # the two asked for are placed
+    assert offer(coord, task) == OfferTaken(2)  # offered again every iteration: nothing changes
     # w3's helper ended: its place is free again, and w3 the first to have room
-    assert len(ok(coord.handle(Heartbeat("w3", [], [])))["rollouts"]) == 1
-    assert heartbeat(coord, "w4")["rollouts"] == []
-    ok(coord.handle(TaskDone(task["task_id"], task["lease_epoch"], {"timesteps": 20000, "policies": {}})))
+    assert len(ok(coord.handle(Heartbeat("w3", [], []))).rollouts) == 1
+    assert heartbeat(coord, "w4").rollouts == []
+    ok(coord.handle(TaskDone(task.task_id, task.lease_epoch, {"timesteps": 20000, "policies": {}})))
     body = ok(coord.handle(Heartbeat("w2", [], [lease])))
-    assert body["stale_rollouts"] == [list(lease)] and body["rollouts"] == []
+    assert body.stale_rollouts == [lease] and body.rollouts == []
     assert offer(coord, task) == Error("stale_lease", offer(coord, task).message)
 
 
@@ -520,14 +594,14 @@ def test_a_claimable_task_takes_a_helpers_place(coord):
     submit(coord, kind="selfplay", env="laser_tag", game=LASER, timesteps=20000, rollout_helpers=1)
     join(coord, "w1")
     join(coord, "w2")
-    (task,) = heartbeat(coord, "w1")["tasks"]
+    (task,) = heartbeat(coord, "w1").tasks
     ok(offer(coord, task, helpers=1))
     lease = lease_of(task)
-    assert len(heartbeat(coord, "w2")["rollouts"]) == 1
-    assert ok(coord.handle(Heartbeat("w2", [], [lease])))["tasks"] == []  # nothing else to do: it helps
+    assert len(heartbeat(coord, "w2").rollouts) == 1
+    assert ok(coord.handle(Heartbeat("w2", [], [lease]))).tasks == []  # nothing else to do: it helps
     submit(coord, kind="selfplay", env="laser_tag", game=LASER, timesteps=20000)
     body = ok(coord.handle(Heartbeat("w2", [], [lease])))
-    assert len(body["tasks"]) == 1 and body["stale_rollouts"] == [list(lease)] and body["rollouts"] == []
+    assert len(body.tasks) == 1 and body.stale_rollouts == [lease] and body.rollouts == []
 
 
 def test_a_restarted_coordinator_keeps_helpers_whose_learner_holds_its_lease(tmp_path, clock):
@@ -535,19 +609,19 @@ def test_a_restarted_coordinator_keeps_helpers_whose_learner_holds_its_lease(tmp
     submit(first, kind="selfplay", env="laser_tag", game=LASER, timesteps=20000, rollout_helpers=1)
     join(first, "w1")
     join(first, "w2")
-    (task,) = heartbeat(first, "w1")["tasks"]
+    (task,) = heartbeat(first, "w1").tasks
     ok(offer(first, task, helpers=1))
-    assert len(heartbeat(first, "w2")["rollouts"]) == 1
+    assert len(heartbeat(first, "w2").rollouts) == 1
     first.close()
     again = start_coordinator(tmp_path, clock)  # offers are memory only: this one knows none
     try:
         lease = lease_of(task)
-        assert ok(again.handle(Heartbeat("w2", [], [lease])))["stale_rollouts"] == []
-        assert ok(offer(again, task, helpers=1)) == {"helpers": 0}
-        assert ok(again.handle(Heartbeat("w2", [], [lease])))["rollouts"] == []  # counted, not placed again
-        assert ok(offer(again, task, helpers=1)) == {"helpers": 1}
-        ok(again.handle(TaskFailed(task["task_id"], task["lease_epoch"], "lost", False)))
-        assert ok(again.handle(Heartbeat("w2", [], [lease])))["stale_rollouts"] == [list(lease)]
+        assert ok(again.handle(Heartbeat("w2", [], [lease]))).stale_rollouts == []
+        assert offer(again, task, helpers=1) == OfferTaken(0)
+        assert ok(again.handle(Heartbeat("w2", [], [lease]))).rollouts == []  # counted, not placed again
+        assert offer(again, task, helpers=1) == OfferTaken(1)
+        ok(again.handle(TaskFailed(task.task_id, task.lease_epoch, "lost", False)))
+        assert ok(again.handle(Heartbeat("w2", [], [lease]))).stale_rollouts == [lease]
     finally:
         again.close()
 
@@ -555,7 +629,7 @@ def test_a_restarted_coordinator_keeps_helpers_whose_learner_holds_its_lease(tmp
 def test_an_offer_beyond_the_limit_is_refused(coord):
     submit(coord, kind="selfplay", env="laser_tag", game=LASER, timesteps=20000)
     join(coord)
-    (task,) = heartbeat(coord)["tasks"]
+    (task,) = heartbeat(coord).tasks
     reply = offer(coord, task, helpers=65)
     assert isinstance(reply, Error) and reply.code == "bad_offer" and "0 to 64" in reply.message
 
@@ -564,11 +638,11 @@ def test_a_silent_workers_helper_place_goes_to_another_worker(coord, clock):
     submit(coord, kind="selfplay", env="laser_tag", game=LASER, timesteps=20000, rollout_helpers=1)
     for worker_id in ("w1", "w2", "w3"):
         join(coord, worker_id)
-    (task,) = heartbeat(coord, "w1")["tasks"]
+    (task,) = heartbeat(coord, "w1").tasks
     ok(offer(coord, task, helpers=1))
-    assert len(heartbeat(coord, "w2")["rollouts"]) == 1
-    assert heartbeat(coord, "w3")["rollouts"] == []
+    assert len(heartbeat(coord, "w2").rollouts) == 1
+    assert heartbeat(coord, "w3").rollouts == []
     clock.now += TIMEOUT_S / 2
-    assert heartbeat(coord, "w3")["rollouts"] == []  # w2 is still in time
+    assert heartbeat(coord, "w3").rollouts == []  # w2 is still in time
     clock.now += TIMEOUT_S  # w2 is lost, with the helper it ran
-    assert len(heartbeat(coord, "w3")["rollouts"]) == 1
+    assert len(heartbeat(coord, "w3").rollouts) == 1

@@ -19,7 +19,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from coordinator.protocol import (
-    MAX_FRAME_BYTES, MAX_HEADER_BYTES, MESSAGE_TYPES, PROTOCOL_VERSION, Error, Query, Reply, Submit, decode, encode,
+    MAX_FRAME_BYTES, MAX_HEADER_BYTES, MESSAGE_TYPES, PROTOCOL_VERSION, Error, Query, QueryResult, Submit, decode, encode,
 )
 
 REPLY_TIMEOUT_MS = 20_000  # generous: a loaded CI machine, not a slow coordinator
@@ -55,7 +55,7 @@ class Peer:
             # A leading empty frame was taken for a REQ peer's envelope delimiter, and is kept in the
             # reply as REQ expects.
             reply = decode(frames_back[1:] if frames_back[0] == b"" and len(frames_back) > 1 else frames_back)
-            if isinstance(reply, Reply) and reply.body.get("columns") == ["alive"]:
+            if isinstance(reply, QueryResult) and reply.columns == ["alive"]:
                 return replies
             replies.append(reply)
 
@@ -132,6 +132,5 @@ def test_a_frame_over_the_limit_is_dropped_by_libzmq_and_the_coordinator_serves_
     # libzmq reads the frame's length first and closes the connection without buffering it.
     peer.socket.send_multipart([b"\0" * (MAX_FRAME_BYTES + 1)])
     peer.reconnect()
-    assert peer.send_then_probe(encode(Query("SELECT 2"))) == [Reply(True, {"columns": ["2"], "rows": [[2]],
-                                                                             "truncated": False})]
+    assert peer.send_then_probe(encode(Query("SELECT 2"))) == [QueryResult(["2"], [[2]], False, None)]
     assert process.poll() is None

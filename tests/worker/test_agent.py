@@ -13,14 +13,14 @@ import zmq
 import envs
 from coordinator import protocol
 from coordinator.protocol import (
-    CheckpointData, CheckpointRequest, CheckpointUpload, Disconnect, Error, Heartbeat, MetricsReport, Ready, Reply,
-    TaskDone, TaskFailed,
+    Ack, CheckpointData, CheckpointRequest, CheckpointUpload, Disconnect, Error, ErrorCode, Heartbeat, HeartbeatReply,
+    MetricsReport, OfferTaken, Ready, Registered, RolloutAssigned, RolloutOffer, TaskAssigned, TaskDone, TaskFailed,
 )
 from coordinator.store import BlobCache, sha256_hex
 from policies import ActorCritic, PPOConfig, PPOLearner, save_checkpoint
 from worker.agent import Agent, WorkerConfig
 from worker.cli import parse_host, route_address
-from worker.task import Backoff
+from worker.lease import Backoff
 
 INTERVAL_S = 0.05  # the fake's heartbeat interval: a missed reply is noticed after 3 of them
 TINY_PUSH = {"batch_size": 200, "minibatch_size": 100, "num_envs": 8, "num_epochs": 1, "hidden_sizes": [16]}
@@ -37,10 +37,10 @@ class FakeCoordinator:
         self.endpoint = f"tcp://127.0.0.1:{port}"
         self.received: list[tuple[bytes, float, object]] = []  # (identity, time, message)
         self.silent_until = 0.0
-        self.tasks_to_assign: list[dict] = []
-        self.stale: list[list[int]] = []
-        self.rollouts_to_assign: list[dict] = []
-        self.stale_rollouts: list[list[int]] = []
+        self.tasks_to_assign: list[TaskAssigned] = []
+        self.stale: list[tuple[int, int]] = []
+        self.rollouts_to_assign: list[RolloutAssigned] = []
+        self.stale_rollouts: list[tuple[int, int]] = []
         self.handlers = {}
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._serve, daemon=True)
@@ -62,17 +62,18 @@ class FakeCoordinator:
         if type(msg) in self.handlers:
             return self.handlers[type(msg)](msg)
         if isinstance(msg, Ready):
-            return Reply(True, {"heartbeat_interval_s": INTERVAL_S, "heartbeat_timeout_s": 1.0, "lease_s": 1.0})
+            return Registered(heartbeat_interval_s=INTERVAL_S, heartbeat_timeout_s=1.0, lease_s=1.0)
         if isinstance(msg, Heartbeat):
             tasks, self.tasks_to_assign = self.tasks_to_assign, []
             stale, self.stale = self.stale, []
             rollouts, self.rollouts_to_assign = self.rollouts_to_assign, []
             stale_rollouts, self.stale_rollouts = self.stale_rollouts, []
-            return Reply(True, {"stale": stale, "tasks": tasks, "rollouts": rollouts,
-                                "stale_rollouts": stale_rollouts})
+            return HeartbeatReply(stale, tasks, rollouts, stale_rollouts)
         if isinstance(msg, Disconnect):
             return None
-        return Reply(True, {})
+        if isinstance(msg, RolloutOffer):
+            return OfferTaken(0)
+        return Ack("leased")
 
     def _serve(self):
         while not self._stop.is_set():
@@ -141,7 +142,7 @@ def test_registers_then_heartbeats_and_says_goodbye(fake, tmp_path):
     fake.wait_for(lambda: len(fake.messages(Heartbeat)) >= 3)
     stop(agent, thread)
     first = fake.messages()[0]
-    assert first == Ready("test-worker", first.hostname, 2, "cpu", 2, "")
+    assert first == Ready("test-worker", first.hostname, 2, "cpu", 2)
     assert all(hb == Heartbeat("test-worker", []) for hb in fake.messages(Heartbeat))
     gaps = [b - a for (_, a, m), (_, b, n) in zip(fake.received, fake.received[1:])
             if isinstance(m, Heartbeat) and isinstance(n, Heartbeat)]
@@ -156,8 +157,8 @@ def test_registers_again_when_the_coordinator_forgot_it(fake, tmp_path):
     def forget_once(msg):
         heartbeats.append(msg)
         if len(heartbeats) == 1:
-            return Error("unknown_worker", "no worker test-worker")
-        return Reply(True, {"stale": [], "tasks": []})
+            return Error(ErrorCode.UNKNOWN_WORKER, "no worker test-worker")
+        return HeartbeatReply([], [], [], [])
 
     fake.on(Heartbeat, forget_once)
     agent, thread = start_agent(fake, tmp_path)
@@ -210,7 +211,7 @@ def test_runs_an_attack_task_and_reports_under_its_lease(fake, tmp_path):
     spec = {"procedure": "attack", "env": "simple_push", "env_options": {}, "timesteps": 600, "seed": 1,
             "preset": "fast", "overrides": TINY_PUSH, "opponents": None, "side": "agent_0",
             "victim_sha256": victim_sha, "checkpoint_every": 400, "resume": None}
-    fake.tasks_to_assign = [{"task_id": 7, "lease_epoch": 3, "job_id": 2, "kind": "train", "spec": spec}]
+    fake.tasks_to_assign = [TaskAssigned(task_id=7, lease_epoch=3, job_id=2, kind="train", spec=spec)]
     agent, thread = start_agent(fake, tmp_path, max_tasks=1)
     thread.join(90)
     assert not thread.is_alive() and agent.tasks_ended == 1
@@ -226,19 +227,20 @@ def test_runs_an_attack_task_and_reports_under_its_lease(fake, tmp_path):
     assert all((m.task_id, m.lease_epoch) == (7, 3) for m in [*metrics, *uploads, done])
     assert done.result["timesteps"] == 600
     assert done.result["policies"] == {"adversary": {"side": "agent_0", "timesteps": 600, "sha256": uploads[-1].sha256}}
-    assert done.result["threshold"] == -1.0 and "timesteps_to_exploit" in done.result
+    # The coordinator computes timesteps-to-exploit from the stored curve; the worker never sends it.
+    assert done.result["threshold"] == -1.0 and "timesteps_to_exploit" not in done.result
     # Heartbeats carried the lease while the task ran.
     assert any(hb.leases == [(7, 3)] for hb in fake.messages(Heartbeat))
 
 
 def test_a_stale_lease_stops_the_task_at_once(fake, tmp_path):
     def stale_after_first_report(msg):
-        return Error("stale_lease", "task 8 is leased to another worker")
+        return Error(ErrorCode.STALE_LEASE, "task 8 is leased to another worker")
 
     fake.on(MetricsReport, stale_after_first_report)
     spec = {"procedure": "selfplay", "env": "simple_push", "timesteps": 200 * 1000, "preset": "fast",
             "overrides": TINY_PUSH}
-    fake.tasks_to_assign = [{"task_id": 8, "lease_epoch": 1, "job_id": 3, "kind": "train", "spec": spec}]
+    fake.tasks_to_assign = [TaskAssigned(task_id=8, lease_epoch=1, job_id=3, kind="train", spec=spec)]
     agent, thread = start_agent(fake, tmp_path, max_tasks=1)
     thread.join(90)
     assert not thread.is_alive() and agent.tasks_ended == 1
@@ -257,16 +259,16 @@ def test_runs_a_rollout_helper_for_a_learner_until_the_coordinator_calls_it_stal
     seeds = RolloutSeeds(1, 2, 3)
     with RolloutService("simple_push_comm10", {}, procs=1, helpers=1, bind="tcp://127.0.0.1:*") as learner:
         keys = learner.helper_credentials
-        fake.rollouts_to_assign = [{"task_id": 7, "lease_epoch": 2, "endpoint": learner.endpoint,
-                                    "server_key": keys.server_public, "client_public": keys.client_public,
-                                    "client_secret": keys.client_secret}]
+        fake.rollouts_to_assign = [RolloutAssigned(task_id=7, lease_epoch=2, endpoint=learner.endpoint,
+                                                   server_key=keys.server_public, client_public=keys.client_public,
+                                                   client_secret=keys.client_secret)]
         agent, thread = start_agent(fake, tmp_path)
         fake.wait_for(lambda: any(hb.rollouts == [(7, 2)] for hb in fake.messages(Heartbeat)))
         deadline = time.monotonic() + 60
         while "test-worker-helper1" not in learner.last_played_by.values():  # once the helper has joined
             assert time.monotonic() < deadline, learner.last_played_by
             learner.collect(plans, 8, 30, seeds)
-        fake.stale_rollouts = [[7, 2]]
+        fake.stale_rollouts = [(7, 2)]
         count = len(fake.messages(Heartbeat))
         fake.wait_for(lambda: len(fake.messages(Heartbeat)) > count + 1 and fake.messages(Heartbeat)[-1].rollouts == [])
         learner.collect(plans, 8, 30, seeds)  # the stopped helper said so: its share is played here

@@ -38,7 +38,8 @@ from worker.rollout_service import (
     EPISODE_FIELDS, STEP_DTYPES, HelperCredentials, RolloutError, RolloutProcessConfig, RolloutService,
     TrajectoryInbox, run_rollout_helper_process, share_copies, share_seeds, trajectory_arrays,
 )
-from worker.training import Procedure, make_run, train_local
+from worker.procedures import Procedure, make_procedure, make_run
+from worker.training import train_local
 
 BIN = Path(sys.executable).parent
 SERVICE_LOGGER = "worker.rollout_service"
@@ -114,11 +115,11 @@ def sent_weights(records: list[logging.LogRecord]) -> list[str]:
 ], ids=["selfplay-shared-policy-over-ipc", "pbrl-over-loopback-tcp"])
 def test_one_rollout_process_replays_the_in_process_run_bit_for_bit(kind, env_name, kwargs, bind):
     run = make_run(kind, env_name, timesteps=10**6, seed=3, **kwargs)
-    in_process = Procedure(run)
+    in_process = make_procedure(run)
     expected = iterate(in_process, 3)
     with RolloutService(run.env_name, run.env_options, procs=1, bind=bind) as rollouts:
         assert rollouts.endpoint.startswith("tcp://127.0.0.1:" if bind else "ipc://")
-        served = Procedure(run, rollouts)
+        served = make_procedure(run, rollouts)
         assert iterate(served, 3) == expected
     assert_same_weights(served, in_process)
 
@@ -126,15 +127,15 @@ def test_one_rollout_process_replays_the_in_process_run_bit_for_bit(kind, env_na
 def test_an_attack_fetches_its_frozen_victim_once(tmp_path, caplog):
     victim = make_run("selfplay", "laser_tag", timesteps=10**6, seed=8, **TINY_TAG)
     victim_path = tmp_path / "victim.safetensors"
-    victim_procedure = Procedure(victim)
+    victim_procedure = make_procedure(victim)
     iterate(victim_procedure, 1)
     victim_path.write_bytes(victim_procedure.checkpoint(victim_procedure.policies[0]))
     run = make_run("attack", "laser_tag", timesteps=10**6, seed=4, side="A", victim=str(victim_path), **TINY_TAG)
-    expected = iterate(Procedure(run), 3)
+    expected = iterate(make_procedure(run), 3)
 
     caplog.set_level(logging.DEBUG, logger=SERVICE_LOGGER)
     with RolloutService(run.env_name, run.env_options, procs=1) as rollouts:
-        assert iterate(Procedure(run, rollouts), 3) == expected
+        assert iterate(make_procedure(run, rollouts), 3) == expected
     # The adversary changes every iteration; the victim never does.
     assert sorted(sent_weights(caplog.records)) == ["adversary"] * 3 + ["victim"]
 

@@ -13,7 +13,8 @@ import torch
 import envs
 from policies import ActorCritic, PPOConfig, PPOLearner, save_checkpoint
 from worker.rollout import SeatPlan, collect
-from worker.training import TrainingError, train_local
+from worker.procedures import TrainingError
+from worker.training import train_local
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -89,9 +90,9 @@ def test_a_large_population_plays_stacked_and_trains_every_member(tmp_path, rps)
 
 
 def test_a_population_larger_than_one_rollout_trains_in_groups(tmp_path, rps, monkeypatch):
-    import worker.training
+    import worker.procedures
 
-    monkeypatch.setattr(worker.training, "OPPONENTS_PER_ROLLOUT", 2)
+    monkeypatch.setattr(worker.procedures, "OPPONENTS_PER_ROLLOUT", 2)
     train_local("pbrl", "test_rps", timesteps=512, seed=0, side="row", opponents=5, config=RPS_CONFIG,
                 out_dir=tmp_path, progress=False)
     rows = records(tmp_path)
@@ -195,3 +196,10 @@ def test_cli_trains_and_attacks(tmp_path):
                                  "--side", "aggressor", "--victim", victim, "--out", str(tmp_path / "bad"),
                                  "--no-progress", *flags], capture_output=True, text=True, cwd=REPO, timeout=120)
     assert bad.returncode == 2 and "plays 'adversary_0'" in bad.stderr
+
+
+def test_every_training_kind_of_the_coordinator_has_a_procedure():
+    from coordinator import jobs
+    from worker.procedures import PROCEDURES
+
+    assert sorted(PROCEDURES) == sorted(jobs.TRAINING_KINDS)

@@ -1,0 +1,194 @@
+"""What a task sends under its lease, recorded: metrics, checkpoints, and how the task ended.
+
+`Results` answers the messages a task process sends (and serves the checkpoints it fetches) for
+`coordinator.server.Coordinator`. Every write is fenced by the lease (`coordinator.leases` checks
+it in the statement that writes); a message under a lease not held records nothing and is
+answered `Error(stale_lease)`. Blobs are `coordinator.store`'s, verified by their SHA-256 before
+anything is recorded. Lease ends are told to the `coordinator.scheduler.Scheduler`.
+
+Message flow (see `coordinator.server` for the others)
+------------------------------------------------------
+MetricsReport      record_metrics with policy ids "<job_id>:<procedure id>" -> Ack("leased")
+CheckpointUpload   hash verified, blob stored, record_checkpoint -> Ack("leased")
+CheckpointRequest  -> CheckpointData, or Error not_found / corrupt_checkpoint
+TaskDone           complete_task and, for an attack, its exploitability_results row, for an evaluate
+                   job its evaluations row, in one transaction -> Ack("succeeded")
+TaskFailed         fail_task -> Ack("queued" to be retried, or "failed")
+                   (results of a lease not held: Error stale_lease, nothing recorded)
+
+An attack's timesteps-to-exploit is computed here, from the adversary's metrics rows as stored
+(`coordinator.exploitability`): the rows of the current lease epochs, since a successor lease
+deleted the superseded ones when it was claimed, in iteration order. Never from the result: a
+resumed attack's process saw only the iterations after its resume point. The threshold is the
+result's (the mean return the victim's training opponents reached, which the worker reads from the
+victim's checkpoint).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from typing import Any, Callable
+
+from sqlalchemy import delete, select
+from sqlalchemy.orm import Session, sessionmaker
+
+from coordinator import jobs, leases
+from coordinator.exploitability import timesteps_to_exploit
+from coordinator.models import Evaluation, ExploitabilityResult, Job, JobKind, Metric, Policy, TaskState
+from coordinator.protocol import (
+    Ack, CheckpointData, CheckpointRequest, CheckpointUpload, Error, ErrorCode, Message, MetricsReport, TaskDone,
+    TaskFailed,
+)
+from coordinator.scheduler import Scheduler, checkpoint_of, held_task, stale_lease
+from coordinator.store import BlobNotFoundError, BlobStore, CorruptBlobError, HashMismatchError, InvalidHashError
+
+log = logging.getLogger(__name__)
+
+_LEASED = str(TaskState.LEASED)
+
+
+class Results:
+    """The handlers of a task's messages, over one database and one checkpoint store."""
+
+    def __init__(self, sessions: sessionmaker, store: BlobStore, scheduler: Scheduler, clock: Callable[[], float]):
+        self.sessions = sessions
+        self.store = store
+        self.scheduler = scheduler
+        self.clock = clock
+
+    def metrics(self, msg: MetricsReport) -> Message:
+        with self.sessions() as session:
+            task = held_task(session, msg.task_id, msg.lease_epoch)
+            if task is None:
+                return stale_lease(msg.task_id, msg.lease_epoch)
+            records = []
+            for record in msg.records:
+                if not isinstance(record.get("policy_id"), str):
+                    return Error(ErrorCode.BAD_RECORD, f"metrics record without a str policy_id: {str(record)[:200]}")
+                records.append({**record, "policy_id": jobs.policy_ref(task.job_id, record["policy_id"])})
+            try:
+                leases.record_metrics(session, msg.task_id, msg.lease_epoch, records, self.clock())
+            except ValueError as error:
+                return Error(ErrorCode.BAD_RECORD, str(error)[:1000])
+        return Ack(_LEASED)
+
+    def checkpoint_upload(self, msg: CheckpointUpload) -> Message:
+        meta = msg.metadata
+        fields = {"policy_id": str, "timesteps": int, "iteration": int}
+        wrong = [name for name, kind in fields.items() if type(meta.get(name)) is not kind]
+        if wrong:
+            return Error(ErrorCode.BAD_CHECKPOINT, f"checkpoint metadata needs {', '.join(wrong)} "
+                                                   f"(policy_id: str, timesteps: int, iteration: int)")
+        with self.sessions() as session:
+            task = held_task(session, msg.task_id, msg.lease_epoch)
+            if task is None:
+                return stale_lease(msg.task_id, msg.lease_epoch)
+            policy_id = jobs.policy_ref(task.job_id, meta["policy_id"])
+            try:
+                self.store.verify_put(msg.sha256, msg.blob)
+            except InvalidHashError as error:
+                return Error(ErrorCode.BAD_HASH, str(error))
+            except HashMismatchError as error:
+                log.warning("task %d: %s", msg.task_id, error)
+                return Error(ErrorCode.HASH_MISMATCH, str(error))
+            try:
+                recorded = leases.record_checkpoint(
+                    session, msg.task_id, msg.lease_epoch, sha256=msg.sha256, policy_id=policy_id,
+                    timesteps=meta["timesteps"], iteration=meta["iteration"], size_bytes=len(msg.blob),
+                    metadata=meta, now=self.clock())
+            except ValueError as error:
+                return Error(ErrorCode.BAD_CHECKPOINT, str(error))
+            if not recorded:
+                if held_task(session, msg.task_id, msg.lease_epoch) is None:
+                    return stale_lease(msg.task_id, msg.lease_epoch)
+                return Error(ErrorCode.CHECKPOINT_CONFLICT, f"policy {policy_id} already has another checkpoint at "
+                                                            f"{meta['timesteps']} timesteps; this one was not recorded")
+        return Ack(_LEASED)
+
+    def checkpoint_request(self, msg: CheckpointRequest) -> Message:
+        try:
+            return CheckpointData(msg.sha256, self.store.get(msg.sha256))
+        except InvalidHashError as error:
+            return Error(ErrorCode.BAD_HASH, str(error))
+        except BlobNotFoundError as error:
+            return Error(ErrorCode.NOT_FOUND, str(error))
+        except CorruptBlobError as error:
+            log.error("%s", error)
+            return Error(ErrorCode.CORRUPT_CHECKPOINT, str(error))
+
+    def task_done(self, msg: TaskDone) -> Message:
+        now = self.clock()
+        with self.sessions() as session:
+            try:
+                # One transaction: an attack's or evaluation's result row is recorded exactly when
+                # its task succeeds (rows are keyed by their job, so a re-run's replaces the first).
+                # A stale lease writes nothing; a result that cannot be recorded rolls all back.
+                with session.begin():
+                    done = leases.complete_task(session, msg.task_id, msg.lease_epoch, msg.result, now)
+                    if done is None:
+                        return stale_lease(msg.task_id, msg.lease_epoch)
+                    if done.job_kind == JobKind.ATTACK:
+                        _write_exploitability(session, session.get(Job, done.job_id), msg.result, now)
+                    elif done.job_kind == JobKind.EVALUATE:
+                        _write_evaluation(session, session.get(Job, done.job_id), msg.result, now)
+            except (LookupError, ValueError) as error:
+                return Error(ErrorCode.BAD_RESULT, str(error.args[0]))
+        self.scheduler.lease_ended((msg.task_id, msg.lease_epoch))
+        self.scheduler.may_be_claimable()
+        log.info("task %d of job %d done; job %s", msg.task_id, done.job_id, done.job_state)
+        return Ack(str(TaskState.SUCCEEDED))
+
+    def task_failed(self, msg: TaskFailed) -> Message:
+        with self.sessions() as session:
+            state = leases.fail_task(session, msg.task_id, msg.lease_epoch, msg.error, msg.retryable, self.clock())
+        if state is None:
+            return stale_lease(msg.task_id, msg.lease_epoch)
+        if state == TaskState.QUEUED:
+            self.scheduler.lease_ended((msg.task_id, msg.lease_epoch))
+            self.scheduler.may_be_claimable()
+        else:  # failed for good, with its job: other leases may have ended with it
+            self.scheduler.leases_ended()
+        log.warning("task %d failed (%s, now %s): %s", msg.task_id,
+                    "retryable" if msg.retryable else "not retryable", state, msg.error[:500])
+        return Ack(str(state))
+
+
+def _number(result: dict[str, Any], key: str) -> float:
+    value = result.get(key)
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise ValueError(f"result.{key} must be a finite number, got {value!r}")
+    return float(value)
+
+
+def _write_exploitability(session: Session, job: Job, result: dict[str, Any], now: float) -> None:
+    """The attack's exploitability_results row (replacing one written before for the same job), its
+    timesteps-to-exploit computed from the adversary's stored curve (module docstring)."""
+    threshold = _number(result, "threshold")
+    adversary = jobs.policy_ref(job.id, "adversary")
+    curve = session.execute(select(Metric.timesteps, Metric.episode_return_mean)
+                            .where(Metric.policy_id == adversary).order_by(Metric.iteration)).all()
+    ref = job.spec["refs"]["victim"]
+    victim = session.get(Policy, ref["policy_id"])
+    victim_job = session.get(Job, victim.job_id)
+    row = session.get(ExploitabilityResult, job.id) or ExploitabilityResult(attack_job_id=job.id)
+    row.victim_job_id, row.victim_policy_id = victim_job.id, victim.id
+    row.victim_checkpoint = checkpoint_of(session, ref)
+    row.victim_kind = victim_job.kind
+    row.population_size = victim_job.spec.get("opponents") if victim_job.kind == JobKind.PBRL else None
+    row.side, row.adversary_policy_id = job.spec["side"], adversary
+    row.adversary_seed, row.threshold = job.spec["seed"], threshold
+    row.timesteps_to_exploit = timesteps_to_exploit(curve, threshold)
+    row.attack_timesteps, row.created_at = job.spec["timesteps"], now
+    session.add(row)
+
+
+def _write_evaluation(session: Session, job: Job, result: dict[str, Any], now: float) -> None:
+    """The evaluate job's evaluations row (replacing one written before for the same job)."""
+    episodes = result.get("episodes")
+    if type(episodes) is not int or episodes <= 0:
+        raise ValueError(f"result.episodes must be an integer > 0, got {episodes!r}")
+    a_mean, b_mean = _number(result, "a_return_mean"), _number(result, "b_return_mean")
+    session.execute(delete(Evaluation).where(Evaluation.job_id == job.id))
+    session.add(Evaluation(job_id=job.id, a_ref=job.spec["a"], b_ref=job.spec["b"], episodes=episodes,
+                           a_return_mean=a_mean, b_return_mean=b_mean, created_at=now))

@@ -1,0 +1,335 @@
+"""Where work goes: workers' registration and heartbeats, task claims, and rollout-helper placement.
+
+`Scheduler` answers `Ready`, `Heartbeat` and `RolloutOffer` for `coordinator.server.Coordinator`,
+and is told by the other handlers of every change that ends a lease or can make a task claimable
+(`lease_ended`, `leases_ended`, `may_be_claimable`), which it passes on to the in-memory mirror of
+the leases (`coordinator.leases.Heartbeats`) and to its own bookkeeping. State transitions are
+`coordinator.leases`'s; this module decides when to ask for them and what the worker is told.
+
+Message flow (see `coordinator.server` for the others)
+------------------------------------------------------
+Ready              register_worker -> Registered(heartbeat_interval_s, heartbeat_timeout_s, lease_s)
+Heartbeat          Heartbeats.record (renewals and leases held kept in memory), then claim up to
+                   (procs - leases held) tasks, in one transaction, then place rollout helpers in
+                   the procs still free ->
+                   HeartbeatReply(stale: [(task_id, epoch)...],
+                                  tasks: [TaskAssigned(task_id, lease_epoch, job_id, kind, spec)...],
+                                  rollouts: [RolloutAssigned(task_id, lease_epoch, endpoint, server_key,
+                                                             client_public, client_secret)...],
+                                  stale_rollouts: [(task_id, epoch)...])
+                   (Error unknown_worker for a worker that never sent Ready: it must send Ready)
+RolloutOffer       the learner's lease checked, the offer kept in memory -> OfferTaken(helpers)
+                   (Error stale_lease for a lease not held, bad_offer beyond the limit)
+
+Task kinds on the wire: a learner task is sent as kind "train" (the whole Procedure of a job, one
+worker process) and an evaluate task as "evaluate". Claim time fills a train task's "resume"
+(the newest timesteps at which every policy of the job has a checkpoint) and an attack's
+"victim_sha256", and an evaluate task's "a_sha256"/"b_sha256". A successor lease (epoch > 1)
+deletes the metrics rows after its resume point, so that a job's stored curve is always the one
+of its current lease epochs (what `coordinator.results` computes an attack's exploitability from).
+
+Rollout helpers: a training job with `rollout_helpers` H > 0 has its learner bind a CURVE socket
+and send a `RolloutOffer`; the coordinator keeps offers in memory only (like all rollout traffic,
+they are transient: a learner re-sends its offer every iteration, so a restarted coordinator
+learns it again) and places up to H helpers, one per worker, never on the learner's own worker,
+in procs that no task takes: a helper only ever uses room that would otherwise idle. When a task
+becomes claimable and a worker's procs are all taken, its helpers give way: the claim counts
+their procs as free, and one helper per task claimed is sent back in `stale_rollouts`, as is
+every helper whose learner's lease ended. A worker lists the helpers it runs in
+`Heartbeat.rollouts`, which is how the coordinator counts them; the helper of a worker silent for
+the heartbeat timeout no longer counts, so that a lost worker's place goes to another.
+
+The heartbeat path, the most frequent request, runs no SQL unless it claims: heartbeats are kept
+in memory (written by `coordinator.server` about once a second), and each worker's leases are
+kept in memory beside them (`coordinator.leases`, "Heartbeats": how the copy stays exact: this
+module tells it of every lease change). A heartbeat claims only while the worker has a free
+process and a task may be claimable: after a claim found none, claims are skipped until something
+can have made one claimable (`claimable_may_exist`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from typing import Callable
+
+from sqlalchemy import bindparam, func, select
+from sqlalchemy.orm import Session, sessionmaker
+
+from coordinator import jobs, leases
+from coordinator.models import Checkpoint, Policy, Task, TaskKind, TaskState
+from coordinator.protocol import (
+    Error, ErrorCode, Heartbeat, HeartbeatReply, Message, OfferTaken, Ready, Registered, RolloutAssigned,
+    RolloutOffer, TaskAssigned,
+)
+
+log = logging.getLogger(__name__)
+
+
+@dataclasses.dataclass
+class _Offer:
+    """A learner's `RolloutOffer` and the workers running a helper for it."""
+
+    message: RolloutOffer
+    learner: str
+    """the worker whose task made the offer: it gets no helper of its own learner"""
+    helpers: dict[str, float]
+    """worker id -> when it last said it runs a helper for this offer (or was given one)"""
+
+    def live_helpers(self, now: float, timeout_s: float) -> int:
+        """How many helpers run, forgetting those of workers silent for `timeout_s` (lost ones)."""
+        for worker_id, seen in list(self.helpers.items()):
+            if now - seen > timeout_s:
+                del self.helpers[worker_id]
+        return len(self.helpers)
+
+
+class Scheduler:
+    """Claims and helper placement over one database; `heartbeats` is the coordinator's mirror of
+    the leases, kept exact by the notifications below."""
+
+    def __init__(self, sessions: sessionmaker, heartbeats: leases.Heartbeats, clock: Callable[[], float],
+                 lease_s: float, heartbeat_interval_s: float, heartbeat_timeout_s: float):
+        self.sessions = sessions
+        self.heartbeats = heartbeats
+        self.clock = clock
+        self.lease_s = lease_s
+        self.heartbeat_interval_s = heartbeat_interval_s
+        self.heartbeat_timeout_s = heartbeat_timeout_s
+        # False only from a claim that found nothing claimable until a change that can make a task
+        # claimable: a submit (new tasks), a completion (a dependency succeeded, a policy's lease
+        # ended), a retryable failure or a reap (requeued tasks). This coordinator is the
+        # database's only writer, so nothing else changes the queue.
+        self.claimable_may_exist = True
+        self.offers: dict[tuple[int, int], _Offer] = {}
+        """(task_id, lease_epoch) of a learner -> its RolloutOffer and the workers helping it"""
+
+    # --- what the other handlers tell it -----------------------------------------------------------
+
+    def may_be_claimable(self) -> None:
+        """A task may have become claimable (submitted, requeued, a dependency done)."""
+        self.claimable_may_exist = True
+
+    def lease_ended(self, lease: tuple[int, int]) -> None:
+        """`lease` is held no more (its end committed)."""
+        self.heartbeats.ended(lease)
+        self.offers.pop(lease, None)
+
+    def leases_ended(self) -> None:
+        """Leases may have ended that the caller cannot name (a job failed or was cancelled)."""
+        self.heartbeats.forget()
+        self._drop_offers_not_held()
+
+    def _drop_offers_not_held(self) -> None:
+        if not self.offers:
+            return
+        with self.sessions() as session, session.begin():
+            held = set(map(tuple, session.execute(
+                select(Task.id, Task.lease_epoch).where(Task.id.in_([task_id for task_id, _ in self.offers]),
+                                                        Task.state == TaskState.LEASED))))
+        for lease in set(self.offers) - held:
+            del self.offers[lease]
+
+    # --- workers ------------------------------------------------------------------------------------
+
+    def ready(self, msg: Ready) -> Message:
+        with self.sessions() as session:
+            new = leases.register_worker(session, msg.worker_id, msg.hostname, msg.cores, msg.device, msg.procs,
+                                         self.clock())
+        self.heartbeats.registered(msg.worker_id, msg.procs, new)
+        log.info("worker %s registered (%s, %d procs, %s)", msg.worker_id, msg.hostname, msg.procs, msg.device)
+        return Registered(float(self.heartbeat_interval_s), float(self.heartbeat_timeout_s), float(self.lease_s))
+
+    def heartbeat(self, msg: Heartbeat) -> Message:
+        now = self.clock()
+        with self.sessions() as session:
+            try:
+                outcome = self.heartbeats.record(session, msg.worker_id, msg.leases, now, self.lease_s)
+            except leases.UnknownWorker:
+                return Error(ErrorCode.UNKNOWN_WORKER,
+                             f"worker {msg.worker_id!r} is not registered here; send Ready first")
+            helping = msg.rollouts
+            # A helper's proc is free for a task: helpers give way (module docstring: rollout helpers).
+            claims = outcome.free_procs if self.claimable_may_exist else 0
+            assigned = self._claim(session, msg.worker_id, claims, now) if claims else []
+            if not (self.offers or helping):
+                return HeartbeatReply(outcome.stale, assigned, [], [])
+            room = outcome.free_procs - len(assigned) - len(helping)
+            stale_helpers = self._helpers_to_stop(session, msg.worker_id, helping, max(0, -room), now)
+        return HeartbeatReply(outcome.stale, assigned, self._place_helpers(msg.worker_id, helping, room, now),
+                              stale_helpers)
+
+    # --- rollout helpers ----------------------------------------------------------------------------
+
+    def rollout_offer(self, msg: RolloutOffer) -> Message:
+        if not 0 <= msg.helpers <= jobs.MAX_ROLLOUT_HELPERS:
+            return Error(ErrorCode.BAD_OFFER, f"helpers must be 0 to {jobs.MAX_ROLLOUT_HELPERS}, got {msg.helpers}")
+        with self.sessions() as session:
+            task = held_task(session, msg.task_id, msg.lease_epoch)
+            if task is None:
+                return stale_lease(msg.task_id, msg.lease_epoch)
+            learner = task.lease_owner
+        lease = (msg.task_id, msg.lease_epoch)
+        known = self.offers.get(lease)
+        if known is None:
+            log.info("task %d (lease %d) offers %d rollout helper place(s) at %s", msg.task_id, msg.lease_epoch,
+                     msg.helpers, msg.endpoint)
+        self.offers[lease] = _Offer(msg, learner, known.helpers if known else {})
+        return OfferTaken(len(self.offers[lease].helpers))
+
+    def _helpers_to_stop(self, session: Session, worker_id: str, helping: list[tuple[int, int]],
+                         give_way: int, now: float) -> list[tuple[int, int]]:
+        """The helpers `worker_id` runs that must stop: their learner's lease ended, or `give_way` of
+        them for the tasks just claimed. Also brings each offer's count of helpers up to date."""
+        stop = []
+        for lease in helping:
+            offer = self.offers.get(lease)
+            if offer is None:
+                # Unknown after a restart until the learner's next offer: stale only if its lease ended.
+                if held_task(session, *lease) is None:
+                    stop.append(lease)
+            elif give_way > 0:
+                give_way -= 1
+                offer.helpers.pop(worker_id, None)
+                stop.append(lease)
+            else:
+                offer.helpers[worker_id] = now
+        for lease, offer in self.offers.items():
+            if lease not in helping:
+                offer.helpers.pop(worker_id, None)  # its helper ended (or never started)
+        return stop
+
+    def _place_helpers(self, worker_id: str, helping: list[tuple[int, int]], room: int,
+                       now: float) -> list[RolloutAssigned]:
+        """Helpers for the offers still short of them, in `room` free procs of `worker_id`: one per offer."""
+        placed = []
+        for lease, offer in self.offers.items():
+            if room <= 0:
+                break
+            if (offer.learner == worker_id or lease in helping or worker_id in offer.helpers
+                    or offer.live_helpers(now, self.heartbeat_timeout_s) >= offer.message.helpers):
+                continue
+            offer.helpers[worker_id] = now
+            room -= 1
+            message = offer.message
+            placed.append(RolloutAssigned(message.task_id, message.lease_epoch, message.endpoint, message.server_key,
+                                          message.client_public, message.client_secret))
+            log.info("rollout helper for task %d (lease %d) placed on %s (%d of %d)", message.task_id,
+                     message.lease_epoch, worker_id, len(offer.helpers), message.helpers)
+        return placed
+
+    # --- claims -------------------------------------------------------------------------------------
+
+    def _claim(self, session: Session, worker_id: str, count: int, now: float) -> list[TaskAssigned]:
+        """Lease up to `count` tasks to `worker_id`, in one transaction; their assignments."""
+        assigned, unstartable = [], False
+        with session.begin():
+            for _ in range(count):
+                task = leases.claim_task(session, worker_id, now, self.lease_s)
+                if task is None:
+                    self.claimable_may_exist = False
+                    break
+                assignment = self._assignment(session, task)
+                if assignment is None:
+                    unstartable = True
+                    continue
+                assigned.append(assignment)
+                log.info("task %d (job %d) leased to %s under epoch %d", assignment.task_id, assignment.job_id,
+                         worker_id, assignment.lease_epoch)
+        for assignment in assigned:
+            self.heartbeats.claimed(worker_id, (assignment.task_id, assignment.lease_epoch))
+        if unstartable:  # failed for good, with its job: other leases may have ended with it
+            self.leases_ended()
+        return assigned
+
+    def _assignment(self, session: Session, task: leases.ClaimedTask) -> TaskAssigned | None:
+        """The assignment of a claimed task, its spec completed; None if it cannot run (then failed).
+        Runs in the claim's transaction."""
+        task_id, epoch, job_id, kind = task.id, task.lease_epoch, task.job_id, task.kind
+        spec = dict(task.spec)
+        superseded: dict[str, int] = {}
+        problem = None
+        refs = task.job_spec.get("refs", {})
+        try:
+            if kind == TaskKind.EVALUATE:
+                spec["a_sha256"] = checkpoint_of(session, refs["a"])
+                spec["b_sha256"] = checkpoint_of(session, refs["b"])
+            else:
+                if "victim" in refs:
+                    spec["victim_sha256"] = checkpoint_of(session, refs["victim"])
+                spec["resume"], superseded = _resume_point(session, job_id)
+        except LookupError as error:
+            problem = str(error.args[0])
+        if problem is not None:
+            # Retrying cannot make a checkpoint appear: the task fails for good, and its job with it.
+            leases.fail_task(session, task_id, epoch, problem, retryable=False, now=self.clock())
+            log.error("task %d of job %d cannot start: %s", task_id, job_id, problem)
+            return None
+        if epoch > 1:
+            # A successor of a lost learner redoes the iterations after its resume point: their rows
+            # are superseded now, so that curves and progress never count them twice.
+            for policy_id in superseded or _job_policy_ids(session, job_id):
+                leases.delete_metrics_after(session, policy_id, superseded.get(policy_id, 0))
+        return TaskAssigned(task_id, epoch, job_id, str(kind), spec)
+
+
+# --- shared by the handlers of results under a lease -----------------------------------------------------
+
+
+def held_task(session: Session, task_id: int, lease_epoch: int) -> Task | None:
+    """The task if (task_id, lease_epoch) is its current lease. `leases` checks again when it writes;
+    this check is what tells a stale lease apart from a result that changed nothing."""
+    with session.begin():
+        return session.scalars(select(Task).where(Task.id == task_id, Task.lease_epoch == lease_epoch,
+                                                  Task.state == TaskState.LEASED)).one_or_none()
+
+
+def stale_lease(task_id: int, lease_epoch: int) -> Error:
+    """The answer to a message under a lease not held (logged: operators want to see them refused)."""
+    # Late results of a lost lease are expected after a network cut.
+    log.warning("task %d: refused a result under lease %d, which is no longer held", task_id, lease_epoch)
+    return Error(ErrorCode.STALE_LEASE, f"task {task_id} is not leased under epoch {lease_epoch} (expired, "
+                                        "re-leased, cancelled or finished); nothing was recorded")
+
+
+def checkpoint_of(session: Session, ref: dict) -> str:
+    """The checkpoint a resolved reference stands for now: its fixed hash, or its policy's latest."""
+    if ref["sha256"] is not None:
+        return ref["sha256"]
+    latest = session.scalar(select(Policy.latest_checkpoint).where(Policy.id == ref["policy_id"]))
+    if latest is None:
+        raise LookupError(f"policy {ref['policy_id']} has no checkpoint to use")
+    return latest
+
+
+# The statements of the claim path, built once (`coordinator.leases`, "Statements").
+_job_policies = select(Policy.id).where(Policy.job_id == bindparam("job_id"))
+_RESUME_TIMESTEPS = (
+    select(Checkpoint.timesteps)
+    .where(Checkpoint.policy_id.in_(_job_policies))
+    .group_by(Checkpoint.timesteps)
+    .having(func.count(func.distinct(Checkpoint.policy_id))
+            == select(func.count()).select_from(Policy).where(Policy.job_id == bindparam("job_id")).scalar_subquery())
+    .order_by(Checkpoint.timesteps.desc())
+    .limit(1)
+)
+_RESUME_CHECKPOINTS = (
+    select(Checkpoint.policy_id, Checkpoint.sha256, Checkpoint.iteration)
+    .where(Checkpoint.policy_id.in_(_job_policies), Checkpoint.timesteps == bindparam("timesteps"))
+)
+
+
+def _job_policy_ids(session: Session, job_id: int) -> list[str]:
+    return list(session.scalars(select(Policy.id).where(Policy.job_id == job_id)).all())
+
+
+def _resume_point(session: Session, job_id: int) -> tuple[dict[str, str] | None, dict[str, int]]:
+    """({procedure policy id: sha256}, {policy id: iteration}) of the newest timesteps at which every
+    policy of the job has a checkpoint; (None, {}) when there is no such set."""
+    conn = session.connection()
+    timesteps = conn.scalar(_RESUME_TIMESTEPS, {"job_id": job_id})
+    if timesteps is None:
+        return None, {}
+    rows = conn.execute(_RESUME_CHECKPOINTS, {"job_id": job_id, "timesteps": timesteps}).all()
+    return ({policy_id.split(":", 1)[1]: sha256 for policy_id, sha256, _ in rows},
+            {policy_id: iteration for policy_id, _, iteration in rows})

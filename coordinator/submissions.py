@@ -1,0 +1,112 @@
+"""`Submit` and `Cancel`: jobs in and out, for the `pbrl` commands.
+
+Message flow (see `coordinator.server` for the others)
+------------------------------------------------------
+Submit             validate, then job(s), policies, tasks, dependencies in one transaction ->
+                   Submitted(job_id, children) or Error invalid_spec (nothing written)
+Cancel             cancel_job -> Cancelled(cancelled, state), or Error not_found
+
+Spec checks are `coordinator.jobs`'s (validated inside the transaction that writes, so that what
+was checked is what is written), state transitions `coordinator.leases`'s; new tasks and ended
+leases are told to the `coordinator.scheduler.Scheduler`.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Any, Callable
+
+from sqlalchemy import select
+from sqlalchemy.orm import Session, sessionmaker
+
+from coordinator import jobs, leases
+from coordinator.models import Checkpoint, Job, JobDependency, JobKind, Policy, Task, TaskKind
+from coordinator.protocol import Cancel, Cancelled, Error, ErrorCode, Message, Submit, Submitted
+from coordinator.scheduler import Scheduler
+
+log = logging.getLogger(__name__)
+
+
+class Submissions:
+    """The handlers of `Submit` and `Cancel` over one database."""
+
+    def __init__(self, sessions: sessionmaker, scheduler: Scheduler, clock: Callable[[], float]):
+        self.sessions = sessions
+        self.scheduler = scheduler
+        self.clock = clock
+
+    def submit(self, msg: Submit) -> Message:
+        with self.sessions() as session:
+            with session.begin():
+                spec, errors = jobs.validate_spec(msg.spec, _SessionLookup(session))
+                if errors:
+                    return Error(ErrorCode.INVALID_SPEC, "; ".join(errors))
+                job_id, children = self._create_job(session, spec, parent_id=None)
+        self.scheduler.may_be_claimable()
+        log.info("job %d (%s) submitted%s", job_id, spec["kind"], f" with children {children}" if children else "")
+        return Submitted(job_id, children)
+
+    def _create_job(self, session: Session, spec: dict[str, Any], parent_id: int | None) -> tuple[int, list[int]]:
+        """Add a validated job, its policies, task, dependencies and (an experiment) children; (id, child ids)."""
+        job = Job(kind=JobKind(spec["kind"]), name=spec.get("name"), spec=spec, parent_id=parent_id,
+                  timesteps_total=spec.get("timesteps"), created_at=self.clock())
+        session.add(job)
+        session.flush()
+        session.add_all(Policy(id=jobs.policy_ref(job.id, role), job_id=job.id, role=role, side=side,
+                               seed=spec["seed"], env=spec["env"]) for role, side in jobs.job_policies(spec))
+        waits = {ref["wait_for"] for ref in spec.get("refs", {}).values() if ref["wait_for"] is not None}
+        session.add_all(JobDependency(job_id=job.id, depends_on_job_id=other) for other in sorted(waits))
+        session.flush()
+        if spec["kind"] in jobs.TRAINING_KINDS:
+            session.add(Task(job_id=job.id, kind=TaskKind.TRAIN, spec=jobs.train_task_spec(spec),
+                             created_at=self.clock()))
+        elif spec["kind"] == "evaluate":
+            session.add(Task(job_id=job.id, kind=TaskKind.EVALUATE, spec=jobs.evaluate_task_spec(spec),
+                             created_at=self.clock()))
+        children: list[int] = []
+        if spec["kind"] == "experiment":
+            for child in jobs.expand_experiment(spec):
+                child_spec = dict(child.spec)
+                if child.victim_of is not None:
+                    victim_job = children[child.victim_of]
+                    child_spec["victim"] = jobs.policy_ref(victim_job, child.victim_role)
+                    child_spec["refs"] = {"victim": {"policy_id": child_spec["victim"], "sha256": None,
+                                                     "wait_for": victim_job}}
+                children.append(self._create_job(session, child_spec, parent_id=job.id)[0])
+        return job.id, children
+
+    def cancel(self, msg: Cancel) -> Message:
+        with self.sessions() as session:
+            with session.begin():
+                exists = session.get(Job, msg.job_id) is not None
+            if not exists:
+                return Error(ErrorCode.NOT_FOUND, f"job {msg.job_id} does not exist")
+            cancelled = leases.cancel_job(session, msg.job_id, self.clock())
+            if cancelled:
+                self.scheduler.leases_ended()  # the leases of its tasks, and of its children's
+            with session.begin():
+                state = session.get(Job, msg.job_id, populate_existing=True).state
+        if cancelled:
+            log.info("job %d cancelled", msg.job_id)
+        return Cancelled(cancelled, str(state))
+
+
+class _SessionLookup:
+    """`jobs.Lookup` on a session (inside the Submit transaction, so validation and writes agree)."""
+
+    def __init__(self, session: Session):
+        self.session = session
+
+    def job(self, job_id: int) -> jobs.JobInfo | None:
+        job = self.session.get(Job, job_id)
+        if job is None:
+            return None
+        roles = self.session.scalars(select(Policy.role).where(Policy.job_id == job_id).order_by(Policy.id)).all()
+        return jobs.JobInfo(kind=str(job.kind), state=str(job.state), policies=tuple(roles))
+
+    def policy(self, policy_id: str) -> jobs.PolicyInfo | None:
+        policy = self.session.get(Policy, policy_id)
+        return None if policy is None else jobs.PolicyInfo(job_id=policy.job_id, side=policy.side, env=policy.env)
+
+    def checkpoint_policy(self, sha256: str) -> str | None:
+        return self.session.scalar(select(Checkpoint.policy_id).where(Checkpoint.sha256 == sha256))

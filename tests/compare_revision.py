@@ -1,0 +1,138 @@
+"""Same seed, same curve: the learning metrics of this checkout against those of another revision, by hand.
+
+    .venv/bin/python tests/compare_revision.py --base REV [--keep DIR]
+
+For a redesign that must not change what is learned. Checks REV out into a temporary git worktree
+and, for each tree (REV's, then this one), runs a fixed self-play, PBRL-2 and attack run on
+simple_push_comm10, twice: in process (`pbrl train`) and through the service (`coordinator serve`,
+one `worker join`, `pbrl submit`), each tree's code on `PYTHONPATH`. Then it compares every metrics
+record, field by field, except the timing fields (seconds and rates, which vary run to run):
+REV against this checkout, in process and through the service, and the two modes against each
+other. Prints the records compared and every difference; exit code 0 only if there is none.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sqlite3
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).parent / "integration"))
+from harness import BIN, TINY, free_port, service  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+TIMING_FIELDS = {"rollout_s", "learn_s", "steps_per_s"}
+"""wall-clock fields of a metrics record (and any field named *_s or *_per_s): not compared"""
+ENV = "simple_push_comm10"
+TIMESTEPS = {"selfplay": 1000, "pbrl": 1000, "attack": 2000}
+RUNS = {  # name -> (kind, flags); the attack's victim is the self-play aggressor
+    "selfplay": ("selfplay", ["--seed", "3"]),
+    "pbrl": ("pbrl", ["--seed", "4", "--opponents", "2", "--side", "aggressor"]),
+    "attack": ("attack", ["--seed", "5", "--side", "defender"]),
+}
+KEYS = ("policy_id", "iteration")
+
+
+def comparable(record: dict) -> dict:
+    return {k: v for k, v in record.items()
+            if k not in TIMING_FIELDS and not k.endswith("_s") and not k.endswith("_per_s")}
+
+
+def in_process(tree: Path, out: Path) -> dict[str, list[dict]]:
+    env = {**os.environ, "PYTHONPATH": str(tree)}
+    records = {}
+    for name, (kind, flags) in RUNS.items():
+        extra = (["--victim", str(out / "selfplay" / "checkpoints" / f"adversary_0-{TIMESTEPS['selfplay']:012d}.safetensors")]
+                 if kind == "attack" else [])
+        subprocess.run([str(BIN / "pbrl"), "train", kind, "--env", ENV, "--timesteps", str(TIMESTEPS[name]), *flags,
+                        *extra, *TINY, "--out", str(out / name), "--no-progress"], env=env, check=True,
+                       capture_output=True, cwd=tree)
+        lines = (out / name / "metrics.jsonl").read_text().splitlines()
+        records[name] = [comparable(json.loads(line)) for line in lines if line]
+    return records
+
+
+def through_service(tree: Path, out: Path) -> dict[str, list[dict]]:
+    out.mkdir(parents=True, exist_ok=True)
+    env = {"PYTHONPATH": str(tree)}
+    prefix = ["env", f"PYTHONPATH={tree}"]
+    host = f"tcp://127.0.0.1:{free_port()}"
+    jobs = {}
+    with service(out) as svc:
+        svc.start("coordinator", [str(BIN / "coordinator"), "serve", "--db", str(out / "pbrl.db"), "--store",
+                                  str(out / "store"), "--bind", host, "--insecure"], env=env)
+        svc.start("worker", [str(BIN / "worker"), "join", "--host", host, "--procs", "1", "--cache",
+                             str(out / "cache"), "--insecure"], env=env)
+        for name, (kind, flags) in RUNS.items():
+            extra = ["--victim", f"{jobs['selfplay']}:adversary_0"] if kind == "attack" else []
+            jobs[name] = svc.submit(host, kind, "--env", ENV, "--timesteps", str(TIMESTEPS[name]), *flags, *extra,
+                                    prefix=prefix)
+        for job_id in jobs.values():
+            svc.wait(host, job_id, prefix=prefix)
+    records = {}
+    with sqlite3.connect(out / "pbrl.db") as con:
+        con.row_factory = sqlite3.Row
+        for name, job_id in jobs.items():
+            rows = con.execute("SELECT * FROM metrics WHERE job_id = ? ORDER BY policy_id, iteration", (job_id,))
+            records[name] = []
+            for row in rows:
+                record = {k: row[k] for k in row.keys() if k not in ("job_id", "recorded_at", "task_id", "lease_epoch")}
+                record["policy_id"] = record["policy_id"].split(":", 1)[1]
+                records[name].append(comparable(record))
+    return records
+
+
+def differences(a: dict[str, list[dict]], b: dict[str, list[dict]], what: str) -> list[str]:
+    found = []
+    for name in RUNS:
+        left = {tuple(r[k] for k in KEYS): r for r in a[name]}
+        right = {tuple(r[k] for k in KEYS): r for r in b[name]}
+        if left.keys() != right.keys():
+            found.append(f"{what}, {name}: records {sorted(left.keys() ^ right.keys())} in one only")
+        for key in sorted(left.keys() & right.keys()):
+            # The service stores what the library's record has; compare the fields both have.
+            for field in sorted(left[key].keys() & right[key].keys()):
+                if left[key][field] != right[key][field]:
+                    found.append(f"{what}, {name} {key}: {field} {left[key][field]!r} != {right[key][field]!r}")
+    return found
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--base", required=True, help="the git revision to compare with, e.g. HEAD~3")
+    parser.add_argument("--keep", help="keep the runs in this directory")
+    args = parser.parse_args()
+    work = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="pbrl-compare-"))
+    work.mkdir(parents=True, exist_ok=True)
+    base = work / "base-tree"
+    if not base.exists():
+        subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(base), args.base], check=True,
+                       capture_output=True)
+    try:
+        results = {}
+        for label, tree in (("base", base), ("this", ROOT)):
+            print(f"{label} ({tree}): in process ...", flush=True)
+            local = in_process(tree, work / label / "local")
+            print(f"{label}: through the service ...", flush=True)
+            results[label] = (local, through_service(tree, work / label / "service"))
+    finally:
+        subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(base)], capture_output=True)
+    found = (differences(results["base"][0], results["this"][0], "in process, base vs this")
+             + differences(results["base"][1], results["this"][1], "service, base vs this")
+             + differences(results["this"][0], results["this"][1], "this, in process vs service"))
+    compared = sum(len(records) for records in results["this"][0].values())
+    fields = len(results["this"][0]["selfplay"][0])
+    print(f"{compared} metrics records per tree and mode ({fields} fields each, timings left out), "
+          f"{len(RUNS)} runs: {'no difference' if not found else f'{len(found)} differences'}")
+    for line in found[:50]:
+        print("  " + line)
+    return 1 if found else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

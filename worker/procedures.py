@@ -1,0 +1,528 @@
+"""The three procedures of the paper — self-play, PBRL and attack — as one-process library code.
+
+Every procedure is a loop of *iterations*. In each, one or more rollouts are collected and the
+policies being trained get exactly one PPO update on `batch_size` samples of their own. Each
+procedure is one class, readable from top to bottom (`SelfPlay`, `PBRL`, `Attack`); what they share
+(the policies, the rollouts' seeds, checkpoints, resuming) is `Procedure`'s:
+
+- `SelfPlay`: both seats learn at once. A symmetric game (Laser Tag) has one shared policy that
+  learns from both seats (its batch is both seats' samples of `batch_size` env steps); an
+  asymmetric game (Simple Push) has one policy per seat.
+- `PBRL`: n opponents each train one iteration against the frozen protagonist (all n in one
+  vectorized rollout, each on its own block of copies), then the protagonist trains one iteration
+  against the frozen population (each copy samples its opponent per episode). Every agent gets
+  the same timesteps; the protagonist's are the ones reported.
+- `Attack`: a fresh adversary trains against a frozen victim checkpoint, and must beat the
+  exploitation threshold (`coordinator.exploitability` says when it has).
+
+`make_procedure(run)` builds the one its run's kind names. The loop around a procedure (resume,
+checkpoints, metrics) is `worker.training.train`'s, the same for `pbrl train` and the service.
+
+Reproducibility: the env seed, the action-sampling generator and the minibatch shuffling of
+iteration i are derived from (seed, policy, i) alone, and every rollout starts from a reset, so a
+run resumed from checkpoints continues exactly as the uninterrupted run would have.
+
+A procedure hands its rollouts to a collector (`worker.rollout.Collector`): by default it plays
+them in this process; the service may give it a `worker.rollout_service.RolloutService`, whose
+rollout processes play them while the procedure stays the long-lived learner of its policies
+(PPO updates, optimizer state, checkpoints). Models are named to a collector by
+(policy_id, iteration): the iteration counts a policy's updates, so it is its weights' version.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+import envs
+from coordinator.jobs import policy_ref, policy_roles
+from policies import ActorCritic, PPOConfig, PPOLearner, compute_gae, load_checkpoint, save_checkpoint
+from policies.checkpoint import CheckpointError
+from policies.settings import preset_config
+from worker import failpoints
+from worker.rollout import Collector, InProcessCollector, RolloutSeeds, SeatPlan, Trajectory
+
+VICTIM_ID = "victim"
+"""How rollouts name an attack's frozen victim (never a trained policy's id); its version is always 0."""
+OPPONENTS_PER_ROLLOUT = 16
+"""PBRL opponents trained in one vectorized rollout; more are trained in groups of this many
+(PBRL-80 on Laser Tag: 16 x 20 copies x 1000 steps, ~260 MB of rollout buffers, not ~1.2 GB)."""
+
+
+class TrainingError(ValueError):
+    """A procedure was asked for something it cannot do; the message says what and how to fix it."""
+
+
+@dataclasses.dataclass
+class Policy:
+    """One policy being trained, and its counters."""
+
+    policy_id: str
+    """unique in the run: the role, e.g. "protagonist", "opponent_3", "adversary", "adversary_0" """
+    role: str
+    side: str
+    """the seat it plays (for a shared self-play policy: the first seat; it plays both)"""
+    learner: PPOLearner
+    timesteps: int = 0
+    iteration: int = 0
+    opponent_return_mean: float = math.nan
+    """mean return of its opponents in its last iteration (the attack threshold, asymmetric games)"""
+    parents: list[str] = dataclasses.field(default_factory=list)
+
+    @property
+    def model(self) -> ActorCritic:
+        return self.learner.model
+
+
+@dataclasses.dataclass
+class Run:
+    """Everything a procedure needs, fixed before the first iteration."""
+
+    kind: str
+    env_name: str
+    seed: int
+    config: PPOConfig
+    timesteps: int
+    env_options: dict
+    device: str
+    side: str | None = None
+    opponents: int | None = None
+    victim_path: str | None = None
+    victim_ref: str | None = None
+    """how the adversary's checkpoints name the victim in `parents` (default: `victim_path`); the
+    service gives the victim's SHA-256, since its path is only a worker's cache file"""
+    label: str | None = None
+    """what the service calls this run (its job id): checkpoints record their policy as
+    "<label>:<policy_id>" (`policy_ref`), so two jobs that train byte-identical policies (the same
+    spec submitted twice) still write distinct, content-addressed checkpoints"""
+
+    @property
+    def env_spec(self) -> envs.EnvSpec:
+        return envs.spec(self.env_name)
+
+    @property
+    def num_steps(self) -> int:
+        return self.config.batch_size // self.config.num_envs
+
+
+def seed_for(*parts: int) -> int:
+    """A 63-bit seed derived from integer parts; distinct parts give independent streams."""
+    return int(np.random.SeedSequence([int(p) & 0xFFFFFFFF for p in parts]).generate_state(2, np.uint32).view(np.uint64)[0] >> 1)
+
+
+def policy_number(policy_id: str) -> int:
+    """A stable integer for a policy id, used in seed derivation (not Python's salted hash)."""
+    return int.from_bytes(policy_id.encode()[:8].ljust(8, b"\0"), "little") ^ len(policy_id)
+
+
+# --- building a run -----------------------------------------------------------------------------
+
+
+def validate_run(run: Run) -> list[str]:
+    """Every problem with a run's settings, as messages for the user (empty when it can start)."""
+    errors = []
+    if run.kind not in PROCEDURES:
+        errors.append(f"unknown procedure {run.kind!r}; choose one of {', '.join(PROCEDURES)}")
+    try:
+        spec = run.env_spec
+    except KeyError as error:
+        return errors + [str(error.args[0])]
+    try:
+        run.config.validate()
+    except ValueError as error:
+        errors.append(str(error))
+    try:
+        envs.make_vec(run.env_name, num_envs=1, **run.env_options)
+    except (TypeError, ValueError) as error:
+        errors.append(f"environment options: {error}")
+    batch = run.config.batch_size
+    if run.timesteps <= 0:
+        errors.append(f"timesteps must be positive, got {run.timesteps}")
+    elif batch > 0 and run.timesteps % batch:
+        lower, upper = (run.timesteps // batch) * batch, (run.timesteps // batch + 1) * batch
+        errors.append(
+            f"timesteps must be a multiple of the batch of {batch} env steps per iteration; "
+            f"use {upper}" + (f" or {lower}" if lower else "")
+        )
+    if run.config.num_envs > 0 and batch % run.config.num_envs:
+        errors.append(f"batch_size {batch} must be a multiple of num_envs {run.config.num_envs}")
+    if run.side is not None:
+        try:
+            spec.resolve_side(run.side)
+        except ValueError as error:
+            errors.append(str(error))
+    if run.kind in PROCEDURES:
+        errors += PROCEDURES[run.kind].problems(run, spec)
+    return errors
+
+
+def new_policy(run: Run, policy_id: str, role: str, side: str) -> Policy:
+    """A freshly initialised policy whose weights depend only on the run's seed and its id."""
+    env = envs.make_vec(run.env_name, num_envs=1, **run.env_options)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed_for(run.seed, policy_number(policy_id), 0))
+        model = ActorCritic.from_spaces(
+            env.observation_space(side), env.action_space(side), run.config.hidden_sizes, run.config.activation
+        )
+    learner = PPOLearner(model, run.config, seed=seed_for(run.seed, policy_number(policy_id)), device=run.device)
+    return Policy(policy_id=policy_id, role=role, side=side, learner=learner)
+
+
+def load_victim(run: Run, victim_side: str) -> tuple[ActorCritic, dict]:
+    """The frozen victim model and its checkpoint metadata, checked against the run."""
+    try:
+        checkpoint = load_checkpoint(Path(run.victim_path).read_bytes())
+    except CheckpointError as error:
+        raise TrainingError(f"victim checkpoint {run.victim_path}: {error}") from None
+    meta = checkpoint.metadata
+    if meta.get("env") != run.env_name:
+        raise TrainingError(f"victim {run.victim_path} was trained on {meta.get('env')!r}, not {run.env_name!r}")
+    if meta.get("agent") != victim_side and not (run.env_spec.symmetric and meta.get("agent") in run.env_spec.agents):
+        raise TrainingError(
+            f"victim {run.victim_path} plays {meta.get('agent')!r}, but an adversary on {run.side!r} "
+            f"needs a victim on {victim_side!r}"
+        )
+    model = checkpoint.build_model().to(run.device)
+    model.eval()
+    return model, meta
+
+
+# --- iterations ---------------------------------------------------------------------------------
+
+
+def update(policy: Policy, trajectories: list[Trajectory], run: Run, phase: int, rollout_s: float) -> dict:
+    """One PPO update of `policy` on its trajectories; returns its metrics record.
+
+    `rollout_s` is the time spent collecting this policy's samples; with the update's own time it
+    gives the record's `steps_per_s`, `rollout_s` and `learn_s` (where an iteration's time went).
+    """
+    failpoints.reached("update")
+    start = time.perf_counter()
+    cfg = run.config
+    flat = {key: [] for key in ("obs", "actions", "logprobs", "values", "advantages", "returns")}
+    for traj in trajectories:
+        advantages, returns = compute_gae(
+            traj.rewards, traj.values, traj.next_values, traj.terminated, traj.episode_end, cfg.gamma, cfg.gae_lambda
+        )
+        for key, value in (("obs", traj.obs), ("actions", traj.actions), ("logprobs", traj.logprobs),
+                           ("values", traj.values), ("advantages", advantages), ("returns", returns)):
+            flat[key].append(value.reshape((-1,) + value.shape[2:]))
+    batch = {key: torch.cat(values) for key, values in flat.items()}
+    # The learner shuffles on the CPU whatever the device, so a seed shuffles alike everywhere.
+    generator = torch.Generator().manual_seed(seed_for(run.seed, policy_number(policy.policy_id), policy.iteration, phase, 1))
+    # Non-finite diagnostics (explained variance of a constant return) are stored as null.
+    stats = {k: (v if math.isfinite(v) else None) for k, v in policy.learner.update(batch, generator).items()}
+
+    env_steps = trajectories[0].num_samples
+    returns = np.concatenate([t.episode_returns for t in trajectories])
+    lengths = np.concatenate([t.episode_lengths for t in trajectories])
+    opponent_returns = np.concatenate([t.opponent_returns for t in trajectories])
+    policy.timesteps += env_steps
+    policy.iteration += 1
+    policy.opponent_return_mean = float(opponent_returns.mean()) if opponent_returns.size else math.nan
+    return {
+        "policy_id": policy.policy_id,
+        "role": policy.role,
+        "side": policy.side,
+        "iteration": policy.iteration,
+        "timesteps": policy.timesteps,
+        "episode_return_mean": float(returns.mean()) if returns.size else None,
+        "episode_count": int(returns.size),
+        "episode_length_mean": float(lengths.mean()) if lengths.size else None,
+        "opponent_return_mean": policy.opponent_return_mean if opponent_returns.size else None,
+        **stats,
+        "rollout_s": rollout_s,
+        "learn_s": (learn_s := time.perf_counter() - start),
+        "steps_per_s": env_steps / (rollout_s + learn_s),
+    }
+
+
+# --- the procedures -----------------------------------------------------------------------------
+
+
+class Procedure:
+    """The policies of one run and how one iteration of the run trains them (a subclass per kind).
+
+    `collector` plays its rollouts; None plays them in this process."""
+
+    threshold: float | None = None
+    """the mean return an attack's adversary must exceed; None for procedures that attack nothing"""
+
+    def __init__(self, run: Run, collector: Collector | None = None):
+        errors = validate_run(run)
+        if errors:
+            raise TrainingError("; ".join(errors))
+        self.run = run
+        self._in_process = InProcessCollector(run.env_name, run.env_options, run.device)
+        self.collector: Collector = collector or self._in_process
+        self.policies: list[Policy] = []
+
+    def _roles(self) -> list[tuple[str, str]]:
+        """(policy id, seat) of every policy this run trains: the job's policy roles (`coordinator.jobs`)."""
+        run, spec = self.run, self.run.env_spec
+        side = None if run.side is None else spec.resolve_side(run.side)
+        return policy_roles(run.kind, spec.agents, spec.symmetric, side, run.opponents)
+
+    @staticmethod
+    def problems(run: Run, spec: envs.EnvSpec) -> list[str]:
+        """What this kind needs of a run beyond what every run needs (see `validate_run`)."""
+        return []
+
+    def iterate(self) -> list[dict]:
+        """One iteration; returns a metrics record per policy trained in it, the reported one first."""
+        raise NotImplementedError
+
+    @property
+    def reported(self) -> Policy:
+        """The policy whose timesteps the run reports (protagonist, adversary, or the first)."""
+        return self.policies[0]
+
+    def done(self) -> bool:
+        return self.reported.timesteps >= self.run.timesteps
+
+    def env(self, num_envs: int) -> envs.VecEnv:
+        """The run's game with `num_envs` copies, as an in-process rollout plays it (built once)."""
+        return self._in_process.env(num_envs)
+
+    def _collect(self, plans: dict[str, SeatPlan], num_envs: int, phase: int):
+        failpoints.reached("rollout")
+        run = self.run
+        it = self.reported.iteration
+        seeds = RolloutSeeds(env_seed=seed_for(run.seed, it, phase, 4), generator_seed=seed_for(run.seed, it, phase, 2),
+                             rng_seed=seed_for(run.seed, it, phase, 3))
+        start = time.perf_counter()
+        trajectories = self.collector.collect(plans, num_envs, run.num_steps, seeds)
+        return trajectories, time.perf_counter() - start
+
+    @staticmethod
+    def _seat(players: list[Policy], trained: bool, per_episode: bool = False) -> SeatPlan:
+        return SeatPlan([p.model for p in players], trained=trained, per_episode=per_episode,
+                        versions=[(p.policy_id, p.iteration) for p in players])
+
+    # --- checkpoints ----------------------------------------------------------------------------
+
+    def checkpoint(self, policy: Policy) -> bytes:
+        run = self.run
+        meta = {
+            "env": run.env_name,
+            "env_options": run.env_options,
+            "agent": policy.side,
+            "policy_id": policy.policy_id,
+            "policy_ref": policy.policy_id if run.label is None else policy_ref(run.label, policy.policy_id),
+            "role": policy.role,
+            "procedure": run.kind,
+            "run_seed": run.seed,
+            "timesteps": policy.timesteps,
+            "parents": policy.parents,
+            "final_opponent_return": None if math.isnan(policy.opponent_return_mean) else policy.opponent_return_mean,
+        }
+        return save_checkpoint(policy.learner, meta)
+
+    def restore(self, blobs: dict[str, bytes]) -> None:
+        """Continue from checkpoints of every policy of this run (policy_id -> blob)."""
+        missing = [p.policy_id for p in self.policies if p.policy_id not in blobs]
+        if missing:
+            raise TrainingError(f"cannot resume: no checkpoint for {', '.join(missing)}")
+        for policy in self.policies:
+            checkpoint = load_checkpoint(blobs[policy.policy_id])
+            meta = checkpoint.metadata
+            if meta.get("env") != self.run.env_name or meta.get("run_seed") != self.run.seed:
+                raise TrainingError(f"checkpoint of {policy.policy_id} is from another run "
+                                    f"(env {meta.get('env')}, seed {meta.get('run_seed')})")
+            policy.learner = checkpoint.restore_learner(self.run.config, self.run.device)
+            policy.timesteps = int(meta["timesteps"])
+            policy.iteration = int(meta["iteration"])
+            policy.parents = list(meta.get("parents") or [])
+            ret = meta.get("final_opponent_return")
+            policy.opponent_return_mean = math.nan if ret is None else float(ret)
+
+
+class SelfPlay(Procedure):
+    """Both seats learn at once, from one rollout: in a symmetric game one shared policy plays and
+    learns from both seats; in an asymmetric game each seat has a policy of its own."""
+
+    def __init__(self, run: Run, collector: Collector | None = None):
+        super().__init__(run, collector)
+        self.policies = [new_policy(run, policy_id, policy_id, side) for policy_id, side in self._roles()]
+
+    @staticmethod
+    def problems(run: Run, spec: envs.EnvSpec) -> list[str]:
+        return ["selfplay takes no --opponents (that is pbrl)"] if run.opponents is not None else []
+
+    def iterate(self) -> list[dict]:
+        agents = self.run.env_spec.agents
+        if len(self.policies) == 1:
+            (shared,) = self.policies
+            plans = {agent: self._seat([shared], trained=True) for agent in agents}
+            traj, rollout_s = self._collect(plans, self.run.config.num_envs, phase=0)
+            return [update(shared, [traj[(agent, 0)] for agent in agents], self.run, 0, rollout_s)]
+        plans = {p.side: self._seat([p], trained=True) for p in self.policies}
+        traj, rollout_s = self._collect(plans, self.run.config.num_envs, phase=0)
+        # One rollout serves both policies: each is charged half of it.
+        return [update(p, [traj[(p.side, 0)]], self.run, 0, rollout_s / 2) for p in self.policies]
+
+
+class PBRL(Procedure):
+    """A protagonist on `run.side` against a population of `run.opponents` on the other side.
+
+    Each iteration has two phases: every opponent trains against the frozen protagonist
+    (`opponent_phase`), then the protagonist against the frozen population (`protagonist_phase`).
+    The protagonist's records come first: its timesteps are the run's."""
+
+    def __init__(self, run: Run, collector: Collector | None = None):
+        super().__init__(run, collector)
+        (protagonist, protagonist_side), *opponents = self._roles()
+        self.policies = [new_policy(run, protagonist, "protagonist", protagonist_side)] + [
+            new_policy(run, policy_id, "opponent", side) for policy_id, side in opponents]
+
+    @staticmethod
+    def problems(run: Run, spec: envs.EnvSpec) -> list[str]:
+        errors = []
+        if run.opponents is None or run.opponents < 1:
+            errors.append(f"pbrl needs --opponents N with N >= 1, got {run.opponents}")
+        if run.side is None:
+            errors.append(f"pbrl needs --side: the protagonist's seat, one of {list(spec.agents) + list(spec.side_aliases)}")
+        return errors
+
+    def iterate(self) -> list[dict]:
+        records = self.opponent_phase()
+        records.insert(0, self.protagonist_phase())
+        # The protagonist's opponents are the whole population: its threshold is their mean.
+        protagonist = self.policies[0]
+        opponent_means = [r["episode_return_mean"] for r in records[1:] if r["episode_return_mean"] is not None]
+        protagonist.opponent_return_mean = float(np.mean(opponent_means)) if opponent_means else math.nan
+        records[0]["opponent_return_mean"] = protagonist.opponent_return_mean if opponent_means else None
+        return records
+
+    def opponent_phase(self) -> list[dict]:
+        """Phase 1: every opponent one iteration against the frozen protagonist; their metrics records.
+
+        Up to `OPPONENTS_PER_ROLLOUT` opponents share one vectorized rollout, a block of copies
+        each; a larger population is trained in several such groups, one after the other, so
+        that the rollout buffers stay bounded (the protagonist is frozen throughout, so the
+        order changes nothing)."""
+        protagonist, *opponents = self.policies
+        records = []
+        for group_start in range(0, len(opponents), OPPONENTS_PER_ROLLOUT):
+            group = opponents[group_start:group_start + OPPONENTS_PER_ROLLOUT]
+            plans = {
+                protagonist.side: self._seat([protagonist], trained=False),
+                group[0].side: self._seat(group, trained=True),
+            }
+            # The first group keeps phase 1's random streams; later groups get their own.
+            phase = 1 if group_start == 0 else 1000 + group_start
+            traj, rollout_s = self._collect(plans, self.run.config.num_envs * len(group), phase=phase)
+            records += [update(o, [traj[(o.side, i)]], self.run, phase, rollout_s / len(group))
+                        for i, o in enumerate(group)]
+        return records
+
+    def protagonist_phase(self) -> dict:
+        """Phase 2: the protagonist one iteration against the frozen population (each copy samples
+        its opponent per episode); its metrics record."""
+        protagonist, *opponents = self.policies
+        plans = {
+            protagonist.side: self._seat([protagonist], trained=True),
+            opponents[0].side: self._seat(opponents, trained=False, per_episode=True),
+        }
+        traj, rollout_s = self._collect(plans, self.run.config.num_envs, phase=2)
+        return update(protagonist, [traj[(protagonist.side, 0)]], self.run, 2, rollout_s)
+
+
+class Attack(Procedure):
+    """A fresh adversary on `run.side` against the frozen victim checkpoint at `run.victim_path`.
+
+    Its threshold: 0 in a symmetric game; in an asymmetric one, the mean return the victim's own
+    training opponents reached at the end of its training (its checkpoint's
+    `final_opponent_return`)."""
+
+    def __init__(self, run: Run, collector: Collector | None = None):
+        super().__init__(run, collector)
+        spec = run.env_spec
+        ((policy_id, side),) = self._roles()
+        self.victim, self.victim_meta = load_victim(run, spec.other_side(side))
+        adversary = new_policy(run, policy_id, "adversary", side)
+        adversary.parents = [self.victim_meta.get("policy_ref") or run.victim_ref or str(run.victim_path)]
+        self.policies = [adversary]
+        if spec.symmetric:
+            self.threshold = 0.0
+        else:
+            self.threshold = self.victim_meta.get("final_opponent_return")
+            if self.threshold is None:
+                raise TrainingError(
+                    f"victim {run.victim_path} records no final_opponent_return, the attack threshold of an "
+                    "asymmetric game; train the victim with pbrl (selfplay or pbrl) to get one"
+                )
+
+    @staticmethod
+    def problems(run: Run, spec: envs.EnvSpec) -> list[str]:
+        errors = []
+        if run.side is None:
+            errors.append(f"attack needs --side: the adversary's seat, one of {list(spec.agents) + list(spec.side_aliases)}")
+        if not run.victim_path:
+            errors.append("attack needs --victim: the path of the victim's checkpoint")
+        elif not Path(run.victim_path).is_file():
+            errors.append(f"victim checkpoint {run.victim_path} does not exist")
+        return errors
+
+    def iterate(self) -> list[dict]:
+        (adversary,) = self.policies
+        victim_side = self.run.env_spec.other_side(adversary.side)
+        plans = {adversary.side: self._seat([adversary], trained=True),
+                 victim_side: SeatPlan([self.victim], trained=False, versions=[(VICTIM_ID, 0)])}
+        traj, rollout_s = self._collect(plans, self.run.config.num_envs, phase=0)
+        record = update(adversary, [traj[(adversary.side, 0)]], self.run, 0, rollout_s)
+        record["threshold"] = self.threshold
+        return [record]
+
+
+PROCEDURES: dict[str, type[Procedure]] = {"selfplay": SelfPlay, "pbrl": PBRL, "attack": Attack}
+"""The procedure of each training kind."""
+
+
+def make_procedure(run: Run, collector: Collector | None = None) -> Procedure:
+    """The procedure that `run.kind` names, ready for its first iteration (TrainingError if it
+    cannot start)."""
+    if run.kind not in PROCEDURES:
+        raise TrainingError("; ".join(validate_run(run)))
+    return PROCEDURES[run.kind](run, collector)
+
+
+# --- setting a run up: shared by `pbrl train` and the service's workers ---------------------------
+
+
+def make_run(
+    kind: str,
+    env_name: str,
+    timesteps: int,
+    seed: int = 0,
+    preset: str = "paper",
+    opponents: int | None = None,
+    side: str | None = None,
+    victim: str | None = None,
+    device: str = "cpu",
+    overrides: dict | None = None,
+    config: PPOConfig | None = None,
+    env_options: dict | None = None,
+    victim_ref: str | None = None,
+    label: str | None = None,
+) -> Run:
+    """The `Run` of a procedure, with its PPO config resolved from `preset` (or `config`) and
+    `overrides`; TrainingError for an unknown env, preset or setting, or a missing CUDA device."""
+    try:
+        envs.spec(env_name)
+        if config is None:
+            config = preset_config(preset, env_name, overrides)
+        elif overrides:
+            config = dataclasses.replace(config, **overrides)
+    except (KeyError, ValueError, TypeError) as error:
+        raise TrainingError(str(error.args[0] if error.args else error)) from None
+    if device == "cuda" and not torch.cuda.is_available():
+        raise TrainingError("--device cuda was asked for, but torch sees no CUDA device; use --device cpu")
+    return Run(kind=kind, env_name=env_name, seed=seed, config=config, timesteps=timesteps,
+               env_options=dict(env_options or {}), device=device, side=side, opponents=opponents,
+               victim_path=victim, victim_ref=victim_ref, label=label)
