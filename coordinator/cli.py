@@ -12,7 +12,8 @@ Every connection is CURVE (`coordinator serve --keys DIR`; clients `--server-key
 `--client-key`, from `coordinator keys`) unless both ends say `--insecure`, which is plaintext on
 loopback only: the coordinator refuses to serve it elsewhere, and the clients to send it.
 
-Exit codes: 0 success, 1 runtime error (no coordinator, a job that failed, a refused key), 2 bad
+Exit codes: 0 success, 1 runtime error (no coordinator, a job that failed, a refused key, a
+message the key's role may not send: `forbidden`, shown with the role that may), 2 bad
 usage (argparse's convention; also an invalid job spec or SQL, missing keys).
 """
 
@@ -29,6 +30,7 @@ import time
 import zmq
 
 from coordinator import jobs, keys
+from coordinator.access import DEFAULT_ROLE, Role
 from coordinator.client import (
     CLIENT_KEY_ENV,
     DEFAULT_HOST,
@@ -349,8 +351,26 @@ def _answer(reply, answer: type):
     raise _Failure(f"the coordinator answered with a {type(reply).__name__}, not a {answer.__name__}")
 
 
+QUERY_BUSY_RETRIES = 20
+"""how often a command asks again when the coordinator answers a Query with Error busy (too many
+queries at once), waiting a little longer each time (about 15 s in all)"""
+
+
 def _query_result(request, sql: str) -> QueryResult:
-    return _answer(request(Query(sql)), QueryResult)
+    for attempt in range(QUERY_BUSY_RETRIES):
+        reply = request(Query(sql))
+        if not (isinstance(reply, Error) and reply.code == ErrorCode.BUSY):
+            break
+        time.sleep(min(0.05 * 2**attempt, 1.0))
+    return _answer(reply, QueryResult)
+
+
+def _byte_count(text: str) -> int:
+    """A size for a flag: bytes, or a number with K, M, G or T (powers of 1024)."""
+    match = re.fullmatch(r"\s*(\d+(?:\.\d+)?)\s*([KMGT]?)i?B?\s*", text, re.IGNORECASE)
+    if match is None:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a size: give bytes, or a number with K, M, G or T")
+    return int(float(match[1]) * 1024 ** " KMGT".index(match[2].upper() or " "))
 
 
 def _rows(request, sql: str) -> list[dict]:
@@ -624,6 +644,16 @@ def build_coordinator_parser() -> argparse.ArgumentParser:
                             "(see `coordinator keys`)")
     serve.add_argument("--insecure", action="store_true",
                        help="serve plaintext, no keys: only on a loopback --bind (127.0.0.0/8, ::1, localhost, ipc://)")
+    from coordinator.queries import QUERY_TIMEOUT_S
+    from coordinator.store import DEFAULT_STORE_QUOTA_BYTES
+
+    serve.add_argument("--query-timeout", type=float, default=QUERY_TIMEOUT_S, dest="query_timeout", metavar="S",
+                       help=f"seconds a Query (pbrl query, jobs, show, wait) may run before it is interrupted "
+                            f"(default: {QUERY_TIMEOUT_S:g})")
+    serve.add_argument("--store-quota", type=_byte_count, default=DEFAULT_STORE_QUOTA_BYTES, dest="store_quota",
+                       metavar="BYTES", help=f"the most bytes of checkpoints the store may hold; uploads past it are "
+                                             f"refused (suffixes K, M, G, T: powers of 1024; default: "
+                                             f"{DEFAULT_STORE_QUOTA_BYTES // 1024**3}G)")
     serve.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     serve.set_defaults(func=_serve)
 
@@ -640,12 +670,24 @@ def build_coordinator_parser() -> argparse.ArgumentParser:
     init.add_argument("--force", action="store_true", help="replace an existing server key (every client then "
                                                            "needs the new server.key)")
     init.set_defaults(func=_keys_init)
+    roles = [str(role) for role in Role]
     add = actions.add_parser("add-client", parents=[where], help="issue a client a keypair and authorize it")
     add.add_argument("name", help="the client's name: a worker host or a person (letters, digits, . _ -)")
+    add.add_argument("--role", choices=roles, default=str(DEFAULT_ROLE),
+                     help=f"what the key may do: worker (`worker join`: register, heartbeat, report its own "
+                          f"leases), user (`pbrl`: submit, query, cancel its own jobs) or admin (everything) "
+                          f"(default: {DEFAULT_ROLE})")
     add.add_argument("--force", action="store_true", help="issue an existing client a new keypair (its old one is "
                                                           "then refused)")
     add.set_defaults(func=_keys_add_client)
-    listing = actions.add_parser("list", parents=[where], help="list the clients, authorized or revoked")
+    set_role = actions.add_parser("set-role", parents=[where],
+                                  help="change an authorized client's role, keeping its key (from its next "
+                                       "connection)")
+    set_role.add_argument("name")
+    set_role.add_argument("role", choices=roles)
+    set_role.set_defaults(func=_keys_set_role)
+    listing = actions.add_parser("list", parents=[where], help="list the clients and their roles, authorized or "
+                                                               "revoked")
     listing.set_defaults(func=_keys_list)
     revoke = actions.add_parser("revoke", parents=[where], help="stop admitting a client (its new connections)")
     revoke.add_argument("name")
@@ -661,7 +703,7 @@ def _keys_command(func):
             func(args)
         except keys.KeysError as error:
             print(f"coordinator keys {args.action}: {error}", file=sys.stderr)
-            return 2 if isinstance(error, keys.BadClientName) else 1
+            return 2 if isinstance(error, (keys.BadClientName, keys.BadRole)) else 1
         return 0
 
     return run
@@ -678,11 +720,21 @@ def _keys_init(args: argparse.Namespace) -> None:
 
 @_keys_command
 def _keys_add_client(args: argparse.Namespace) -> None:
-    secret = keys.add_client(args.dir, args.name, force=args.force)
+    secret = keys.add_client(args.dir, args.name, force=args.force, role=args.role)
     server_key = os.path.join(args.dir, keys.SERVER_KEY)
-    print(f"client {args.name} is authorized. Give it, over a private channel, {secret} (its --client-key, "
-          f"secret) and {server_key} (its --server-key), e.g.\n"
-          f"  worker join --host HOST --server-key server.key --client-key {args.name}.key_secret")
+    example = (f"worker join --host HOST --server-key server.key --client-key {args.name}.key_secret"
+               if args.role != Role.USER else
+               f"pbrl jobs --host HOST --server-key server.key --client-key {args.name}.key_secret")
+    print(f"client {args.name} is authorized with the role {args.role}. Give it, over a private channel, {secret} "
+          f"(its --client-key, secret) and {server_key} (its --server-key), e.g.\n  {example}")
+
+
+@_keys_command
+def _keys_set_role(args: argparse.Namespace) -> None:
+    before = keys.set_role(args.dir, args.name, args.role)
+    was = f" (was {before})" if before is not None else ""
+    print(f"client {args.name} now has the role {args.role}{was}, from its next connection: restart its "
+          "`worker join` or `pbrl` command (or the coordinator) for a connection already open to count it")
 
 
 @_keys_command
@@ -691,8 +743,9 @@ def _keys_list(args: argparse.Namespace) -> None:
     if not clients:
         print(f"no clients yet: `coordinator keys add-client NAME --dir {args.dir}`")
         return
-    print(_format_table([["NAME", "STATUS", "PUBLIC KEY"]] + [
-        [client.name, "authorized" if client.authorized else "revoked", client.public_key] for client in clients]))
+    print(_format_table([["NAME", "STATUS", "ROLE", "PUBLIC KEY"]] + [
+        [client.name, "authorized" if client.authorized else "revoked", client.role, client.public_key]
+        for client in clients]))
 
 
 @_keys_command
@@ -707,13 +760,18 @@ def _serve(args: argparse.Namespace) -> int:
     import signal
     import threading
 
+    from coordinator.db import LockLost
     from coordinator.server import Coordinator
+    from coordinator.store import StoreError
 
     logging.basicConfig(level=args.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:
         coordinator = Coordinator(args.db, args.store, bind=args.bind, heartbeat_timeout_s=args.heartbeat_timeout,
-                                  keys_dir=args.keys, insecure=args.insecure)
-    except ValueError as error:
+                                  keys_dir=args.keys, insecure=args.insecure, query_timeout_s=args.query_timeout,
+                                  store_quota_bytes=args.store_quota)
+    except (ValueError, StoreError) as error:
+        # A bad --db or --store (coordinator.db.DatabaseSetupError: not a database, unwritable, a schema
+        # this pbrl cannot serve, another coordinator on it) or bad keys: one line, nothing created.
         print(f"coordinator serve: {error}", file=sys.stderr)
         return 2
     stop = threading.Event()
@@ -724,6 +782,9 @@ def _serve(args: argparse.Namespace) -> int:
         coordinator.serve(stop)
     except zmq.ZMQError as error:
         print(f"coordinator serve: cannot bind {args.bind}: {error}", file=sys.stderr)
+        return 1
+    except LockLost as error:
+        print(f"coordinator serve: {error}", file=sys.stderr)
         return 1
     finally:
         coordinator.close()

@@ -67,6 +67,25 @@ DEFAULT_PRESET = settings.DEFAULT_PRESET
 DEFAULT_EPISODES = 100
 MAX_ROLLOUT_HELPERS = 64
 """the most rollout helpers one learner may ask for: a share each, and one socket each at the learner"""
+MAX_EXPERIMENT_JOBS = 1000
+"""the most child jobs one experiment expands into (victims and attacks), counted before anything is
+written: the largest one is written in one transaction of well under a second"""
+MAX_EXPERIMENT_POLICIES = 5_000
+"""the most policies one experiment's children train together (a PBRL-n victim trains n + 1)"""
+MAX_POPULATION = 256
+"""the largest PBRL population (`opponents`, each of an experiment's `pbrl_opponents`); the paper's is 80"""
+MAX_TIMESTEPS = 10**12
+"""the most timesteps a job may ask for (and the largest `checkpoint_every`)"""
+MAX_SEED = 2**32 - 1
+"""the largest seed: `worker.procedures.seed_for` keeps 32 bits of each part, so larger seeds would alias"""
+MAX_NAME_CHARS = 200
+"""the longest job name"""
+MAX_SEEDS = 1000
+"""the most seeds in an experiment's `victim_seeds` or `adversary_seeds`"""
+MAX_POPULATIONS = 64
+"""the most population sizes in an experiment's `pbrl_opponents`"""
+MAX_EPISODES = 10**7
+"""the most episodes an evaluate job may play"""
 ENDED_BADLY = ("failed", "cancelled")
 """job states that make a job useless as a victim or as the source of an evaluated checkpoint"""
 
@@ -128,6 +147,12 @@ class Reference:
     """the job id to depend on: the policy's job while it has not ended yet"""
 
 
+def _show(value: Any) -> str:
+    """A submitted value for an error message: its repr (control characters escaped), cut short."""
+    text = repr(value)
+    return text if len(text) <= 80 else text[:80] + "..."
+
+
 def policy_ref(job_id: int, role: str) -> str:
     """The database id of the policy `role` (the Procedure's policy id) of job `job_id`."""
     return f"{job_id}:{role}"
@@ -160,20 +185,21 @@ class _Checker:
         # bool is an int in Python, but `timesteps = true` is a mistake, not 1.
         if not isinstance(value, kinds) or (isinstance(value, bool) and bool not in kinds):
             names = " or ".join(k.__name__ for k in kinds)
-            self.error(field, f"must be {'an' if names[0] in 'aeiou' else 'a'} {names}, got {value!r}")
+            self.error(field, f"must be {'an' if names[0] in 'aeiou' else 'a'} {names}, got {_show(value)}")
             return None
         if check is not None and not check(value):
-            self.error(field, f"{reason}, got {value!r}")
+            self.error(field, f"{reason}, got {_show(value)}")
             return None
         self.out[field] = value
         return value
 
-    def positive(self, field: str, default: Any = ...) -> int | None:
-        return self.take(field, int, default, lambda v: v > 0, "must be an integer > 0")
+    def positive(self, field: str, default: Any = ..., most: int = MAX_TIMESTEPS) -> int | None:
+        return self.take(field, int, default, lambda v: 0 < v <= most, f"must be an integer from 1 to {most:,}")
 
     def seed_list(self, field: str) -> list[int] | None:
-        return self.take(field, list, [0], lambda v: bool(v) and all(type(s) is int and s >= 0 for s in v)
-                         and len(set(v)) == len(v), "must be a non-empty list of distinct integers >= 0")
+        return self.take(field, list, [0], lambda v: 0 < len(v) <= MAX_SEEDS
+                         and all(type(s) is int and 0 <= s <= MAX_SEED for s in v) and len(set(v)) == len(v),
+                         f"must be a non-empty list of at most {MAX_SEEDS} distinct integers from 0 to {MAX_SEED}")
 
 
 def validate_spec(spec: dict[str, Any], lookup: Lookup) -> tuple[dict[str, Any], list[str]]:
@@ -197,8 +223,10 @@ def validate_spec(spec: dict[str, Any], lookup: Lookup) -> tuple[dict[str, Any],
         if victim_env is not None:
             c.spec["env"] = victim_env
     env = _check_env(c)
-    c.take("name", str, None, lambda v: len(v) <= 200, "must be at most 200 characters")
-    c.take("seed", int, 0, lambda v: v >= 0, "must be an integer >= 0")
+    c.take("name", str, None, lambda v: len(v) <= MAX_NAME_CHARS and v.isprintable(),
+           f"must be at most {MAX_NAME_CHARS} printable characters (no newline, tab, escape or other control "
+           f"character)")
+    c.take("seed", int, 0, lambda v: 0 <= v <= MAX_SEED, f"must be an integer from 0 to {MAX_SEED}")
     _check_env_options(c, env)
     agents = _check_game(c, env)
 
@@ -208,13 +236,14 @@ def validate_spec(spec: dict[str, Any], lookup: Lookup) -> tuple[dict[str, Any],
         c.positive("checkpoint_every", None)
         _check_rollout_helpers(c)
     if kind == "pbrl":
-        c.take("opponents", int, check=lambda v: v >= 1, reason="the population size must be an integer >= 1")
+        c.take("opponents", int, check=lambda v: 1 <= v <= MAX_POPULATION,
+               reason=f"the population size must be an integer from 1 to {MAX_POPULATION}")
     if kind in ("pbrl", "attack"):
         _check_side(c, "side", env)
     if kind == "attack":
         _check_victim(c, env, lookup)
     if kind == "evaluate":
-        c.positive("episodes", DEFAULT_EPISODES)
+        c.positive("episodes", DEFAULT_EPISODES, MAX_EPISODES)
         refs = {}
         for field in ("a", "b"):
             if c.take(field, str) is not None:
@@ -392,12 +421,28 @@ def _check_experiment(c: _Checker, env: envs.EnvSpec | None, agents: list[str] |
     c.positive("checkpoint_every", None)
     _check_rollout_helpers(c)
     selfplay = c.take("selfplay", bool, False)
-    opponents = c.take("pbrl_opponents", list, [], lambda v: all(type(n) is int and n >= 1 for n in v)
-                       and len(set(v)) == len(v), "must be a list of distinct population sizes >= 1")
+    opponents = c.take("pbrl_opponents", list, [], lambda v: len(v) <= MAX_POPULATIONS
+                       and all(type(n) is int and 1 <= n <= MAX_POPULATION for n in v) and len(set(v)) == len(v),
+                       f"must be a list of at most {MAX_POPULATIONS} distinct population sizes from 1 to "
+                       f"{MAX_POPULATION}")
     if selfplay is False and opponents == []:
         c.error("selfplay", "an experiment needs victims: set selfplay = true and/or pbrl_opponents = [n, ...]")
-    c.seed_list("victim_seeds")
-    c.seed_list("adversary_seeds")
+    victim_seeds = c.seed_list("victim_seeds")
+    adversary_seeds = c.seed_list("adversary_seeds")
+    if isinstance(selfplay, bool) and opponents is not None and victim_seeds and adversary_seeds:
+        victims = len(victim_seeds) * (int(selfplay) + len(opponents))
+        count = victims * (1 + len(adversary_seeds))
+        policies = (len(victim_seeds) * (int(selfplay) * 2 + sum(n + 1 for n in opponents))
+                    + victims * len(adversary_seeds))
+        if policies > MAX_EXPERIMENT_POLICIES:
+            c.error("pbrl_opponents", f"the experiment trains {policies:,} policies, over the limit of "
+                                      f"{MAX_EXPERIMENT_POLICIES:,}: use fewer seeds or smaller populations, or submit "
+                                      f"it as several experiments")
+        if count > MAX_EXPERIMENT_JOBS:
+            c.error("victim_seeds", f"the experiment expands into {count:,} jobs ({victims:,} victims, each attacked "
+                                    f"by {len(adversary_seeds)} adversaries), over the limit of "
+                                    f"{MAX_EXPERIMENT_JOBS:,}: use fewer seeds or population sizes, or submit it as "
+                                    f"several experiments")
     victim_side = _check_side(c, "victim_side", env)
     if env is None or agents is None or victim_side is None:
         return

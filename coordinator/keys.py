@@ -1,4 +1,4 @@
-"""CURVE keys: the key directory of `coordinator keys init|add-client|list|revoke`, and the
+"""CURVE keys: the key directory of `coordinator keys init|add-client|set-role|list|revoke`, and the
 authenticator through which `coordinator serve --keys DIR` lets in exactly its authorized clients.
 
 A key directory (default `keys/`) holds, in `zmq.auth`'s certificate format:
@@ -8,7 +8,19 @@ A key directory (default `keys/`) holds, in `zmq.auth`'s certificate format:
     clients/NAME.key_secret  the keypair issued to client NAME (a worker host, a person running
                              `pbrl`): handed to that client alone (--client-key)
     clients/NAME.key         its public half
-    authorized/NAME.key      the public keys the coordinator lets in; `revoke NAME` removes one
+    authorized/NAME.key      the public keys the coordinator lets in; `revoke NAME` removes one.
+                             Its `metadata` section holds the key's role (`role = "worker"`,
+                             "user" or "admin", `coordinator.access`); a file without one (every
+                             key issued before roles existed) is a "user" key
+
+Roles: `add-client NAME --role worker|user|admin` (default user) writes the role into
+authorized/NAME.key; `set-role NAME ROLE` rewrites that file in place (same key, new role: how an
+operator migrates a worker key issued before roles existed), `list` shows each client's role. The
+authenticator reads a client's role at each of its handshakes and keeps it by name
+(`Authenticator.roles`); the ZMQ "User-Id" of every message on a connection is the client's NAME
+(`Authenticator.curve_user_id`), so that the coordinator knows the name and the role of every
+message's sender without reading a file. A changed role counts from the client's next connection
+(and then for all its connections). A role that is not one of the three refuses the key, logged.
 
 Secret files are written 0600, into directories created 0700; a keypair is written in a private
 temporary directory and renamed into place, so that no secret is ever readable by others and an
@@ -19,7 +31,7 @@ apply to the next connection without a restart. A connection already open stays 
 closes; restarting `coordinator serve` drops every connection of a revoked client. Every refusal
 is logged at WARNING with the peer's address and the key it offered (pyzmq logs them at DEBUG).
 
-Imports zmq and `coordinator.protocol`. Workers read their keys with `protocol.CurveKeys` (they may
+Imports zmq, `coordinator.protocol` and `coordinator.access`. Workers read their keys with `protocol.CurveKeys` (they may
 import only the protocol from here), so the certificate parser lives there.
 """
 
@@ -29,14 +41,15 @@ import dataclasses
 import logging
 import os
 import re
-import shutil
 import tempfile
 from pathlib import Path
 
 import zmq
 import zmq.auth
 from zmq.auth.thread import ThreadAuthenticator
+from zmq.utils import z85
 
+from coordinator.access import DEFAULT_ROLE, Role
 from coordinator.protocol import read_certificate
 
 log = logging.getLogger(__name__)
@@ -58,6 +71,10 @@ class BadClientName(KeysError):
     """A client name that cannot be a file name of the key directory."""
 
 
+class BadRole(KeysError):
+    """A role that is not one of `coordinator.access.Role`."""
+
+
 @dataclasses.dataclass(frozen=True)
 class ClientKey:
     """A client of a key directory, as `coordinator keys list` shows it."""
@@ -67,6 +84,8 @@ class ClientKey:
     """whether authorized/NAME.key exists: False for a revoked client"""
     public_key: str
     """Z85 text; what the coordinator's log names when it refuses or admits the client"""
+    role: str = "-"
+    """its role (authorized/NAME.key's), "-" for a revoked client, or why it cannot be read"""
 
 
 def init_keys(keys_dir: str | os.PathLike, force: bool = False) -> Path:
@@ -86,24 +105,69 @@ def init_keys(keys_dir: str | os.PathLike, force: bool = False) -> Path:
     return root / SERVER_KEY
 
 
-def add_client(keys_dir: str | os.PathLike, name: str, force: bool = False) -> Path:
-    """Issue client NAME a keypair and authorize it; returns the secret file to hand to the client.
+def add_client(keys_dir: str | os.PathLike, name: str, force: bool = False,
+               role: Role | str = DEFAULT_ROLE) -> Path:
+    """Issue client NAME a keypair and authorize it with `role`; returns the secret file to hand to
+    the client.
 
     An existing NAME gets a new keypair only with `force` (its old key is then refused).
     """
     root = _initialized(keys_dir)
     _check_name(name)
+    role = _check_role(role)
     secret = root / CLIENTS / f"{name}.key_secret"
     authorized = root / AUTHORIZED / f"{name}.key"
     if (secret.exists() or authorized.exists()) and not force:
         raise KeysError(f"a client named {name!r} exists in {root}: choose another name, or give --force to issue "
                         "it a new keypair (its old one is then refused)")
     public, secret = _create_keypair(root / CLIENTS, name)
-    # Copied under a name the authenticator ignores, then renamed: it never reads half a file.
-    partial = authorized.with_name(f".{name}.key.partial")
-    shutil.copyfile(public, partial)
-    os.replace(partial, authorized)
+    _write_authorized(authorized, read_certificate(public)[0], role)
     return secret
+
+
+def set_role(keys_dir: str | os.PathLike, name: str, role: Role | str) -> Role:
+    """Give authorized client NAME `role`, keeping its key (it counts from the client's next
+    connection); returns its previous role."""
+    root = _initialized(keys_dir)
+    _check_name(name)
+    role = _check_role(role)
+    authorized = root / AUTHORIZED / f"{name}.key"
+    try:
+        public, _ = read_certificate(authorized)
+    except FileNotFoundError:
+        raise KeysError(f"no authorized client named {name!r} in {root / AUTHORIZED} "
+                        f"(`coordinator keys list --dir {root}` shows the clients)") from None
+    except (OSError, ValueError) as error:
+        raise KeysError(f"cannot read {authorized}: {error}") from None
+    try:
+        before = read_role(authorized)
+    except ValueError:
+        before = None
+    _write_authorized(authorized, public, role)
+    return before
+
+
+def read_role(path: str | os.PathLike) -> Role:
+    """The role in a certificate's `metadata` section (`role = "worker"`); `DEFAULT_ROLE` when it
+    has none. Raises OSError for an unreadable file, ValueError for a role that is not one."""
+    section = None
+    with open(path, "rb") as f:
+        for line in f:
+            text = line.decode(errors="replace").rstrip()
+            if not text.strip() or text.lstrip().startswith("#"):
+                continue
+            if not text[0].isspace():
+                section = text.strip()
+                continue
+            key, sep, value = text.partition("=")
+            if section == "metadata" and sep and key.strip() == "role":
+                value = value.strip().strip("\"'")
+                try:
+                    return Role(value)
+                except ValueError:
+                    raise ValueError(f"{os.fspath(path)}: role {value!r} is not one of "
+                                     f"{', '.join(map(str, Role))}") from None
+    return DEFAULT_ROLE
 
 
 def revoke_client(keys_dir: str | os.PathLike, name: str) -> None:
@@ -128,7 +192,13 @@ def list_clients(keys_dir: str | os.PathLike) -> list[ClientKey]:
             public_key = read_certificate(authorized.get(name) or issued[name])[0].decode()
         except (OSError, ValueError) as error:
             public_key = f"unreadable: {error}"
-        clients.append(ClientKey(name, name in authorized, public_key))
+        role = "-"
+        if name in authorized:
+            try:
+                role = str(read_role(authorized[name]))
+            except (OSError, ValueError) as error:
+                role = f"unreadable: {error}"
+        clients.append(ClientKey(name, name in authorized, public_key, role))
     return clients
 
 
@@ -156,14 +226,21 @@ def load_server_keypair(keys_dir: str | os.PathLike) -> tuple[bytes, bytes]:
 def authorized_keys(keys_dir: str | os.PathLike) -> dict[bytes, str]:
     """Z85 public key -> client name, for every certificate in DIR/authorized/; unreadable ones are
     logged and skipped (they authorize nobody)."""
+    return {public: name for public, (name, _) in authorized_clients(keys_dir).items()}
+
+
+def authorized_clients(keys_dir: str | os.PathLike) -> dict[bytes, tuple[str, Role]]:
+    """Z85 public key -> (client name, role), for every certificate in DIR/authorized/; unreadable
+    ones, and ones with a role that is not one, are logged and skipped (they authorize nobody)."""
     keys = {}
     for path in sorted((Path(keys_dir) / AUTHORIZED).glob("*.key")):
         try:
             public, _ = read_certificate(path)
+            role = read_role(path)
         except (OSError, ValueError) as error:
             log.error("ignoring %s: %s", path, error)
             continue
-        keys[public] = path.name.removesuffix(".key")
+        keys[public] = (path.name.removesuffix(".key"), role)
     return keys
 
 
@@ -178,6 +255,10 @@ class Authenticator(ThreadAuthenticator):
         super().__init__(context)
         self.keys_dir = Path(keys_dir)
         self._peer_address = "an unknown address"
+        self.roles: dict[str, Role] = {}
+        """client name -> its role as read at its latest handshake (the coordinator reads it per message)"""
+        self._admitted: tuple[bytes, str] | None = None
+        """(Z85 key, name) of the client the callback just admitted, for `curve_user_id`"""
         # pyzmq asks a credentials provider `callback(domain, key)`; this object is its own.
         self.configure_curve_callback("*", credentials_provider=self)
 
@@ -190,8 +271,9 @@ class Authenticator(ThreadAuthenticator):
 
     def callback(self, domain: str, client_key: bytes) -> bool:
         """Whether the client with this Z85 public key may connect; refusals are logged."""
+        self._admitted = None
         try:
-            name = authorized_keys(self.keys_dir).get(client_key)
+            name, role = authorized_clients(self.keys_dir).get(client_key, (None, None))
         except Exception:
             # An exception would end the authenticator's thread, and every later handshake would
             # wait forever for its answer: refuse this one and keep serving.
@@ -203,8 +285,20 @@ class Authenticator(ThreadAuthenticator):
                         "add-client NAME` issues and authorizes a key)", self._peer_address, client_key.decode(),
                         self.keys_dir / AUTHORIZED)
             return False
-        log.info("client %s connected from %s", name, self._peer_address)
+        self.roles[name] = role
+        self._admitted = (client_key, name)
+        log.info("client %s (role %s) connected from %s", name, role, self._peer_address)
         return True
+
+    def curve_user_id(self, client_public_key: bytes) -> str:
+        """The ZMQ User-Id of an admitted client's connection: its NAME (pyzmq calls this right
+        after `callback` admitted the key, in the same thread)."""
+        admitted = self._admitted
+        if admitted is None or z85.decode(admitted[0]) != client_public_key:
+            # Not the key just admitted: never expected; its messages then have no known role.
+            log.error("the User-Id of an admitted key was asked out of turn; it gets no role")
+            return "?" + z85.encode(client_public_key).decode()
+        return admitted[1]
 
 
 def _initialized(keys_dir: str | os.PathLike) -> Path:
@@ -213,6 +307,28 @@ def _initialized(keys_dir: str | os.PathLike) -> Path:
         raise KeysError(f"{root} is not a key directory (no {SERVER_SECRET}): run `coordinator keys init --dir {root}` "
                         "first")
     return root
+
+
+def _check_role(role: Role | str) -> Role:
+    try:
+        return Role(role)
+    except ValueError:
+        raise BadRole(f"bad role {role!r}: one of {', '.join(map(str, Role))}") from None
+
+
+def _write_authorized(path: Path, public: bytes, role: Role) -> None:
+    """authorized/NAME.key: the public key and its role, in zmq's certificate format. Written under a
+    name the authenticator ignores, then renamed: it never reads half a file."""
+    partial = path.with_name(f".{path.name}.partial")
+    partial.write_text(
+        "#   ZeroMQ CURVE Public Certificate, authorized by `coordinator keys`\n"
+        "#   role: what this client may do (worker, user or admin); `coordinator keys set-role` changes it\n"
+        "\n"
+        "metadata\n"
+        f'    role = "{role}"\n'
+        "curve\n"
+        f'    public-key = "{public.decode()}"\n')
+    os.replace(partial, path)
 
 
 def _check_name(name: str) -> None:

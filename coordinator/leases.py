@@ -293,10 +293,25 @@ _END_JOB = (
 # --- workers and heartbeats ----------------------------------------------------------------------
 
 
+class NotYourWorker(LookupError):
+    """A worker id that another client key registered (`workers.key_name`); `key_name` is that key's."""
+
+    def __init__(self, worker_id: str, key_name: str):
+        super().__init__(f"worker {worker_id!r} is registered by key {key_name!r}")
+        self.key_name = key_name
+
+
+_WORKER_KEY = select(Worker.key_name).where(Worker.id == bindparam("worker_id"))
+
+
 def register_worker(session: Session, worker_id: str, hostname: str, cores: int, device: str, procs: int,
-                    now: float) -> bool:
+                    now: float, key_name: str | None = None) -> bool:
     """Record a worker's resources and mark it alive; a worker registering again updates its row.
     True if the worker is new (so it holds no lease).
+
+    `key_name`, the client key registering it, binds the worker to that key: a worker registered by
+    another key raises `NotYourWorker`, changing nothing; one registered without a key (NULL) is
+    bound to this one. None (no key: --insecure) binds nothing and checks nothing.
 
     Leases it held before are not touched: a restarted worker's old leases are never renewed and
     expire, while one that only reconnected renews them with its next heartbeat.
@@ -305,10 +320,33 @@ def register_worker(session: Session, worker_id: str, hostname: str, cores: int,
               "state": WorkerState.ALIVE}
     with _transaction(session):
         conn = session.connection()
+        if key_name is not None:
+            bound = conn.execute(_WORKER_KEY, {"worker_id": worker_id}).one_or_none()
+            if bound is not None and bound.key_name not in (None, key_name):
+                raise NotYourWorker(worker_id, bound.key_name)
+            values["key_name"] = key_name
         if conn.execute(_UPDATE_WORKER, {"worker_id": worker_id, **values}).rowcount:
             return False
         conn.execute(_INSERT_WORKER, {"id": worker_id, "registered_at": now, **values})
         return True
+
+
+def worker_key(session: Session, worker_id: str) -> tuple[bool, str | None]:
+    """(whether the worker is registered, the key that registered it or None)."""
+    with _transaction(session):
+        row = session.connection().execute(_WORKER_KEY, {"worker_id": worker_id}).one_or_none()
+    return (False, None) if row is None else (True, row.key_name)
+
+
+_LEASE_OWNER = select(Task.lease_owner, Worker.key_name).join(Worker, Worker.id == Task.lease_owner).where(
+    Task.id == bindparam("task_id"), Task.lease_epoch == bindparam("epoch"), Task.state == _LEASED)
+
+
+def lease_owner(session: Session, task_id: int, lease_epoch: int) -> tuple[str, str | None] | None:
+    """(worker id, its key name) of the worker holding the lease; None if the lease is not held."""
+    with _transaction(session):
+        row = session.connection().execute(_LEASE_OWNER, {"task_id": task_id, "epoch": lease_epoch}).one_or_none()
+    return None if row is None else (row.lease_owner, row.key_name)
 
 
 class Heartbeats:
@@ -370,6 +408,10 @@ class Heartbeats:
         if known is not None:  # else its next heartbeat reads it
             known[1].add(lease)
             self._holders[lease] = worker_id
+
+    def holder(self, lease: tuple[int, int]) -> str | None:
+        """The worker known in memory to hold `lease`; None when not known here (ask the database)."""
+        return self._holders.get(lease)
 
     def ended(self, lease: tuple[int, int]) -> None:
         """`lease` is held no more (its task's completion committed)."""
@@ -599,7 +641,7 @@ def record_metrics(session: Session, task_id: int, lease_epoch: int, records: It
         policy_ids = set()
         for record in records:
             values = _metric_values(record)
-            _check_policy(session, task, values["policy_id"])
+            check_policy(session, task, values["policy_id"])
             policy_ids.add(values["policy_id"])
             row = session.get(Metric, (values["policy_id"], values["iteration"]), populate_existing=True)
             if row is None:
@@ -631,7 +673,7 @@ def _metric_values(record: dict[str, Any]) -> dict[str, Any]:
     return values
 
 
-def _check_policy(session: Session, task: Row, policy_id: str) -> None:
+def check_policy(session: Session, task: Row, policy_id: str) -> None:
     """A task writes results only for the policy it trains (or, training none, for its job's policies)."""
     if task.policy_id is not None:
         ok = policy_id == task.policy_id
@@ -680,7 +722,7 @@ def record_checkpoint(session: Session, task_id: int, lease_epoch: int, *, sha25
         task = _held_task(session.connection(), task_id, lease_epoch)
         if task is None:
             return False
-        _check_policy(session, task, policy_id)
+        check_policy(session, task, policy_id)
         same_blob = session.get(Checkpoint, sha256, populate_existing=True)
         if same_blob is not None:
             # Content-addressed: the same bytes are the same checkpoint (a re-sent upload).

@@ -16,7 +16,7 @@ Tables
 ------
 jobs                what the user submitted: kind, name, state, the validated spec (JSON), parent_id
                     (an experiment's children point to it), timesteps_total/timesteps_done (progress,
-                    of the policy the job reports), times, error.
+                    of the policy the job reports), times, error, owner (the submitting key's name).
 job_dependencies    (job_id, depends_on_job_id): a job's tasks are claimable only once every job it
                     depends on succeeded (an attack waits for its victim).
 tasks               the leased unit of work. A training job is one "train" task that runs all the
@@ -24,11 +24,12 @@ tasks               the leased unit of work. A training job is one "train" task 
                     a single policy names it in policy_id. Lease columns: lease_owner
                     (worker id), lease_epoch (fencing token, +1 at every claim), lease_expires_at.
                     At most one leased task per policy (a partial unique index).
-workers             one row per `worker join`: resources, last_heartbeat, alive|lost.
+workers             one row per `worker join`: resources, last_heartbeat, alive|lost, key_name (the
+                    client key that registered it).
 policies            one row per trained policy, id "<job_id>:<role>"; timesteps of its latest metrics
                     row, sha256 of its latest checkpoint.
 checkpoints         content-addressed blobs in the store (sha256 primary key), one per (policy_id,
-                    timesteps), with the lease that produced it and the blob's JSON metadata.
+                    timesteps), with the lease that produced it and the upload's metadata.
 metrics             one row per (policy_id, iteration): the record returned by the training loop's
                     `update` (returns, PPO diagnostics, speed) and the lease it was produced under.
 evaluations         one row per evaluate job: checkpoint A vs B for `episodes` episodes.
@@ -36,6 +37,8 @@ exploitability_results
                     one row per finished attack: victim, its kind and population size (copied here at
                     write time, so the view needs no dialect-specific JSON extraction), threshold
                     and timesteps_to_exploit (NULL when never exploited).
+coordinator_lock    at most one row: the coordinator serving the database (host, pid, token, started_at,
+                    heartbeat_at); a second coordinator on the same database is refused.
 
 Task and job lifecycles
 -----------------------
@@ -176,6 +179,10 @@ class Job(Base):
     timesteps_total: Mapped[int | None] = mapped_column(BigInteger)
     # the fewest timesteps any of its policies has recorded metrics for: progress towards timesteps_total
     timesteps_done: Mapped[int] = mapped_column(BigInteger, default=0)
+    # the name of the client key that submitted it (an experiment's children: the experiment's); NULL
+    # without one (--insecure, or submitted before keys had roles): then only an admin key cancels it.
+    # Nullable, so that an existing database takes it with ALTER TABLE ADD COLUMN
+    owner: Mapped[str | None] = mapped_column(String(64))
 
 
 class JobDependency(Base):
@@ -208,6 +215,10 @@ class Worker(Base):
     last_heartbeat: Mapped[float] = mapped_column(default=time.time)
     # alive or lost (module docstring)
     state: Mapped[WorkerState] = mapped_column(_enum(WorkerState), default=WorkerState.ALIVE)
+    # the name of the client key that registered it: only that key may send its Ready and Heartbeat,
+    # and results under its leases. NULL without one (--insecure, or registered before keys had
+    # roles): the first key to register it again binds it. Nullable, for ALTER TABLE ADD COLUMN
+    key_name: Mapped[str | None] = mapped_column(String(64))
 
 
 class Policy(Base):
@@ -297,7 +308,8 @@ class Checkpoint(Base):
     size_bytes: Mapped[int] = mapped_column(BigInteger)
     # when it was recorded
     created_at: Mapped[float] = mapped_column(default=time.time)
-    # the blob's JSON metadata (`policies.checkpoint` format: env, agent, role, parents, ...)
+    # the upload's metadata: policy_id, role, side, timesteps, iteration (the blob's own header,
+    # `policies.checkpoint`, holds the rest: env, agent, parents, final opponent return, ...)
     meta: Mapped[dict[str, Any]] = mapped_column("metadata")
     # the task whose lease produced it
     task_id: Mapped[int] = mapped_column(ForeignKey("tasks.id"))
@@ -402,6 +414,30 @@ class ExploitabilityResult(Base):
     attack_timesteps: Mapped[int] = mapped_column(BigInteger)
     # when it was recorded
     created_at: Mapped[float] = mapped_column(default=time.time)
+
+
+class CoordinatorLock(Base):
+    """One row while a coordinator serves the database, none otherwise: a second `coordinator serve` on the
+    same database is refused while the row is live (`coordinator.db.DatabaseLock`)."""
+
+    __tablename__ = "coordinator_lock"
+    __table_args__ = (CheckConstraint("id = 1", name="ck_coordinator_lock_one_row"),)
+
+    # always 1: the table holds at most one row
+    id: Mapped[int] = mapped_column(primary_key=True, autoincrement=False)
+    # the holder's hostname, for people
+    host: Mapped[str] = mapped_column(String(255))
+    # the holder's process id
+    pid: Mapped[int]
+    # hostname, boot id and pid namespace: a coordinator with the same scope may check whether `pid` still lives
+    pid_scope: Mapped[str] = mapped_column(String(400))
+    # random per coordinator: its heartbeats and its release touch the row only while it is still its own
+    token: Mapped[str] = mapped_column(String(64))
+    # when the holder took the lock
+    started_at: Mapped[float]
+    # the holder's latest heartbeat (every `coordinator.db.LOCK_HEARTBEAT_INTERVAL_S`); older than
+    # `LOCK_TIMEOUT_S`, the lock is taken over by the next coordinator to start
+    heartbeat_at: Mapped[float]
 
 
 # Plain SQL that SQLite and PostgreSQL both accept (no JSON extraction, no dialect functions), so

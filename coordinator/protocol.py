@@ -70,7 +70,8 @@ PROTOCOL_VERSION = 3
 `HeartbeatReply` with `TaskAssigned` and `RolloutAssigned` records, `Submitted`, `Cancelled`,
 `QueryResult`, `OfferTaken`, `Ack`); the codec gained float fields and nested records;
 `Ready.data_endpoint` (always empty) and `TaskRevoked` (never sent) are gone; the server's error
-codes are `ErrorCode` values."""
+codes are `ErrorCode` values; a rollout process's id is `process_id` (was `worker_id`, a word that
+names the `worker join` agent)."""
 
 DEFAULT_PORT = 5555
 """The coordinator's TCP port unless `--bind`/`--host` say otherwise."""
@@ -115,6 +116,38 @@ MAX_RAW_FRAMES = 4096
 MAX_DEPTH = 32
 """The deepest nesting of lists and maps accepted in a body."""
 
+MAX_REQUEST_HEADER_BYTES = 1024**2
+"""The largest header the coordinator takes in a request (`decode(..., max_header_bytes=)`): every
+request's fields fit in a few kB, and unpacking a header full of tiny objects costs about 40 ms per
+MiB of event-loop time. Replies (query results) may use all of `MAX_HEADER_BYTES`."""
+
+MAX_CONTAINER_ITEMS = 200_000
+"""The most items of any one msgpack array or map in a header, checked by the unpacker itself."""
+
+MAX_ID_CHARS = 256
+"""The longest id or name a message carries (worker ids, hostnames, policy ids, seats, hashes)."""
+
+MAX_STR_CHARS = 64 * 1024
+"""The longest `str` field unless `FIELD_LIMITS` says otherwise."""
+
+MAX_TEXT_CHARS = 1024**2
+"""The longest free text: a failure's traceback, an error message, a string inside a `JsonValue`."""
+
+MAX_LIST_ITEMS = 100_000
+"""The most items of a list or map field unless `FIELD_LIMITS` says otherwise."""
+
+MAX_JSON_ITEMS = 100_000
+"""The most values (scalars, lists and maps, counted all the way down) in one `JsonValue` field
+unless `FIELD_LIMITS` says otherwise."""
+
+MAX_LEASES_PER_WORKER = 128
+"""The most leases (and rollout helpers) one worker reports in a `Heartbeat`, and the most procs a
+`Ready` may announce: the heartbeat handler looks each up."""
+
+MAX_METRICS_RECORDS = 512
+"""The most records in one `MetricsReport`: one per trained policy per iteration, and a PBRL job
+trains at most `coordinator.jobs.MAX_POPULATION` + 1 policies."""
+
 ALLOWED_DTYPES: dict[str, np.dtype] = {
     name: np.dtype(name).newbyteorder("<")
     for name in ("bool", "int8", "int16", "int32", "int64", "uint8", "uint16", "uint32", "uint64",
@@ -122,7 +155,7 @@ ALLOWED_DTYPES: dict[str, np.dtype] = {
 }
 """dtype name on the wire -> the (little-endian) dtype it stands for."""
 
-_INT_MIN, _INT_MAX = -(2**63), 2**64 - 1  # what msgpack can represent
+_INT_MIN, _INT_MAX = -(2**63), 2**63 - 1  # what a signed 64-bit database column (and msgpack) holds
 _SHOWN_CHARS = 80  # how much of a peer's string an error message quotes
 
 
@@ -185,6 +218,20 @@ class ErrorCode(str, enum.Enum):
     """a job spec with bad fields; the message names each, and nothing was written"""
     BAD_QUERY = "bad_query"
     """SQL that is not one read-only SELECT, or that failed"""
+    BUSY = "busy"
+    """the coordinator runs as many queries (or sends as many checkpoints to this peer) as it allows at
+    once: try again in a moment"""
+    STORE_FULL = "store_full"
+    """the checkpoint store holds its quota (`coordinator serve --store-quota`): nothing was stored"""
+    FORBIDDEN = "forbidden"
+    """the sender's key has a role that may not send this message (`coordinator.access`), or it
+    cancels a job of another key; the message says which role may"""
+    NOT_YOUR_LEASE = "not_your_lease"
+    """a result under a lease held by a worker of another key: nothing recorded"""
+    NOT_YOUR_WORKER = "not_your_worker"
+    """Ready or Heartbeat for a worker id that another key registered: its row is not touched"""
+    BAD_WORKER = "bad_worker"
+    """Ready or Heartbeat with a value out of its bounds (procs, cores, ids, list lengths)"""
 
     # --- between a learner and its rollout executors (`worker.rollout_service`) ---
     UNKNOWN_WEIGHTS = "unknown_weights"
@@ -351,7 +398,8 @@ class TaskFailed:
     error: str
     """what went wrong, for people: it is stored with the task and shown by `pbrl show`"""
     retryable: bool
-    """False when running it again would fail the same way (bad spec, NaN loss, corrupt victim)"""
+    """False when running it again would fail the same way (a bad spec or checkpoint); a NaN loss
+    is reported retryable, so that a fault that repeats fails the job after `max_attempts`"""
 
 
 @dataclass(frozen=True, slots=True)
@@ -397,24 +445,24 @@ class CheckpointData:
     blob: bytes
 
 
-# Weights and rollouts (between a learner and the rollout workers serving it; on one host, its
-# own rollout processes over ipc://). A rollout worker says `RolloutReady` once connected; the
-# learner sends it a `RolloutRequest` per rollout; the worker fetches the weights it lacks with
+# Weights and rollouts (between a learner and the rollout processes serving it: its own over ipc://,
+# rollout helpers on other hosts over tcp://). A rollout process says `RolloutReady` once connected; the
+# learner sends it a `RolloutRequest` per rollout; the process fetches the weights it lacks with
 # `WeightsRequest` and sends back a `TrajectoryBatch` per trained policy of its share.
 
 
 @dataclass(frozen=True, slots=True)
 class WeightsRequest:
-    """rollout worker -> learner: send me this policy's weights. Answered by `Weights` or `Error`."""
+    """rollout process -> learner: send me this policy's weights. Answered by `Weights` or `Error`."""
 
     policy_id: str
     policy_version: int | None
-    """the version wanted, None for the newest; rollout workers ask only when told of a newer one"""
+    """the version wanted, None for the newest; rollout processes ask only when told of a newer one"""
 
 
 @dataclass(frozen=True, slots=True)
 class Weights:
-    """learner -> rollout worker: one version of a policy's weights."""
+    """learner -> rollout process: one version of a policy's weights."""
 
     policy_id: str
     policy_version: int
@@ -454,22 +502,22 @@ class OfferTaken:
 
 @dataclass(frozen=True, slots=True)
 class RolloutReady:
-    """rollout worker -> learner, first after connecting: ready for `RolloutRequest`s. Not answered."""
+    """rollout process -> learner, first after connecting: ready for `RolloutRequest`s. Not answered."""
 
-    worker_id: str
-    """unique per rollout worker process (a restarted one gets a new id); also its ZeroMQ routing
-    id, so that the learner knows who sent each message"""
+    process_id: str
+    """unique per rollout process, local or helper (a restarted one gets a new id); also its ZeroMQ
+    routing id, so that the learner knows who sent each message"""
 
 
 @dataclass(frozen=True, slots=True)
 class RolloutRequest:
-    """learner -> rollout worker: play one share of a rollout. Answered by one `TrajectoryBatch` per
+    """learner -> rollout process: play one share of a rollout. Answered by one `TrajectoryBatch` per
     trained (seat, policy) of the rollout, or by an `Error` when it cannot be played."""
 
     rollout_id: int
     """increases with every rollout of the learner; a batch of an earlier one is stale"""
     share: int
-    """which share of the rollout this is; the worker derives its seeds from the rollout's and it"""
+    """which share of the rollout this is; the process derives its seeds from the rollout's and it"""
     env: str
     """the game's registry name, e.g. "simple_push_comm50" """
     env_options: dict[str, JsonValue]
@@ -488,16 +536,17 @@ class RolloutRequest:
 
 @dataclass(frozen=True, slots=True)
 class TrajectoryBatch:
-    """rollout worker -> learner: experience for one policy. Not answered; the learner drops a batch
-    whose (worker_id, sequence) it has seen, so a resent batch is never learned from twice."""
+    """rollout process -> learner: experience for one policy. Not answered; the learner drops a batch
+    whose (process_id, sequence) it has seen, so a resent batch is never learned from twice."""
 
     policy_id: str
     """the policy the experience is for"""
     policy_version: int
     """the weights' version that acted, so the learner can tell stale experience"""
-    worker_id: str
+    process_id: str
+    """the rollout process that played it (`RolloutReady.process_id`)"""
     sequence: int
-    """increases by one per batch a worker sends"""
+    """increases by one per batch a process sends"""
     rollout_id: int
     share: int
     """the `RolloutRequest` (rollout and share) this batch answers"""
@@ -596,6 +645,33 @@ Message = Union[
 ]
 MESSAGE_TYPES: tuple[type, ...] = typing.get_args(Message)
 
+FIELD_LIMITS: dict[str, int] = {
+    # a str field: its most characters; a list or map field: its most items; a JsonValue field
+    # (or a list of them): its most values in all. Checked by `decode` (and `encode`) before the
+    # items are looked at, so that a huge list is refused before any handler runs: ErrorCode.TOO_LARGE.
+    # an int field: its largest value
+    "Ready.worker_id": MAX_ID_CHARS, "Ready.hostname": MAX_ID_CHARS, "Ready.device": MAX_ID_CHARS,
+    "Ready.procs": MAX_LEASES_PER_WORKER, "Ready.cores": 1 << 20,
+    "Heartbeat.worker_id": MAX_ID_CHARS, "Heartbeat.leases": MAX_LEASES_PER_WORKER,
+    "Heartbeat.rollouts": MAX_LEASES_PER_WORKER,
+    "Disconnect.reason": MAX_STR_CHARS,
+    "TaskDone.result": 10_000,
+    "TaskFailed.error": MAX_TEXT_CHARS,
+    "MetricsReport.records": MAX_METRICS_RECORDS,
+    "CheckpointUpload.sha256": MAX_ID_CHARS, "CheckpointUpload.metadata": 10_000,
+    "CheckpointRequest.sha256": MAX_ID_CHARS, "CheckpointData.sha256": MAX_ID_CHARS,
+    "WeightsRequest.policy_id": MAX_ID_CHARS,
+    "RolloutOffer.endpoint": MAX_ID_CHARS, "RolloutOffer.server_key": MAX_ID_CHARS,
+    "RolloutOffer.client_public": MAX_ID_CHARS, "RolloutOffer.client_secret": MAX_ID_CHARS,
+    "RolloutReady.process_id": MAX_ID_CHARS,
+    "Submit.spec": 10_000,
+    "Query.sql": MAX_STR_CHARS,
+    "Error.code": MAX_ID_CHARS, "Error.message": MAX_TEXT_CHARS,
+}
+"""Per-field maximums, by "Message.field"; a field not named here has the defaults (`MAX_STR_CHARS`,
+`MAX_LIST_ITEMS`, `MAX_JSON_ITEMS`; a string inside a JsonValue at most `MAX_TEXT_CHARS`). Integers
+are signed 64-bit everywhere (what a database column holds); ranges beyond that are the handlers'."""
+
 RECORD_TYPES: tuple[type, ...] = (TaskAssigned, RolloutAssigned)
 """Records: the dataclasses that travel only inside a message, as the value of a field."""
 
@@ -672,10 +748,20 @@ def _is_int(value: object) -> bool:
     return isinstance(value, int) and not isinstance(value, bool)
 
 
+def _too_long(path: str, size: int, limit: int, what: str) -> ProtocolError:
+    return ProtocolError(ErrorCode.TOO_LARGE, f"{path}: {size} {what}, over its limit of {limit} "
+                                              f"(coordinator.protocol.FIELD_LIMITS)")
+
+
 class _Str(_Codec):
+    def __init__(self, max_chars: int = MAX_STR_CHARS):
+        self.max_chars = max_chars
+
     def to_wire(self, value, out, path, depth):
         if not isinstance(value, str):
             raise _mismatch(path, "str", value)
+        if len(value) > self.max_chars:
+            raise _too_long(path, len(value), self.max_chars, "characters")
         return value
 
     from_wire = to_wire
@@ -691,11 +777,18 @@ class _Bool(_Codec):
 
 
 class _Int(_Codec):
+    def __init__(self, max_value: int = _INT_MAX):
+        self.max_value = max_value
+
     def to_wire(self, value, out, path, depth):
         if not _is_int(value):
             raise _mismatch(path, "int", value)
+        if _is_int(value) and self.max_value < value <= _INT_MAX:
+            raise ProtocolError(ErrorCode.TOO_LARGE, f"{path}: {value}, over its limit of {self.max_value} "
+                                                     f"(coordinator.protocol.FIELD_LIMITS)")
         if not _INT_MIN <= value <= _INT_MAX:
-            raise ProtocolError(ErrorCode.BAD_VALUE, f"{path}: {value} is outside msgpack's integers")
+            raise ProtocolError(ErrorCode.BAD_VALUE, f"{path}: {_show(value)} is outside the signed 64-bit integers "
+                                                     f"that the protocol and the database take")
         return value
 
     from_wire = to_wire
@@ -745,41 +838,65 @@ class _Record(_Codec):
 
 
 class _Json(_Codec):
-    """JsonValue: checked recursively; values pass through unchanged (tuples become lists)."""
+    """JsonValue: checked recursively; values pass through unchanged (tuples become lists). At most
+    `max_items` values in all, strings (and map keys) of at most `MAX_TEXT_CHARS`."""
+
+    def __init__(self, max_items: int = MAX_JSON_ITEMS):
+        self.max_items = max_items
 
     def to_wire(self, value, out, path, depth):
-        problem = _json_problem(value, depth)
+        budget = [self.max_items]
+        problem = _json_problem(value, depth, budget)
         if problem is not None:
             where, what = problem
-            raise ProtocolError(ErrorCode.BAD_VALUE, f"{path}{where}: {what}")
+            code = ErrorCode.TOO_LARGE if budget[0] < 0 or "characters" in what else ErrorCode.BAD_VALUE
+            if budget[0] < 0:
+                what = f"more than {self.max_items} values, over its limit (coordinator.protocol.FIELD_LIMITS)"
+            raise ProtocolError(code, f"{path}{where}: {what}")
         return value
 
     def from_wire(self, value, inp, path, depth):
         return self.to_wire(value, None, path, depth)
 
 
-def _json_problem(value: object, depth: int) -> tuple[str, str] | None:
+def _json_problem(value: object, depth: int, budget: list[int]) -> tuple[str, str] | None:
     """None if `value` is JSON-like data, else (where in it, what is wrong) for the first problem.
+    `budget[0]` is the number of values still allowed; it goes below 0 when there are too many.
 
     The path is built only on the way out of a failure: query replies hold many thousand values.
     """
-    if value is None or isinstance(value, (bool, float, str)):
+    budget[0] -= 1
+    if budget[0] < 0:
+        return "", "too many values"
+    if isinstance(value, str):
+        return None if len(value) <= MAX_TEXT_CHARS else ("", f"{len(value)} characters, over MAX_TEXT_CHARS "
+                                                               f"({MAX_TEXT_CHARS})")
+    if value is None or isinstance(value, (bool, float)):
         return None
     if _is_int(value):
-        return None if _INT_MIN <= value <= _INT_MAX else ("", f"{value} is outside msgpack's integers")
+        return None if _INT_MIN <= value <= _INT_MAX else ("", f"{_show(value)} is outside the signed 64-bit "
+                                                               f"integers")
     if depth > MAX_DEPTH and isinstance(value, (list, tuple, dict)):
         return "", f"nested deeper than MAX_DEPTH ({MAX_DEPTH})"
     if isinstance(value, (list, tuple)):
+        if len(value) > budget[0]:
+            budget[0] = -1
+            return "", "too many values"
         for i, item in enumerate(value):
-            problem = _json_problem(item, depth + 1)
+            problem = _json_problem(item, depth + 1, budget)
             if problem is not None:
                 return f"[{i}]{problem[0]}", problem[1]
         return None
     if isinstance(value, dict):
+        if len(value) > budget[0]:
+            budget[0] = -1
+            return "", "too many values"
         for key, item in value.items():
             if not isinstance(key, str):
                 return " key", f"expected str, got {_type_name(key)} {_show(key)}"
-            problem = _json_problem(item, depth + 1)
+            if len(key) > MAX_TEXT_CHARS:
+                return " key", f"{len(key)} characters, over MAX_TEXT_CHARS ({MAX_TEXT_CHARS})"
+            problem = _json_problem(item, depth + 1, budget)
             if problem is not None:
                 return f"[{_show(key)}]{problem[0]}", problem[1]
         return None
@@ -856,19 +973,24 @@ class _Optional(_Codec):
 
 
 class _List(_Codec):
-    def __init__(self, item: _Codec):
+    def __init__(self, item: _Codec, max_items: int = MAX_LIST_ITEMS):
         self.item = item
+        self.max_items = max_items
 
     def to_wire(self, value, out, path, depth):
         if not isinstance(value, (list, tuple)):
             raise _mismatch(path, "list", value)
         _check_depth(path, depth)
+        if len(value) > self.max_items:
+            raise _too_long(path, len(value), self.max_items, "items")
         return [self.item.to_wire(v, out, f"{path}[{i}]", depth + 1) for i, v in enumerate(value)]
 
     def from_wire(self, value, inp, path, depth):
         if not isinstance(value, list):
             raise _mismatch(path, "list", value)
         _check_depth(path, depth)
+        if len(value) > self.max_items:
+            raise _too_long(path, len(value), self.max_items, "items")
         return [self.item.from_wire(v, inp, f"{path}[{i}]", depth + 1) for i, v in enumerate(value)]
 
 
@@ -895,8 +1017,9 @@ class _Tuple(_Codec):
 class _Dict(_Codec):
     """dict[str, X]."""
 
-    def __init__(self, value: _Codec):
+    def __init__(self, value: _Codec, max_items: int = MAX_LIST_ITEMS):
         self.value = value
+        self.max_items = max_items
 
     def to_wire(self, value, out, path, depth):
         self._check(value, path, depth)
@@ -910,9 +1033,13 @@ class _Dict(_Codec):
         if not isinstance(value, dict):
             raise _mismatch(path, "dict", value)
         _check_depth(path, depth)
+        if len(value) > self.max_items:
+            raise _too_long(path, len(value), self.max_items, "items")
         for key in value:
             if not isinstance(key, str):
                 raise _mismatch(f"{path} key", "str", key)
+            if len(key) > MAX_ID_CHARS:
+                raise _too_long(f"{path} key {key[:_SHOWN_CHARS]!r}", len(key), MAX_ID_CHARS, "characters")
 
 
 _SCALAR_CODECS: dict[object, _Codec] = {
@@ -921,8 +1048,17 @@ _SCALAR_CODECS: dict[object, _Codec] = {
 _RECORD_CODECS: dict[type, _Record] = {}
 
 
-def _codec_for(annotation: object) -> _Codec:
-    """The codec of a declared field type; TypeError for a type the protocol cannot carry."""
+def _codec_for(annotation: object, limit: int | None = None) -> _Codec:
+    """The codec of a declared field type; TypeError for a type the protocol cannot carry. `limit`
+    (from `FIELD_LIMITS`) bounds the field itself: a str's characters, a list's or map's items, a
+    JsonValue's values."""
+    if limit is not None:
+        if annotation is str:
+            return _Str(limit)
+        if annotation is Any:
+            return _Json(limit)
+        if annotation is int:
+            return _Int(limit)
     if annotation in _SCALAR_CODECS:
         return _SCALAR_CODECS[annotation]
     if annotation in RECORD_TYPES:
@@ -935,11 +1071,11 @@ def _codec_for(annotation: object) -> _Codec:
     origin, args = typing.get_origin(annotation), typing.get_args(annotation)
     if origin in (Union, types.UnionType) and len(args) == 2 and type(None) in args:
         (inner,) = (a for a in args if a is not type(None))
-        return _Optional(_codec_for(inner))
+        return _Optional(_codec_for(inner, limit))
     if origin is list and len(args) == 1:
-        return _List(_codec_for(args[0]))
+        return _List(_codec_for(args[0]), MAX_LIST_ITEMS if limit is None else limit)
     if origin is dict and len(args) == 2 and args[0] is str:
-        return _Dict(_codec_for(args[1]))
+        return _Dict(_codec_for(args[1]), MAX_LIST_ITEMS if limit is None else limit)
     if origin is tuple and args and Ellipsis not in args:
         return _Tuple(tuple(_codec_for(a) for a in args))
     raise TypeError(f"the protocol cannot carry fields of type {annotation!r}")
@@ -949,7 +1085,8 @@ def _codec_for(annotation: object) -> _Codec:
 _SCHEMAS: dict[str, tuple[type, list[tuple[str, _Codec]]]] = {}
 for _cls in MESSAGE_TYPES:
     _hints = typing.get_type_hints(_cls)
-    _SCHEMAS[_cls.__name__] = (_cls, [(f.name, _codec_for(_hints[f.name])) for f in fields(_cls)])
+    _SCHEMAS[_cls.__name__] = (_cls, [(f.name, _codec_for(_hints[f.name], FIELD_LIMITS.get(f"{_cls.__name__}.{f.name}")))
+                                      for f in fields(_cls)])
 del _cls, _hints
 
 
@@ -985,7 +1122,7 @@ def _reject_ext(code: int, data: bytes) -> object:
     raise ProtocolError(ErrorCode.BAD_MSGPACK, f"msgpack extension type {code} is not part of the protocol")
 
 
-def _as_buffers(frames: object) -> list[memoryview]:
+def _as_buffers(frames: object, max_header_bytes: int = MAX_HEADER_BYTES) -> list[memoryview]:
     if not isinstance(frames, (list, tuple)) or not frames:
         raise ProtocolError(ErrorCode.BAD_FRAMES, f"expected a non-empty list of frames, got {_type_name(frames)}")
     if len(frames) > 1 + MAX_RAW_FRAMES:
@@ -1008,21 +1145,23 @@ def _as_buffers(frames: object) -> list[memoryview]:
         buffers.append(buffer)
     if total > MAX_MESSAGE_BYTES:
         raise ProtocolError(ErrorCode.TOO_LARGE, f"{total} bytes in all, over MAX_MESSAGE_BYTES ({MAX_MESSAGE_BYTES})")
-    if buffers[0].nbytes > MAX_HEADER_BYTES:
+    if buffers[0].nbytes > max_header_bytes:
+        limit = "MAX_HEADER_BYTES" if max_header_bytes == MAX_HEADER_BYTES else "MAX_REQUEST_HEADER_BYTES"
         raise ProtocolError(ErrorCode.TOO_LARGE,
-                            f"header of {buffers[0].nbytes} bytes, over MAX_HEADER_BYTES ({MAX_HEADER_BYTES})")
+                            f"header of {buffers[0].nbytes} bytes, over {limit} ({max_header_bytes})")
     return buffers
 
 
-def decode(frames: Sequence[bytes | memoryview]) -> Message:
+def decode(frames: Sequence[bytes | memoryview], max_header_bytes: int = MAX_HEADER_BYTES) -> Message:
     """The message in `frames` (header first; any buffers: bytes, memoryview, zmq.Frame). The only
-    deserializer of the project: raises ProtocolError, and nothing else, for any malformed input."""
-    buffers = _as_buffers(frames)
+    deserializer of the project: raises ProtocolError, and nothing else, for any malformed input.
+    `max_header_bytes`: a smaller header limit, for a receiver of requests (`MAX_REQUEST_HEADER_BYTES`)."""
+    buffers = _as_buffers(frames, min(max_header_bytes, MAX_HEADER_BYTES))
     try:
         header = msgpack.unpackb(
             buffers[0], raw=False, strict_map_key=True, use_list=True, ext_hook=_reject_ext,
-            max_str_len=MAX_HEADER_BYTES, max_bin_len=MAX_HEADER_BYTES, max_array_len=MAX_HEADER_BYTES,
-            max_map_len=MAX_HEADER_BYTES, max_ext_len=MAX_HEADER_BYTES,
+            max_str_len=MAX_HEADER_BYTES, max_bin_len=MAX_HEADER_BYTES, max_array_len=MAX_CONTAINER_ITEMS,
+            max_map_len=MAX_CONTAINER_ITEMS, max_ext_len=MAX_HEADER_BYTES,
         )
     except ProtocolError:
         raise

@@ -10,16 +10,37 @@ whose connections are `query_only`, autocommit (a query never holds the WAL snap
 ran) and under an authorizer that admits reading and calling functions only (writes, PRAGMA,
 ATTACH, transactions and DDL are refused by the connection itself); on PostgreSQL in a transaction
 opened READ ONLY with a statement timeout. The first keyword is checked only to refuse plainly
-what could never return rows. A query is interrupted after `QUERY_TIMEOUT_S` (the loop answers
-everyone, one request at a time), and its reply is cut at `MAX_QUERY_ROWS` rows or
-`MAX_QUERY_REPLY_BYTES` (the reply travels in the header frame).
+what could never return rows.
+
+Off the event loop: the socket loop hands each Query to `QueryEngine.submit`, which runs it on one
+of `QUERY_THREADS` threads and calls back with the reply (the server posts it to its loop through an
+inproc socket, and the loop sends it); heartbeats and every other request are answered meanwhile.
+At most `MAX_QUERIES_IN_FLIGHT` queries run or wait at once, and at most `MAX_QUERIES_PER_PEER` of
+one connection: a query beyond that is answered at once with Error busy ("try again"), which the
+`pbrl` commands do.
+
+Budgets: a query is interrupted after its time budget (`QUERY_TIMEOUT_S`, `coordinator serve
+--query-timeout`); its reply is cut at `MAX_QUERY_ROWS` rows or `MAX_QUERY_REPLY_BYTES` (the reply
+travels in the header frame). On SQLite a single value is bounded too: the read-only connections
+refuse any string or blob over `MAX_QUERY_VALUE_BYTES` (SQLITE_LIMIT_LENGTH), so that
+`randomblob(300000000)` fails at once instead of allocating 300 MB, and keep at most
+`QUERY_CACHE_KIB` of pages in memory (sorts and recursive CTEs spill to temporary files).
+PostgreSQL streams the rows (a server-side cursor) and stops at the row and byte budgets; what is
+not bounded there is a single value (the server builds it, psycopg receives it whole: up to
+PostgreSQL's 1 GB per value) and the server's own memory (its work_mem per sort or hash), which
+are the database operator's settings, not the coordinator's.
 """
 
 from __future__ import annotations
 
+import collections
+import logging
 import re
+import sqlite3
+import threading
 import time
-from typing import Any
+from concurrent.futures import ThreadPoolExecutor
+from typing import Any, Callable, Hashable
 
 import msgpack
 from sqlalchemy import Engine, create_engine, event
@@ -27,12 +48,25 @@ from sqlalchemy.exc import SQLAlchemyError
 
 from coordinator.protocol import MAX_HEADER_BYTES, Error, ErrorCode, Message, Query, QueryResult
 
+log = logging.getLogger(__name__)
+
 MAX_QUERY_ROWS = 10_000
 """the most rows a Query returns; the reply says `truncated` when there were more"""
 MAX_QUERY_REPLY_BYTES = MAX_HEADER_BYTES // 2
 """packed size of the rows at which a Query reply is cut short: the reply travels in the header frame"""
+MAX_QUERY_VALUE_BYTES = 1024**2
+"""the largest string or blob a query may build or read on SQLite (SQLITE_LIMIT_LENGTH)"""
+QUERY_CACHE_KIB = 8 * 1024
+"""page cache of a read-only SQLite connection, KiB (PRAGMA cache_size)"""
 QUERY_TIMEOUT_S = 10.0
-"""a query running longer is interrupted: the loop answers everyone, one request at a time"""
+"""a query running longer is interrupted (`coordinator serve --query-timeout`)"""
+QUERY_THREADS = 4
+"""queries that run at once, each on a thread of its own (SQLite releases the GIL while it steps)"""
+MAX_QUERIES_IN_FLIGHT = 8
+"""queries running or waiting for a thread; one more is refused with Error busy"""
+MAX_QUERIES_PER_PEER = 2
+"""queries of one connection running or waiting; one more is refused with Error busy, so that one
+client's heavy queries leave room for everyone's `pbrl jobs`"""
 
 _FIRST_KEYWORD = re.compile(r"\s*(?:(?:--[^\n]*(?:\n|$)|/\*.*?\*/)\s*)*([A-Za-z]+)", re.DOTALL)
 
@@ -44,25 +78,76 @@ _SQLITE_READ_ACTIONS = frozenset({21, 20, 31, 33})  # SQLITE_SELECT, SQLITE_READ
 class QueryEngine:
     """Answers `Query` messages on a read-only engine of the database that `engine` writes."""
 
-    def __init__(self, engine: Engine):
-        self.engine = _read_only_engine(engine)
+    def __init__(self, engine: Engine, timeout_s: float = QUERY_TIMEOUT_S, threads: int = QUERY_THREADS,
+                 max_in_flight: int = MAX_QUERIES_IN_FLIGHT, max_per_peer: int = MAX_QUERIES_PER_PEER):
+        if not timeout_s > 0:
+            raise ValueError(f"the query timeout must be > 0 seconds, got {timeout_s:g}")
+        self.timeout_s = timeout_s
+        self.engine = _read_only_engine(engine, timeout_s)
+        self.max_in_flight = max_in_flight
+        self.max_per_peer = max_per_peer
+        self._pool = ThreadPoolExecutor(max_workers=threads, thread_name_prefix="query")
+        self._lock = threading.Lock()
+        self._in_flight: collections.Counter = collections.Counter()  # peer -> queries running or waiting
 
     def close(self) -> None:
+        self._pool.shutdown(wait=True, cancel_futures=True)
         self.engine.dispose()
+
+    @property
+    def in_flight(self) -> int:
+        """Queries running or waiting for a thread."""
+        with self._lock:
+            return sum(self._in_flight.values())
+
+    def submit(self, msg: Query, peer: Hashable, done: Callable[[Message], None]) -> Error | None:
+        """Run `msg` on a query thread and call `done(reply)` there when it ends (never raises into
+        the pool); or, when `peer` or everyone has as many queries as allowed, Error busy at once."""
+        with self._lock:
+            total = sum(self._in_flight.values())
+            if total >= self.max_in_flight or self._in_flight[peer] >= self.max_per_peer:
+                mine = self._in_flight[peer]
+                why = (f"this connection has {mine} queries running" if mine >= self.max_per_peer else
+                       f"{total} queries are running or waiting")
+                return Error(ErrorCode.BUSY, f"the coordinator is busy ({why}; at most {self.max_per_peer} per "
+                                             f"connection and {self.max_in_flight} in all): try again in a moment")
+            self._in_flight[peer] += 1
+
+        def run() -> None:
+            try:
+                try:
+                    reply = self.query(msg)
+                except Exception as error:  # noqa: BLE001 -- a bug must cost one query, not its thread
+                    log.exception("query failed")
+                    reply = Error(ErrorCode.INTERNAL, f"{type(error).__name__}: {error}")
+            finally:
+                with self._lock:
+                    self._in_flight[peer] -= 1
+                    if not self._in_flight[peer]:
+                        del self._in_flight[peer]
+            try:
+                done(reply)
+            except Exception:  # noqa: BLE001
+                log.exception("could not deliver a query's reply")
+
+        self._pool.submit(run)
+        return None
 
     def query(self, msg: Query) -> Message:
         keyword = _FIRST_KEYWORD.match(msg.sql)
         if keyword is None or keyword[1].lower() not in ("select", "with"):
             return Error(ErrorCode.BAD_QUERY, "only a single SELECT (or WITH ... SELECT) statement may be run")
+        started = time.monotonic()
         try:
             with self.engine.connect() as conn:
                 if conn.dialect.name == "sqlite":
-                    deadline = time.monotonic() + QUERY_TIMEOUT_S
+                    deadline = started + self.timeout_s
                     conn.connection.dbapi_connection.set_progress_handler(
                         lambda: int(time.monotonic() > deadline), 10_000)
                 else:
                     conn.exec_driver_sql("SET TRANSACTION READ ONLY")
-                    conn.exec_driver_sql(f"SET LOCAL statement_timeout = {int(QUERY_TIMEOUT_S * 1000)}")
+                    conn.exec_driver_sql(f"SET LOCAL statement_timeout = {int(self.timeout_s * 1000)}")
+                    conn = conn.execution_options(stream_results=True, max_row_buffer=1000)
                 result = conn.exec_driver_sql(msg.sql)
                 if not result.returns_rows:
                     return Error(ErrorCode.BAD_QUERY, "the statement returns no rows")
@@ -77,8 +162,14 @@ class QueryEngine:
                     rows.append(values)
                 conn.rollback()
         except SQLAlchemyError as error:
-            detail = getattr(error, "orig", None) or error
-            return Error(ErrorCode.BAD_QUERY, str(detail).strip().splitlines()[0][:1000])
+            detail = str(getattr(error, "orig", None) or error).strip().splitlines()[0][:1000]
+            if detail == "interrupted":
+                detail = (f"interrupted after {time.monotonic() - started:.1f} s: a query may run "
+                          f"{self.timeout_s:g} s (coordinator serve --query-timeout)")
+            elif "too big" in detail:
+                detail += (f": a query may build or read strings and blobs of at most {MAX_QUERY_VALUE_BYTES:,} "
+                           f"bytes")
+            return Error(ErrorCode.BAD_QUERY, detail)
         note = None
         if truncated:
             note = (f"only the first {len(rows)} rows are returned (at most {MAX_QUERY_ROWS} rows and "
@@ -95,20 +186,24 @@ def _json_value(value: Any) -> Any:
     return str(value)
 
 
-def _read_only_engine(engine: Engine) -> Engine:
+def _read_only_engine(engine: Engine, timeout_s: float = QUERY_TIMEOUT_S) -> Engine:
     """A second engine on the same database whose connections cannot write (for `Query`)."""
     url = engine.url
     if url.get_backend_name() != "sqlite":
         # PostgreSQL: every query runs in a transaction opened with SET TRANSACTION READ ONLY.
-        return create_engine(url, pool_pre_ping=True)
-    readonly = create_engine(url)
+        return create_engine(url, pool_pre_ping=True, pool_size=QUERY_THREADS)
+    # One connection per query thread; SQLAlchemy's pool hands each to one thread at a time.
+    readonly = create_engine(url, pool_size=QUERY_THREADS, connect_args={"check_same_thread": False})
 
     @event.listens_for(readonly, "connect")
     def on_connect(dbapi_connection, connection_record):
         # Autocommit: a query never holds a transaction (or the WAL snapshot) open after it ran.
         dbapi_connection.isolation_level = None
         dbapi_connection.execute("PRAGMA query_only = ON")
-        dbapi_connection.execute(f"PRAGMA busy_timeout = {int(QUERY_TIMEOUT_S * 1000)}")
+        dbapi_connection.execute(f"PRAGMA busy_timeout = {int(timeout_s * 1000)}")
+        dbapi_connection.execute(f"PRAGMA cache_size = -{QUERY_CACHE_KIB}")
+        dbapi_connection.execute("PRAGMA temp_store = FILE")
+        dbapi_connection.setlimit(sqlite3.SQLITE_LIMIT_LENGTH, MAX_QUERY_VALUE_BYTES)
         dbapi_connection.set_authorizer(
             lambda action, *args: 0 if action in _SQLITE_READ_ACTIONS else 1)  # SQLITE_OK / SQLITE_DENY
 

@@ -41,7 +41,9 @@ from coordinator.protocol import (
     TaskFailed,
 )
 from coordinator.scheduler import Scheduler, checkpoint_of, held_task, stale_lease
-from coordinator.store import BlobNotFoundError, BlobStore, CorruptBlobError, HashMismatchError, InvalidHashError
+from coordinator.store import (
+    BlobNotFoundError, BlobStore, CorruptBlobError, HashMismatchError, InvalidHashError, StoreFullError,
+)
 
 log = logging.getLogger(__name__)
 
@@ -80,11 +82,23 @@ class Results:
         if wrong:
             return Error(ErrorCode.BAD_CHECKPOINT, f"checkpoint metadata needs {', '.join(wrong)} "
                                                    f"(policy_id: str, timesteps: int, iteration: int)")
+        out_of_range = [f"{name} {meta[name]}" for name in ("timesteps", "iteration")
+                        if not 0 <= meta[name] <= jobs.MAX_TIMESTEPS]
+        if out_of_range or len(meta["policy_id"]) > 200:
+            return Error(ErrorCode.BAD_CHECKPOINT,
+                         f"checkpoint metadata out of range: {', '.join(out_of_range) or 'policy_id too long'} "
+                         f"(timesteps and iteration are 0 to {jobs.MAX_TIMESTEPS:,}); nothing was stored")
         with self.sessions() as session:
             task = held_task(session, msg.task_id, msg.lease_epoch)
             if task is None:
                 return stale_lease(msg.task_id, msg.lease_epoch)
             policy_id = jobs.policy_ref(task.job_id, meta["policy_id"])
+            try:
+                # Before the blob is written: a refused upload leaves nothing in the store.
+                with session.begin():
+                    leases.check_policy(session, task, policy_id)
+            except ValueError as error:
+                return Error(ErrorCode.BAD_CHECKPOINT, f"{error}; nothing was stored")
             try:
                 self.store.verify_put(msg.sha256, msg.blob)
             except InvalidHashError as error:
@@ -92,6 +106,9 @@ class Results:
             except HashMismatchError as error:
                 log.warning("task %d: %s", msg.task_id, error)
                 return Error(ErrorCode.HASH_MISMATCH, str(error))
+            except StoreFullError as error:
+                log.error("task %d: %s", msg.task_id, error)
+                return Error(ErrorCode.STORE_FULL, str(error))
             try:
                 recorded = leases.record_checkpoint(
                     session, msg.task_id, msg.lease_epoch, sha256=msg.sha256, policy_id=policy_id,

@@ -8,7 +8,9 @@ the leases (`coordinator.leases.Heartbeats`) and to its own bookkeeping. State t
 
 Message flow (see `coordinator.server` for the others)
 ------------------------------------------------------
-Ready              register_worker -> Registered(heartbeat_interval_s, heartbeat_timeout_s, lease_s)
+Ready              bounds checked, register_worker (bound to the sender's key) ->
+                   Registered(heartbeat_interval_s, heartbeat_timeout_s, lease_s)
+                   (Error bad_worker out of bounds, not_your_worker for another key's worker id)
 Heartbeat          Heartbeats.record (renewals and leases held kept in memory), then claim up to
                    (procs - leases held) tasks, in one transaction, then place rollout helpers in
                    the procs still free ->
@@ -17,7 +19,8 @@ Heartbeat          Heartbeats.record (renewals and leases held kept in memory), 
                                   rollouts: [RolloutAssigned(task_id, lease_epoch, endpoint, server_key,
                                                              client_public, client_secret)...],
                                   stale_rollouts: [(task_id, epoch)...])
-                   (Error unknown_worker for a worker that never sent Ready: it must send Ready)
+                   (Error unknown_worker for a worker that never sent Ready: it must send Ready;
+                   not_your_worker, bad_worker as for Ready)
 RolloutOffer       the learner's lease checked, the offer kept in memory -> OfferTaken(helpers)
                    (Error stale_lease for a lease not held, bad_offer beyond the limit)
 
@@ -39,6 +42,20 @@ every helper whose learner's lease ended. A worker lists the helpers it runs in
 `Heartbeat.rollouts`, which is how the coordinator counts them; the helper of a worker silent for
 the heartbeat timeout no longer counts, so that a lost worker's place goes to another.
 
+Identity and bounds: a worker id belongs to the client key that registered it (`workers.key_name`,
+kept in memory here: `worker_keys`). A `Ready` or `Heartbeat` for a worker id of another key is
+refused (`not_your_worker`), its row untouched; a worker registered without a key (NULL: over
+--insecure, or before keys had roles) is bound by the next key that sends its `Ready`, and its
+heartbeats from a key are answered `unknown_worker`, so that the worker sends that `Ready`. A result
+under a lease is taken only from the key of the worker holding it (`check_lease`, before any
+handler runs: `not_your_lease`); the lease's holder comes from the in-memory mirror, so the metrics
+path stays free of extra SQL. `Ready`'s procs, cores and strings and `Heartbeat`'s lists and ids
+are checked against the bounds below (`bad_worker`). A worker lists the helpers it runs in
+`Heartbeat.rollouts`; one that lists an offer it was not placed on is counted only while the offer
+has room (after a restart, the coordinator learns its helpers so), else told to stop: it never
+receives an offer's endpoint or keys without being placed, and only in the reply to the heartbeat
+of the worker placed, which only that worker's key can send.
+
 The heartbeat path, the most frequent request, runs no SQL unless it claims: heartbeats are kept
 in memory (written by `coordinator.server` about once a second), and each worker's leases are
 kept in memory beside them (`coordinator.leases`, "Heartbeats": how the copy stays exact: this
@@ -57,13 +74,28 @@ from sqlalchemy import bindparam, func, select
 from sqlalchemy.orm import Session, sessionmaker
 
 from coordinator import jobs, leases
+from coordinator.access import LOCAL, Peer
 from coordinator.models import Checkpoint, Policy, Task, TaskKind, TaskState
 from coordinator.protocol import (
-    Error, ErrorCode, Heartbeat, HeartbeatReply, Message, OfferTaken, Ready, Registered, RolloutAssigned,
-    RolloutOffer, TaskAssigned,
+    MAX_LEASES_PER_WORKER, Error, ErrorCode, Heartbeat, HeartbeatReply, Message, OfferTaken, Ready, Registered,
+    RolloutAssigned, RolloutOffer, TaskAssigned,
 )
 
 log = logging.getLogger(__name__)
+
+# Bounds of what a worker announces (module docstring: identity and bounds). `decode` already
+# refuses values over the protocol's limits (`protocol.FIELD_LIMITS`: too_large); these are the
+# handler's own, lower bounds included, which hold for every caller of `Coordinator.handle`.
+MIN_PROCS, MAX_PROCS = 0, MAX_LEASES_PER_WORKER
+"""`Ready.procs`: 0 is a stopping worker that takes nothing more"""
+MIN_CORES, MAX_CORES = 1, 4096
+"""`Ready.cores`"""
+MAX_WORKER_ID_CHARS, MAX_HOSTNAME_CHARS, MAX_DEVICE_CHARS = 200, 255, 32
+"""the string fields of `Ready`, as long as their `workers` columns"""
+MAX_HEARTBEAT_LEASES = MAX_PROCS
+"""`Heartbeat.leases` and `Heartbeat.rollouts`: each names at most one lease per proc"""
+MAX_ID = 2**63 - 1
+"""task ids and lease epochs in a heartbeat: 0 to the largest BIGINT"""
 
 
 @dataclasses.dataclass
@@ -103,6 +135,8 @@ class Scheduler:
         self.claimable_may_exist = True
         self.offers: dict[tuple[int, int], _Offer] = {}
         """(task_id, lease_epoch) of a learner -> its RolloutOffer and the workers helping it"""
+        self.worker_keys: dict[str, str | None] = {}
+        """worker id -> the client key that registered it (None: none), as in `workers.key_name`"""
 
     # --- what the other handlers tell it -----------------------------------------------------------
 
@@ -132,17 +166,78 @@ class Scheduler:
 
     # --- workers ------------------------------------------------------------------------------------
 
-    def ready(self, msg: Ready) -> Message:
+    def ready(self, msg: Ready, peer: Peer = LOCAL) -> Message:
+        bad = _bad_ready(msg)
+        if bad is not None:
+            log.warning("refused Ready of worker %.200r from %s: %s", msg.worker_id, peer, bad)
+            return Error(ErrorCode.BAD_WORKER, f"Ready refused: {bad}")
         with self.sessions() as session:
-            new = leases.register_worker(session, msg.worker_id, msg.hostname, msg.cores, msg.device, msg.procs,
-                                         self.clock())
+            try:
+                new = leases.register_worker(session, msg.worker_id, msg.hostname, msg.cores, msg.device,
+                                             msg.procs, self.clock(), key_name=peer.name)
+            except leases.NotYourWorker as error:
+                return self._not_your_worker(msg, peer, error.key_name)
+        if peer.name is not None:
+            self.worker_keys[msg.worker_id] = peer.name
         self.heartbeats.registered(msg.worker_id, msg.procs, new)
-        log.info("worker %s registered (%s, %d procs, %s)", msg.worker_id, msg.hostname, msg.procs, msg.device)
+        log.info("worker %s registered (%s, %d procs, %s%s)", msg.worker_id, msg.hostname, msg.procs, msg.device,
+                 "" if peer.name is None else f", key {peer.name}")
         return Registered(float(self.heartbeat_interval_s), float(self.heartbeat_timeout_s), float(self.lease_s))
 
-    def heartbeat(self, msg: Heartbeat) -> Message:
+    def _not_your_worker(self, msg: Ready | Heartbeat, peer: Peer, owner: str) -> Error:
+        log.warning("refused %s for worker %r from %s: it is registered by key %r; nothing changed",
+                    type(msg).__name__, msg.worker_id, peer, owner)
+        return Error(ErrorCode.NOT_YOUR_WORKER, f"{type(msg).__name__} refused: worker {msg.worker_id!r} is "
+                                                "registered by another client key; choose another worker id "
+                                                "(`worker join --name`)")
+
+    def _worker_key(self, session: Session, worker_id: str) -> tuple[bool, str | None]:
+        """(registered, its key) of a worker, from memory, else from the database (then kept)."""
+        if worker_id in self.worker_keys:
+            return True, self.worker_keys[worker_id]
+        registered, key = leases.worker_key(session, worker_id)
+        if registered:
+            self.worker_keys[worker_id] = key
+        return registered, key
+
+    def check_lease(self, task_id: int, lease_epoch: int, peer: Peer) -> Error | None:
+        """The refusal of a result under (task_id, lease_epoch) from `peer` when the lease is held by a
+        worker of another key; None otherwise (a lease not held is the handler's to refuse: stale)."""
+        if peer.name is None:
+            return None
+        worker_id = self.heartbeats.holder((task_id, lease_epoch))
+        with self.sessions() as session:
+            if worker_id is None:
+                owner = leases.lease_owner(session, task_id, lease_epoch)
+                if owner is None:
+                    return None
+                worker_id, key = owner
+                self.worker_keys.setdefault(worker_id, key)
+            key = self._worker_key(session, worker_id)[1]
+        # A worker registered before keys had roles is bound at its next Ready; until then its
+        # leases are taken from any key that may act as a worker.
+        if key is None or key == peer.name:
+            return None
+        log.warning("refused a result for task %d under lease %d from %s: the lease is held by worker %r of "
+                    "key %r; nothing was recorded", task_id, lease_epoch, peer, worker_id, key)
+        return Error(ErrorCode.NOT_YOUR_LEASE, f"task {task_id} under epoch {lease_epoch} is leased to a worker "
+                                               "of another client key; nothing was recorded")
+
+    def heartbeat(self, msg: Heartbeat, peer: Peer = LOCAL) -> Message:
+        bad = _bad_heartbeat(msg)
+        if bad is not None:
+            log.warning("refused a Heartbeat of worker %.200r from %s: %s", msg.worker_id, peer, bad)
+            return Error(ErrorCode.BAD_WORKER, f"Heartbeat refused: {bad}")
         now = self.clock()
         with self.sessions() as session:
+            if peer.name is not None:
+                registered, key = self._worker_key(session, msg.worker_id)
+                if registered and key is None:
+                    # Bound by the Ready this makes the worker send (module docstring).
+                    return Error(ErrorCode.UNKNOWN_WORKER, f"worker {msg.worker_id!r} is not bound to a client "
+                                                           "key; send Ready first")
+                if registered and key != peer.name:
+                    return self._not_your_worker(msg, peer, key)
             try:
                 outcome = self.heartbeats.record(session, msg.worker_id, msg.leases, now, self.lease_s)
             except leases.UnknownWorker:
@@ -192,8 +287,16 @@ class Scheduler:
                 give_way -= 1
                 offer.helpers.pop(worker_id, None)
                 stop.append(lease)
-            else:
+            elif worker_id in offer.helpers or (
+                    offer.learner != worker_id
+                    and offer.live_helpers(now, self.heartbeat_timeout_s) < offer.message.helpers):
+                # Placed here, or (after a restart) a helper the coordinator learns of while there is room.
                 offer.helpers[worker_id] = now
+            else:
+                # Never placed, and no room: a worker cannot take a place by saying it holds one.
+                log.warning("worker %s lists a rollout helper for task %d (lease %d) it was not placed on; told "
+                            "to stop", worker_id, *lease)
+                stop.append(lease)
         for lease, offer in self.offers.items():
             if lease not in helping:
                 offer.helpers.pop(worker_id, None)  # its helper ended (or never started)
@@ -271,6 +374,32 @@ class Scheduler:
             for policy_id in superseded or _job_policy_ids(session, job_id):
                 leases.delete_metrics_after(session, policy_id, superseded.get(policy_id, 0))
         return TaskAssigned(task_id, epoch, job_id, str(kind), spec)
+
+
+def _bad_ready(msg: Ready) -> str | None:
+    """What is out of bounds in a Ready, or None."""
+    if not MIN_PROCS <= msg.procs <= MAX_PROCS:
+        return f"procs must be {MIN_PROCS} to {MAX_PROCS}, got {msg.procs}"
+    if not MIN_CORES <= msg.cores <= MAX_CORES:
+        return f"cores must be {MIN_CORES} to {MAX_CORES}, got {msg.cores}"
+    for name, value, most in (("worker_id", msg.worker_id, MAX_WORKER_ID_CHARS),
+                              ("hostname", msg.hostname, MAX_HOSTNAME_CHARS), ("device", msg.device, MAX_DEVICE_CHARS)):
+        if not 1 <= len(value) <= most:
+            return f"{name} must be 1 to {most} characters, got {len(value)}"
+    return None
+
+
+def _bad_heartbeat(msg: Heartbeat) -> str | None:
+    """What is out of bounds in a Heartbeat, or None."""
+    if not 1 <= len(msg.worker_id) <= MAX_WORKER_ID_CHARS:
+        return f"worker_id must be 1 to {MAX_WORKER_ID_CHARS} characters, got {len(msg.worker_id)}"
+    for name, held in (("leases", msg.leases), ("rollouts", msg.rollouts)):
+        if len(held) > MAX_HEARTBEAT_LEASES:
+            return f"{name} may list at most {MAX_HEARTBEAT_LEASES}, got {len(held)}"
+        for task_id, epoch in held:
+            if not (0 <= task_id <= MAX_ID and 0 <= epoch <= MAX_ID):
+                return f"{name}: task ids and epochs must be 0 to {MAX_ID}, got ({task_id}, {epoch})"
+    return None
 
 
 # --- shared by the handlers of results under a lease -----------------------------------------------------

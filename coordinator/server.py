@@ -31,6 +31,12 @@ anything else      Error unexpected_message; a handler's database error or bug: 
 Envelope: a DEALER peer (`coordinator.client`) sends the protocol's frames alone; a REQ peer puts
 an empty delimiter frame first, which the reply carries back.
 
+At construction, `--db` and `--store` are checked before anything is created, then the schema is
+checked (and migrated by the rule of `coordinator.db.check_schema`) and the database's
+`coordinator_lock` row taken, in one transaction (`coordinator.db`: a second coordinator on the same
+database is refused). `close` releases the row; a coordinator whose row was taken over stops its
+loop with `coordinator.db.LockLost`.
+
 After a start, the reaper waits one heartbeat timeout before its first pass, so that the workers of
 a restarted coordinator can reconnect and renew their leases before silence counts against them.
 
@@ -48,6 +54,14 @@ another coordinator's server key, or one speaking plaintext) are logged from a s
 libzmq does not tell a monitor the peer's address, so those lines name the local endpoint only.
 Plaintext needs `insecure` (`--insecure`) and a loopback `bind`; anything else is refused at
 construction, before the database is touched.
+
+Roles: the authenticator makes each connection's ZMQ User-Id its client key's NAME, and keeps each
+name's role as read at its handshake; `_serve_one` reads the User-Id of every message and passes
+`access.Peer(name, role)` down to `handle`, which refuses a message the role may not send
+(`access.forbidden`: Error forbidden) and a result under another key's lease
+(`Scheduler.check_lease`: Error not_your_lease) before any handler runs, logging both at
+WARNING. Over --insecure, and for callers of `handle` that give no peer, the peer is
+`access.LOCAL`: allowed everything.
 """
 
 from __future__ import annotations
@@ -62,13 +76,16 @@ import zmq
 from sqlalchemy.exc import SQLAlchemyError
 from zmq.utils.monitor import recv_monitor_message
 
-from coordinator import keys, leases
-from coordinator.db import init_db, make_engine, session_factory, start_wal_checkpointer
+from coordinator import access, keys, leases
+from coordinator.db import (DatabaseLock, check_database_location, init_db, open_engine, remove_new_database,
+                            session_factory, start_wal_checkpointer)
 from coordinator.protocol import (
     DEFAULT_PORT,
     HEARTBEAT_INTERVAL_S,
     MAX_FRAME_BYTES,
     Cancel,
+    MAX_REQUEST_HEADER_BYTES,
+    CheckpointData,
     CheckpointRequest,
     CheckpointUpload,
     Disconnect,
@@ -88,10 +105,10 @@ from coordinator.protocol import (
     encode,
     is_loopback_endpoint,
 )
-from coordinator.queries import QueryEngine
+from coordinator.queries import QUERY_TIMEOUT_S, QueryEngine
 from coordinator.results import Results
 from coordinator.scheduler import Scheduler
-from coordinator.store import BlobStore
+from coordinator.store import DEFAULT_STORE_QUOTA_BYTES, BlobStore
 from coordinator.submissions import Submissions
 
 log = logging.getLogger(__name__)
@@ -101,6 +118,14 @@ REAP_INTERVAL_S = 1.0
 """seconds between reaper passes"""
 HEARTBEAT_FLUSH_INTERVAL_S = 1.0
 """seconds between writes of the heartbeats received to the database"""
+REPLY_HWM = 16
+"""replies queued for one connection (ROUTER SNDHWM) past which libzmq drops them: a client that
+never reads holds at most this many replies (each at most MAX_HEADER_BYTES, CheckpointData aside)"""
+MAX_CHECKPOINT_BYTES_IN_FLIGHT_PER_PEER = 64 * 1024**2
+"""checkpoint bytes sent to one connection and not yet written to it, past which a CheckpointRequest
+is answered Error busy (one blob of any size is always sent when none is pending)"""
+MAX_CHECKPOINT_BYTES_IN_FLIGHT = 2 * 1024**3
+"""the same, for all connections together"""
 
 
 class Coordinator:
@@ -109,7 +134,8 @@ class Coordinator:
     def __init__(self, db_url: str, store_dir: str, bind: str = DEFAULT_BIND,
                  heartbeat_timeout_s: float = leases.HEARTBEAT_TIMEOUT_S,
                  heartbeat_interval_s: float = HEARTBEAT_INTERVAL_S, clock: Callable[[], float] = time.time,
-                 keys_dir: str | os.PathLike | None = None, insecure: bool = False):
+                 keys_dir: str | os.PathLike | None = None, insecure: bool = False,
+                 query_timeout_s: float = QUERY_TIMEOUT_S, store_quota_bytes: int | None = DEFAULT_STORE_QUOTA_BYTES):
         self.keys_dir = keys_dir
         self._server_keypair = _check_transport(bind, keys_dir, insecure)
         if heartbeat_timeout_s <= heartbeat_interval_s:
@@ -121,25 +147,48 @@ class Coordinator:
         # A lease lasts as long as a worker may stay silent: renewed by every heartbeat.
         self.lease_s = heartbeat_timeout_s
         self.clock = clock
-        self.engine = make_engine(db_url)
+        # Everything is checked before anything is created: a bad --db or --store leaves no file behind.
+        new_database = check_database_location(db_url)
+        BlobStore(store_dir, create=False)
+        self.engine = open_engine(db_url)
         self._checkpointer = start_wal_checkpointer(self.engine)
-        init_db(self.engine)
+        self._db_lock = DatabaseLock(self.engine)
+        try:
+            # The schema is checked (and migrated) and the lock taken in one transaction.
+            init_db(self.engine, self._db_lock)
+            self.store = BlobStore(store_dir)
+            self._db_lock.start()
+        except BaseException:
+            self._db_lock.release()
+            if self._checkpointer is not None:
+                self._checkpointer.stop()
+            self.engine.dispose()
+            remove_new_database(new_database)
+            raise
         self.sessions = session_factory(self.engine)
-        self.store = BlobStore(store_dir)
-        self.queries = QueryEngine(self.engine)
+        self.queries = QueryEngine(self.engine, query_timeout_s)
+        self.store.set_quota(store_quota_bytes)
+        self._replies_lock = threading.Lock()
+        self._blobs_in_flight: dict[bytes, list[tuple[zmq.MessageTracker, int]]] = {}
+        """ROUTER identity -> (tracker, bytes) of each CheckpointData libzmq may not have sent yet"""
         self.scheduler = Scheduler(self.sessions, leases.Heartbeats(), clock, self.lease_s, heartbeat_interval_s,
                                    heartbeat_timeout_s)
         self.results = Results(self.sessions, self.store, self.scheduler, clock)
         self.submissions = Submissions(self.sessions, self.scheduler, clock)
         self._next_heartbeat_flush = clock() + HEARTBEAT_FLUSH_INTERVAL_S
-        self._handlers: dict[type, Callable[[Any], Message | None]] = {
+        # Every handler takes (message, peer); most have no use for the peer.
+        self._handlers: dict[type, Callable[[Any, access.Peer], Message | None]] = {
             Ready: self.scheduler.ready, Heartbeat: self.scheduler.heartbeat,
-            RolloutOffer: self.scheduler.rollout_offer, Disconnect: self._disconnect,
-            MetricsReport: self.results.metrics, CheckpointUpload: self.results.checkpoint_upload,
-            CheckpointRequest: self.results.checkpoint_request, TaskDone: self.results.task_done,
-            TaskFailed: self.results.task_failed,
-            Submit: self.submissions.submit, Cancel: self.submissions.cancel, Query: self.queries.query,
+            RolloutOffer: _ignoring_peer(self.scheduler.rollout_offer), Disconnect: self._disconnect,
+            MetricsReport: _ignoring_peer(self.results.metrics),
+            CheckpointUpload: _ignoring_peer(self.results.checkpoint_upload),
+            CheckpointRequest: self._checkpoint_request,
+            TaskDone: _ignoring_peer(self.results.task_done), TaskFailed: _ignoring_peer(self.results.task_failed),
+            Submit: self.submissions.submit, Cancel: self.submissions.cancel,
+            Query: self._query,
         }
+        self._roles: dict[str, access.Role] = {}
+        """client name -> role, the authenticator's (filled at each handshake); empty when plaintext"""
 
     @property
     def heartbeats(self) -> leases.Heartbeats:
@@ -151,11 +200,13 @@ class Coordinator:
         self.scheduler.heartbeats = heartbeats
 
     def close(self) -> None:
-        """Write the heartbeats still in memory, then let go of the database."""
+        """Write the heartbeats still in memory, then let go of the database and its lock (a coordinator
+        started next on it takes over at once)."""
         self.flush_heartbeats()
         if self._checkpointer is not None:
             self._checkpointer.stop()
         self.queries.close()
+        self._db_lock.release()
         self.engine.dispose()
 
     # --- the socket loop --------------------------------------------------------------------------
@@ -168,6 +219,17 @@ class Coordinator:
         # Refused by libzmq before it is buffered: a peer cannot make us hold a huge frame.
         socket.setsockopt(zmq.MAXMSGSIZE, MAX_FRAME_BYTES)
         socket.setsockopt(zmq.LINGER, 0)
+        # A peer that does not read its replies: past this many queued for it, the ROUTER drops them.
+        socket.setsockopt(zmq.SNDHWM, REPLY_HWM)
+        # Query threads post their replies here (zero-copy, inproc); the loop sends them on.
+        replies = context.socket(zmq.PULL)
+        replies.linger = 0
+        replies_address = f"inproc://query-replies-{id(self)}"
+        replies.bind(replies_address)
+        self._replies_push = context.socket(zmq.PUSH)
+        self._replies_push.linger = 0
+        self._replies_push.connect(replies_address)
+        self._socket = socket
         # libzmq reports failed handshakes to a socket monitor only; this loop logs them.
         handshakes = socket.get_monitor_socket(zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL
                                                | zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL)
@@ -183,10 +245,13 @@ class Coordinator:
             poller = zmq.Poller()
             poller.register(socket, zmq.POLLIN)
             poller.register(handshakes, zmq.POLLIN)
+            poller.register(replies, zmq.POLLIN)
             while not stop_event.is_set():
                 ready = dict(poller.poll(timeout=100))
                 if handshakes in ready:
                     _log_failed_handshake(recv_monitor_message(handshakes), curve=authenticator is not None)
+                if replies in ready:
+                    self._send_query_replies(replies, socket)
                 if socket in ready:
                     # Drain what is waiting, but come back to the reaper and the stop flag.
                     for _ in range(1000):
@@ -194,12 +259,24 @@ class Coordinator:
                             frames = socket.recv_multipart(zmq.NOBLOCK, copy=False)
                         except zmq.Again:
                             break
-                        self._serve_one(socket, frames)
+                        # Who to answer, for a handler whose reply comes later (a Query) or is sent here.
+                        self._reply_to = [frames[0].bytes, *([b""] if len(frames) > 1 and len(frames[1]) == 0
+                                                             else [])]
+                        try:
+                            self._serve_one(socket, frames)
+                        finally:
+                            self._reply_to = None
                 self._flush_heartbeats_when_due()
+                self._db_lock.check()  # LockLost: another coordinator took the database over; stop serving
                 if self.clock() >= next_reap:
                     self.reap()
                     next_reap = self.clock() + REAP_INTERVAL_S
         finally:
+            with self._replies_lock:
+                self._replies_push.close()
+                self._replies_push = None
+            self._socket = None
+            replies.close()
             socket.disable_monitor()
             handshakes.close()
             socket.close(linger=0)
@@ -207,6 +284,66 @@ class Coordinator:
                 authenticator.stop()
             context.term()
             log.info("coordinator stopped")
+
+    # --- requests answered off the loop's turn: queries (a thread each), checkpoints (bounded in flight) ---
+
+    _reply_to: list[bytes] | None = None
+    """the ROUTER identity (and REQ delimiter) of the message in hand, while `serve` handles it"""
+    _replies_push: zmq.Socket | None = None
+    _socket: zmq.Socket | None = None
+
+    def _query(self, msg: Query, peer: Any = None) -> Message | None:
+        """Query: run on a query thread when served by the loop (the reply is posted back and sent
+        by `_send_query_replies`), or here and now for a caller of `handle` (tests, tools)."""
+        reply_to = self._reply_to
+        if reply_to is None or self._replies_push is None:
+            return self.queries.query(msg)
+        return self.queries.submit(msg, reply_to[0], lambda reply: self._post_reply(reply_to, reply))
+
+    def _post_reply(self, reply_to: list[bytes], reply: Message) -> None:
+        """On a query thread: encode `reply` there, and hand it to the loop (dropped after `serve` ended)."""
+        try:
+            frames = encode(reply)
+        except ProtocolError as error:
+            log.error("could not encode the reply to a Query: %s", error)
+            frames = encode(Error(error.code, f"the reply could not be encoded: {error.message}"))
+        with self._replies_lock:
+            if self._replies_push is not None:
+                self._replies_push.send_multipart([*reply_to, *frames], copy=False)
+
+    def _send_query_replies(self, replies: zmq.Socket, socket: zmq.Socket) -> None:
+        for _ in range(1000):
+            try:
+                frames = replies.recv_multipart(zmq.NOBLOCK, copy=False)
+            except zmq.Again:
+                return
+            socket.send_multipart(frames, copy=False)
+
+    def _checkpoint_request(self, msg: CheckpointRequest, peer: Any = None) -> Message | None:
+        """CheckpointRequest: at most `MAX_CHECKPOINT_BYTES_IN_FLIGHT_PER_PEER` of blobs queued for one
+        connection (and `MAX_CHECKPOINT_BYTES_IN_FLIGHT` for all) that libzmq has not sent yet: a
+        peer that asks and never reads holds one blob's memory, not one per request."""
+        reply_to = self._reply_to
+        if reply_to is None or self._socket is None:
+            return self.results.checkpoint_request(msg)
+        for key in list(self._blobs_in_flight):
+            pending = [(tracker, size) for tracker, size in self._blobs_in_flight[key] if not tracker.done]
+            if pending:
+                self._blobs_in_flight[key] = pending
+            else:
+                del self._blobs_in_flight[key]
+        mine = sum(size for _, size in self._blobs_in_flight.get(reply_to[0], ()))
+        everyone = sum(size for blobs in self._blobs_in_flight.values() for _, size in blobs)
+        if mine >= MAX_CHECKPOINT_BYTES_IN_FLIGHT_PER_PEER or everyone >= MAX_CHECKPOINT_BYTES_IN_FLIGHT:
+            whose = "this connection has" if mine >= MAX_CHECKPOINT_BYTES_IN_FLIGHT_PER_PEER else "all peers have"
+            return Error(ErrorCode.BUSY, f"{whose} {max(mine, everyone):,} bytes of checkpoints not read yet: read "
+                                         f"the replies, then try again")
+        reply = self.results.checkpoint_request(msg)
+        if not isinstance(reply, CheckpointData):
+            return reply
+        tracker = self._socket.send_multipart([*reply_to, *encode(reply)], copy=False, track=True)
+        self._blobs_in_flight.setdefault(reply_to[0], []).append((tracker, len(reply.blob)))
+        return None
 
     def _secure(self, context: zmq.Context, socket: zmq.Socket) -> keys.Authenticator | None:
         """Make `socket` a CURVE server checked by a running authenticator; None when it serves plaintext."""
@@ -216,6 +353,7 @@ class Coordinator:
             return None
         # Started before the socket binds: without a ZAP handler, libzmq admits every CURVE client.
         authenticator = keys.Authenticator(context, self.keys_dir)
+        self._roles = authenticator.roles
         authenticator.start()
         socket.curve_publickey, socket.curve_secretkey = self._server_keypair
         socket.curve_server = True
@@ -236,18 +374,32 @@ class Coordinator:
         if not body:
             log.warning("dropped an empty message from peer %s", identity.hex())
             return
-        reply = self.handle_frames(body, peer=identity.hex())
+        reply = self.handle_frames(body, peer=self._peer_of(body[0]), connection=identity.hex())
         if reply is not None:
             socket.send_multipart([identity, *envelope, *reply], copy=False)
 
-    def handle_frames(self, frames: list, peer: str = "-") -> list | None:
-        """Decode, handle and encode one message; an Error for anything malformed. Never raises."""
+    def _peer_of(self, frame: zmq.Frame) -> access.Peer:
+        """Who sent the message `frame` is part of: the client key's name, which the authenticator
+        made the connection's User-Id, and its role as read at the key's handshake. O(1)."""
+        if self._server_keypair is None:
+            return access.LOCAL  # plaintext on loopback: no key, everything allowed (--insecure)
         try:
-            message = decode(frames)
+            name = frame.get("User-Id")
+        except zmq.ZMQError:
+            name = None
+        if not name:
+            return access.Peer("?", None)
+        return access.Peer(name, self._roles.get(name))
+
+    def handle_frames(self, frames: list, peer: access.Peer = access.LOCAL, connection: str = "-") -> list | None:
+        """Decode, handle and encode one message from `peer` (`connection`: the ROUTER's identity of
+        its connection, for the log); an Error for anything malformed. Never raises."""
+        try:
+            message = decode(frames, max_header_bytes=MAX_REQUEST_HEADER_BYTES)
         except ProtocolError as error:
-            log.warning("rejected a message from peer %s: %s", peer, error)
+            log.warning("rejected a message from peer %s (%s): %s", connection, peer, error)
             return encode(Error(error.code, error.message))
-        reply = self.handle(message)
+        reply = self.handle(message, peer)
         if reply is None:
             return None
         try:
@@ -283,14 +435,22 @@ class Coordinator:
 
     # --- dispatch ---------------------------------------------------------------------------------
 
-    def handle(self, message: Message) -> Message | None:
-        """The reply to one decoded message (None for messages that are not answered)."""
+    def handle(self, message: Message, peer: access.Peer = access.LOCAL) -> Message | None:
+        """The reply to one decoded message from `peer` (None for messages that are not answered).
+        `peer` defaults to `access.LOCAL`, no key: allowed everything, as over --insecure."""
         handler = self._handlers.get(type(message))
         if handler is None:
             return Error(ErrorCode.UNEXPECTED_MESSAGE,
                          f"the coordinator does not take {type(message).__name__} messages")
         try:
-            return handler(message)
+            refused = access.forbidden(message, peer)
+            if refused is None and isinstance(message, access.LEASE_BOUND):
+                refused = self.scheduler.check_lease(message.task_id, message.lease_epoch, peer)
+            if refused is not None:
+                if refused.code == ErrorCode.FORBIDDEN:
+                    log.warning("refused a %s from %s: %s", type(message).__name__, peer, refused.message)
+                return refused
+            return handler(message, peer)
         except SQLAlchemyError as error:
             log.exception("database error while handling a %s", type(message).__name__)
             return Error(ErrorCode.INTERNAL, f"database error: {type(error).__name__}; see the coordinator's log")
@@ -298,9 +458,14 @@ class Coordinator:
             log.exception("failed to handle a %s", type(message).__name__)
             return Error(ErrorCode.INTERNAL, f"{type(error).__name__}: {error}")
 
-    def _disconnect(self, msg: Disconnect) -> None:
-        log.info("a peer disconnected: %s", msg.reason)
+    def _disconnect(self, msg: Disconnect, peer: access.Peer) -> None:
+        log.info("a peer disconnected (%s): %s", peer, msg.reason)
         return None
+
+
+def _ignoring_peer(handler: Callable[[Any], Message | None]) -> Callable[[Any, access.Peer], Message | None]:
+    """A handler of (message, peer) that is `handler` of the message alone."""
+    return lambda message, peer: handler(message)
 
 
 # --- transport security ------------------------------------------------------------------------------

@@ -50,6 +50,14 @@ class HashMismatchError(StoreError):
                 f"nothing was stored. The blob was damaged in transit or by its sender: send it again.")
 
 
+DEFAULT_STORE_QUOTA_BYTES = 100 * 1024**3
+"""`coordinator serve --store-quota`'s default: 100 GiB of checkpoints"""
+
+
+class StoreFullError(StoreError):
+    """Storing a blob would take the store over its quota; nothing was stored."""
+
+
 class BlobNotFoundError(StoreError, LookupError):
     """No blob of that hash is stored."""
 
@@ -84,9 +92,28 @@ class BlobStore:
     _CORRUPT_REMEDY = ("Delete the file; the checkpoint is usable again once a worker that still holds it "
                        "uploads it, otherwise re-run the task that produced it.")
 
-    def __init__(self, root: Path):
+    def __init__(self, root: Path, create: bool = True):
+        """A store at `root`, created (with its parents) if missing, unless `create` is False: then only
+        checked, so that a caller can refuse a bad store before it creates anything else. StoreError
+        (one line: what is wrong, what to do) when `root` is a file or cannot be written."""
         self.root = Path(root)
-        self.root.mkdir(parents=True, exist_ok=True)
+        # The nearest part of the path that exists decides: it must be a writable directory. access(2)
+        # answers EROFS (read-only mount) and EPERM (immutable) to root too, who ignores the mode bits.
+        existing = self.root
+        while not existing.exists() and existing != existing.parent:
+            existing = existing.parent
+        if existing == self.root and not self.root.is_dir():
+            raise StoreError(f"the checkpoint store {self.root} is a file, not a directory: give a directory "
+                             "(created if missing)")
+        if not existing.is_dir():
+            raise StoreError(f"cannot create the checkpoint store {self.root}: {existing} is a file, not a directory; "
+                             "give another path")
+        if not os.access(existing, os.W_OK | os.X_OK):
+            what = (f"the checkpoint store {self.root} is not writable" if existing == self.root else
+                    f"cannot create the checkpoint store {self.root}: {existing} is not writable")
+            raise StoreError(f"{what} (a read-only file system or permissions): give a writable directory")
+        if create:
+            self.root.mkdir(parents=True, exist_ok=True)
 
     def path(self, sha256: str) -> Path:
         """Where the blob named `sha256` is (or would be) kept."""
@@ -109,7 +136,33 @@ class BlobStore:
         actual = sha256_hex(data)
         if actual != sha256:
             raise HashMismatchError(sha256, actual, len(data))
+        self.check_room(sha256, len(data))
         self._write(sha256, data)
+
+    # --- the quota (`coordinator serve --store-quota`) ------------------------------------------------
+
+    quota_bytes: int | None = None
+    """the most bytes of blobs the store may hold; None (a worker's cache, tests): no limit"""
+    _used_bytes: int = 0
+
+    def set_quota(self, quota_bytes: int | None) -> None:
+        """Limit the store to `quota_bytes` of blobs (None: no limit), counting what it holds now."""
+        self.quota_bytes = quota_bytes
+        self._used_bytes = sum(entry.stat().st_size for folder in self.root.glob("??") if folder.is_dir()
+                               for entry in os.scandir(folder) if entry.is_file() and not entry.name.startswith("."))
+
+    @property
+    def used_bytes(self) -> int:
+        """Bytes of blobs stored, as counted since `set_quota` (0 without a quota)."""
+        return self._used_bytes
+
+    def check_room(self, sha256: str, size_bytes: int) -> None:
+        """StoreFullError unless a blob of `size_bytes` named `sha256` fits the quota (one already stored fits)."""
+        if self.quota_bytes is None or self._used_bytes + size_bytes <= self.quota_bytes or self.has(sha256):
+            return
+        raise StoreFullError(f"the checkpoint store {self.root} is full: it holds {self._used_bytes:,} bytes of its "
+                             f"quota of {self.quota_bytes:,} (coordinator serve --store-quota), and this checkpoint "
+                             f"of {size_bytes:,} bytes was not stored; the operator must raise the quota or free space")
 
     def get(self, sha256: str) -> bytes:
         """The blob named `sha256`, re-hashed: BlobNotFoundError, or CorruptBlobError if it no longer matches."""
@@ -139,7 +192,9 @@ class BlobStore:
                 f.flush()
                 os.fsync(f.fileno())
             # Concurrent writers of the same blob both rename files of identical content: either wins.
+            replaced = path.stat().st_size if path.exists() else 0
             os.replace(tmp, path)
+            self._used_bytes += len(data) - replaced
         except BaseException:
             Path(tmp).unlink(missing_ok=True)
             raise

@@ -4,7 +4,12 @@ Message flow (see `coordinator.server` for the others)
 ------------------------------------------------------
 Submit             validate, then job(s), policies, tasks, dependencies in one transaction ->
                    Submitted(job_id, children) or Error invalid_spec (nothing written)
-Cancel             cancel_job -> Cancelled(cancelled, state), or Error not_found
+Cancel             cancel_job -> Cancelled(cancelled, state), or Error not_found; Error forbidden for
+                   a job of another key (`jobs.owner`), or one without an owner, unless the sender is
+                   an admin key (or no key: --insecure)
+
+Every job is stored with the name of the key that submitted it (`jobs.owner`; an experiment's
+children with the experiment's), NULL without a key.
 
 Spec checks are `coordinator.jobs`'s (validated inside the transaction that writes, so that what
 was checked is what is written), state transitions `coordinator.leases`'s; new tasks and ended
@@ -16,10 +21,11 @@ from __future__ import annotations
 import logging
 from typing import Any, Callable
 
-from sqlalchemy import select
+from sqlalchemy import insert, select
 from sqlalchemy.orm import Session, sessionmaker
 
 from coordinator import jobs, leases
+from coordinator.access import LOCAL, Peer, Role
 from coordinator.models import Checkpoint, Job, JobDependency, JobKind, Policy, Task, TaskKind
 from coordinator.protocol import Cancel, Cancelled, Error, ErrorCode, Message, Submit, Submitted
 from coordinator.scheduler import Scheduler
@@ -35,21 +41,23 @@ class Submissions:
         self.scheduler = scheduler
         self.clock = clock
 
-    def submit(self, msg: Submit) -> Message:
+    def submit(self, msg: Submit, peer: Peer = LOCAL) -> Message:
         with self.sessions() as session:
             with session.begin():
                 spec, errors = jobs.validate_spec(msg.spec, _SessionLookup(session))
                 if errors:
                     return Error(ErrorCode.INVALID_SPEC, "; ".join(errors))
-                job_id, children = self._create_job(session, spec, parent_id=None)
+                job_id, children = self._create_job(session, spec, parent_id=None, owner=peer.name)
         self.scheduler.may_be_claimable()
-        log.info("job %d (%s) submitted%s", job_id, spec["kind"], f" with children {children}" if children else "")
+        log.info("job %d (%s) submitted%s%s", job_id, spec["kind"], f" with children {children}" if children else "",
+                 "" if peer.name is None else f" by key {peer.name}")
         return Submitted(job_id, children)
 
-    def _create_job(self, session: Session, spec: dict[str, Any], parent_id: int | None) -> tuple[int, list[int]]:
+    def _create_job(self, session: Session, spec: dict[str, Any], parent_id: int | None,
+                    owner: str | None) -> tuple[int, list[int]]:
         """Add a validated job, its policies, task, dependencies and (an experiment) children; (id, child ids)."""
         job = Job(kind=JobKind(spec["kind"]), name=spec.get("name"), spec=spec, parent_id=parent_id,
-                  timesteps_total=spec.get("timesteps"), created_at=self.clock())
+                  timesteps_total=spec.get("timesteps"), created_at=self.clock(), owner=owner)
         session.add(job)
         session.flush()
         session.add_all(Policy(id=jobs.policy_ref(job.id, role), job_id=job.id, role=role, side=side,
@@ -65,22 +73,64 @@ class Submissions:
                              created_at=self.clock()))
         children: list[int] = []
         if spec["kind"] == "experiment":
-            for child in jobs.expand_experiment(spec):
+            children = self._create_children(session, jobs.expand_experiment(spec), job.id, owner)
+        return job.id, children
+
+    def _create_children(self, session: Session, expanded: list[jobs.ChildJob], parent_id: int,
+                         owner: str | None) -> list[int]:
+        """An experiment's children (training jobs, each with its policies and task; an attack with the
+        dependency on its victim), written as a few bulk INSERTs (Core, RETURNING the ids in order):
+        the largest experiment allowed (`jobs.MAX_EXPERIMENT_JOBS`) takes tens of milliseconds, where
+        one ORM flush per job took over a second of the event loop."""
+        now = self.clock()
+        ids: list[int] = []
+        specs: list[dict[str, Any]] = []
+        victims = [c for c in expanded if c.victim_of is None]
+        attacks = [c for c in expanded if c.victim_of is not None]
+        for batch in (victims, attacks):
+            if not batch:
+                continue
+            batch_specs = []
+            for child in batch:
                 child_spec = dict(child.spec)
                 if child.victim_of is not None:
-                    victim_job = children[child.victim_of]
+                    victim_job = ids[child.victim_of]
                     child_spec["victim"] = jobs.policy_ref(victim_job, child.victim_role)
                     child_spec["refs"] = {"victim": {"policy_id": child_spec["victim"], "sha256": None,
                                                      "wait_for": victim_job}}
-                children.append(self._create_job(session, child_spec, parent_id=job.id)[0])
-        return job.id, children
+                batch_specs.append(child_spec)
+            rows = [{"kind": JobKind(s["kind"]), "name": s.get("name"), "spec": s, "parent_id": parent_id,
+                     "timesteps_total": s.get("timesteps"), "created_at": now, "owner": owner} for s in batch_specs]
+            jobs_table = Job.__table__
+            ids.extend(session.connection().execute(
+                insert(jobs_table).returning(jobs_table.c.id, sort_by_parameter_order=True), rows).scalars().all())
+            specs.extend(batch_specs)
+        policies = [{"id": jobs.policy_ref(job_id, role), "job_id": job_id, "role": role, "side": side,
+                     "seed": s["seed"], "env": s["env"]}
+                    for job_id, s in zip(ids, specs) for role, side in jobs.job_policies(s)]
+        dependencies = [{"job_id": job_id, "depends_on_job_id": s["refs"]["victim"]["wait_for"]}
+                        for job_id, s in zip(ids, specs) if "refs" in s]
+        tasks = [{"job_id": job_id, "kind": TaskKind.TRAIN, "spec": jobs.train_task_spec(s), "created_at": now}
+                 for job_id, s in zip(ids, specs)]
+        for model, rows in ((Policy, policies), (JobDependency, dependencies), (Task, tasks)):
+            if rows:
+                session.connection().execute(insert(model.__table__), rows)
+        return ids
 
-    def cancel(self, msg: Cancel) -> Message:
+    def cancel(self, msg: Cancel, peer: Peer = LOCAL) -> Message:
         with self.sessions() as session:
             with session.begin():
-                exists = session.get(Job, msg.job_id) is not None
+                job = session.get(Job, msg.job_id)
+                exists, owner = job is not None, None if job is None else job.owner
             if not exists:
                 return Error(ErrorCode.NOT_FOUND, f"job {msg.job_id} does not exist")
+            if peer.role != Role.ADMIN and owner != peer.name:
+                log.warning("refused to cancel job %d for %s: it was submitted %s", msg.job_id, peer,
+                            "without a key" if owner is None else f"by key {owner!r}")
+                whose = ("it was submitted without a client key (before keys had roles, or over --insecure): only "
+                         "an admin key may cancel it") if owner is None else \
+                    "it was submitted by another client key: only that key or an admin key may cancel it"
+                return Error(ErrorCode.FORBIDDEN, f"Cancel refused: job {msg.job_id}: {whose}")
             cancelled = leases.cancel_job(session, msg.job_id, self.clock())
             if cancelled:
                 self.scheduler.leases_ended()  # the leases of its tasks, and of its children's

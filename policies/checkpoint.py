@@ -57,8 +57,12 @@ _LEARNER_KEYS = ("architecture", "ppo_config", "seed", "iteration", "kl_coef")
 _CALLER_KEYS = ("env", "agent", "timesteps")
 _REQUIRED_KEYS = ("format_version", *_CALLER_KEYS, *_LEARNER_KEYS, "parents")
 
-# safetensors itself refuses headers over 100 MB; ours are a few kB.
-_MAX_HEADER_BYTES = 100_000_000
+# safetensors itself refuses headers over 100 MB; ours are a few kB (one entry per tensor, the metadata).
+MAX_HEADER_BYTES = 4 * 1024**2
+"""the largest safetensors header read (its JSON is parsed into Python objects)"""
+MAX_HEADER_DEPTH = 64
+"""the deepest nesting of lists and objects in the header's JSON (and in the pbrl metadata); ours is 4"""
+_MAX_HEADER_BYTES = MAX_HEADER_BYTES
 
 
 class CheckpointError(ValueError):
@@ -226,9 +230,29 @@ def _read_header(data: bytes) -> dict[str, Any]:
         header = json.loads(bytes(data[8 : 8 + header_len]).decode("utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError) as e:
         raise CheckpointError(f"not a safetensors blob: its header is not JSON ({e})") from None
+    except RecursionError:  # json's C parser recurses once per level, whatever the depth check below
+        raise CheckpointError(f"not a pbrl checkpoint: its header's JSON is nested deeper than {MAX_HEADER_DEPTH} "
+                              f"levels") from None
+    if _depth(header) > MAX_HEADER_DEPTH:
+        raise CheckpointError(f"not a pbrl checkpoint: its header's JSON is nested deeper than {MAX_HEADER_DEPTH} "
+                              f"levels")
     if not isinstance(header, dict):
         raise CheckpointError("not a safetensors blob: its header is not a JSON object")
     return header
+
+
+def _depth(value: Any) -> int:
+    """How deep lists and dicts nest in `value` (a scalar: 0), without recursion; stops counting
+    past MAX_HEADER_DEPTH."""
+    deepest, stack = 0, [(value, 1)]
+    while stack:
+        item, depth = stack.pop()
+        if isinstance(item, (list, dict)):
+            deepest = max(deepest, depth)
+            if depth > MAX_HEADER_DEPTH:
+                return depth
+            stack.extend((child, depth + 1) for child in (item.values() if isinstance(item, dict) else item))
+    return deepest
 
 
 def _parse_metadata(header: Mapping[str, Any]) -> dict[str, Any]:
@@ -243,6 +267,10 @@ def _parse_metadata(header: Mapping[str, Any]) -> dict[str, Any]:
         metadata = json.loads(text)
     except json.JSONDecodeError as e:
         raise CheckpointError(f"pbrl metadata is not JSON: {e}") from None
+    except RecursionError:
+        raise CheckpointError(f"pbrl metadata is nested deeper than {MAX_HEADER_DEPTH} levels") from None
+    if _depth(metadata) > MAX_HEADER_DEPTH:
+        raise CheckpointError(f"pbrl metadata is nested deeper than {MAX_HEADER_DEPTH} levels")
     if not isinstance(metadata, dict):
         raise CheckpointError(f"pbrl metadata must be a JSON object, got {type(metadata).__name__}")
     version = metadata.get("format_version")

@@ -23,6 +23,19 @@ import math
 from dataclasses import dataclass
 from typing import Any, Mapping
 
+MAX_HIDDEN_LAYERS = 8
+"""the most hidden layers of the actor (and of the critic)"""
+MAX_HIDDEN_SIZE = 4096
+"""the widest hidden layer"""
+MAX_NUM_EPOCHS = 1000
+"""the most passes over a batch per update"""
+MAX_BATCH_SIZE = 10**7
+"""the largest batch (and minibatch) of env steps per iteration"""
+MAX_NUM_ENVS = 100_000
+"""the most env copies stepped together"""
+MAX_LEARNING_RATE = 1.0
+"""the largest learning rate: beyond, Adam diverges at once"""
+
 ACTIVATION_NAMES = ("relu", "tanh")
 """the hidden-layer nonlinearities an architecture may name (`policies.models.ACTIVATIONS` has one
 module for each; a test keeps the two the same)"""
@@ -37,6 +50,12 @@ def _finite(x: int | float) -> bool:
         return math.isfinite(x)
     except OverflowError:  # an int too large for a float
         return False
+
+
+def _show(value: Any) -> str:
+    """A value for an error message, cut short: it may come from a job spec of any size."""
+    text = repr(value)
+    return text if len(text) <= 80 else text[:80] + "..."
 
 
 class PPOConfigError(ValueError):
@@ -113,19 +132,19 @@ class PPOConfig:
                 interval = f"{'(' if low_open else '['}{low}, {high}]"
                 errors.append(f"{name} must be in {interval}, got {value!r}")
 
-        def integer(name: str, low: int) -> None:
+        def integer(name: str, low: int, high: int) -> None:
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < low:
-                errors.append(f"{name} must be an integer >= {low}, got {value!r}")
+            if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= high:
+                errors.append(f"{name} must be an integer from {low} to {high:,}, got {_show(value)}")
 
         def boolean(name: str) -> None:
             if not isinstance(getattr(self, name), bool):
                 errors.append(f"{name} must be a bool, got {getattr(self, name)!r}")
 
-        number("learning_rate", 0.0, low_open=True)
-        integer("num_epochs", 1)
-        integer("batch_size", 1)
-        integer("minibatch_size", 1)
+        number("learning_rate", 0.0, MAX_LEARNING_RATE, low_open=True)
+        integer("num_epochs", 1, MAX_NUM_EPOCHS)
+        integer("batch_size", 1, MAX_BATCH_SIZE)
+        integer("minibatch_size", 1, MAX_BATCH_SIZE)
         if _is_int(self.minibatch_size) and _is_int(self.batch_size):
             if self.minibatch_size > self.batch_size:
                 errors.append(f"minibatch_size ({self.minibatch_size}) must be <= batch_size ({self.batch_size})")
@@ -142,11 +161,13 @@ class PPOConfig:
         if self.max_grad_norm is not None:
             number("max_grad_norm", 0.0, low_open=True)
         number("adam_eps", 0.0, low_open=True)
-        if not isinstance(self.hidden_sizes, tuple) or not all(_is_int(h) and h >= 1 for h in self.hidden_sizes):
-            errors.append(f"hidden_sizes must be a tuple of positive integers, got {self.hidden_sizes!r}")
+        if (not isinstance(self.hidden_sizes, tuple) or not 1 <= len(self.hidden_sizes) <= MAX_HIDDEN_LAYERS
+                or not all(_is_int(h) and 1 <= h <= MAX_HIDDEN_SIZE for h in self.hidden_sizes)):
+            errors.append(f"hidden_sizes must be 1 to {MAX_HIDDEN_LAYERS} layers of 1 to {MAX_HIDDEN_SIZE} units, "
+                          f"got {_show(self.hidden_sizes)}")
         if not isinstance(self.activation, str) or self.activation not in ACTIVATION_NAMES:
             errors.append(f"activation must be one of {sorted(ACTIVATION_NAMES)}, got {self.activation!r}")
-        integer("num_envs", 1)
+        integer("num_envs", 1, MAX_NUM_ENVS)
         return errors
 
     def to_dict(self) -> dict[str, Any]:

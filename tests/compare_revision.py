@@ -1,9 +1,10 @@
 """Same seed, same curve: the learning metrics of this checkout against those of another revision, by hand.
 
-    .venv/bin/python tests/compare_revision.py --base REV [--keep DIR]
+    .venv/bin/python tests/compare_revision.py --base REV [--head REV] [--keep DIR]
 
 For a redesign that must not change what is learned. Checks REV out into a temporary git worktree
-and, for each tree (REV's, then this one), runs a fixed self-play, PBRL-2 and attack run on
+(and `--head`, if given, into another; else this checkout is compared as it is) and, for each tree
+(REV's, then the other), runs a fixed self-play, PBRL-2 and attack run on
 simple_push_comm10, twice: in process (`pbrl train`) and through the service (`coordinator serve`,
 one `worker join`, `pbrl submit`), each tree's code on `PYTHONPATH`. Then it compares every metrics
 record, field by field, except the timing fields (seconds and rates, which vary run to run):
@@ -105,23 +106,27 @@ def differences(a: dict[str, list[dict]], b: dict[str, list[dict]], what: str) -
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--base", required=True, help="the git revision to compare with, e.g. HEAD~3")
+    parser.add_argument("--head", help="compare this revision rather than the working tree")
     parser.add_argument("--keep", help="keep the runs in this directory")
     args = parser.parse_args()
     work = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="pbrl-compare-"))
     work.mkdir(parents=True, exist_ok=True)
-    base = work / "base-tree"
-    if not base.exists():
-        subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(base), args.base], check=True,
-                       capture_output=True)
+    trees = {"base": work / "base-tree", "this": work / "head-tree" if args.head else ROOT}
+    for label, revision in (("base", args.base), ("this", args.head)):
+        if revision and not trees[label].exists():
+            subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(trees[label]), revision],
+                           check=True, capture_output=True)
     try:
         results = {}
-        for label, tree in (("base", base), ("this", ROOT)):
+        for label, tree in trees.items():
             print(f"{label} ({tree}): in process ...", flush=True)
             local = in_process(tree, work / label / "local")
             print(f"{label}: through the service ...", flush=True)
             results[label] = (local, through_service(tree, work / label / "service"))
     finally:
-        subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(base)], capture_output=True)
+        for tree in trees.values():
+            if tree != ROOT:
+                subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(tree)], capture_output=True)
     found = (differences(results["base"][0], results["this"][0], "in process, base vs this")
              + differences(results["base"][1], results["this"][1], "service, base vs this")
              + differences(results["this"][0], results["this"][1], "this, in process vs service"))

@@ -36,7 +36,7 @@ bit for bit: the same seeds, the same code, the weights copied exactly.
 
 Failures: every failure below re-issues the share to another executor (or the same one, restarted):
 same seeds, same result. A local rollout process that dies (its sentinel fires) or says nothing for
-`share_timeout_s` (it is then killed) is restarted under a new worker id. A share whose process
+`share_timeout_s` (it is then killed) is restarted under a new process id. A share whose process
 has to be restarted more than `MAX_RESTARTS` times in one rollout fails it with `RolloutError`, as
 does an `Error` from a local process (an exception while playing, which would only recur: a bad
 share fails on a local process too, after any helper it went to). A helper is not our child and
@@ -44,7 +44,7 @@ has no sentinel: one that owes a share and says nothing for `helper_timeout_s`, 
 `Error`, is dropped (and told `Disconnect`, in case it still listens); a helper that vanishes while
 idle is noticed at its next share. As `procs >= 1`, some executor is always left, so a rollout
 completes without any helper. `TrajectoryInbox` takes a batch only from the executor its share was
-last sent to, once per (seat, policy), and drops batches already seen by (worker_id, sequence),
+last sent to, once per (seat, policy), and drops batches already seen by (process_id, sequence),
 batches of another rollout and batches of another policy version, logging each drop; a dropped
 helper's id is never admitted again, since a new process under it would restart its sequences.
 
@@ -234,10 +234,10 @@ class _Expected:
 class TrajectoryInbox:
     """The learner's bookkeeping of the batches of the rollout being gathered.
 
-    A batch is taken once per (share, seat, policy), from the worker its share was last sent to,
+    A batch is taken once per (share, seat, policy), from the rollout process its share was last sent to,
     at the policy version asked for; everything else is dropped, with the reason. Sequences are
-    remembered across rollouts: ZeroMQ delivers one peer's messages in order and a worker's
-    sequence only grows, so a sequence not above the worker's last one is a batch already seen.
+    remembered across rollouts: ZeroMQ delivers one peer's messages in order and a process's
+    sequence only grows, so a sequence not above the process's last one is a batch already seen.
     """
 
     def __init__(self) -> None:
@@ -261,25 +261,25 @@ class TrajectoryInbox:
         self._sent_to = {}
         self._received = [{} for _ in copies]
 
-    def sent(self, share: int, worker_id: str) -> None:
-        """Share `share` was (re-)sent to `worker_id`: only its batches count from now on."""
-        self._sent_to[share] = worker_id
+    def sent(self, share: int, process_id: str) -> None:
+        """Share `share` was (re-)sent to `process_id`: only its batches count from now on."""
+        self._sent_to[share] = process_id
         self._received[share] = {}
 
     def accept(self, batch: TrajectoryBatch, device: str | torch.device = "cpu") -> str | None:
         """Take `batch`: None if it was taken, else why it was dropped. RolloutError for a batch
-        that no rollout of these plans could have produced (a bug in the rollout worker)."""
-        last = self._last_sequence.get(batch.worker_id, -1)
+        that no rollout of these plans could have produced (a bug in the rollout process)."""
+        last = self._last_sequence.get(batch.process_id, -1)
         if batch.sequence <= last:
-            return f"duplicate: sequence {batch.sequence} of {batch.worker_id} was already seen"
-        self._last_sequence[batch.worker_id] = batch.sequence
+            return f"duplicate: sequence {batch.sequence} of {batch.process_id} was already seen"
+        self._last_sequence[batch.process_id] = batch.sequence
         if batch.rollout_id != self.rollout_id:
             return f"stale: it is of rollout {batch.rollout_id}, not of rollout {self.rollout_id}"
-        if self._sent_to.get(batch.share) != batch.worker_id:
-            return f"share {batch.share} of rollout {batch.rollout_id} is not {batch.worker_id}'s (any more)"
+        if self._sent_to.get(batch.share) != batch.process_id:
+            return f"share {batch.share} of rollout {batch.rollout_id} is not {batch.process_id}'s (any more)"
         expected = self._expected.get((batch.seat, batch.policy_id))
         if expected is None:
-            raise RolloutError(f"{batch.worker_id} sent a batch for {batch.policy_id} on seat {batch.seat}, "
+            raise RolloutError(f"{batch.process_id} sent a batch for {batch.policy_id} on seat {batch.seat}, "
                                f"which trains in no seat of rollout {self.rollout_id}")
         if batch.policy_version != expected.policy_version:
             return (f"stale: {batch.policy_id} version {batch.policy_version} acted, "
@@ -292,7 +292,7 @@ class TrajectoryInbox:
             received[(batch.seat, batch.policy_id)] = trajectory_from_arrays(batch.arrays, self._num_steps, copies,
                                                                              device)
         except RolloutError as error:
-            raise RolloutError(f"{batch.worker_id} sent a malformed batch for {batch.policy_id}: {error}") from None
+            raise RolloutError(f"{batch.process_id} sent a malformed batch for {batch.policy_id}: {error}") from None
         return None
 
     def share_done(self, share: int) -> bool:
@@ -302,7 +302,7 @@ class TrajectoryInbox:
         return all(self.share_done(share) for share in range(len(self._copies)))
 
     def played_by(self) -> dict[int, str]:
-        """share -> the worker its batches are taken from (each share's, once `done`)."""
+        """share -> the rollout process its batches are taken from (each share's, once `done`)."""
         return dict(self._sent_to)
 
     def trajectories(self) -> dict[tuple[str, int], Trajectory]:
@@ -358,7 +358,7 @@ class RolloutProcessConfig:
 
     endpoint: str
     """the learner's socket"""
-    worker_id: str
+    process_id: str
     """also its ZeroMQ routing id: unique among the learner's executors, and never reused"""
     device: str
     torch_threads: int
@@ -393,7 +393,7 @@ class _OneClientKey:
 class _Executor:
     """Something that plays shares, as the learner sees it: a local rollout process or a helper."""
 
-    worker_id: str = ""
+    process_id: str = ""
     ready: bool = False
     """it said RolloutReady: requests sent to it now reach it"""
     share: int | None = None
@@ -429,7 +429,7 @@ class RolloutService:
 
         They share the learner's `torch_threads` (default: this process's), which waits while
         they play. `bind` defaults to an ipc:// path in a private temporary directory, and must be
-        a tcp:// address with helpers; `name` prefixes the processes' worker ids (the task, say).
+        a tcp:// address with helpers; `name` prefixes the processes' ids (the task, say).
         Every rollout is cut into `procs + helpers` shares, however many helpers connect."""
         if procs < 1:
             raise ValueError(f"a rollout service needs at least one rollout process, got {procs}")
@@ -468,7 +468,7 @@ class RolloutService:
         self._unsent: set[int] = set()
         self._open: set[int] = set()  # shares of this rollout that any executor may take
         self.last_played_by: dict[int, str] = {}
-        """share -> worker id of the executor whose batches the last `collect` took"""
+        """share -> process id of the executor whose batches the last `collect` took"""
         try:
             if helpers:
                 self._serve_curve(context)
@@ -536,7 +536,7 @@ class RolloutService:
                     continue
                 restarts[rollout_process.index] += 1
                 if restarts[rollout_process.index] > MAX_RESTARTS:
-                    raise RolloutError(f"rollout process {rollout_process.worker_id} died "
+                    raise RolloutError(f"rollout process {rollout_process.process_id} died "
                                        f"{restarts[rollout_process.index]} times in rollout {rollout_id}")
                 share = rollout_process.share
                 self._restart(rollout_process)
@@ -548,7 +548,7 @@ class RolloutService:
         self.last_played_by = self._inbox.played_by()
         if self._helpers:
             log.info("rollout %d: helpers played %d of %d shares (%d connected)", rollout_id,
-                     sum(worker_id in self._admitted for worker_id in self.last_played_by.values()), len(requests),
+                     sum(process_id in self._admitted for process_id in self.last_played_by.values()), len(requests),
                      len(self._connected))
         return self._inbox.trajectories()
 
@@ -571,11 +571,11 @@ class RolloutService:
 
     def _issue(self, executor: _Executor, request: RolloutRequest) -> None:
         self._send(executor, request)
-        self._inbox.sent(request.share, executor.worker_id)
+        self._inbox.sent(request.share, executor.process_id)
         executor.share = request.share
         executor.last_heard = time.monotonic()
         self._unsent.discard(request.share)
-        log.debug("issued share %d of rollout %d to %s", request.share, request.rollout_id, executor.worker_id)
+        log.debug("issued share %d of rollout %d to %s", request.share, request.rollout_id, executor.process_id)
 
     def _wait(self) -> None:
         """Until a message arrives, a rollout process ends, or an executor that is awaited has been
@@ -598,23 +598,23 @@ class RolloutService:
                 return
             self._handle(identity.bytes.decode(errors="replace"), frames)
 
-    def _handle(self, worker_id: str, frames: list) -> None:
-        executor = next((e for e in self._executors() if e.worker_id == worker_id), None)
+    def _handle(self, process_id: str, frames: list) -> None:
+        executor = next((e for e in self._executors() if e.process_id == process_id), None)
         if executor is None and not self._helpers:
-            log.debug("dropped a message from %s, which is no rollout process of this learner (any more)", worker_id)
+            log.debug("dropped a message from %s, which is no rollout process of this learner (any more)", process_id)
             return
         try:
             msg = decode(frames)
         except ProtocolError as error:
-            log.error("undecodable message from %s: %s", worker_id, error)
+            log.error("undecodable message from %s: %s", process_id, error)
             return
         if executor is None:
             # Only holders of our client key get this far (CURVE): a stranger saying RolloutReady is a helper.
             if isinstance(msg, RolloutReady):
-                self._admit(worker_id, msg)
+                self._admit(process_id, msg)
             else:
                 log.debug("dropped a %s from %s, which is no executor of this learner (any more)",
-                          type(msg).__name__, worker_id)
+                          type(msg).__name__, process_id)
             return
         executor.last_heard = time.monotonic()
         if isinstance(msg, RolloutReady):
@@ -622,26 +622,26 @@ class RolloutService:
         elif isinstance(msg, WeightsRequest):
             self._send_weights(executor, msg)
         elif isinstance(msg, TrajectoryBatch):
-            if msg.worker_id != worker_id:
-                log.warning("dropped a batch from %s that names %s as its sender", worker_id, msg.worker_id)
+            if msg.process_id != process_id:
+                log.warning("dropped a batch from %s that names %s as its sender", process_id, msg.process_id)
                 return
             dropped = self._inbox.accept(msg, self.device)
             if dropped:
-                log.warning("dropped a batch of %s from %s: %s", msg.policy_id, worker_id, dropped)
+                log.warning("dropped a batch of %s from %s: %s", msg.policy_id, process_id, dropped)
             elif self._inbox.share_done(msg.share):
                 executor.share = None
         elif isinstance(msg, Error):
             if isinstance(executor, _RolloutProcess):
-                raise RolloutError(f"rollout process {worker_id} could not play its share: {msg.code}: {msg.message}")
+                raise RolloutError(f"rollout process {process_id} could not play its share: {msg.code}: {msg.message}")
             # A helper's failure may be its host's (memory, a broken install): a local process tries again.
             self._drop(executor, f"it failed: {msg.code}: {msg.message}")
         elif isinstance(msg, Disconnect):
             if isinstance(executor, _RolloutProcess):
-                log.debug("rollout process %s is stopping: %s", worker_id, msg.reason)  # its sentinel tells the rest
+                log.debug("rollout process %s is stopping: %s", process_id, msg.reason)  # its sentinel tells the rest
             else:
                 self._drop(executor, f"it stopped: {msg.reason}")
         else:
-            log.error("rollout process %s sent a %s; ignored", worker_id, type(msg).__name__)
+            log.error("rollout process %s sent a %s; ignored", process_id, type(msg).__name__)
 
     def _send_weights(self, executor: _Executor, request: WeightsRequest) -> None:
         version, model = self._weights.get(request.policy_id, (None, None))
@@ -654,24 +654,24 @@ class RolloutService:
         # Copied into the message now: the learner updates these parameters in place once the
         # rollout is gathered, and a zero-copy send would read them whenever zmq gets to it.
         self._send(executor, reply, copy=True)
-        log.debug("sent %s version %s to %s", request.policy_id, version, executor.worker_id)
+        log.debug("sent %s version %s to %s", request.policy_id, version, executor.process_id)
 
     def _send(self, executor: _Executor, msg: Message, copy: bool = False) -> None:
-        self._socket.send_multipart([executor.worker_id.encode(), *encode(msg)], copy=copy)
+        self._socket.send_multipart([executor.process_id.encode(), *encode(msg)], copy=copy)
 
     # --- the helpers ------------------------------------------------------------------------------
 
-    def _admit(self, worker_id: str, ready: RolloutReady) -> None:
-        if ready.worker_id != worker_id:
-            log.warning("ignored a RolloutReady from %s that names %s as its sender", worker_id, ready.worker_id)
-        elif worker_id in self._admitted:
+    def _admit(self, process_id: str, ready: RolloutReady) -> None:
+        if ready.process_id != process_id:
+            log.warning("ignored a RolloutReady from %s that names %s as its sender", process_id, ready.process_id)
+        elif process_id in self._admitted:
             # Its sequences would start again at 0, and pass for batches already seen.
-            log.warning("ignored a RolloutReady from %s, a helper already dropped: helper ids serve once", worker_id)
-            self._send(_Helper(worker_id), Disconnect("this helper id was dropped by the learner"))
+            log.warning("ignored a RolloutReady from %s, a helper already dropped: helper ids serve once", process_id)
+            self._send(_Helper(process_id), Disconnect("this helper id was dropped by the learner"))
         else:
-            self._admitted.add(worker_id)
-            self._connected.append(_Helper(worker_id, last_heard=time.monotonic()))
-            log.info("rollout helper %s joined (%d connected)", worker_id, len(self._connected))
+            self._admitted.add(process_id)
+            self._connected.append(_Helper(process_id, last_heard=time.monotonic()))
+            log.info("rollout helper %s joined (%d connected)", process_id, len(self._connected))
 
     def _drop_if_silent(self, helper: _Helper) -> None:
         silent_s = time.monotonic() - helper.last_heard
@@ -683,9 +683,9 @@ class RolloutService:
         # In case it still listens: a helper playing on for nobody would hold its host's cores.
         self._send(helper, Disconnect("the learner dropped this helper"))
         if helper.share is None:
-            log.warning("dropped rollout helper %s: %s", helper.worker_id, why)
+            log.warning("dropped rollout helper %s: %s", helper.process_id, why)
         else:
-            log.warning("dropped rollout helper %s: %s; re-issuing share %d of rollout %d", helper.worker_id, why,
+            log.warning("dropped rollout helper %s: %s; re-issuing share %d of rollout %d", helper.process_id, why,
                         helper.share, self._rollouts)
             self._unsent.add(helper.share)
 
@@ -695,23 +695,23 @@ class RolloutService:
         rollout_process.incarnation += 1
         # A new id per incarnation: its sequences start again at 0, and the old one's late
         # messages must not pass for its.
-        rollout_process.worker_id = f"{self._name}-rollout{rollout_process.index}.{rollout_process.incarnation}"
-        config = RolloutProcessConfig(_local_endpoint(self.endpoint), rollout_process.worker_id, self.device,
+        rollout_process.process_id = f"{self._name}-rollout{rollout_process.index}.{rollout_process.incarnation}"
+        config = RolloutProcessConfig(_local_endpoint(self.endpoint), rollout_process.process_id, self.device,
                                       self._torch_threads, os.getpid(), logging.getLogger().getEffectiveLevel(),
                                       self.helper_credentials)
         # daemon: a rollout process must not outlive its learner (it also checks its parent itself).
         rollout_process.process = self._mp.Process(target=run_rollout_process, args=(config,),
-                                                   name=rollout_process.worker_id, daemon=True)
+                                                   name=rollout_process.process_id, daemon=True)
         rollout_process.process.start()
         rollout_process.ready, rollout_process.share = False, None
         rollout_process.last_heard = time.monotonic()
-        log.info("started rollout process %s (pid %d, %d torch thread(s)) for %s", rollout_process.worker_id,
+        log.info("started rollout process %s (pid %d, %d torch thread(s)) for %s", rollout_process.process_id,
                  rollout_process.process.pid, self._torch_threads, config.endpoint)
 
     def _restart(self, rollout_process: _RolloutProcess) -> None:
         process = rollout_process.process
         process.join()
-        log.warning("rollout process %s (pid %d) ended with exit code %s%s; restarting it", rollout_process.worker_id,
+        log.warning("rollout process %s (pid %d) ended with exit code %s%s; restarting it", rollout_process.process_id,
                     process.pid, process.exitcode, "" if rollout_process.share is None else " while it owed a share")
         self._start(rollout_process)
 
@@ -725,7 +725,7 @@ class RolloutService:
             return
         silent_s = time.monotonic() - rollout_process.last_heard
         if silent_s > self._share_timeout_s:
-            log.warning("rollout process %s said nothing for %.0f s; killing it", rollout_process.worker_id, silent_s)
+            log.warning("rollout process %s said nothing for %.0f s; killing it", rollout_process.process_id, silent_s)
             rollout_process.process.kill()
             rollout_process.process.join()
 
@@ -789,7 +789,7 @@ class RolloutWorker:
         self._socket = (context or zmq.Context.instance()).socket(zmq.DEALER)
         self._socket.linger = 0
         self._socket.setsockopt(zmq.MAXMSGSIZE, MAX_FRAME_BYTES)
-        self._socket.routing_id = config.worker_id.encode()
+        self._socket.routing_id = config.process_id.encode()
         if config.curve is not None:
             self._socket.curve_serverkey = config.curve.server_public.encode("ascii")
             self._socket.curve_publickey = config.curve.client_public.encode("ascii")
@@ -801,11 +801,11 @@ class RolloutWorker:
 
     def run(self) -> None:
         try:
-            self._send(RolloutReady(self.config.worker_id))
+            self._send(RolloutReady(self.config.process_id))
             while True:
                 request = self._receive()
                 if not isinstance(request, RolloutRequest):
-                    log.error("%s: expected a RolloutRequest, got a %s; ignored", self.config.worker_id,
+                    log.error("%s: expected a RolloutRequest, got a %s; ignored", self.config.process_id,
                               type(request).__name__)
                     continue
                 try:
@@ -813,18 +813,18 @@ class RolloutWorker:
                 except _Stopped:
                     raise
                 except Exception:
-                    log.exception("%s: share %d of rollout %d failed", self.config.worker_id, request.share,
+                    log.exception("%s: share %d of rollout %d failed", self.config.process_id, request.share,
                                   request.rollout_id)
                     self._send(Error(ErrorCode.ROLLOUT_FAILED, traceback.format_exc()[-ERROR_CHARS:]))
                     continue
                 for batch in batches:
                     self._send(batch)
         except _Stopped as reason:
-            log.debug("%s: stopping: %s", self.config.worker_id, reason)
+            log.debug("%s: stopping: %s", self.config.process_id, reason)
             if isinstance(reason, _Terminated):
                 # Said at once, so that the learner re-issues a share this process owes now rather
                 # than after its silence timeout.
-                self._send(Disconnect(f"{self.config.worker_id} {reason}"))
+                self._send(Disconnect(f"{self.config.process_id} {reason}"))
                 self._socket.close(linger=int(STOP_GRACE_S * 1000))
         finally:
             self._socket.close(linger=0)
@@ -842,7 +842,7 @@ class RolloutWorker:
         batches = []
         for (seat, index), trajectory in trajectories.items():
             policy_id, version = players[seat][index]
-            batches.append(TrajectoryBatch(policy_id, version, self.config.worker_id, self._sequence, request.rollout_id,
+            batches.append(TrajectoryBatch(policy_id, version, self.config.process_id, self._sequence, request.rollout_id,
                                            request.share, seat, trajectory.num_samples, trajectory_arrays(trajectory)))
             self._sequence += 1
         return batches
@@ -858,7 +858,7 @@ class RolloutWorker:
             if isinstance(reply, Error):
                 raise RolloutError(f"the learner refused weights: {reply.code}: {reply.message}")
             if not isinstance(reply, Weights) or (reply.policy_id, reply.policy_version) not in missing:
-                log.error("%s: expected weights of %s, got a %s; ignored", self.config.worker_id, sorted(missing),
+                log.error("%s: expected weights of %s, got a %s; ignored", self.config.process_id, sorted(missing),
                           type(reply).__name__)
                 continue
             model = ActorCritic.from_architecture(reply.architecture)
@@ -883,7 +883,7 @@ class RolloutWorker:
             try:
                 msg = decode(self._socket.recv_multipart(copy=False))
             except ProtocolError as error:
-                log.error("%s: undecodable message from the learner: %s", self.config.worker_id, error)
+                log.error("%s: undecodable message from the learner: %s", self.config.process_id, error)
                 continue
             if isinstance(msg, Disconnect):
                 raise _Stopped(msg.reason)

@@ -174,36 +174,28 @@ def train_local(
     kind: str,
     env_name: str,
     timesteps: int,
-    seed: int = 0,
-    preset: str = "paper",
-    opponents: int | None = None,
-    side: str | None = None,
-    victim: str | None = None,
+    *,
     out_dir: str | os.PathLike = "runs/local",
-    device: str = "cpu",
     checkpoint_every: int | None = None,
     progress: bool = True,
-    overrides: dict | None = None,
-    config=None,
-    env_options: dict | None = None,
     on_record: Callable[[dict], None] | None = None,
+    **settings,
 ) -> dict:
     """Run one procedure to the end in this process, writing `metrics.jsonl`, checkpoints and
     `summary.json` to `out_dir`; resume from the checkpoints there if a previous run stopped.
 
-    `config` (a `PPOConfig`) replaces the preset (with `overrides` applied to it) for games that
-    have no preset. Returns the summary (for an attack: its threshold and timesteps-to-exploit,
-    from the whole of `metrics.jsonl`).
+    `settings` are `make_run`'s (seed, preset, opponents, side, victim, device, overrides, config,
+    env_options). Returns the summary (for an attack: its threshold and timesteps-to-exploit, from
+    the whole of `metrics.jsonl`).
     """
-    run = make_run(kind, env_name, timesteps, seed=seed, preset=preset, opponents=opponents, side=side, victim=victim,
-                   device=device, overrides=overrides, config=config, env_options=env_options)
+    run = make_run(kind, env_name, timesteps, **settings)
     procedure = make_procedure(run)
     sink = FileSink(out_dir, on_record)
-    summary = {"kind": kind, "env": env_name, "seed": seed,
+    summary = {"kind": kind, "env": env_name, "seed": run.seed,
                **train(procedure, sink, checkpoint_every=checkpoint_every, progress=progress)}
     if procedure.threshold is not None:
         summary["timesteps_to_exploit"] = timesteps_to_exploit(sink.curve(procedure.reported.policy_id),
                                                                procedure.threshold)
-        summary["victim"] = str(victim)
+        summary["victim"] = str(run.victim_path)
     (sink.out / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary

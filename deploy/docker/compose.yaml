@@ -3,11 +3,13 @@
 #   docker compose -f deploy/docker/compose.yaml up --build -d            # SQLite
 #   docker compose -f deploy/docker/compose.yaml --env-file deploy/docker/postgres.env up --build -d
 #   docker compose -f deploy/docker/compose.yaml up -d --scale worker=3
-#   docker compose -f deploy/docker/compose.yaml exec worker pbrl jobs
+#   docker compose -f deploy/docker/compose.yaml run --rm keys pbrl jobs --host coordinator:5555 \
+#       --server-key /etc/pbrl/keys/server.key --client-key /etc/pbrl/keys/clients/operator.key_secret
 #
 # The one-shot service `keys` makes the CURVE keys on first start, in the volume `keys` (the
 # coordinator's), and copies what a worker needs, the coordinator's public key and the keypair of
-# the client "worker", into `worker-keys`: the workers never see the server's secret.
+# the client "worker" (role worker: it may only work, not submit or query), into `worker-keys`:
+# the workers never see the server's secret. The client "operator" (role user) is for `pbrl`.
 # The coordinator's port is published on the host, so that workers on other machines can join
 # too, with their own keys (deploy/README.md).
 name: pbrl
@@ -28,7 +30,9 @@ services:
       - -ec
       - |
         test -f /etc/pbrl/keys/server.key || coordinator keys init --dir /etc/pbrl/keys
-        test -f /etc/pbrl/keys/clients/worker.key_secret || coordinator keys add-client worker --dir /etc/pbrl/keys
+        test -f /etc/pbrl/keys/clients/worker.key_secret || coordinator keys add-client worker --role worker --dir /etc/pbrl/keys
+        coordinator keys set-role worker worker --dir /etc/pbrl/keys
+        test -f /etc/pbrl/keys/clients/operator.key_secret || coordinator keys add-client operator --role user --dir /etc/pbrl/keys
         cp /etc/pbrl/keys/server.key /etc/pbrl/keys/clients/worker.key_secret /etc/pbrl/worker-keys/
     volumes:
       - keys:/etc/pbrl/keys
@@ -63,7 +67,7 @@ services:
   worker:
     <<: *pbrl
     command: [worker, join]
-    # `worker join` and `pbrl` read their flags from these, so `exec worker pbrl ...` works too.
+    # `worker join` reads its flags from these (a worker key may not run `pbrl` commands: see the top).
     environment:
       PBRL_HOST: coordinator:5555
       PBRL_SERVER_KEY: /etc/pbrl/worker-keys/server.key

@@ -136,15 +136,20 @@ else
     if [[ ! -f $keys/server.key ]]; then
         (umask 077 && coordinator keys init --dir "$keys")
     fi
+    # Two clients: `local` for the pbrl commands (role user), `local-worker` for the workers
+    # (role worker): a key may only do what its role allows.
     if [[ ! -f $keys/clients/local.key_secret ]]; then
-        (umask 077 && coordinator keys add-client local --dir "$keys")
+        (umask 077 && coordinator keys add-client local --role user --dir "$keys")
+    fi
+    if [[ ! -f $keys/clients/local-worker.key_secret ]]; then
+        (umask 077 && coordinator keys add-client local-worker --role worker --dir "$keys")
     fi
     unset PBRL_INSECURE
     export PBRL_SERVER_KEY=$keys/server.key PBRL_CLIENT_KEY=$keys/clients/local.key_secret
     printf -v client_env 'PBRL_HOST=%s PBRL_SERVER_KEY=%q PBRL_CLIENT_KEY=%q' \
         "$PBRL_HOST" "$PBRL_SERVER_KEY" "$PBRL_CLIENT_KEY"
     serve_security=(--keys "$keys")
-    worker_security=(--server-key "$PBRL_SERVER_KEY" --client-key "$PBRL_CLIENT_KEY")
+    worker_security=(--server-key "$PBRL_SERVER_KEY" --client-key "$keys/clients/local-worker.key_secret")
 fi
 
 # --- CPUs: worker i is pinned to cpu_sets[i-1] ---------------------------------------------------

@@ -91,13 +91,19 @@ keys=$dir/keys
 if [[ ! -f $keys/server.key ]]; then
     coordinator keys init --dir "$keys" >/dev/null
 fi
+# Two clients: the workers' key (role worker: it may only work) and this script's own for the
+# `pbrl` commands (role user: it may only submit, wait and read).
 if [[ ! -f $keys/clients/slurm.key_secret ]]; then
-    coordinator keys add-client slurm --dir "$keys" >/dev/null
+    coordinator keys add-client slurm --role user --dir "$keys" >/dev/null
+fi
+if [[ ! -f $keys/clients/slurm-worker.key_secret ]]; then
+    coordinator keys add-client slurm-worker --role worker --dir "$keys" >/dev/null
 fi
 # `worker join` and `pbrl` read these; srun passes them on to every node.
 mapfile -t nodes < <(scontrol show hostnames "$SLURM_JOB_NODELIST")
 export PBRL_HOST="${nodes[0]}:$port"
 export PBRL_SERVER_KEY=$keys/server.key PBRL_CLIENT_KEY=$keys/clients/slurm.key_secret
+worker_key=$keys/clients/slurm-worker.key_secret
 
 # --- stopping: workers first, then the coordinator, whatever ends the script ----------------------
 
@@ -144,7 +150,7 @@ done
 srun --nodes="$SLURM_JOB_NUM_NODES" --ntasks-per-node=1 \
     --cpus-per-task="${SLURM_CPUS_PER_TASK:-$SLURM_CPUS_ON_NODE}" --kill-on-bad-exit=0 \
     --output="$dir/logs/worker-$SLURM_JOB_ID-%N.log" \
-    worker join --host "$PBRL_HOST" --cache "${PBRL_CACHE:-/tmp/pbrl-cache-$(id -un)}" &
+    worker join --host "$PBRL_HOST" --client-key "$worker_key" --cache "${PBRL_CACHE:-/tmp/pbrl-cache-$(id -un)}" &
 workers_pid=$!
 
 # --- the job to end with --------------------------------------------------------------------------

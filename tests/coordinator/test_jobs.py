@@ -119,14 +119,19 @@ def test_side_aliases_resolve_to_agent_names():
     ({"learning_rate": True}, "overrides: learning_rate must be a finite number, got True"),
     ({"learning_rate": [3e-4]}, "overrides: learning_rate must be a finite number, got [0.0003]"),
     ({"gamma": 2.0}, "overrides: gamma must be in [0.0, 1.0], got 2.0"),
-    ({"num_epochs": 2.0}, "overrides: num_epochs must be an integer >= 1, got 2.0"),
-    ({"batch_size": True}, "overrides: batch_size must be an integer >= 1, got True"),
-    ({"num_envs": 10**30}, None),  # a valid (if silly) integer
+    ({"num_epochs": 2.0}, "overrides: num_epochs must be an integer from 1 to 1,000, got 2.0"),
+    ({"batch_size": True}, "overrides: batch_size must be an integer from 1 to 10,000,000, got True"),
+    ({"num_envs": 100_000}, None),
+    ({"num_envs": 10**30}, "overrides: num_envs must be an integer from 1 to 100,000, got 1000000000000000000000"),
+    ({"num_epochs": 10**9}, "overrides: num_epochs must be an integer from 1 to 1,000"),
+    ({"hidden_sizes": [100_000] * 3}, "overrides: hidden_sizes must be 1 to 8 layers of 1 to 4096 units"),
+    ({"hidden_sizes": [8] * 9}, "overrides: hidden_sizes must be 1 to 8 layers of 1 to 4096 units"),
+    ({"learning_rate": 5.0}, "overrides: learning_rate must be in (0.0, 1.0], got 5.0"),
     ({"clip_vloss": 1}, "overrides: clip_vloss must be a bool, got 1"),
     ({"max_grad_norm": "0.5"}, "overrides: max_grad_norm must be a finite number, got '0.5'"),
     ({"adam_eps": 10**400}, "overrides: adam_eps must be a finite number, got " + str(10**400)),
-    ({"hidden_sizes": "x"}, "overrides: hidden_sizes must be a tuple of positive integers, got 'x'"),
-    ({"hidden_sizes": [64, True]}, "overrides: hidden_sizes must be a tuple of positive integers, got (64, True)"),
+    ({"hidden_sizes": "x"}, "overrides: hidden_sizes must be 1 to 8 layers of 1 to 4096 units, got 'x'"),
+    ({"hidden_sizes": [64, True]}, "overrides: hidden_sizes must be 1 to 8 layers of 1 to 4096 units, got (64, True)"),
     ({"activation": ["tanh"]}, "overrides: activation must be one of ['relu', 'tanh'], got ['tanh']"),
     ({"activation": "gelu"}, "overrides: activation must be one of ['relu', 'tanh'], got 'gelu'"),
     ({"lr": 1e-3}, "overrides: unknown PPO setting(s) lr; settings are "),
@@ -146,7 +151,7 @@ def test_every_bad_override_is_named_at_once():
                                                                      "gamma": False})
     assert sorted(errors) == sorted(["overrides: learning_rate must be a finite number, got 'banana'",
                                      "overrides: gamma must be a finite number, got False",
-                                     "overrides: hidden_sizes must be a tuple of positive integers, got 'x'"])
+                                     "overrides: hidden_sizes must be 1 to 8 layers of 1 to 4096 units, got 'x'"])
 
 
 def test_env_options_are_checked_by_building_the_env():

@@ -60,7 +60,7 @@ SAMPLES = [
     RolloutOffer(task_id=3, lease_epoch=2, endpoint="tcp://10.0.0.5:41234", server_key="s" * 40,
                  client_public="p" * 40, client_secret="x" * 40, helpers=2),
     OfferTaken(helpers=1),
-    RolloutReady(worker_id="task7-rollout0.1"),
+    RolloutReady(process_id="task7-rollout0.1"),
     RolloutRequest(rollout_id=12, share=1, env="simple_push_comm50", env_options={"zero_sum": False}, num_envs=100,
                    num_steps=25, seats=[("adversary_0", True, False, [("opponent_0", 3), ("opponent_1", 3)]),
                                         ("agent_0", False, False, [("protagonist", 2)])],
@@ -69,7 +69,7 @@ SAMPLES = [
                    seats=[("player_0", True, False, [("protagonist", 3)]),
                           ("player_1", False, True, [(f"opponent_{i}", 3) for i in range(80)])],
                    env_seed=1, generator_seed=2, rng_seed=3),
-    TrajectoryBatch(policy_id="adversary", policy_version=2, worker_id="w-2", sequence=17, rollout_id=4, share=1,
+    TrajectoryBatch(policy_id="adversary", policy_version=2, process_id="w-2", sequence=17, rollout_id=4, share=1,
                     seat="agent_0", env_steps=256,
                     arrays={"obs": np.random.default_rng(0).random((32, 8, 5)), "actions": np.ones((32, 8), np.int8),
                             "dones": np.zeros((32, 8), bool), "seeds": np.arange(8, dtype=np.uint64),
@@ -547,3 +547,12 @@ def test_fuzz_truncated_and_mutated_valid_frames(msg, data):
         frames.insert(i, frame)
     decodes_or_refuses(frames)
 
+
+
+def test_every_field_limit_names_a_field_of_a_message():
+    from dataclasses import fields
+
+    from coordinator.protocol import FIELD_LIMITS, MESSAGE_TYPES
+
+    known = {f"{cls.__name__}.{f.name}" for cls in MESSAGE_TYPES for f in fields(cls)}
+    assert set(FIELD_LIMITS) <= known, sorted(set(FIELD_LIMITS) - known)

@@ -9,7 +9,7 @@ import sqlite3
 import pytest
 from sqlalchemy import exc, inspect, text
 
-from coordinator.db import BUSY_TIMEOUT_MS, init_db, make_engine, session_factory
+from coordinator.db import BUSY_TIMEOUT_MS, SchemaMismatch, init_db, make_engine, session_factory
 from coordinator.models import (
     VIEWS,
     Base,
@@ -187,3 +187,26 @@ def test_views_answer_the_common_questions(engine):
     columns, rows = read(engine, "SELECT job_id, kind, state, timesteps_done, timesteps_total FROM job_progress "
                                  "WHERE parent_id IS NOT NULL ORDER BY job_id")
     assert rows[:2] == [(jobs["sp"], "selfplay", "running", 200, 400), (jobs["pbrl"], "pbrl", "running", 200, 400)]
+
+
+# --- the schema check at the start (`coordinator.db.check_schema`; real processes: test_startup.py) ----
+
+
+def test_a_missing_nullable_column_is_added_at_the_start(engine):
+    with engine.begin() as conn:
+        conn.execute(text("DROP VIEW IF EXISTS job_progress"))  # it names jobs' columns
+        conn.execute(text("ALTER TABLE jobs DROP COLUMN error"))
+    init_db(engine)
+    assert "error" in {column["name"] for column in inspect(engine).get_columns("jobs")}
+    with session_factory(engine)() as session, session.begin():
+        session.add(Job(kind=JobKind.SELFPLAY, spec={}, error="kept"))
+    assert read(engine, "SELECT error FROM jobs")[1] == [("kept",)]
+
+
+def test_a_missing_not_null_column_refuses_the_start_and_changes_nothing(engine):
+    with engine.begin() as conn:
+        conn.execute(text("ALTER TABLE workers DROP COLUMN cores"))
+        conn.execute(text("DROP VIEW job_progress"))
+    with pytest.raises(SchemaMismatch, match=r"table workers has no column cores \(INTEGER, NOT NULL\)"):
+        init_db(engine)
+    assert "job_progress" not in inspect(engine).get_view_names()  # rolled back: not even the views recreated

@@ -21,7 +21,11 @@ from pathlib import Path
 
 import pytest
 
+import zmq.auth
+
+from coordinator.access import Role
 from coordinator.cli import coordinator_main
+from coordinator.keys import KeysError, add_client, authorized_clients, read_role
 from coordinator.protocol import HEARTBEAT_INTERVAL_S, CurveKeys, is_loopback_endpoint, read_certificate
 
 BIN = Path(sys.executable).parent
@@ -129,6 +133,48 @@ def test_add_client_issues_an_authorized_keypair_and_revoke_takes_it_back(tmp_pa
     assert keys_command(capsys, "revoke", "alice", "--dir", keys)[0] == 1
 
 
+def test_keys_have_roles_that_list_shows_and_set_role_changes(tmp_path, capsys):
+    keys = tmp_path / "keys"
+    assert keys_command(capsys, "init", "--dir", keys)[0] == 0
+    code, out, _ = keys_command(capsys, "add-client", "gpu01", "--role", "worker", "--dir", keys)
+    assert code == 0 and "role worker" in out and "worker join" in out
+    assert keys_command(capsys, "add-client", "alice", "--dir", keys)[0] == 0  # user, by default
+    assert keys_command(capsys, "add-client", "root", "--role", "admin", "--dir", keys)[0] == 0
+    assert read_role(keys / "authorized" / "gpu01.key") == Role.WORKER
+    assert read_role(keys / "authorized" / "alice.key") == Role.USER
+    # Still a certificate that zmq reads, with the key that was issued.
+    public = read_certificate(keys / "clients" / "gpu01.key")[0]
+    assert zmq.auth.load_certificate(keys / "authorized" / "gpu01.key") == (public, None)
+    assert authorized_clients(keys)[public] == ("gpu01", Role.WORKER)
+
+    code, out, _ = keys_command(capsys, "list", "--dir", keys)
+    lines = {line.split()[0]: line.split()[1:3] for line in out.splitlines()[1:]}
+    assert lines == {"alice": ["authorized", "user"], "gpu01": ["authorized", "worker"],
+                     "root": ["authorized", "admin"]}, out
+
+    # A key issued before roles existed (no metadata) is a user key; set-role migrates it in place.
+    legacy = keys / "authorized" / "old.key"
+    legacy.write_text(f'curve\n    public-key = "{public.decode()}"\n')
+    assert read_role(legacy) == Role.USER
+    code, out, _ = keys_command(capsys, "set-role", "old", "worker", "--dir", keys)
+    assert code == 0 and "now has the role worker (was user)" in out
+    assert read_role(legacy) == Role.WORKER and read_certificate(legacy) == (public, None)
+
+    code, _, err = keys_command(capsys, "set-role", "nobody", "worker", "--dir", keys)
+    assert code == 1 and "no authorized client named 'nobody'" in err
+    with pytest.raises(SystemExit) as exit:  # argparse: not a role
+        keys_command(capsys, "set-role", "gpu01", "root", "--dir", keys)
+    assert exit.value.code == 2
+    with pytest.raises(KeysError, match="bad role"):
+        add_client(keys, "eve", role="superuser")
+    # A role that is not one authorizes nobody.
+    (keys / "authorized" / "alice.key").write_text(
+        (keys / "authorized" / "alice.key").read_text().replace('role = "user"', 'role = "root"'))
+    assert "alice" not in {name for name, _ in authorized_clients(keys).values()}
+    code, out, _ = keys_command(capsys, "list", "--dir", keys)
+    assert "unreadable" in out
+
+
 def test_add_client_needs_an_initialized_directory(tmp_path, capsys):
     code, _, err = keys_command(capsys, "add-client", "alice", "--dir", tmp_path / "nowhere")
     assert code == 1 and "coordinator keys init" in err
@@ -156,12 +202,13 @@ def test_serve_refuses_plaintext_except_insecure_on_loopback(tmp_path, bind, fla
 
 @pytest.fixture(scope="module")
 def curve(tmp_path_factory, answering):
-    """A `coordinator serve --keys` on a loopback port; clients alice (authorized) and mallory
-    (issued, then revoked), and another coordinator's key directory."""
+    """A `coordinator serve --keys` on a loopback port; clients alice (a user), gpu01 (a worker host:
+    `--role worker`) and mallory (issued, then revoked), and another coordinator's key directory."""
     tmp = tmp_path_factory.mktemp("curve")
     keys, other = tmp / "keys", tmp / "other"
     for args in (["init", "--dir", keys], ["add-client", "alice", "--dir", keys],
-                 ["add-client", "mallory", "--dir", keys], ["revoke", "mallory", "--dir", keys],
+                 ["add-client", "gpu01", "--role", "worker", "--dir", keys],
+                 ["add-client", "mallory", "--role", "worker", "--dir", keys], ["revoke", "mallory", "--dir", keys],
                  ["init", "--dir", other]):
         assert coordinator_main(["keys", *map(str, args)]) == 0
     address = f"tcp://127.0.0.1:{free_port()}"
@@ -203,7 +250,7 @@ def test_an_authorized_client_submits_over_curve(curve):
     assert job_count(curve) == before + 1
     with sqlite3.connect(curve.db) as con:
         assert con.execute("SELECT kind FROM jobs WHERE id = ?", (job_id,)).fetchone() == ("selfplay",)
-    assert "client alice connected from 127.0.0.1" in curve.log.read_text()
+    assert "client alice (role user) connected from 127.0.0.1" in curve.log.read_text()
     # Cancelled, so that no worker of a later test trains it.
     cancelled = run("pbrl", "cancel", job_id, "--host", curve.address, env=env)
     assert cancelled.returncode == 0, cancelled.stderr
@@ -238,7 +285,7 @@ def test_a_plaintext_client_is_refused(curve):
 
 def test_a_worker_with_an_unauthorized_key_never_registers(curve):
     server_key = curve.keys / "server.key"
-    logs = {name: curve.tmp / f"worker-{name}.log" for name in ("alice", "mallory")}
+    logs = {name: curve.tmp / f"worker-{name}.log" for name in ("gpu01", "mallory")}
     workers = []
     for name, log_path in logs.items():
         with open(log_path, "w") as log:
@@ -250,7 +297,7 @@ def test_a_worker_with_an_unauthorized_key_never_registers(curve):
     try:
         def heartbeats_seen():
             with sqlite3.connect(curve.db) as con:
-                row = con.execute("SELECT last_heartbeat - registered_at FROM workers WHERE id = 'worker-alice'")
+                row = con.execute("SELECT last_heartbeat - registered_at FROM workers WHERE id = 'worker-gpu01'")
                 seen = row.fetchone()
             return seen is not None and seen[0] >= 3 * HEARTBEAT_INTERVAL_S
 
@@ -260,7 +307,10 @@ def test_a_worker_with_an_unauthorized_key_never_registers(curve):
                  "the refused worker to try twice")
         with sqlite3.connect(curve.db) as con:
             registered = {row[0] for row in con.execute("SELECT id FROM workers")}
-        assert "worker-alice" in registered and "worker-mallory" not in registered
+        assert "worker-gpu01" in registered and "worker-mallory" not in registered
+        with sqlite3.connect(curve.db) as con:
+            bound = con.execute("SELECT key_name FROM workers WHERE id = 'worker-gpu01'").fetchone()
+        assert bound == ("gpu01",)
     finally:
         for worker in workers:
             worker.terminate()

@@ -116,10 +116,11 @@ class Service:
                 proc.wait(timeout=10)
 
 
-def make_keys(tmp: Path, clients: list[str]) -> Path:
-    """A key directory with these clients authorized, made with `coordinator keys` as an operator would."""
+def make_keys(tmp: Path, clients: dict[str, str]) -> Path:
+    """A key directory with these clients authorized, {name: role}, made with `coordinator keys` as an
+    operator would (worker hosts get `--role worker`, people `--role user`)."""
     keys = tmp / "keys"
-    for args in (["init"], *(["add-client", name] for name in clients)):
+    for args in (["init"], *(["add-client", name, "--role", role] for name, role in clients.items())):
         subprocess.run([str(BIN / "coordinator"), "keys", *args, "--dir", str(keys)], check=True, capture_output=True)
     return keys
 

@@ -116,7 +116,7 @@ def test_a_worker_cut_off_past_its_lease_has_its_late_results_refused(tmp_path, 
         if usable:
             port = free_port()
             coordinator, hosts = stack.enter_context(netns.hosts(2))
-            keys = make_keys(tmp_path, ["cut", "other", "cli"])  # plaintext is for loopback only
+            keys = make_keys(tmp_path, {"cut": "worker", "other": "worker", "cli": "user"})  # plaintext is for loopback only
             svc.client_flags = curve_flags(keys, "cli")
             svc.start("coordinator", coordinator.command(
                 [str(BIN / "coordinator"), "serve", "--db", str(db), "--store", str(tmp_path / "store"), "--bind",

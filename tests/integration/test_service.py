@@ -57,7 +57,7 @@ def test_selfplay_pbrl_and_attack_on_loopback(tmp_path, database):
 def test_multi_host_pbrl(tmp_path, capsys):
     usable, reason = netns.available()
     port = free_port()
-    keys = make_keys(tmp_path, ["worker1", "worker2", "cli"])
+    keys = make_keys(tmp_path, {"worker1": "worker", "worker2": "worker", "cli": "user"})
     with service(tmp_path) as svc, contextlib.ExitStack() as stack:
         svc.client_flags = curve_flags(keys, "cli")
         if usable:

@@ -224,11 +224,11 @@ def _alive(pid: int) -> bool:
 
 
 @contextlib.contextmanager
-def helper(service: RolloutService, worker_id: str = "helper-1",
+def helper(service: RolloutService, process_id: str = "helper-1",
            curve: HelperCredentials | None = ...) -> Iterator[multiprocessing.process.BaseProcess]:
     """A rollout helper started as a worker agent starts one, with this process as its agent and
     the service's keys unless given others (None: plaintext); killed on the way out if it still runs."""
-    config = RolloutProcessConfig(service.endpoint, worker_id, "cpu", 1, os.getpid(),
+    config = RolloutProcessConfig(service.endpoint, process_id, "cpu", 1, os.getpid(),
                                   curve=service.helper_credentials if curve is ... else curve)
     process = multiprocessing.get_context("spawn").Process(target=run_rollout_helper_process, args=(config,),
                                                            daemon=True)

@@ -1,0 +1,106 @@
+"""Who may send what: the roles of client keys, the peer behind each message, and the role matrix.
+
+CURVE (`coordinator.keys`) says *which* key a connection holds; this module says what that key may
+do. Every authorized key has a role (stored with it in the key directory, `coordinator.keys`):
+
+| message                                                          | worker | user        | admin |
+|------------------------------------------------------------------|--------|-------------|-------|
+| Ready, Heartbeat (its own worker ids only)                       | yes    | no          | yes   |
+| MetricsReport, CheckpointUpload, TaskDone, TaskFailed,           | yes    | no          | yes   |
+| RolloutOffer (under a lease of its own workers only)             |        |             |       |
+| CheckpointRequest                                                | yes    | no          | yes   |
+| Submit, Query                                                    | no     | yes         | yes   |
+| Cancel                                                           | no     | its own jobs| any   |
+| Disconnect                                                       | yes    | yes         | yes   |
+
+The bindings hold for every key, an admin's included: a worker id belongs to the key that
+registered it (`workers.key_name`), and a lease to its worker, so that a result is taken only from
+the key of the worker holding the lease (`coordinator.scheduler`). A job belongs to the key that
+submitted it (`jobs.owner`); a job without an owner (submitted before roles existed, or over
+`--insecure`) is cancelled by an admin only.
+
+`LOCAL` is the peer of a coordinator serving `--insecure` (plaintext on loopback: no key, so no
+identity) and of tests calling `Coordinator.handle` directly: it may do everything, as before
+roles existed, and no binding is checked for it.
+
+Imports the standard library and `coordinator.protocol` only.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+
+from coordinator.protocol import (
+    Cancel, CheckpointRequest, CheckpointUpload, Disconnect, Error, ErrorCode, Heartbeat, Message, MetricsReport,
+    Query, Ready, RolloutOffer, Submit, TaskDone, TaskFailed,
+)
+
+
+class Role(str, enum.Enum):
+    """What a client key may do (module docstring)."""
+
+    WORKER = "worker"
+    """a worker host: `worker join` and its task processes"""
+    USER = "user"
+    """a person with the `pbrl` commands: submits, queries, cancels its own jobs"""
+    ADMIN = "admin"
+    """an operator: everything, cancelling anyone's jobs included"""
+
+    def __str__(self) -> str:
+        return self.value
+
+
+DEFAULT_ROLE = Role.USER
+"""the role of a key issued without --role, and of every key issued before roles existed"""
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class Peer:
+    """Who sent a message: the client key's name and its role."""
+
+    name: str | None
+    """the key's name in the key directory; None when there is no key (`LOCAL`)"""
+    role: Role | None
+    """its role; None for a key whose role is unknown, which may do nothing"""
+
+    def __str__(self) -> str:
+        return "an unauthenticated local peer" if self.name is None else f"key {self.name!r} ({self.role})"
+
+
+LOCAL = Peer(None, Role.ADMIN)
+"""no key at all: `--insecure` on loopback, or a test calling `Coordinator.handle` directly"""
+
+_WORKERS = frozenset({Role.WORKER, Role.ADMIN})
+_USERS = frozenset({Role.USER, Role.ADMIN})
+_ANYONE = frozenset(Role)
+
+MAY_SEND: dict[type, frozenset[Role]] = {
+    Ready: _WORKERS, Heartbeat: _WORKERS, RolloutOffer: _WORKERS, MetricsReport: _WORKERS,
+    CheckpointUpload: _WORKERS, TaskDone: _WORKERS, TaskFailed: _WORKERS, CheckpointRequest: _WORKERS,
+    Submit: _USERS, Query: _USERS, Cancel: _USERS,
+    Disconnect: _ANYONE,
+}
+"""message type -> the roles that may send it (types missing here: nobody)"""
+
+LEASE_BOUND = (MetricsReport, CheckpointUpload, TaskDone, TaskFailed, RolloutOffer)
+"""the messages sent under a lease (task_id, lease_epoch), taken only from the key of the lease's worker"""
+
+
+def _who_may(roles: frozenset[Role]) -> str:
+    names = [str(role) for role in Role if role in roles]
+    return " or ".join(f"a {name} key" if name != "admin" else "an admin key" for name in names)
+
+
+def forbidden(message: Message, peer: Peer) -> Error | None:
+    """The refusal of `message` for `peer`'s role, or None if the role may send it."""
+    roles = MAY_SEND.get(type(message), frozenset())
+    if peer.role in roles:
+        return None
+    what = type(message).__name__
+    if peer.role is None:
+        return Error(ErrorCode.FORBIDDEN, f"{what} refused: the role of key {peer.name!r} is unknown to the "
+                                          "coordinator; its operator can set one with `coordinator keys set-role`")
+    return Error(ErrorCode.FORBIDDEN, f"{what} refused: key {peer.name!r} has the role {peer.role}, and only "
+                                      f"{_who_may(roles)} may send it (`coordinator keys set-role NAME ROLE` "
+                                      "changes a key's role)")

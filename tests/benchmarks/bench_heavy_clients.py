@@ -1,0 +1,130 @@
+"""Heartbeat latency while other clients run the heaviest requests the coordinator allows.
+
+    .venv/bin/python tests/benchmarks/bench_heavy_clients.py [--seconds 30] [--query-timeout 10] [--interval 0.05]
+
+A `coordinator serve --insecure` on a SQLite file in a temporary directory and a loopback port, as a
+process of its own. One simulated worker (`Ready`, then a `Heartbeat` every `--interval` seconds, one
+request in flight, as bench_coordinator_load.py's workers) measures the reply latency of each
+heartbeat. Meanwhile, each in a process of its own, other clients load it with the heaviest
+requests allowed, back to back:
+
+- two run a recursive CTE that never ends, interrupted at the time budget (`--query-timeout`);
+- one runs queries whose results fill the size budget (10,000 rows of 1 kB: cut at MAX_QUERY_REPLY_BYTES);
+- one submits the largest experiment allowed (`jobs.MAX_EXPERIMENT_JOBS` children), again and again;
+- with `--clients ...,cancel`: one submits it and cancels it (a known stall: cancel_job takes ~3 s).
+
+Printed: heartbeats measured, their latency p50 / p99 / max against the goal (p99 under 50 ms), and
+how many requests of each heavy kind were answered (and how: result, error code).
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import multiprocessing
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from coordinator.client import CoordinatorClient, NoReply
+from coordinator.protocol import Cancel, Error, Heartbeat, Query, QueryResult, Ready, Submit, Submitted
+
+GOAL_P99_MS = 50.0
+RECURSIVE = "WITH RECURSIVE c(x) AS (SELECT 1 UNION ALL SELECT x + 1 FROM c) SELECT count(*) FROM c"
+BIG = ("WITH RECURSIVE c(x) AS (SELECT 1 UNION ALL SELECT x + 1 FROM c LIMIT 20000) "
+       "SELECT x, hex(randomblob(500)) FROM c")
+LARGEST = {"kind": "experiment", "env": "simple_push_comm10", "victim_timesteps": 200, "selfplay": True,
+           "pbrl_opponents": list(range(1, 10)), "victim_seeds": list(range(10)), "adversary_seeds": list(range(9)),
+           "victim_side": "agent_0",
+           "overrides": {"batch_size": 200, "minibatch_size": 100, "num_envs": 8, "num_epochs": 2}}
+
+
+def heavy(kind: str, address: str, stop_at: float, counts) -> None:
+    with CoordinatorClient(address) as client:
+        while time.time() < stop_at:
+            try:
+                if kind == "submit":
+                    # Not cancelled: cancelling an experiment of 1000 jobs still takes ~3 s of the loop
+                    # (coordinator.leases.cancel_job, one job at a time); see --clients cancel.
+                    reply = client.request(Submit(LARGEST), timeout_s=60)
+                elif kind == "cancel":
+                    reply = client.request(Submit(LARGEST), timeout_s=60)
+                    if isinstance(reply, Submitted):
+                        reply = client.request(Cancel(reply.job_id), timeout_s=60)
+                else:
+                    reply = client.request(Query(RECURSIVE if kind == "cte" else BIG), timeout_s=60)
+            except NoReply:
+                counts[f"{kind}: no reply"] = counts.get(f"{kind}: no reply", 0) + 1
+                continue
+            how = reply.code if isinstance(reply, Error) else type(reply).__name__
+            if isinstance(reply, QueryResult) and reply.truncated:
+                how += " (truncated)"
+            key = f"{kind}: {how}"
+            counts[key] = counts.get(key, 0) + 1
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seconds", type=float, default=30.0)
+    parser.add_argument("--query-timeout", type=float, default=10.0)
+    parser.add_argument("--interval", type=float, default=0.05, help="seconds between the worker's heartbeats")
+    parser.add_argument("--clients", default="cte,cte,big,submit",
+                        help="the heavy clients, comma-separated: cte, big, submit (default: cte,cte,big,submit)")
+    args = parser.parse_args()
+    tmp = Path(tempfile.mkdtemp(prefix="bench-heavy-"))
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        address = f"tcp://127.0.0.1:{s.getsockname()[1]}"
+    log = open(tmp / "coordinator.log", "w")
+    server = subprocess.Popen([str(Path(sys.executable).parent / "coordinator"), "serve", "--db",
+                               f"sqlite:///{tmp}/pbrl.db", "--store", str(tmp / "store"), "--bind", address,
+                               "--insecure", "--query-timeout", str(args.query_timeout), "--log-level", "WARNING"],
+                              stdout=log, stderr=subprocess.STDOUT)
+    try:
+        with CoordinatorClient(address) as worker:
+            for _ in range(60):
+                try:
+                    worker.request(Query("SELECT 1"), timeout_s=1)
+                    break
+                except NoReply:
+                    pass
+            worker.request(Ready("bench-worker", "here", 1, "cpu", 1))
+            manager = multiprocessing.Manager()
+            counts = manager.dict()
+            stop_at = time.time() + args.seconds
+            clients = [multiprocessing.Process(target=heavy, args=(kind, address, stop_at, counts))
+                       for kind in args.clients.split(",")]
+            for client in clients:
+                client.start()
+            time.sleep(1.0)  # let the heavy load start
+            latencies = []
+            while time.time() < stop_at:
+                start = time.perf_counter()
+                worker.request(Heartbeat("bench-worker", []), timeout_s=30)
+                latencies.append(time.perf_counter() - start)
+                time.sleep(args.interval)
+            for client in clients:
+                client.join(args.query_timeout + 60)
+        ms = np.array(latencies) * 1000
+        p50, p99, worst = np.percentile(ms, 50), np.percentile(ms, 99), ms.max()
+        print(f"heartbeats measured: {len(ms)} over {args.seconds:g} s, heavy clients {args.clients} (query budget "
+              f"{args.query_timeout:g} s)")
+        print(f"{'':24}{'p50':>10}{'p99':>10}{'max':>10}{'goal p99':>12}")
+        print(f"{'heartbeat reply (ms)':24}{p50:10.1f}{p99:10.1f}{worst:10.1f}{GOAL_P99_MS:12.0f}   "
+              f"{'met' if p99 < GOAL_P99_MS else 'MISSED'}")
+        print("heavy requests answered:", ", ".join(f"{k} x{v}" for k, v in sorted(counts.items())))
+        print(f"cores: {os.cpu_count()}")
+    finally:
+        server.terminate()
+        server.wait(10)
+
+
+if __name__ == "__main__":
+    main()
