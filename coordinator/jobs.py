@@ -67,11 +67,15 @@ DEFAULT_PRESET = settings.DEFAULT_PRESET
 DEFAULT_EPISODES = 100
 MAX_ROLLOUT_HELPERS = 64
 """the most rollout helpers one learner may ask for: a share each, and one socket each at the learner"""
-MAX_EXPERIMENT_JOBS = 1000
+MAX_EXPERIMENT_JOBS = 250
 """the most child jobs one experiment expands into (victims and attacks), counted before anything is
-written: the largest one is written in one transaction of well under a second"""
-MAX_EXPERIMENT_POLICIES = 5_000
-"""the most policies one experiment's children train together (a PBRL-n victim trains n + 1)"""
+written. A Submit is written on the coordinator's only thread, which meanwhile answers no heartbeat:
+250 jobs with `MAX_EXPERIMENT_POLICIES` policies are written in ~24 ms in process (SQLite, 2 cores;
+1,000 took ~65 ms). The paper's largest sweep (Laser Tag: self-play and PBRL-20/40/60/80, 5 victim
+seeds, 3 adversaries each) is 100 jobs; a larger study is submitted as several experiments."""
+MAX_EXPERIMENT_POLICIES = 1_250
+"""the most policies one experiment's children train together (a PBRL-n victim trains n + 1), a bound
+on the Submit's time as `MAX_EXPERIMENT_JOBS` is: the paper's largest sweep trains 1,105"""
 MAX_POPULATION = 256
 """the largest PBRL population (`opponents`, each of an experiment's `pbrl_opponents`); the paper's is 80"""
 MAX_TIMESTEPS = 10**12

@@ -132,13 +132,8 @@ def set_role(keys_dir: str | os.PathLike, name: str, role: Role | str) -> Role:
     _check_name(name)
     role = _check_role(role)
     authorized = root / AUTHORIZED / f"{name}.key"
-    try:
-        public, _ = read_certificate(authorized)
-    except FileNotFoundError:
-        raise KeysError(f"no authorized client named {name!r} in {root / AUTHORIZED} "
-                        f"(`coordinator keys list --dir {root}` shows the clients)") from None
-    except (OSError, ValueError) as error:
-        raise KeysError(f"cannot read {authorized}: {error}") from None
+    public, _ = _read_key_file(authorized, f"no authorized client named {name!r} in {root / AUTHORIZED} "
+                                           f"(`coordinator keys list --dir {root}` shows the clients)")
     try:
         before = read_role(authorized)
     except ValueError:
@@ -205,13 +200,8 @@ def list_clients(keys_dir: str | os.PathLike) -> list[ClientKey]:
 def load_server_keypair(keys_dir: str | os.PathLike) -> tuple[bytes, bytes]:
     """(public, secret) of the coordinator, Z85 text, from DIR/server.key_secret, checked to be a pair."""
     path = Path(keys_dir) / SERVER_SECRET
-    try:
-        public, secret = read_certificate(path)
-    except FileNotFoundError:
-        raise KeysError(f"{keys_dir} has no server key ({path} is missing): create one with "
-                        f"`coordinator keys init --dir {keys_dir}`") from None
-    except (OSError, ValueError) as error:
-        raise KeysError(f"cannot read the server key: {error}") from None
+    public, secret = _read_key_file(path, f"{keys_dir} has no server key ({path} is missing): create one with "
+                                          f"`coordinator keys init --dir {keys_dir}`")
     if secret is None:
         raise KeysError(f"{path} holds no secret key; it must be the {SERVER_SECRET} that `coordinator keys init` "
                         "wrote")
@@ -299,6 +289,17 @@ class Authenticator(ThreadAuthenticator):
             log.error("the User-Id of an admitted key was asked out of turn; it gets no role")
             return "?" + z85.encode(client_public_key).decode()
         return admitted[1]
+
+
+def _read_key_file(path: Path, missing: str) -> tuple[bytes, bytes | None]:
+    """`read_certificate(path)`, a KeysError saying `missing` when there is no such file, or why it
+    cannot be read."""
+    try:
+        return read_certificate(path)
+    except FileNotFoundError:
+        raise KeysError(missing) from None
+    except (OSError, ValueError) as error:
+        raise KeysError(f"cannot read {path}: {error}") from None
 
 
 def _initialized(keys_dir: str | os.PathLike) -> Path:

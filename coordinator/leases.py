@@ -541,16 +541,51 @@ def reap_expired(session: Session, heartbeats: Heartbeats, now: float,
 
 
 def cancel_job(session: Session, job_id: int, now: float) -> bool:
-    """Cancel a job, its open tasks and (an experiment) its unfinished children; False if it already ended."""
+    """Cancel a job, its open tasks and (an experiment) its unfinished children; False if it already ended.
+
+    Set-based, so that the statements do not grow with the children (an experiment of
+    `jobs.MAX_EXPERIMENT_JOBS`): one UPDATE cancels the job and its unfinished children, one their
+    open tasks (leased ones show up as stale at the next heartbeat). The rest is `_carry_job_end`'s
+    rule, applied to the whole set: a job outside it that depends on one of them fails
+    ("job N, which it depends on, cancelled"), with all that failure carries, and the job's parent
+    ends once all its children did. A sibling of the set that depends on another (an attack on its
+    experiment's victim) is in the set: it ends cancelled, as it did when the jobs were ended one by
+    one (failed by its victim, then cancelled).
+    """
     with _transaction(session):
         conn = session.connection()
-        state = conn.scalar(select(Job.state).where(Job.id == job_id))
-        if state is None or state in TERMINAL_JOB_STATES:
+        row = conn.execute(select(Job.state, Job.parent_id).where(Job.id == job_id)).one_or_none()
+        if row is None or row.state in TERMINAL_JOB_STATES:
             return False
-        children = conn.scalars(
-            select(Job.id).where(Job.parent_id == job_id, Job.state.not_in(TERMINAL_JOB_STATES))).all()
-        for ended in (job_id, *children):
-            _end_job(conn, ended, JobState.CANCELLED, None, now)
+        ended = [job_id, *conn.scalars(
+            select(Job.id).where(Job.parent_id == job_id, Job.state.not_in(TERMINAL_JOB_STATES)).order_by(Job.id))]
+        ids = bindparam("ids", ended, expanding=True)
+        conn.execute(update(Job).where(Job.id.in_(ids))
+                     .values(state=JobState.CANCELLED, error=None, finished_at=now))
+        conn.execute(
+            update(Task)
+            .where(Task.job_id.in_(ids), Task.state.in_([TaskState.QUEUED, TaskState.LEASED]))
+            .values(state=TaskState.CANCELLED, finished_at=now, lease_expires_at=None)
+        )
+        # Jobs outside the set waiting for one in it would wait forever (every job in it is ended now).
+        # In the order in which ending the jobs one by one reached them: by the job depended on, then by id.
+        dependents = conn.execute(
+            select(Job.id, JobDependency.depends_on_job_id)
+            .join(JobDependency, JobDependency.job_id == Job.id)
+            .where(JobDependency.depends_on_job_id.in_(ids), Job.state.not_in(TERMINAL_JOB_STATES))
+            .order_by(JobDependency.depends_on_job_id, Job.id)
+        ).all()
+        waiting: dict[int, list[int]] = {}
+        for dependent, depended_on in dependents:
+            waiting.setdefault(depended_on, []).append(dependent)
+        for depended_on, group in waiting.items():
+            # Those that the ends carried so far left open (a job outside the set waiting for two in it fails once).
+            for dependent in conn.scalars(select(Job.id).where(Job.id.in_(group), Job.state.not_in(TERMINAL_JOB_STATES))
+                                          .order_by(Job.id)):
+                _end_job(conn, dependent, JobState.FAILED,
+                         f"job {depended_on}, which it depends on, {JobState.CANCELLED}", now)
+        # The children's parent is the job itself, ended; the job's own parent may end with it.
+        _carry_job_end_to_parent(conn, row.parent_id, now)
     return True
 
 
@@ -610,6 +645,12 @@ def _carry_job_end(conn: Connection, job_id: int, parent_id: int | None, state: 
         ).all()
         for dependent in dependents:
             _end_job(conn, dependent, JobState.FAILED, f"job {job_id}, which it depends on, {state}", now)
+    _carry_job_end_to_parent(conn, parent_id, now)
+
+
+def _carry_job_end_to_parent(conn: Connection, parent_id: int | None, now: float) -> None:
+    """A child of `parent_id` just ended: end the parent too once all its children ended (succeeded
+    if they all succeeded, else failed, naming those that did not)."""
     if parent_id is None or conn.scalar(select(Job.state).where(Job.id == parent_id)) in TERMINAL_JOB_STATES:
         return
     children = conn.execute(select(Job.id, Job.state).where(Job.parent_id == parent_id).order_by(Job.id)).all()

@@ -28,6 +28,11 @@ anything else      Error unexpected_message; a handler's database error or bug: 
                    (logged, and the loop serves on); a message that cannot be decoded: Error with
                    the `ProtocolError`'s code
 
+Order: each turn of the loop answers what is waiting, Submit and Cancel last (`Coordinator._drain`):
+they hold the loop longest (an experiment of `jobs.MAX_EXPERIMENT_JOBS` is written in tens of
+milliseconds), so a heartbeat waits behind at most the one in hand; each peer's replies keep the
+order of its requests.
+
 Envelope: a DEALER peer (`coordinator.client`) sends the protocol's frames alone; a REQ peer puts
 an empty delimiter frame first, which the reply carries back.
 
@@ -66,12 +71,14 @@ WARNING. Over --insecure, and for callers of `handle` that give no peer, the pee
 
 from __future__ import annotations
 
+import collections
 import logging
 import os
 import threading
 import time
 from typing import Any, Callable
 
+import msgpack
 import zmq
 from sqlalchemy.exc import SQLAlchemyError
 from zmq.utils.monitor import recv_monitor_message
@@ -126,6 +133,8 @@ MAX_CHECKPOINT_BYTES_IN_FLIGHT_PER_PEER = 64 * 1024**2
 is answered Error busy (one blob of any size is always sent when none is pending)"""
 MAX_CHECKPOINT_BYTES_IN_FLIGHT = 2 * 1024**3
 """the same, for all connections together"""
+MAX_DRAIN = 1000
+"""messages answered in one turn of the loop, before it comes back to the reaper and the stop flag"""
 
 
 class Coordinator:
@@ -253,19 +262,7 @@ class Coordinator:
                 if replies in ready:
                     self._send_query_replies(replies, socket)
                 if socket in ready:
-                    # Drain what is waiting, but come back to the reaper and the stop flag.
-                    for _ in range(1000):
-                        try:
-                            frames = socket.recv_multipart(zmq.NOBLOCK, copy=False)
-                        except zmq.Again:
-                            break
-                        # Who to answer, for a handler whose reply comes later (a Query) or is sent here.
-                        self._reply_to = [frames[0].bytes, *([b""] if len(frames) > 1 and len(frames[1]) == 0
-                                                             else [])]
-                        try:
-                            self._serve_one(socket, frames)
-                        finally:
-                            self._reply_to = None
+                    self._drain(socket)
                 self._flush_heartbeats_when_due()
                 self._db_lock.check()  # LockLost: another coordinator took the database over; stop serving
                 if self.clock() >= next_reap:
@@ -284,6 +281,43 @@ class Coordinator:
                 authenticator.stop()
             context.term()
             log.info("coordinator stopped")
+
+    def _drain(self, socket: zmq.Socket) -> None:
+        """Answer what is waiting on `socket`, at most `MAX_DRAIN` messages, then come back to the
+        reaper and the stop flag. Cheap requests first: a Submit or Cancel (`_is_heavy`: tens of
+        milliseconds of SQL each) is put aside and answered once no other message waits, one at a
+        time, the socket drained again after each, so that a heartbeat waits behind at most the one
+        heavy request in hand. A peer with a request put aside has its later ones put aside after
+        it, so that each peer's replies keep the order of its requests."""
+        heavy: collections.deque[list[zmq.Frame]] = collections.deque()
+        held = collections.Counter()  # ROUTER identity -> its requests in `heavy`
+        received = 0
+        while True:
+            while received < MAX_DRAIN:
+                try:
+                    frames = socket.recv_multipart(zmq.NOBLOCK, copy=False)
+                except zmq.Again:
+                    break
+                received += 1
+                identity = frames[0].bytes
+                if held[identity] or _is_heavy(frames):
+                    heavy.append(frames)
+                    held[identity] += 1
+                else:
+                    self._serve_in_turn(socket, frames)
+            if not heavy:
+                return
+            frames = heavy.popleft()
+            held[frames[0].bytes] -= 1
+            self._serve_in_turn(socket, frames)
+
+    def _serve_in_turn(self, socket: zmq.Socket, frames: list[zmq.Frame]) -> None:
+        # Who to answer, for a handler whose reply comes later (a Query) or is sent here.
+        self._reply_to = [frames[0].bytes, *([b""] if len(frames) > 1 and len(frames[1]) == 0 else [])]
+        try:
+            self._serve_one(socket, frames)
+        finally:
+            self._reply_to = None
 
     # --- requests answered off the loop's turn: queries (a thread each), checkpoints (bounded in flight) ---
 
@@ -461,6 +495,21 @@ class Coordinator:
     def _disconnect(self, msg: Disconnect, peer: access.Peer) -> None:
         log.info("a peer disconnected (%s): %s", peer, msg.reason)
         return None
+
+
+_HEAVY_TYPES = tuple(msgpack.packb("type") + msgpack.packb(name) for name in ("Submit", "Cancel"))
+"""how `protocol.encode` writes the type of a request that holds the loop longest, in the header's opening"""
+
+
+def _is_heavy(frames: list[zmq.Frame]) -> bool:
+    """Whether a message received by the ROUTER is a Submit or Cancel, read from its header's first
+    bytes without decoding it (`protocol.encode` writes v, then type). A header written otherwise
+    is not recognized and is answered in arrival order: only its turn depends on this."""
+    header = frames[2] if len(frames) > 2 and len(frames[1]) == 0 else frames[1] if len(frames) > 1 else None
+    if header is None:
+        return False
+    opening = header.buffer[:32].tobytes()
+    return any(marker in opening for marker in _HEAVY_TYPES)
 
 
 def _ignoring_peer(handler: Callable[[Any], Message | None]) -> Callable[[Any, access.Peer], Message | None]:

@@ -101,9 +101,7 @@ class Submissions:
                 batch_specs.append(child_spec)
             rows = [{"kind": JobKind(s["kind"]), "name": s.get("name"), "spec": s, "parent_id": parent_id,
                      "timesteps_total": s.get("timesteps"), "created_at": now, "owner": owner} for s in batch_specs]
-            jobs_table = Job.__table__
-            ids.extend(session.connection().execute(
-                insert(jobs_table).returning(jobs_table.c.id, sort_by_parameter_order=True), rows).scalars().all())
+            ids.extend(_insert_jobs(session, rows))
             specs.extend(batch_specs)
         policies = [{"id": jobs.policy_ref(job_id, role), "job_id": job_id, "role": role, "side": side,
                      "seed": s["seed"], "env": s["env"]}
@@ -139,6 +137,26 @@ class Submissions:
         if cancelled:
             log.info("job %d cancelled", msg.job_id)
         return Cancelled(cancelled, str(state))
+
+
+def _insert_jobs(session: Session, rows: list[dict[str, Any]]) -> list[int]:
+    """INSERT job rows in batches; their ids, in the order of `rows`.
+
+    SQLAlchemy keeps RETURNING in parameter order (`sort_by_parameter_order`) by batching where the
+    database promises an order, as PostgreSQL does, but on SQLite by inserting one row per
+    statement: half the time of a 250-job Submit. SQLite numbers the rows of one INSERT ... VALUES
+    in VALUES order (each the largest id so far + 1, and the transaction, BEGIN IMMEDIATE, writes
+    alone), and a later batch after an earlier one, so the ids sorted are the rows' ids in order;
+    only the order RETURNING hands them back in is not promised."""
+    jobs_table = Job.__table__
+    conn = session.connection()
+    if conn.dialect.name != "sqlite":
+        return list(conn.execute(insert(jobs_table).returning(jobs_table.c.id, sort_by_parameter_order=True),
+                                 rows).scalars())
+    ids = sorted(conn.execute(insert(jobs_table).returning(jobs_table.c.id), rows).scalars())
+    if len(ids) != len(rows) or ids[-1] - ids[0] != len(rows) - 1:  # not one contiguous run: never seen
+        raise RuntimeError(f"SQLite numbered {len(rows)} new jobs {ids[0]}..{ids[-1]}, not contiguously")
+    return ids
 
 
 class _SessionLookup:

@@ -10,8 +10,9 @@ requests allowed, back to back:
 
 - two run a recursive CTE that never ends, interrupted at the time budget (`--query-timeout`);
 - one runs queries whose results fill the size budget (10,000 rows of 1 kB: cut at MAX_QUERY_REPLY_BYTES);
-- one submits the largest experiment allowed (`jobs.MAX_EXPERIMENT_JOBS` children), again and again;
-- with `--clients ...,cancel`: one submits it and cancels it (a known stall: cancel_job takes ~3 s).
+- one submits the largest experiment allowed (`jobs.MAX_EXPERIMENT_JOBS` children training up to
+  `jobs.MAX_EXPERIMENT_POLICIES` policies), again and again;
+- with `--clients ...,cancel`: one submits it and cancels it, again and again (cancel_job is set-based).
 
 Printed: heartbeats measured, their latency p50 / p99 / max against the goal (p99 under 50 ms), and
 how many requests of each heavy kind were answered (and how: result, error code).
@@ -38,8 +39,9 @@ GOAL_P99_MS = 50.0
 RECURSIVE = "WITH RECURSIVE c(x) AS (SELECT 1 UNION ALL SELECT x + 1 FROM c) SELECT count(*) FROM c"
 BIG = ("WITH RECURSIVE c(x) AS (SELECT 1 UNION ALL SELECT x + 1 FROM c LIMIT 20000) "
        "SELECT x, hex(randomblob(500)) FROM c")
+# 5 x (1 + 9) victims, each attacked by 4 adversaries: 250 jobs training 1,245 policies, both limits at once.
 LARGEST = {"kind": "experiment", "env": "simple_push_comm10", "victim_timesteps": 200, "selfplay": True,
-           "pbrl_opponents": list(range(1, 10)), "victim_seeds": list(range(10)), "adversary_seeds": list(range(9)),
+           "pbrl_opponents": list(range(18, 27)), "victim_seeds": list(range(5)), "adversary_seeds": list(range(4)),
            "victim_side": "agent_0",
            "overrides": {"batch_size": 200, "minibatch_size": 100, "num_envs": 8, "num_epochs": 2}}
 
@@ -49,8 +51,6 @@ def heavy(kind: str, address: str, stop_at: float, counts) -> None:
         while time.time() < stop_at:
             try:
                 if kind == "submit":
-                    # Not cancelled: cancelling an experiment of 1000 jobs still takes ~3 s of the loop
-                    # (coordinator.leases.cancel_job, one job at a time); see --clients cancel.
                     reply = client.request(Submit(LARGEST), timeout_s=60)
                 elif kind == "cancel":
                     reply = client.request(Submit(LARGEST), timeout_s=60)
@@ -74,7 +74,7 @@ def main() -> None:
     parser.add_argument("--query-timeout", type=float, default=10.0)
     parser.add_argument("--interval", type=float, default=0.05, help="seconds between the worker's heartbeats")
     parser.add_argument("--clients", default="cte,cte,big,submit",
-                        help="the heavy clients, comma-separated: cte, big, submit (default: cte,cte,big,submit)")
+                        help="the heavy clients, comma-separated: cte, big, submit, cancel (default: cte,cte,big,submit)")
     args = parser.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix="bench-heavy-"))
     import socket

@@ -283,6 +283,35 @@ def test_experiment_on_a_symmetric_game_attacks_the_shared_policy():
     assert len(attacks) == 2 and {a.victim_role for a in attacks} == {"shared"}
 
 
+def test_the_papers_largest_sweep_fits_the_experiment_limits():
+    # Laser Tag: self-play and PBRL-20/40/60/80, 5 victim seeds, 3 adversaries each: 100 jobs, 1,105 policies.
+    spec, errors = jobs.validate_spec(experiment(env="laser_tag", victim_side="player_0", victim_timesteps=20000,
+                                                 pbrl_opponents=[20, 40, 60, 80], victim_seeds=list(range(5)),
+                                                 adversary_seeds=[0, 1, 2]), FakeLookup())
+    assert errors == [] and len(jobs.expand_experiment(spec)) == 100
+
+
+@pytest.mark.parametrize("fields, message", [
+    # 5 x (1 + 9) victims, 5 jobs each: one job past the limit of 250 (or exactly at it, below).
+    (dict(pbrl_opponents=list(range(1, 10)), victim_seeds=list(range(5)), adversary_seeds=list(range(5))),
+     "the experiment expands into 300 jobs (50 victims, each attacked by 5 adversaries), over the limit of 250"),
+    # 3 x (2 + 201 + 251) victim policies and 9 adversaries: 18 jobs, but too many policies.
+    (dict(pbrl_opponents=[200, 250], victim_seeds=[0, 1, 2], adversary_seeds=[0]),
+     "the experiment trains 1,371 policies, over the limit of 1,250"),
+])
+def test_an_experiment_past_the_limits_is_refused(fields, message):
+    errors = jobs.validate_spec(experiment(**fields), FakeLookup())[1]
+    assert any(message in error for error in errors), errors
+    assert jobs.MAX_EXPERIMENT_JOBS == 250 and jobs.MAX_EXPERIMENT_POLICIES == 1_250
+
+
+def test_the_largest_allowed_experiment_is_valid():
+    # 250 jobs training 1,245 policies: both limits reached at once.
+    spec, errors = jobs.validate_spec(experiment(pbrl_opponents=list(range(18, 27)), victim_seeds=list(range(5)),
+                                                 adversary_seeds=list(range(4))), FakeLookup())
+    assert errors == [] and len(jobs.expand_experiment(spec)) == 250
+
+
 @pytest.mark.parametrize("fields, field", [
     (dict(selfplay=False, pbrl_opponents=[]), "selfplay"),
     (dict(pbrl_opponents=[0]), "pbrl_opponents"),

@@ -5,9 +5,10 @@ database that the tests may empty, on it too.
 """
 
 import threading
+import time
 
 import pytest
-from sqlalchemy import select
+from sqlalchemy import event, select
 
 from coordinator import leases
 from coordinator.db import make_engine, session_factory
@@ -418,6 +419,70 @@ def test_cancel_job_stops_its_tasks(session):
     assert get(session, Task, queued_id).state == TaskState.CANCELLED
     assert renew(session, "w1", [(leased_id, leased.lease_epoch)], 2.0) == [(leased_id, 1)]
     assert leases.claim_task(session, "w2", 2.0, LEASE_S) is None
+
+
+def test_cancelling_a_large_experiment_takes_a_few_statements(session):
+    # 50 victims and 200 attacks (4 per victim), as an experiment expands (coordinator.jobs), one victim
+    # succeeded and one leased; outside it, a job waiting for one of its victims.
+    with session.begin():
+        experiment = Job(kind=JobKind.EXPERIMENT, spec={}, name="sweep")
+        session.add(experiment)
+    victims = [add_job(session, parent_id=experiment.id, priority=1)[0] for _ in range(50)]
+    attacks = [add_job(session, kind=JobKind.ATTACK, roles=("adversary",), parent_id=experiment.id,
+                       depends_on=[victim])[0] for victim in victims for _ in range(4)]
+    outside, _ = add_job(session, kind=JobKind.EVALUATE, roles=(), depends_on=[victims[7]])
+    done = leases.claim_task(session, "w1", 1.0, LEASE_S)
+    leases.complete_task(session, done.id, done.lease_epoch, None, now=1.5)
+    leased = leases.claim_task(session, "w1", 2.0, LEASE_S)
+    assert (done.job_id, leased.job_id) == (victims[0], victims[1])
+
+    statements = []
+
+    def count(conn, cursor, statement, *rest):
+        statements.append(statement)
+
+    engine = session.get_bind()
+    event.listen(engine, "before_cursor_execute", count)
+    try:
+        start = time.perf_counter()
+        assert leases.cancel_job(session, experiment.id, now=3.0)
+        elapsed = time.perf_counter() - start
+    finally:
+        event.remove(engine, "before_cursor_execute", count)
+    # A few statements, whatever the number of children (ending them one by one took ~7 per child),
+    # and the one job outside, failed with all a failure carries, a few more.
+    assert len(statements) <= 20, statements
+    assert elapsed < 5.0
+
+    with session.begin():
+        states = dict(session.execute(select(Job.id, Job.state).where(Job.parent_id == experiment.id)).all())
+        assert states == {**{job: JobState.CANCELLED for job in victims[1:] + attacks}, victims[0]: JobState.SUCCEEDED}
+        assert session.scalars(select(Job.error).where(Job.parent_id == experiment.id)).all() == [None] * 250
+        assert set(session.scalars(select(Task.state).where(Task.job_id.in_(victims[1:] + attacks)))) == {
+            TaskState.CANCELLED}
+        assert set(session.scalars(select(Task.finished_at).where(Task.job_id.in_(victims[1:] + attacks)))) == {3.0}
+    parent = get(session, Job, experiment.id)
+    assert (parent.state, parent.error, parent.finished_at) == (JobState.CANCELLED, None, 3.0)
+    waiting = get(session, Job, outside)
+    assert waiting.state == JobState.FAILED and waiting.error == f"job {victims[7]}, which it depends on, cancelled"
+    # The leased task's lease is over: stale at its worker's next heartbeat.
+    assert renew(session, "w1", [(leased.id, leased.lease_epoch)], 4.0) == [(leased.id, leased.lease_epoch)]
+    assert leases.claim_task(session, "w2", 4.0, LEASE_S) is None
+
+
+def test_cancelling_a_child_ends_its_experiment_when_it_was_the_last(session):
+    with session.begin():
+        experiment = Job(kind=JobKind.EXPERIMENT, spec={}, name="sweep")
+        session.add(experiment)
+    first, _ = add_job(session, parent_id=experiment.id)
+    second, _ = add_job(session, parent_id=experiment.id)
+    task = leases.claim_task(session, "w1", 1.0, LEASE_S)
+    leases.complete_task(session, task.id, task.lease_epoch, None, now=2.0)
+    assert get(session, Job, experiment.id).state == JobState.RUNNING
+
+    assert leases.cancel_job(session, second, now=3.0)
+    parent = get(session, Job, experiment.id)
+    assert parent.state == JobState.FAILED and parent.error == f"child jobs did not succeed: {second} cancelled"
 
 
 def test_experiment_runs_and_ends_with_its_children(session):

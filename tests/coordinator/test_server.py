@@ -438,6 +438,45 @@ def test_an_invalid_spec_writes_nothing_and_names_the_field(coord):
     assert count(coord, Job) == 0 and count(coord, Policy) == 0 and count(coord, Task) == 0
 
 
+class FakeRouter:
+    """What `Coordinator._drain` uses of a ROUTER socket: queued (identity, message) pairs come in as
+    frames; the replies sent are kept as (identity, reply type). `arrive_after` maps a reply's
+    index to messages that arrive once it is sent (while the loop is busy with the next one)."""
+
+    def __init__(self, *messages, arrive_after=None):
+        self.waiting = [self.frames(identity, message) for identity, message in messages]
+        self.arrive_after = arrive_after or {}
+        self.sent = []
+
+    @staticmethod
+    def frames(identity, message):
+        import zmq
+        return [zmq.Frame(identity), *(zmq.Frame(bytes(frame)) for frame in encode(message))]
+
+    def recv_multipart(self, flags=0, copy=True):
+        import zmq
+        if not self.waiting:
+            raise zmq.Again()
+        return self.waiting.pop(0)
+
+    def send_multipart(self, frames, copy=True):
+        self.sent.append((frames[0], type(decode(frames[1:])).__name__))
+        for identity, message in self.arrive_after.get(len(self.sent), ()):
+            self.waiting.append(self.frames(identity, message))
+
+
+def test_a_drain_answers_submit_and_cancel_after_the_rest(coord):
+    spec = {"kind": "selfplay", "env": "laser_tag", "game": LASER, "timesteps": 20000}
+    socket = FakeRouter((b"a", Submit(spec)), (b"b", Query("SELECT 1")), (b"a", Query("SELECT 2")),
+                        (b"c", Cancel(999)), (b"d", Query("SELECT 3")),
+                        # the worker heartbeats while the Submit is written: answered before the Cancel
+                        arrive_after={3: [(b"e", Query("SELECT 4"))]})
+    coord._drain(socket)
+    # a's Query waits behind its own Submit: each peer's replies keep the order of its requests
+    assert socket.sent == [(b"b", "QueryResult"), (b"d", "QueryResult"), (b"a", "Submitted"),
+                           (b"e", "QueryResult"), (b"a", "QueryResult"), (b"c", "Error")]
+
+
 def test_cancel(coord):
     job_id = submit(coord, kind="selfplay", env="laser_tag", game=LASER, timesteps=20000)
     assert coord.handle(Cancel(job_id)) == Cancelled(cancelled=True, state="cancelled")

@@ -227,21 +227,30 @@ def test_an_experiment_expanding_past_the_limit_is_refused_at_once(live, tmp_pat
             "overrides": SPEC["overrides"]}
     reply, elapsed = timed(lambda: live.request(Submit(spec)))
     assert isinstance(reply, Error) and reply.code == ErrorCode.INVALID_SPEC, reply
-    assert "40,200 jobs" in reply.message and "1,000" in reply.message
+    assert "40,200 jobs" in reply.message and "over the limit of 250" in reply.message
     assert elapsed < 1.0 and job_count(live) == before
 
 
 def test_the_largest_allowed_experiment_is_written_quickly(live):
+    # 5 x (1 + 9) victims, each attacked by 4 adversaries: 250 jobs training 1,245 policies, the
+    # largest of both limits (jobs.MAX_EXPERIMENT_JOBS, MAX_EXPERIMENT_POLICIES) at once.
     spec = {"kind": "experiment", "env": "simple_push_comm10", "victim_timesteps": 200, "selfplay": True,
-            "pbrl_opponents": list(range(1, 10)), "victim_seeds": list(range(10)),
-            "adversary_seeds": list(range(9)), "victim_side": "agent_0", "overrides": SPEC["overrides"]}
+            "pbrl_opponents": list(range(18, 27)), "victim_seeds": list(range(5)),
+            "adversary_seeds": list(range(4)), "victim_side": "agent_0", "overrides": SPEC["overrides"]}
     reply, elapsed = timed(lambda: live.request(Submit(spec)))
-    assert reply.__class__.__name__ == "Submitted" and len(reply.children) == 1000, reply
-    print(f"the largest allowed experiment (1000 jobs) was answered in {elapsed * 1000:.0f} ms")
+    assert reply.__class__.__name__ == "Submitted" and len(reply.children) == 250, reply
+    print(f"the largest allowed experiment (250 jobs) was answered in {elapsed * 1000:.0f} ms")
     assert elapsed < 1.0
     # Not to be run: cancelled at once, so that the worker of the last test takes the legitimate job.
+    # One set-based transaction (leases.cancel_job): it took seconds when the jobs were ended one by one.
     from coordinator.protocol import Cancel
-    live.request(Cancel(reply.job_id))
+    cancelled, elapsed = timed(lambda: live.request(Cancel(reply.job_id)))
+    assert cancelled.__class__.__name__ == "Cancelled" and cancelled.cancelled, cancelled
+    print(f"and cancelled in {elapsed * 1000:.0f} ms")
+    assert elapsed < 1.0
+    states = live.request(Query(f"SELECT DISTINCT state FROM jobs WHERE id = {reply.job_id} OR parent_id = "
+                                f"{reply.job_id}")).rows
+    assert states == [["cancelled"]]
 
 
 @pytest.mark.parametrize("changes, expected", [
