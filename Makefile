@@ -6,6 +6,8 @@
 # plain "torch" on a CPU machine would pull a multi-GB CUDA build.
 
 PYTHON ?= python3
+# pytest-xdist workers: the integration tests spend most of their time waiting on their processes
+TEST_WORKERS ?= 2
 VENV ?= .venv
 BIN := $(VENV)/bin
 
@@ -15,7 +17,7 @@ quickstart: setup
 	$(BIN)/pbrl quickstart
 
 test: setup-test
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadgroup
 
 bench: setup-test
 	$(BIN)/python tests/benchmarks/bench_envs.py

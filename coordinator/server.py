@@ -73,7 +73,9 @@ from __future__ import annotations
 
 import collections
 import logging
+import math
 import os
+import sys
 import threading
 import time
 from typing import Any, Callable
@@ -135,6 +137,16 @@ MAX_CHECKPOINT_BYTES_IN_FLIGHT = 2 * 1024**3
 """the same, for all connections together"""
 MAX_DRAIN = 1000
 """messages answered in one turn of the loop, before it comes back to the reaper and the stop flag"""
+HEAVY_SHARE = 0.1
+"""the most of the loop's time that Submits and Cancels (`_is_heavy`) take while other requests
+keep coming: after a heavy request of t seconds, the next one waits (1 / HEAVY_SHARE - 1) * t
+unless nothing else arrived meanwhile. A heartbeat then meets a heavy request in hand about one
+time in ten, and waits out at most the one in hand; with nothing else coming in (a script
+submitting a batch of jobs), heavy requests run back to back."""
+GIL_SWITCH_INTERVAL_S = 0.001
+"""how often Python hands the GIL between threads in the coordinator process (`sys.setswitchinterval`;
+Python's default is 5 ms): a query thread packing a big result holds it for that long at a time,
+and the loop waits for it at each socket call of every request it answers"""
 
 
 class Coordinator:
@@ -178,6 +190,14 @@ class Coordinator:
         self.queries = QueryEngine(self.engine, query_timeout_s)
         self.store.set_quota(store_quota_bytes)
         self._replies_lock = threading.Lock()
+        self._heavy: collections.deque[list[zmq.Frame]] = collections.deque()
+        """Submits and Cancels put aside by `_drain` (frames as received), oldest first"""
+        self._held: collections.Counter[bytes] = collections.Counter()
+        """ROUTER identity -> its requests in `_heavy`"""
+        self._heavy_not_before = 0.0
+        """monotonic time before which no heavy request is answered while others come in (`HEAVY_SHARE`)"""
+        self._cheap_since_heavy = False
+        """whether a request other than a heavy one was answered since the last heavy one"""
         self._blobs_in_flight: dict[bytes, list[tuple[zmq.MessageTracker, int]]] = {}
         """ROUTER identity -> (tracker, bytes) of each CheckpointData libzmq may not have sent yet"""
         self.scheduler = Scheduler(self.sessions, leases.Heartbeats(), clock, self.lease_s, heartbeat_interval_s,
@@ -255,13 +275,14 @@ class Coordinator:
             poller.register(socket, zmq.POLLIN)
             poller.register(handshakes, zmq.POLLIN)
             poller.register(replies, zmq.POLLIN)
+            sys.setswitchinterval(min(sys.getswitchinterval(), GIL_SWITCH_INTERVAL_S))
             while not stop_event.is_set():
-                ready = dict(poller.poll(timeout=100))
+                ready = dict(poller.poll(timeout=self._poll_timeout_ms()))
                 if handshakes in ready:
                     _log_failed_handshake(recv_monitor_message(handshakes), curve=authenticator is not None)
                 if replies in ready:
                     self._send_query_replies(replies, socket)
-                if socket in ready:
+                if socket in ready or self._heavy:
                     self._drain(socket)
                 self._flush_heartbeats_when_due()
                 self._db_lock.check()  # LockLost: another coordinator took the database over; stop serving
@@ -286,11 +307,10 @@ class Coordinator:
         """Answer what is waiting on `socket`, at most `MAX_DRAIN` messages, then come back to the
         reaper and the stop flag. Cheap requests first: a Submit or Cancel (`_is_heavy`: tens of
         milliseconds of SQL each) is put aside and answered once no other message waits, one at a
-        time, the socket drained again after each, so that a heartbeat waits behind at most the one
-        heavy request in hand. A peer with a request put aside has its later ones put aside after
-        it, so that each peer's replies keep the order of its requests."""
-        heavy: collections.deque[list[zmq.Frame]] = collections.deque()
-        held = collections.Counter()  # ROUTER identity -> its requests in `heavy`
+        time, the socket drained again after each, and while other requests keep coming, no more
+        often than `HEAVY_SHARE` of the loop's time allows: a heartbeat waits behind at most the
+        one heavy request in hand, and rarely meets one. A peer with a request put aside has its
+        later ones put aside after it, so that each peer's replies keep the order of its requests."""
         received = 0
         while True:
             while received < MAX_DRAIN:
@@ -300,16 +320,42 @@ class Coordinator:
                     break
                 received += 1
                 identity = frames[0].bytes
-                if held[identity] or _is_heavy(frames):
-                    heavy.append(frames)
-                    held[identity] += 1
+                if self._held[identity] or _is_heavy(frames):
+                    self._heavy.append(frames)
+                    self._held[identity] += 1
                 else:
                     self._serve_in_turn(socket, frames)
-            if not heavy:
+                    self._cheap_since_heavy = True
+            if not self._heavy or (self._cheap_since_heavy and time.monotonic() < self._heavy_not_before):
                 return
-            frames = heavy.popleft()
-            held[frames[0].bytes] -= 1
+            frames = self._heavy.popleft()
+            self._held[frames[0].bytes] -= 1
+            start = time.monotonic()
             self._serve_in_turn(socket, frames)
+            end = time.monotonic()
+            self._heavy_not_before = end + (end - start) * (1 / HEAVY_SHARE - 1)
+            self._cheap_since_heavy = False
+            self._release_held(socket)
+
+    def _release_held(self, socket: zmq.Socket) -> None:
+        """Answer the cheap requests put aside only because a heavy one of their peer came first,
+        now that it has been answered (those behind another heavy one of their peer stay)."""
+        blocked, kept = set(), collections.deque()
+        for frames in self._heavy:
+            identity = frames[0].bytes
+            if identity in blocked or _is_heavy(frames):
+                blocked.add(identity)
+                kept.append(frames)
+            else:
+                self._held[identity] -= 1
+                self._serve_in_turn(socket, frames)
+        self._heavy = kept
+
+    def _poll_timeout_ms(self) -> int:
+        """How long the loop may wait for a message: 100 ms, less when a heavy request put aside is due."""
+        if not self._heavy:
+            return 100
+        return max(0, min(100, math.ceil((self._heavy_not_before - time.monotonic()) * 1000)))
 
     def _serve_in_turn(self, socket: zmq.Socket, frames: list[zmq.Frame]) -> None:
         # Who to answer, for a handler whose reply comes later (a Query) or is sent here.

@@ -472,9 +472,20 @@ def test_a_drain_answers_submit_and_cancel_after_the_rest(coord):
                         # the worker heartbeats while the Submit is written: answered before the Cancel
                         arrive_after={3: [(b"e", Query("SELECT 4"))]})
     coord._drain(socket)
-    # a's Query waits behind its own Submit: each peer's replies keep the order of its requests
+    # a's Query waits behind its own Submit (each peer's replies keep the order of its requests), and
+    # goes as soon as it is answered; the Cancel waits its turn, since other requests keep coming.
     assert socket.sent == [(b"b", "QueryResult"), (b"d", "QueryResult"), (b"a", "Submitted"),
-                           (b"e", "QueryResult"), (b"a", "QueryResult"), (b"c", "Error")]
+                           (b"a", "QueryResult"), (b"e", "QueryResult")]
+    coord._heavy_not_before = 0.0  # the loop's time has come for it
+    coord._drain(socket)
+    assert socket.sent[5:] == [(b"c", "Error")]
+
+
+def test_heavy_requests_run_back_to_back_when_nothing_else_comes(coord):
+    spec = {"kind": "selfplay", "env": "laser_tag", "game": LASER, "timesteps": 20000}
+    socket = FakeRouter(*((bytes([i]), Submit(spec)) for i in range(3)))
+    coord._drain(socket)
+    assert [kind for _, kind in socket.sent] == ["Submitted"] * 3
 
 
 def test_cancel(coord):

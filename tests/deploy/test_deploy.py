@@ -222,9 +222,10 @@ def test_local_script_runs_jobs_and_a_ctrl_c_lets_the_running_one_finish(tmp_pat
             "--client-key", str(state / "keys" / "clients" / "local.key_secret")]
     env = clean_env()
 
-    # One job per worker, the second five times as long: it is still running when the first is done.
+    # One job per worker, the second twenty times as long: it is still running when the first is done
+    # (five times was not always enough with the suite's other tests beside it).
     short_job = submit(host, env, *keys)
-    long_job = submit(host, env, *keys, "--timesteps", "2000")
+    long_job = submit(host, env, *keys, "--timesteps", "8000")
     done = pbrl("wait", str(short_job), "--host", host, *keys, "--timeout", str(JOB_S), env=env)
     assert done.returncode == 0, done.stdout + done.stderr + script.output
     assert task_rows(state / "pbrl.db", long_job) == [("leased", 1)], script.output

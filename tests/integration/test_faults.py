@@ -207,8 +207,8 @@ def test_a_deterministic_failure_is_retried_then_fails_its_job_alone(tmp_path):
         host = start(svc, tmp_path)
         svc.worker("w1", host)
         svc.worker("w2", host)
-        # A learning rate of 1e30 makes the first update's loss infinite, every time.
-        doomed = svc.submit(host, *selfplay, "--set", "learning_rate=1e30")
+        # A value-loss weight of 1e300 (inf in float32) makes the first update's loss infinite, every time.
+        doomed = svc.submit(host, *selfplay, "--set", "vf_coef=1e300")
         healthy = svc.submit(host, *selfplay)
         svc.wait(host, doomed, expect_success=False)
         svc.wait(host, healthy)
