@@ -66,10 +66,12 @@ def started(db, store, log: Path, answering, address=None):
 
 
 @contextlib.contextmanager
-def read_only_directory(path: Path):
+def read_only_directory(path: Path, empty: bool = True):
     """A directory that even root cannot write into: mode 555 for another user; as root, the immutable
-    attribute (`chattr +i`), else a read-only tmpfs mounted there; skip if neither works."""
-    path.mkdir()
+    attribute (`chattr +i`), else (for a new, `empty` one) a read-only tmpfs mounted there; skip if
+    neither works. `empty=False` makes an existing directory read-only, its files kept."""
+    if empty:
+        path.mkdir()
     if os.geteuid() != 0:
         path.chmod(0o555)
         try:
@@ -83,14 +85,15 @@ def read_only_directory(path: Path):
         finally:
             subprocess.run(["chattr", "-i", str(path)], check=True)
         return
-    if subprocess.run(["mount", "-t", "tmpfs", "-o", "ro,size=1m", "tmpfs", str(path)],
-                      capture_output=True).returncode == 0:
+    if empty and subprocess.run(["mount", "-t", "tmpfs", "-o", "ro,size=1m", "tmpfs", str(path)],
+                                capture_output=True).returncode == 0:
         try:
             yield path
         finally:
             subprocess.run(["umount", str(path)], check=True)
         return
-    pytest.skip("running as root without chattr +i or mount: no directory is read-only to this process")
+    pytest.skip("running as root without chattr +i" + (" or mount" if empty else "")
+                + ": no directory can be made read-only to this process")
 
 
 # --- a bad --db or --store: one line, exit 2, nothing created ------------------------------------------
@@ -123,29 +126,11 @@ def test_an_existing_database_in_a_read_only_directory_is_refused(tmp_path):
     db.parent.mkdir()
     make_database(db)
     before = tree(tmp_path)
-    with read_only_directory_around(db.parent):
+    with read_only_directory(db.parent, empty=False):
         message = refused(db, tmp_path / "store", tmp_path)
     assert message.startswith(f"cannot use the database {db}: its directory {db.parent} is not writable")
     assert "-wal and -shm" in message
     assert tree(tmp_path) == before
-
-
-@contextlib.contextmanager
-def read_only_directory_around(path: Path):
-    """`read_only_directory` for a directory that exists already (its files stay)."""
-    if os.geteuid() != 0:
-        path.chmod(0o555)
-        try:
-            yield path
-        finally:
-            path.chmod(0o755)
-        return
-    if subprocess.run(["chattr", "+i", str(path)], capture_output=True).returncode != 0:
-        pytest.skip("running as root without chattr +i: no existing directory can be made read-only to this process")
-    try:
-        yield path
-    finally:
-        subprocess.run(["chattr", "-i", str(path)], check=True)
 
 
 def test_a_directory_given_as_the_database_is_refused(tmp_path):
