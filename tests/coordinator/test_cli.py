@@ -68,7 +68,7 @@ def test_experiment_file_cancel_and_wait(server):
     job_id = int(result.stdout.strip().splitlines()[-1])
     children = query_json(server, f"SELECT kind, COUNT(*) AS n FROM jobs WHERE parent_id = {job_id} "
                                   "GROUP BY kind ORDER BY kind")
-    assert children == [{"kind": "attack", "n": 16}, {"kind": "pbrl", "n": 6}, {"kind": "selfplay", "n": 2}]
+    assert children == [{"kind": "attack", "n": 75}, {"kind": "pbrl", "n": 20}, {"kind": "selfplay", "n": 5}]
     assert pbrl("cancel", str(job_id), address=server).returncode == 0
     waited = pbrl("wait", str(job_id), "--timeout", "10", address=server)
     assert waited.returncode == 1 and "cancelled" in waited.stdout

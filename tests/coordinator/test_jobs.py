@@ -3,6 +3,9 @@
 Every check runs here, with no CLI in between: what a raw protocol client sends is checked as
 `pbrl submit`'s is."""
 
+import tomllib
+from pathlib import Path
+
 import pytest
 
 import envs
@@ -338,3 +341,24 @@ def test_train_task_spec_has_the_fields_the_worker_reads():
         "checkpoint_every": 5000, "rollout_helpers": 3, "resume": None}
     # A spec stored before the field existed runs without helpers.
     assert jobs.train_task_spec({k: v for k, v in spec.items() if k != "rollout_helpers"})["rollout_helpers"] == 0
+
+
+class ExamplesLookup(FakeLookup):
+    """The database the example job files assume: job 1 the PBRL victim of experiments/pbrl.toml
+    (protagonist the defender), job 2 an attack on it."""
+
+    known_jobs = {1: jobs.JobInfo("pbrl", "succeeded", ("protagonist", "opponent_0")),
+                  2: jobs.JobInfo("attack", "succeeded", ("adversary",))}
+    policies = {"1:protagonist": jobs.PolicyInfo(1, "agent_0", "simple_push_comm50"),
+                "2:adversary": jobs.PolicyInfo(2, "adversary_0", "simple_push_comm50")}
+
+
+@pytest.mark.parametrize("path", sorted((Path(__file__).resolve().parents[2] / "experiments").glob("*.toml")),
+                         ids=lambda path: path.name)
+def test_the_committed_job_files_are_valid(path):
+    """The job files a user copies from, the paper's two sweeps among them: each validates, and an
+    experiment fits the coordinator's limits."""
+    normalized, errors = jobs.validate_spec(tomllib.loads(path.read_text()), ExamplesLookup())
+    assert errors == []
+    if normalized["kind"] == "experiment":
+        assert len(jobs.expand_experiment(normalized)) <= jobs.MAX_EXPERIMENT_JOBS
