@@ -37,6 +37,7 @@ import collections
 import logging
 import re
 import sqlite3
+import os
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -75,6 +76,20 @@ _FIRST_KEYWORD = re.compile(r"\s*(?:(?:--[^\n]*(?:\n|$)|/\*.*?\*/)\s*)*([A-Za-z]
 _SQLITE_READ_ACTIONS = frozenset({21, 20, 31, 33})  # SQLITE_SELECT, SQLITE_READ, SQLITE_FUNCTION, SQLITE_RECURSIVE
 
 
+QUERY_THREAD_NICENESS = 10
+"""how much lower the operating system puts the query threads than the coordinator's loop (nice
+increment, per thread): a query may use every core the loop leaves idle, but when the loop has a
+request to answer, the scheduler runs it first"""
+
+
+def _yield_to_the_loop() -> None:
+    # Linux schedules threads as tasks of their own: a thread's niceness is set by its id.
+    try:
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), QUERY_THREAD_NICENESS)
+    except (AttributeError, OSError):  # another system, or not permitted: the loop just shares
+        pass
+
+
 class QueryEngine:
     """Answers `Query` messages on a read-only engine of the database that `engine` writes."""
 
@@ -86,7 +101,7 @@ class QueryEngine:
         self.engine = _read_only_engine(engine, timeout_s)
         self.max_in_flight = max_in_flight
         self.max_per_peer = max_per_peer
-        self._pool = ThreadPoolExecutor(max_workers=threads, thread_name_prefix="query")
+        self._pool = ThreadPoolExecutor(max_workers=threads, thread_name_prefix="query", initializer=_yield_to_the_loop)
         self._lock = threading.Lock()
         self._in_flight: collections.Counter = collections.Counter()  # peer -> queries running or waiting
 

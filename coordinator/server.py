@@ -137,12 +137,16 @@ MAX_CHECKPOINT_BYTES_IN_FLIGHT = 2 * 1024**3
 """the same, for all connections together"""
 MAX_DRAIN = 1000
 """messages answered in one turn of the loop, before it comes back to the reaper and the stop flag"""
-HEAVY_SHARE = 0.1
+HEAVY_SHARE = 0.01
 """the most of the loop's time that Submits and Cancels (`_is_heavy`) take while other requests
 keep coming: after a heavy request of t seconds, the next one waits (1 / HEAVY_SHARE - 1) * t
-unless nothing else arrived meanwhile. A heartbeat then meets a heavy request in hand about one
-time in ten, and waits out at most the one in hand; with nothing else coming in (a script
-submitting a batch of jobs), heavy requests run back to back."""
+(at most `HEAVY_WAIT_MAX_S`) unless nothing else arrived meanwhile. A heartbeat then meets a heavy
+request in hand about one time in a hundred, so that heavy requests of tens of milliseconds stay
+out of the heartbeats' p99; with nothing else coming in (a script submitting a batch of jobs
+before any worker joined), heavy requests run back to back."""
+HEAVY_WAIT_MAX_S = 5.0
+"""the longest a heavy request waits for its turn after the one before it: well within a `pbrl`
+command's reply timeout (10 s), whatever the size of the request before"""
 GIL_SWITCH_INTERVAL_S = 0.001
 """how often Python hands the GIL between threads in the coordinator process (`sys.setswitchinterval`;
 Python's default is 5 ms): a query thread packing a big result holds it for that long at a time,
@@ -333,7 +337,7 @@ class Coordinator:
             start = time.monotonic()
             self._serve_in_turn(socket, frames)
             end = time.monotonic()
-            self._heavy_not_before = end + (end - start) * (1 / HEAVY_SHARE - 1)
+            self._heavy_not_before = end + min(HEAVY_WAIT_MAX_S, (end - start) * (1 / HEAVY_SHARE - 1))
             self._cheap_since_heavy = False
             self._release_held(socket)
 
