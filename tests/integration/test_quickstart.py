@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import signal
+import sqlite3
 import subprocess
 import sys
 
@@ -28,13 +29,23 @@ def command(out) -> list[str]:
     return [sys.executable, "-c", RUN, str(out), json.dumps(TINY_EXPERIMENT)]
 
 
+def finished_training_jobs(db) -> int:
+    """Training jobs that succeeded; 0 while the coordinator has not created its schema yet (the
+    database file exists a moment before its tables do)."""
+    if not db.exists():
+        return 0
+    try:
+        return query(db, "SELECT COUNT(*) FROM jobs WHERE kind != 'experiment' AND state = 'succeeded'")[0][0]
+    except sqlite3.OperationalError:
+        return 0
+
+
 def test_quickstart_runs_reports_and_resumes_after_an_interrupt(tmp_path):
     out = tmp_path / "qs"
     db = out / "pbrl.db"
 
     first = subprocess.Popen(command(out), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    wait_for(lambda: db.exists() and query(db, "SELECT COUNT(*) FROM jobs WHERE kind != 'experiment' AND "
-                                               "state = 'succeeded'")[0][0] >= 1, 240, "a first finished job")
+    wait_for(lambda: finished_training_jobs(db) >= 1, 240, "a first finished job")
     first.send_signal(signal.SIGINT)  # Ctrl-C: the worker gives its tasks back, the coordinator stops
     first.communicate(timeout=60)
     jobs_before = query(db, "SELECT id, state FROM jobs ORDER BY id")
