@@ -132,5 +132,8 @@ def test_a_frame_over_the_limit_is_dropped_by_libzmq_and_the_coordinator_serves_
     # libzmq reads the frame's length first and closes the connection without buffering it.
     peer.socket.send_multipart([b"\0" * (MAX_FRAME_BYTES + 1)])
     peer.reconnect()
-    assert peer.send_then_probe(encode(Query("SELECT 2"))) == [QueryResult(["2"], [[2]], False, None)]
+    # One request in flight, as clients keep it: replies to pipelined queries come as their threads finish.
+    peer.socket.send_multipart(encode(Query("SELECT 2")))
+    assert peer.socket.poll(REPLY_TIMEOUT_MS), "the coordinator stopped answering after an oversized frame"
+    assert decode(peer.socket.recv_multipart()) == QueryResult(["2"], [[2]], False, None)
     assert process.poll() is None
