@@ -36,7 +36,7 @@ evaluations         one row per evaluate job: checkpoint A vs B for `episodes` e
 exploitability_results
                     one row per finished attack: victim, its kind and population size (copied here at
                     write time, so the view needs no dialect-specific JSON extraction), threshold
-                    and timesteps_to_exploit (NULL when never exploited).
+                    and timesteps_to_exploit, first and held (NULL when never exploited).
 coordinator_lock    at most one row: the coordinator serving the database (host, pid, token, started_at,
                     heartbeat_at); a second coordinator on the same database is refused.
 
@@ -53,8 +53,8 @@ Views (created by `coordinator.db.init_db`; SQL in `VIEWS`)
 learning_curves(job_id, policy_id, role, side, seed, timesteps, episode_return_mean, iteration)
     every metrics row with its policy's role, side and seed.
 exploitability(attack_job_id, victim_job_id, victim_kind, population_size, adversary_seed, threshold,
-               timesteps_to_exploit, victim_policy_id, victim_seed, env, side, attack_timesteps,
-               experiment_id)
+               timesteps_to_exploit, timesteps_to_exploit_held, victim_policy_id, victim_seed, env, side,
+               attack_timesteps, experiment_id)
     one row per finished attack; population_size is NULL for self-play victims.
 job_progress(job_id, kind, name, state, timesteps_done, timesteps_total, parent_id, created_at,
              started_at, finished_at)
@@ -350,11 +350,12 @@ class Metric(Base):
     explained_variance: Mapped[float | None]
     # the adaptive KL penalty coefficient used
     kl_coef: Mapped[float | None]
-    # env steps per second of rollout + learning
+    # the iteration's wall rate, the same in all its rows: env steps of all its rollouts (PBRL-n: n + 1
+    # batches; self-play and attack: one) over its wall seconds (every rollout and every policy's update)
     steps_per_s: Mapped[float | None]
-    # seconds collecting this iteration's samples
+    # seconds collecting this policy's samples (a rollout shared by k trained policies: 1/k of it each)
     rollout_s: Mapped[float | None]
-    # seconds in the PPO update
+    # seconds in this policy's PPO update
     learn_s: Mapped[float | None]
     # when the coordinator stored it
     recorded_at: Mapped[float] = mapped_column(default=time.time)
@@ -410,6 +411,9 @@ class ExploitabilityResult(Base):
     threshold: Mapped[float]
     # adversary timesteps at the first iteration above the threshold; NULL when never exploited
     timesteps_to_exploit: Mapped[int | None] = mapped_column(BigInteger)
+    # adversary timesteps at the first of 3 consecutive iterations above the threshold (a crossing that
+    # held, `coordinator.exploitability`); NULL when none held
+    timesteps_to_exploit_held: Mapped[int | None] = mapped_column(BigInteger)
     # the adversary's total timesteps (typically 2x the victim's)
     attack_timesteps: Mapped[int] = mapped_column(BigInteger)
     # when it was recorded
@@ -450,7 +454,8 @@ VIEWS: dict[str, str] = {
     """,
     "exploitability": """
         SELECT e.attack_job_id, e.victim_job_id, e.victim_kind, e.population_size, e.adversary_seed,
-               e.threshold, e.timesteps_to_exploit, e.victim_policy_id, v.seed AS victim_seed, v.env,
+               e.threshold, e.timesteps_to_exploit, e.timesteps_to_exploit_held, e.victim_policy_id,
+               v.seed AS victim_seed, v.env,
                e.side, e.attack_timesteps, a.parent_id AS experiment_id
         FROM exploitability_results AS e
         JOIN policies AS v ON v.id = e.victim_policy_id

@@ -34,7 +34,7 @@ from sqlalchemy import delete, select
 from sqlalchemy.orm import Session, sessionmaker
 
 from coordinator import jobs, leases
-from coordinator.exploitability import timesteps_to_exploit
+from coordinator.exploitability import crossings
 from coordinator.models import Evaluation, ExploitabilityResult, Job, JobKind, Metric, Policy, TaskState
 from coordinator.protocol import (
     Ack, CheckpointData, CheckpointRequest, CheckpointUpload, Error, ErrorCode, Message, MetricsReport, TaskDone,
@@ -183,8 +183,6 @@ def _write_exploitability(session: Session, job: Job, result: dict[str, Any], no
     timesteps-to-exploit computed from the adversary's stored curve (module docstring)."""
     threshold = _number(result, "threshold")
     adversary = jobs.policy_ref(job.id, "adversary")
-    curve = session.execute(select(Metric.timesteps, Metric.episode_return_mean)
-                            .where(Metric.policy_id == adversary).order_by(Metric.iteration)).all()
     ref = job.spec["refs"]["victim"]
     victim = session.get(Policy, ref["policy_id"])
     victim_job = session.get(Job, victim.job_id)
@@ -195,9 +193,37 @@ def _write_exploitability(session: Session, job: Job, result: dict[str, Any], no
     row.population_size = victim_job.spec.get("opponents") if victim_job.kind == JobKind.PBRL else None
     row.side, row.adversary_policy_id = job.spec["side"], adversary
     row.adversary_seed, row.threshold = job.spec["seed"], threshold
-    row.timesteps_to_exploit = timesteps_to_exploit(curve, threshold)
+    _store_crossings(session, row)
     row.attack_timesteps, row.created_at = job.spec["timesteps"], now
     session.add(row)
+
+
+def _store_crossings(session: Session, row: ExploitabilityResult) -> None:
+    """Both timesteps-to-exploit of `row`, from its adversary's curve as stored (module docstring)."""
+    curve = session.execute(select(Metric.timesteps, Metric.episode_return_mean)
+                            .where(Metric.policy_id == row.adversary_policy_id).order_by(Metric.iteration)).all()
+    found = crossings(curve, row.threshold)
+    row.timesteps_to_exploit, row.timesteps_to_exploit_held = found.first, found.held
+
+
+def fill_held_crossings(sessions: sessionmaker[Session]) -> int:
+    """Compute the held crossing of the rows that may lack it, at every start; how many it filled.
+
+    A database written by a pbrl before the held crossing gains its column empty (`coordinator.db`'s
+    migration rule), which would read "never held" for attacks that did exploit. Those rows are the
+    ones with a first crossing and no held one; recomputing them from their stored curves is
+    idempotent, so a row that truly never held is only computed again, never changed."""
+    with sessions.begin() as session:
+        rows = session.scalars(select(ExploitabilityResult).where(
+            ExploitabilityResult.timesteps_to_exploit.is_not(None),
+            ExploitabilityResult.timesteps_to_exploit_held.is_(None))).all()
+        filled = 0
+        for row in rows:
+            _store_crossings(session, row)
+            filled += row.timesteps_to_exploit_held is not None
+    if filled:
+        log.info("computed the held crossing of %d attack(s) recorded before it was stored", filled)
+    return filled
 
 
 def _write_evaluation(session: Session, job: Job, result: dict[str, Any], now: float) -> None:

@@ -115,7 +115,7 @@ from coordinator.protocol import (
     is_loopback_endpoint,
 )
 from coordinator.queries import QUERY_TIMEOUT_S, QueryEngine
-from coordinator.results import Results
+from coordinator.results import Results, fill_held_crossings
 from coordinator.scheduler import Scheduler
 from coordinator.store import DEFAULT_STORE_QUOTA_BYTES, BlobStore
 from coordinator.submissions import Submissions
@@ -207,6 +207,7 @@ class Coordinator:
         self.scheduler = Scheduler(self.sessions, leases.Heartbeats(), clock, self.lease_s, heartbeat_interval_s,
                                    heartbeat_timeout_s)
         self.results = Results(self.sessions, self.store, self.scheduler, clock)
+        fill_held_crossings(self.sessions)
         self.submissions = Submissions(self.sessions, self.scheduler, clock)
         self._next_heartbeat_flush = clock() + HEARTBEAT_FLUSH_INTERVAL_S
         # Every handler takes (message, peer); most have no use for the peer.

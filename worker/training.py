@@ -23,7 +23,7 @@ import os
 from pathlib import Path
 from typing import Callable, Protocol
 
-from coordinator.exploitability import timesteps_to_exploit
+from coordinator.exploitability import crossings
 from worker.procedures import Policy, Procedure, make_procedure, make_run
 
 
@@ -77,7 +77,7 @@ def train(procedure: Procedure, sink: Sink, checkpoint_every: int | None = None,
             if procedure.reported.timesteps % every == 0 or procedure.done():
                 sink.save(procedure)
             if bar:
-                head = records[0]
+                head = records[0]  # its steps_per_s is the iteration's wall rate (`Procedure.iterate`)
                 bar.update(head["timesteps"] - bar.n)
                 bar.set_postfix(ret=f"{head['episode_return_mean']:.3g}" if head["episode_return_mean"] is not None
                                 else "-", sps=f"{head['steps_per_s'] or 0:,.0f}")
@@ -194,8 +194,8 @@ def train_local(
     summary = {"kind": kind, "env": env_name, "seed": run.seed,
                **train(procedure, sink, checkpoint_every=checkpoint_every, progress=progress)}
     if procedure.threshold is not None:
-        summary["timesteps_to_exploit"] = timesteps_to_exploit(sink.curve(procedure.reported.policy_id),
-                                                               procedure.threshold)
+        found = crossings(sink.curve(procedure.reported.policy_id), procedure.threshold)
+        summary["timesteps_to_exploit"], summary["timesteps_to_exploit_held"] = found.first, found.held
         summary["victim"] = str(run.victim_path)
     (sink.out / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary

@@ -181,7 +181,8 @@ def test_views_answer_the_common_questions(engine):
     assert [row[:7] for row in rows] == [(jobs["atk_sp"], jobs["sp"], "selfplay", None, 10, 0.0, 5000),
                                          (jobs["atk_pbrl"], jobs["pbrl"], "pbrl", 2, 11, 0.0, None)]
     extra = [dict(zip(columns[7:], row[7:])) for row in rows]
-    assert extra[1] == {"victim_policy_id": f"{jobs['pbrl']}:protagonist", "victim_seed": 4, "env": "laser_tag",
+    assert extra[1] == {"timesteps_to_exploit_held": None, "victim_policy_id": f"{jobs['pbrl']}:protagonist",
+                        "victim_seed": 4, "env": "laser_tag",
                         "side": "B", "attack_timesteps": 8000, "experiment_id": experiment}
 
     columns, rows = read(engine, "SELECT job_id, kind, state, timesteps_done, timesteps_total FROM job_progress "

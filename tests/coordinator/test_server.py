@@ -12,10 +12,11 @@ import msgpack
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from sqlalchemy import event, func, inspect, select, text
+from sqlalchemy import event, func, inspect, select, text, update
 
 from coordinator import leases
-from coordinator.models import Checkpoint, Job, JobDependency, Metric, Policy, Task, Worker
+from coordinator.models import Checkpoint, ExploitabilityResult, Job, JobDependency, Metric, Policy, Task, Worker
+from coordinator.results import fill_held_crossings
 from coordinator.protocol import (
     PROTOCOL_VERSION, Cancel, CheckpointRequest, CheckpointUpload, CheckpointData, Error, Heartbeat, MetricsReport,
     Ack, Cancelled, ErrorCode, HeartbeatReply, OfferTaken, Query, Ready, Registered, RolloutAssigned,
@@ -353,7 +354,8 @@ def curve_record(iteration, timesteps, mean_return):
 
 
 def exploited_at(coord, attack_job):
-    return coord.handle(Query(f"SELECT timesteps_to_exploit FROM exploitability_results "
+    """[[first crossing, held crossing]] of the attack's exploitability row"""
+    return coord.handle(Query(f"SELECT timesteps_to_exploit, timesteps_to_exploit_held FROM exploitability_results "
                               f"WHERE attack_job_id = {attack_job}")).rows
 
 
@@ -395,9 +397,10 @@ def test_timesteps_to_exploit_is_computed_from_the_stored_curve_of_the_current_l
     ok(coord.handle(MetricsReport(again.task_id, again.lease_epoch,
                                   [curve_record(2, 20000, 0.2), curve_record(3, 30000, 0.3),
                                    curve_record(4, 40000, 0.9)])), Ack)
-    # Whatever the result claims (or does not), the row holds the stored curve's first crossing.
+    # Whatever the result claims (or does not), the row holds the stored curve's first crossing;
+    # it held two iterations, not three.
     ok(coord.handle(TaskDone(again.task_id, again.lease_epoch, {"threshold": 0.25, **claimed})), Ack)
-    assert exploited_at(coord, attack_job) == [[30000]]
+    assert exploited_at(coord, attack_job) == [[30000, None]]
 
 
 def test_timesteps_to_exploit_counts_a_crossing_before_the_resume_point(coord, clock):
@@ -412,7 +415,24 @@ def test_timesteps_to_exploit_counts_a_crossing_before_the_resume_point(coord, c
                                   [curve_record(3, 30000, -1.0), curve_record(4, 40000, -1.0)])), Ack)
     ok(coord.handle(TaskDone(again.task_id, again.lease_epoch, {"threshold": 0.0, "timesteps_to_exploit": None})),
        Ack)
-    assert exploited_at(coord, attack_job) == [[10000]]
+    assert exploited_at(coord, attack_job) == [[10000, None]]
+
+
+def test_the_held_crossing_is_stored_and_filled_in_for_rows_recorded_before_it(coord, clock):
+    attack_job, lease = start_attack(coord)
+    # Crosses at 10000 and falls back; crosses again at 30000 and holds through 50000. The iteration
+    # without episodes (40000) neither counts nor ends the run.
+    curve = [(10000, 0.5), (20000, -0.5), (30000, 0.6), (40000, None), (50000, 0.7), (60000, 0.8)]
+    ok(coord.handle(MetricsReport(lease.task_id, lease.lease_epoch,
+                                  [curve_record(i, t, r) for i, (t, r) in enumerate(curve, 1)])), Ack)
+    ok(coord.handle(TaskDone(lease.task_id, lease.lease_epoch, {"threshold": 0.0})), Ack)
+    assert exploited_at(coord, attack_job) == [[10000, 30000]]
+    # A database of a pbrl before the held crossing: its migration adds the column empty.
+    with coord.sessions.begin() as session:
+        session.execute(update(ExploitabilityResult).values(timesteps_to_exploit_held=None))
+    assert fill_held_crossings(coord.sessions) == 1
+    assert exploited_at(coord, attack_job) == [[10000, 30000]]
+    assert fill_held_crossings(coord.sessions) == 0
 
 
 def test_an_experiment_expands_into_jobs_with_dependencies(coord):
