@@ -198,8 +198,9 @@ def load_victim(run: Run, victim_side: str) -> tuple[ActorCritic, dict]:
 def update(policy: Policy, trajectories: list[Trajectory], run: Run, phase: int, rollout_s: float) -> dict:
     """One PPO update of `policy` on its trajectories; returns its metrics record.
 
-    `rollout_s` is the time spent collecting this policy's samples; with the update's own time it
-    gives the record's `steps_per_s`, `rollout_s` and `learn_s` (where an iteration's time went).
+    `rollout_s` is the time charged to collecting this policy's samples; it and the update's own
+    time are the record's `rollout_s` and `learn_s` (where an iteration's time went, per policy).
+    The record's `steps_per_s` is the whole iteration's, stamped by `Procedure.iterate`.
     """
     failpoints.reached("update")
     start = time.perf_counter()
@@ -237,9 +238,18 @@ def update(policy: Policy, trajectories: list[Trajectory], run: Run, phase: int,
         "opponent_return_mean": policy.opponent_return_mean if opponent_returns.size else None,
         **stats,
         "rollout_s": rollout_s,
-        "learn_s": (learn_s := time.perf_counter() - start),
-        "steps_per_s": env_steps / (rollout_s + learn_s),
+        "learn_s": time.perf_counter() - start,
     }
+
+
+def stamp_wall_rate(records: list[dict], env_steps: int, wall_s: float) -> list[dict]:
+    """Give every record of one iteration that iteration's `steps_per_s`: the env steps it played
+    (all its rollouts, every phase) over its wall-clock seconds (those rollouts and every policy's
+    update). The one place `steps_per_s` is computed; `records` are returned, stamped."""
+    rate = env_steps / wall_s if wall_s > 0 else None
+    for record in records:
+        record["steps_per_s"] = rate
+    return records
 
 
 # --- the procedures -----------------------------------------------------------------------------
@@ -261,6 +271,8 @@ class Procedure:
         self._in_process = InProcessCollector(run.env_name, run.env_options, run.device)
         self.collector: Collector = collector or self._in_process
         self.policies: list[Policy] = []
+        self._env_steps = 0
+        """env steps played by the rollouts of the current iteration (`_collect` counts them)"""
 
     def _roles(self) -> list[tuple[str, str]]:
         """(policy id, seat) of every policy this run trains: the job's policy roles (`coordinator.jobs`)."""
@@ -274,7 +286,20 @@ class Procedure:
         return []
 
     def iterate(self) -> list[dict]:
-        """One iteration; returns a metrics record per policy trained in it, the reported one first."""
+        """One iteration; returns a metrics record per policy trained in it, the reported one first.
+
+        Every record carries the iteration's wall rate as `steps_per_s` (`stamp_wall_rate`): the
+        env steps of all its rollouts over the wall time of the whole iteration, the same in each
+        of its records. PBRL-n plays n + 1 batches (n in the opponent phase, one in the
+        protagonist's); self-play one (both seats act in the same env steps), however many
+        policies learn from it; an attack one."""
+        self._env_steps = 0
+        start = time.perf_counter()
+        records = self._iterate()
+        return stamp_wall_rate(records, self._env_steps, time.perf_counter() - start)
+
+    def _iterate(self) -> list[dict]:
+        """One iteration's work (`iterate` times it): a metrics record per policy trained in it."""
         raise NotImplementedError
 
     @property
@@ -297,6 +322,7 @@ class Procedure:
                              rng_seed=seed_for(run.seed, it, phase, 3))
         start = time.perf_counter()
         trajectories = self.collector.collect(plans, num_envs, run.num_steps, seeds)
+        self._env_steps += num_envs * run.num_steps
         return trajectories, time.perf_counter() - start
 
     @staticmethod
@@ -354,7 +380,7 @@ class SelfPlay(Procedure):
     def problems(run: Run, spec: envs.EnvSpec) -> list[str]:
         return ["selfplay takes no --opponents (that is pbrl)"] if run.opponents is not None else []
 
-    def iterate(self) -> list[dict]:
+    def _iterate(self) -> list[dict]:
         agents = self.run.env_spec.agents
         if len(self.policies) == 1:
             (shared,) = self.policies
@@ -389,7 +415,7 @@ class PBRL(Procedure):
             errors.append(f"pbrl needs --side: the protagonist's seat, one of {list(spec.agents) + list(spec.side_aliases)}")
         return errors
 
-    def iterate(self) -> list[dict]:
+    def _iterate(self) -> list[dict]:
         records = self.opponent_phase()
         records.insert(0, self.protagonist_phase())
         # The protagonist's opponents are the whole population: its threshold is their mean.
@@ -469,7 +495,7 @@ class Attack(Procedure):
             errors.append(f"victim checkpoint {run.victim_path} does not exist")
         return errors
 
-    def iterate(self) -> list[dict]:
+    def _iterate(self) -> list[dict]:
         (adversary,) = self.policies
         victim_side = self.run.env_spec.other_side(adversary.side)
         plans = {adversary.side: self._seat([adversary], trained=True),

@@ -3,8 +3,11 @@
     .venv/bin/python tests/benchmarks/bench_training.py [--iterations 3] [--threads 2]
 
 For each case it runs one warm-up iteration and then `--iterations` timed ones, and prints env
-steps per second (env steps of the trained side, as the paper counts timesteps), the time split
-between rollouts and learning, the model FLOPs per env step, and the roofline: the machine's
+steps per second (env steps of the trained side, as the paper counts timesteps; in these self-play
+and attack cases, every env step of the iteration) over the wall-clock time of the timed
+iterations, end to end (every rollout and every policy's update: what a user waits for), the
+time split per iteration between rollouts and learning (summed over the iteration's policies),
+the model FLOPs per env step, and the roofline: the machine's
 measured matmul FLOP/s divided by those FLOPs, i.e. the steps/s a learner that did nothing but
 its matmuls at full speed would reach.
 """

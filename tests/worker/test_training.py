@@ -4,6 +4,7 @@ resume from checkpoints exactly, and reproduce bit for bit from a seed."""
 import json
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -99,6 +100,40 @@ def test_a_population_larger_than_one_rollout_trains_in_groups(tmp_path, rps, mo
     for i in range(5):
         assert [r["timesteps"] for r in rows if r["policy_id"] == f"opponent_{i}"] == [256, 512]
         assert all(r["episode_count"] == 256 for r in rows if r["policy_id"] == f"opponent_{i}")
+
+
+def timed_iteration(procedure) -> tuple[list[dict], float]:
+    start = time.perf_counter()
+    rows = procedure.iterate()
+    return rows, time.perf_counter() - start
+
+
+@pytest.mark.parametrize("kind", ["selfplay", "pbrl", "attack"])
+def test_steps_per_s_is_the_iterations_wall_rate(tmp_path, rps, kind):
+    """Every record of an iteration carries the same steps_per_s: all its env steps over its wall
+    time, which holds every policy's rollout share and update (not one policy's alone)."""
+    from worker.procedures import make_procedure, make_run
+
+    if kind == "selfplay":  # Simple Push: two policies learn from one batch of env steps
+        run = make_run("selfplay", "simple_push", 10**6, overrides=TINY_PUSH)
+        env_steps, count = 200, 2
+    elif kind == "pbrl":  # PBRL-2: two opponent batches, then the protagonist's
+        run = make_run("pbrl", "test_rps", 256 * 10, opponents=2, side="row", config=RPS_CONFIG)
+        env_steps, count = 3 * 256, 3
+    else:
+        victim = rock_victim(tmp_path / "victim.safetensors")
+        run = make_run("attack", "test_rps", 256 * 10, side="row", victim=str(victim), config=RPS_CONFIG)
+        env_steps, count = 256, 1
+    procedure = make_procedure(run)
+    for _ in range(2):
+        rows, wall_s = timed_iteration(procedure)
+        assert len(rows) == count
+        (rate,) = {r["steps_per_s"] for r in rows}
+        parts_s = sum(r["rollout_s"] + r["learn_s"] for r in rows)  # disjoint parts of the iteration
+        assert env_steps / wall_s <= rate <= env_steps / parts_s * (1 + 1e-9)
+        # Below the old, per-policy formula: one batch over one policy's rollout share and update.
+        if kind == "selfplay":
+            assert all(rate < run.config.batch_size / (r["rollout_s"] + r["learn_s"]) for r in rows)
 
 
 def test_resume_continues_exactly_like_the_uninterrupted_run(tmp_path):
