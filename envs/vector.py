@@ -151,12 +151,16 @@ class VecEnv(abc.ABC):
                 array = array.astype(np.int64)
             else:
                 raise TypeError(f"actions for {agent!r} must be integers, got dtype {array.dtype}")
-        if isinstance(space, spaces.Discrete):
-            expected, high = (self.num_envs,), np.int64(space.n)
-        else:
-            expected, high = (self.num_envs, len(space.nvec)), space.nvec.astype(np.int64)
+        discrete = isinstance(space, spaces.Discrete)
+        expected = (self.num_envs,) if discrete else (self.num_envs, len(space.nvec))
         if array.shape != expected:
             raise ValueError(f"actions for {agent!r} must have shape {expected}, got {array.shape}")
-        if np.any(array < 0) or np.any(array >= high):
+        if discrete:
+            # One reduction, no temporaries: seen as unsigned, a negative action is huge, so `max >= n`
+            # catches both ends (four passes and two bool arrays were a tenth of a Laser Tag step).
+            out_of_range = array.view(array.dtype.str.replace("i", "u")).max() >= int(space.n)
+        else:
+            out_of_range = np.any(array < 0) or np.any(array >= space.nvec.astype(np.int64))
+        if out_of_range:
             raise ValueError(f"actions for {agent!r} out of range for {space}: got values {np.unique(array)[:10]}")
         return array.astype(np.int64, copy=False)

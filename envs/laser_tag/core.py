@@ -14,6 +14,16 @@ that position so that even the window view of an absent player matches OpenSpiel
   `_view_index[state, cell]`: where `cell` sits within one observation plane of that viewer
   (-1 where it is out of view), used to draw the two players into the base.
 
+Two tables derived from those, so that a step is fewer numpy calls (each of which costs more than
+its arithmetic at these sizes), built only while they stay small (`_MOVE_TABLE_MAX_BYTES`,
+`_PAIR_VIEW_MAX_BYTES`; larger maps use the tables above, with the same results):
+
+* `_move_table[key * (n_cells + 2) + column]`: a player's whole move, `new_state * 2 + tags`, for
+  move key `state * NUM_ACTIONS + action` and the other player on cell `column` (or `_skip`: just
+  tagged, the player keeps its state and does not fire);
+* `_pair_view[cell_0 * (n_cells + 1) + cell_1]`: the full-map observation (both players see the
+  same one) for the two players' cells, drawn once by the general code.
+
 The rules themselves are in the package docstring (`envs.laser_tag`) and in
 `docs/environments.md` (Laser Tag).
 """
@@ -50,6 +60,10 @@ PLANE_PLAYER_0, PLANE_PLAYER_1, PLANE_EMPTY, PLANE_OBSTACLE = range(4)
 NUM_PLANES = 4
 
 REWARD_MODES = ("step", "cumulative")
+# Largest table of precomputed full-map observations (see `_build_tables`); larger maps draw each step.
+_PAIR_VIEW_MAX_BYTES = 16 * 2**20
+# Largest table of precomputed moves (see `_build_tables`); larger maps compute them from smaller tables.
+_MOVE_TABLE_MAX_BYTES = 16 * 2**20
 GRID_CHARS = {"S": "spawn point", "*": "obstacle", ".": "empty"}
 
 
@@ -208,13 +222,29 @@ class LaserTagVecEnv(VecEnv):
         self._next_state = next_state
 
         # The beam runs from the cell ahead until the board edge or the first obstacle.
-        beam_hits = np.zeros((states.size, n_cells + 1), dtype=bool)
+        beam_hits = np.zeros((states.size, n_cells + 2), dtype=bool)  # the last column: `_skip` below
         beam = ~absent
         for distance in range(1, max(grid.rows, grid.cols)):
             cell = free_cell(row + distance * forward[:, 0], col + distance * forward[:, 1])
             beam &= cell >= 0
             beam_hits[states[beam], cell[beam]] = True
         self._beam_hits = beam_hits
+
+        # A whole move as one gather: `_move_table[key * (n_cells + 2) + column]` for move key
+        # state * NUM_ACTIONS + action is what `_moves` computes from the two tables above (several
+        # gathers and temporaries per player and step). Column: the other player's cell (the absent
+        # cell included), or `_skip` = n_cells + 1 for a second mover just tagged by the first one.
+        # 208 kB on the default map; a map too large for the table keeps the two.
+        self._skip = n_cells + 1
+        self._move_table = None
+        dtype = np.int16 if 2 * states.size <= np.iinfo(np.int16).max else np.int32
+        if states.size * NUM_ACTIONS * (n_cells + 2) * np.dtype(dtype).itemsize <= _MOVE_TABLE_MAX_BYTES:
+            column = np.arange(n_cells + 2)
+            keys = np.arange(states.size * NUM_ACTIONS)
+            self._move_table = self._moves(keys[:, None], column[None, :]).astype(dtype).reshape(-1)
+        # The second mover's column, from the first mover's `_moves` value: its new cell, or `_skip` if it tagged.
+        first_value = np.arange(2 * states.size)
+        self._column_after = np.where(first_value & 1, self._skip, first_value >> 3).astype(dtype)
 
         # Board cell shown at each view cell (-1 = outside the board), one row per viewer state.
         if self.fully_obs:
@@ -245,6 +275,16 @@ class LaserTagVecEnv(VecEnv):
         free_spawn = grid.spawn_cells[None, :] != other_cell
         self._respawn_count = free_spawn.sum(axis=1)
         self._respawn_choices = np.argsort(~free_spawn, axis=1, kind="stable")  # free spawn indices first
+
+        # The full map depends only on the two players' cells (both players see the same one): every
+        # possible observation, drawn once by the general code, makes `_observe` a single row gather
+        # (the general code costs several passes over the block and index temporaries per step).
+        # 2 MB on the default map; a map too large for the table keeps the general code.
+        self._pair_view = None
+        if self.fully_obs and (n_cells + 1) ** 2 * self._view_base.shape[1] * 4 <= _PAIR_VIEW_MAX_BYTES:
+            cells = np.arange(n_cells + 1)  # the absent cell included
+            pairs = np.stack(np.meshgrid(cells, cells, indexing="ij"), axis=-1).reshape(-1, 2) * 4
+            self._pair_view = self._draw_views(pairs)[0]  # row cell_0 * (n_cells + 1) + cell_1
 
     # --- the VecEnv hooks -------------------------------------------------------------------------
 
@@ -287,31 +327,29 @@ class LaserTagVecEnv(VecEnv):
         if forced_initiative is not None:
             initiative = np.where(forced_initiative >= 0, forced_initiative, initiative)
         first_is_0 = initiative == 0
-        state_0, state_1 = self._state[:, 0], self._state[:, 1]
-        action_0, action_1 = actions["player_0"], actions["player_1"]
-        first, second = np.where(first_is_0, state_0, state_1), np.where(first_is_0, state_1, state_0)
-        first_action, second_action = np.where(first_is_0, action_0, action_1), np.where(first_is_0, action_1, action_0)
+        # Each player's move key, state * NUM_ACTIONS + action, in play order.
+        key = self._state * NUM_ACTIONS
+        key[:, 0] += actions["player_0"]
+        key[:, 1] += actions["player_1"]
+        first_key, second_key = np.where(first_is_0, key[:, 0], key[:, 1]), np.where(first_is_0, key[:, 1], key[:, 0])
 
         # The first mover acts on the current board: a move into the other player's cell fails.
-        second_cell = second >> 2
-        first_tags = (first_action == FIRE) & self._beam_hits[first, second_cell]
-        target = self._next_state[first, first_action]
-        first = np.where(target >> 2 == second_cell, first, target)
-        # The second mover acts on the updated board, unless it has just been tagged.
-        first_cell = first >> 2
-        second_tags = (second_action == FIRE) & self._beam_hits[second, first_cell]
-        target = self._next_state[second, second_action]
-        second = np.where(first_tags | (target >> 2 == first_cell), second, target)
+        # `_moves` gives new_state * 2 + tags.
+        first = self._moves(first_key, second_key // (4 * NUM_ACTIONS))
+        # The second mover acts on the updated board, unless it has just been tagged (then it keeps its
+        # state and does not tag).
+        second = self._moves(second_key, self._column_after.take(first))
+        # At most one tag: by the first mover if it tagged (its tag skips the second mover), else by the second.
+        first_tags = first & 1
+        tag = (first | second) & 1
+        tagged_player = initiative ^ first_tags
+        tagged_code = tag * (1 + tagged_player)  # 0 = nobody, 1 = player 0, 2 = player 1 tagged
+        rewards = {agent: table.take(tagged_code) for agent, table in self._reward_by_tagged.items()}
         # The new state is committed only at the end, so that a bad forced respawn changes nothing.
         new_state = np.empty_like(self._state)
         new_state[:, 0] = np.where(first_is_0, first, second)
         new_state[:, 1] = np.where(first_is_0, second, first)
-
-        # At most one tag: by the first mover if it tagged (its tag skips the second mover), else by the second.
-        tag = first_tags | second_tags
-        tagged_player = initiative ^ first_tags
-        tagged_code = tag * (1 + tagged_player)  # 0 = nobody, 1 = player 0, 2 = player 1 tagged
-        rewards = {agent: table[tagged_code] for agent, table in self._reward_by_tagged.items()}
+        new_state >>= 1  # drop the tag bits
 
         t = self._t + 1
         truncated = t >= self.horizon
@@ -321,14 +359,19 @@ class LaserTagVecEnv(VecEnv):
             # The tagged player leaves the board; it respawns, orientation kept, unless the episode is over.
             state = new_state.reshape(-1)
             tagged_at = 2 * tagged_rows + tagged_player[tagged_rows]  # index into the flat (num_envs, 2) state
-            new_cell = np.full(tagged_rows.size, self._absent)
             respawned = ~truncated[tagged_rows]
-            if respawned.any():
-                tagger_cell = state[tagged_at[respawned] ^ 1] >> 2
-                spawn = self._draw_respawn(tagger_cell, forced_respawn, tagged_rows[respawned])
-                respawn[tagged_rows[respawned]] = spawn
-                new_cell[respawned] = self.grid.spawn_cells[spawn]
-            state[tagged_at] = new_cell * 4 + (state[tagged_at] & 3)
+            if respawned.all():  # the usual case, in fewer operations
+                spawn = self._draw_respawn(state[tagged_at ^ 1] >> 2, forced_respawn, tagged_rows)
+                respawn[tagged_rows] = spawn
+                state[tagged_at] = self.grid.spawn_cells.take(spawn) * 4 + (state[tagged_at] & 3)
+            else:
+                new_cell = np.full(tagged_rows.size, self._absent)
+                if respawned.any():
+                    tagger_cell = state[tagged_at[respawned] ^ 1] >> 2
+                    spawn = self._draw_respawn(tagger_cell, forced_respawn, tagged_rows[respawned])
+                    respawn[tagged_rows[respawned]] = spawn
+                    new_cell[respawned] = self.grid.spawn_cells[spawn]
+                state[tagged_at] = new_cell * 4 + (state[tagged_at] & 3)
         self._state, self._t = new_state, t
 
         if self.reward_mode == "cumulative":
@@ -339,10 +382,21 @@ class LaserTagVecEnv(VecEnv):
         infos = {"chance": {"initiative": initiative, "respawn": respawn}}
         return rewards, terminated, truncated, infos
 
+    def _moves(self, key: np.ndarray, column: np.ndarray) -> np.ndarray:
+        """new_state * 2 + tags of the players whose move key (state * NUM_ACTIONS + action) is `key`,
+        the other player standing on cell `column`: the move fails into that cell; a beam tags it.
+        Column `_skip`: the player was just tagged, it keeps its state and does not tag."""
+        if self._move_table is not None:
+            return self._move_table.take(key * (self._skip + 1) + column)
+        state = key // NUM_ACTIONS
+        target = self._next_state.reshape(-1).take(key)
+        moved = np.where((target >> 2 == column) | (column == self._skip), state, target)
+        return moved * 2 + ((key % NUM_ACTIONS == FIRE) & self._beam_hits[state, column])
+
     def _draw_respawn(self, tagger_cell: np.ndarray, forced: np.ndarray | None, rows: np.ndarray) -> np.ndarray:
         """Spawn index per tagged copy `rows`: uniform over the spawn points the tagger is not on."""
-        count = self._respawn_count[tagger_cell]
-        spawn = self._respawn_choices[tagger_cell, self.np_random.integers(0, count)]
+        choice = self.np_random.integers(0, self._respawn_count.take(tagger_cell))
+        spawn = self._respawn_choices.take(tagger_cell * self._respawn_choices.shape[1] + choice)
         if forced is not None:
             forced = forced[rows]
             use = forced >= 0
@@ -358,21 +412,33 @@ class LaserTagVecEnv(VecEnv):
 
     def _observe(self) -> dict[str, np.ndarray]:
         self._check_started()
-        n, dim = self.num_envs, self._obs_dim
+        if self._pair_view is not None:
+            n, cells = self.num_envs, self._state >> 2
+            block = np.empty((2, n, self._obs_dim), dtype=np.float32)
+            # mode="clip" lets `take` write straight into `out` ("raise" buffers it); indices are always in range.
+            np.take(self._pair_view, cells[:, 0] * (self._absent + 1) + cells[:, 1], axis=0, out=block[0], mode="clip")
+            block[1] = block[0]
+        else:
+            block = self._draw_views(self._state)
+        return {"player_0": block[0], "player_1": block[1]}
+
+    def _draw_views(self, state: np.ndarray) -> np.ndarray:
+        """Both players' views, float32 (2, len(state), obs_dim), of player states `state` (len(state), 2)."""
+        n, dim = state.shape[0], self._view_base.shape[1]
         # One block for both players' views: allocating it at once is several times faster than two
         # arrays (the allocator then reuses freed blocks instead of mapping fresh pages every step).
         block = np.empty((2, n, dim), dtype=np.float32)
         for player in range(2):
             # mode="clip" lets `take` write straight into `out` ("raise" buffers it); states are always in range.
-            np.take(self._view_base, self._state[:, player], axis=0, out=block[player], mode="clip")
+            np.take(self._view_base, state[:, player], axis=0, out=block[player], mode="clip")
         # Draw both players into both views: each one's cell leaves the empty plane for its own plane.
-        where = self._view_index[self._state[:, :, None], (self._state >> 2)[:, None, :]]  # [copy, viewer, target]
+        where = self._view_index[state[:, :, None], (state >> 2)[:, None, :]]  # [copy, viewer, target]
         copy, viewer, target = np.nonzero(where >= 0)
         at = (viewer * n + copy) * dim + where[copy, viewer, target]
         flat = block.reshape(-1)
         flat[at + PLANE_EMPTY * self._plane_size] = 0.0
         flat[at + target * self._plane_size] = 1.0  # player p is drawn in plane p (PLANE_PLAYER_0, PLANE_PLAYER_1)
-        return {"player_0": block[0], "player_1": block[1]}
+        return block
 
     # --- argument checking ------------------------------------------------------------------------
 
