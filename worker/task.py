@@ -29,6 +29,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import logging
+import os
 import signal
 import traceback
 from pathlib import Path
@@ -191,6 +192,10 @@ def run_task(task: TaskAssigned, options: TaskOptions) -> None:
     import torch
 
     torch.set_num_threads(options.torch_threads)
+    # What a run's bits depend on besides its spec (README, Reproducibility): two workers whose
+    # lines differ may train the same job differently.
+    log.info("task %d: torch %s, CPU kernels %s, torch threads %d, MKL_CBWR %s", task.task_id, torch.__version__,
+             torch.backends.cpu.get_cpu_capability(), torch.get_num_threads(), os.environ.get("MKL_CBWR", "unset"))
     client = CoordinatorClient(options.endpoint, options.keys, peer=WORKER)
     lease = Lease(client, task.task_id, task.lease_epoch, parent_pid=options.parent_pid)
     cache = BlobCache(Path(options.cache_dir))
