@@ -6,6 +6,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+import envs.laser_tag.core as core
 from envs.laser_tag import DEFAULT_GRID, Grid, LaserTagVecEnv
 from envs.laser_tag.core import (EAST, FIRE, FORWARD_TURN_LEFT, FORWARD_TURN_RIGHT, MOVE_FORWARD, NORTH, SOUTH,
                                  STAND, STEP_LEFT, TURN_LEFT, WEST)
@@ -25,6 +26,27 @@ DEFAULT_WINDOW = {"obs_front": 17, "obs_back": 2, "obs_side": 10}
 def pyspiel():
     """OpenSpiel, the reference; only the differential tests need it."""
     return pytest.importorskip("pyspiel")
+
+
+def without_tables(monkeypatch) -> None:
+    """Both byte caps at 0: an env built while this holds builds neither lookup table (`_move_table`,
+    `_pair_view`) and steps with the code those tables replace (the general `_moves` and `_draw_views`)."""
+    monkeypatch.setattr(core, "_MOVE_TABLE_MAX_BYTES", 0)
+    monkeypatch.setattr(core, "_PAIR_VIEW_MAX_BYTES", 0)
+
+
+def assert_tables(env: LaserTagVecEnv, built: bool) -> None:
+    """The move table is built in both observation modes while it fits; the pair-view table only for the full map."""
+    assert (env._move_table is not None) == built
+    assert (env._pair_view is not None) == (built and env.fully_obs)
+
+
+@pytest.fixture(params=[True, False], ids=["tables", "no_tables"])
+def tables(request, monkeypatch) -> bool:
+    """Runs a test with the lookup tables (the default) and once more without them (both byte caps at 0)."""
+    if not request.param:
+        without_tables(monkeypatch)
+    return request.param
 
 
 class Mirror:
@@ -61,18 +83,21 @@ def assert_same_obs(ours: dict, mirror: Mirror, rows=None, context="") -> None:
 
 
 def run_against_pyspiel(pyspiel, n_copies, n_steps, seed, *, grid=DEFAULT_GRID, horizon=50, zero_sum=True,
-                        reward_mode="step", fully_obs=True, window=DEFAULT_WINDOW, fire_p=0.2):
+                        reward_mode="step", fully_obs=True, window=DEFAULT_WINDOW, fire_p=0.2, tables=None):
     """Step our env and `n_copies` pyspiel states in lockstep and compare everything after each step;
     return the number of tags, and of tags on the last step of an episode.
 
     Even steps sample the chance outcomes in pyspiel and force them on our env; odd steps let our env
-    sample (initiative partly forced) and replay what it reports in pyspiel.
+    sample (initiative partly forced) and replay what it reports in pyspiel. `tables` (the `tables`
+    fixture) checks that the env did, or did not, build its lookup tables.
     """
     options = dict(grid=grid, horizon=horizon, zero_sum=zero_sum, fully_obs=fully_obs)
     if not fully_obs:
         options.update(window)
     game = pyspiel.load_game("laser_tag", options)
     env = LaserTagVecEnv(n_copies, seed=seed, reward_mode=reward_mode, **options)
+    if tables is not None:
+        assert_tables(env, tables)
     rng = np.random.default_rng(seed)
     n_spawn = env.grid.spawn_cells.size
     # Alternate forced and sampled initial spawn points.
@@ -156,21 +181,77 @@ def test_window_matches_pyspiel(pyspiel, zero_sum):
 
 @pytest.mark.parametrize("grid", [WIDE_GRID, SMALL_GRID])
 @pytest.mark.parametrize("fully_obs", [True, False])
-def test_custom_grids_match_pyspiel(pyspiel, grid, fully_obs):
+def test_custom_grids_match_pyspiel(pyspiel, grid, fully_obs, tables):
     tags, _ = run_against_pyspiel(pyspiel, 16, 200, seed=7 + fully_obs, grid=grid, horizon=30, fully_obs=fully_obs,
-                                  window=SMALL_WINDOW, reward_mode="cumulative" if fully_obs else "step")
+                                  window=SMALL_WINDOW, reward_mode="cumulative" if fully_obs else "step",
+                                  tables=tables)
     assert tags > 10
 
 
 @pytest.mark.parametrize("fully_obs", [True, False])
-def test_tags_on_the_last_step_match_pyspiel(pyspiel, fully_obs):
+def test_tags_on_the_last_step_match_pyspiel(pyspiel, fully_obs, tables):
     """Two-step episodes with many shots: the tagged player stays absent at the end, in both views."""
-    _, final_tags = run_against_pyspiel(pyspiel, 256, 6, seed=11, horizon=2, fully_obs=fully_obs, fire_p=0.6)
+    _, final_tags = run_against_pyspiel(pyspiel, 256, 6, seed=11, horizon=2, fully_obs=fully_obs, fire_p=0.6,
+                                        tables=tables)
     assert final_tags > 20
 
 
 def test_default_horizon_matches_pyspiel(pyspiel):
     run_against_pyspiel(pyspiel, 2, 1001, seed=9, horizon=1000)
+
+
+# --- the lookup tables against the code they replace ----------------------------------------------
+
+def record_run(env: LaserTagVecEnv, n_steps: int, seed: int, fire_p: float = 0.3) -> list:
+    """Everything `env` returns over `n_steps` steps from a seeded reset, with seeded actions and
+    initiative partly forced (-1 = sampled by the env); respawns are always sampled by the env."""
+    rng = np.random.default_rng(seed)
+    n = env.num_envs
+    action_p = np.full(10, (1 - fire_p) / 9)
+    action_p[FIRE] = fire_p
+    obs, infos = env.reset(seed=seed)
+    run = [("reset", obs, infos["chance"]["spawn"])]
+    for _ in range(n_steps):
+        actions = rng.choice(10, size=(n, 2), p=action_p)
+        obs, rewards, terminations, truncations, infos = env.step(
+            {agent: actions[:, p] for p, agent in enumerate(AGENTS)},
+            chance={"initiative": rng.integers(-1, 2, n)})
+        done = infos["done"]
+        run.append((obs, rewards, terminations, truncations, done, infos["chance"],
+                    {a: o[done] for a, o in infos["final_observation"].items()},
+                    infos["reset"]["chance"]["spawn"][done] if done.any() else None))
+    return run
+
+
+@pytest.mark.parametrize(("grid", "fully_obs"), [
+    (DEFAULT_GRID, True), (DEFAULT_GRID, False), (WIDE_GRID, True), (WIDE_GRID, False)])
+def test_without_tables_steps_match_the_tables(monkeypatch, grid, fully_obs):
+    """Both byte caps at 0, so neither lookup table is built: the same seed and actions give the same
+    observations (both players, final ones included), rewards, terminations, truncations and chance
+    outcomes as with the tables, over episodes that end with and without a tag on their last step."""
+    options = dict(grid=grid, horizon=20, fully_obs=fully_obs, **(SMALL_WINDOW if grid != DEFAULT_GRID else {}))
+    runs = []
+    for built in (True, False):
+        with monkeypatch.context() as patch:
+            if not built:
+                without_tables(patch)
+            env = LaserTagVecEnv(16, seed=0, **options)
+        assert_tables(env, built)
+        runs.append(record_run(env, 300, seed=4))
+    with_tables, without = runs
+    for step, (expected, got) in enumerate(zip(with_tables, without)):
+        for part, (a, b) in enumerate(zip(expected, got)):
+            if isinstance(a, dict):
+                assert a.keys() == b.keys()
+                for key in a:
+                    np.testing.assert_array_equal(b[key], a[key], err_msg=f"step {step}, part {part}, {key}")
+            elif not isinstance(a, str):
+                np.testing.assert_array_equal(b, a, err_msg=f"step {step}, part {part}")
+    # The runs exercised tags, respawns, resets and tags on an episode's last step (an absent player).
+    rewards = np.array([r[1]["player_0"] for r in with_tables[1:]])
+    truncated = np.array([r[3]["player_0"] for r in with_tables[1:]])
+    assert (rewards != 0).sum() > 50 and truncated.sum() == 16 * 15
+    assert ((rewards != 0) & truncated).sum() > 0
 
 
 # --- the rules, one by one, on constructed states --------------------------------------------------
