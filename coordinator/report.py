@@ -18,13 +18,22 @@ but not drawn. Victims are grouped by kind and population size: "self-play", "PB
 
 Files written (`REPORT_FILES`):
 
+fraction_exploited.png    per reading of timesteps-to-exploit (first crossing, the paper's; held
+                          crossing, `coordinator.exploitability`), a subplot: per victim group, the
+                          fraction of its adversaries that exploited their victim by each adversary
+                          timestep, with its 95% band; the legend gives each PBRL group's log-rank
+                          p-value against self-play; dotted vertical lines: the victims' timesteps.
+final_return.png          the paper's main figure: per victim group, the adversaries' mean return in
+                          the last 1% of their budget (`FINAL_SHARE`) with its 95% confidence
+                          interval, a dot per adversary, and a dashed line at the group's baseline:
+                          its victims' training opponents' return (the mean threshold).
 adversary_curves.png      per victim group, the adversaries' mean training return
                           (metrics.episode_return_mean) against their timesteps with its 95%
                           confidence band; dotted vertical line: the victims' training timesteps
                           (of the attacked checkpoints); dashed horizontal line: the exploitation
                           threshold.
-timesteps_to_exploit.png  per victim group, a bar: the mean timesteps-to-exploit of the exploited
-                          adversaries, with its 95% confidence interval; a dot per exploited
+timesteps_to_exploit.png  per victim group, a bar: the mean timesteps-to-exploit (first crossing) of
+                          the exploited adversaries, with its 95% confidence interval; a dot per exploited
                           adversary; a cross per adversary never exploited, drawn at its whole
                           training budget. Those are only lower bounds, so they stay out of the
                           mean; the tick label says how many of the attacks exploited.
@@ -34,7 +43,18 @@ summary.md                the figures, the table per victim group and the table 
 
 Statistics
 ----------
-Confidence intervals are two-sided 95% Student-t intervals of the mean across adversaries (the
+Censoring: an adversary that never exploited its victim within its budget is not a failure to
+average over but a right-censored observation: it might have won with more timesteps. So the
+fraction exploited by timestep t is one minus the Kaplan-Meier estimate of the never-exploited
+fraction (scipy.stats.ecdf on CensoredData: exploits are events, the others censored at their
+budgets), with the log-log band (Greenwood's variance on the log-log scale, which stays in [0, 1]);
+the share exploited within the budget gets a Wilson score interval (scipy.stats.binomtest); each
+PBRL group is compared with self-play by a two-sided log-rank test (scipy.stats.logrank), the
+standard test of two censored samples, and by Welch's t interval of the difference of their mean
+final returns (scipy.stats.ttest_ind). With equal budgets the Kaplan-Meier estimate at the budget
+is the plain share exploited.
+
+Other confidence intervals are two-sided 95% Student-t intervals of the mean across adversaries (the
 exploited ones, for timesteps-to-exploit): mean +- t(0.975, n - 1) * s / sqrt(n), with s the
 sample standard deviation (ddof 1) and the t quantile from scipy.stats. With one sample there is
 no interval (NaN: nothing shaded, no error bar).
@@ -57,6 +77,8 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
+import math
+import warnings
 from pathlib import Path
 from typing import TYPE_CHECKING, Iterable, Sequence
 
@@ -66,6 +88,7 @@ from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import aliased
 
 from coordinator.db import make_engine
+from coordinator.exploitability import HELD_ITERATIONS
 from coordinator.models import Checkpoint, ExploitabilityResult, Job, JobKind, Metric, Policy
 
 if TYPE_CHECKING:
@@ -81,11 +104,20 @@ SUBPLOT_SIZE_IN = (4.5, 3.4)
 SUBPLOTS_PER_ROW = 3
 """victim groups side by side before the figure wraps to another row"""
 
+READINGS = {"first": "first crossing (the paper's reading)",
+            "held": f"held crossing ({HELD_ITERATIONS} iterations in a row)"}
+"""the two readings of timesteps-to-exploit (`coordinator.exploitability`), in the order drawn"""
+FINAL_SHARE = 0.01
+"""an adversary's final return is its mean return over the last this share of its budget (the paper's figure)"""
+
 ADVERSARY_CURVES_PNG = "adversary_curves.png"
+FRACTION_EXPLOITED_PNG = "fraction_exploited.png"
+FINAL_RETURN_PNG = "final_return.png"
 TIMESTEPS_TO_EXPLOIT_PNG = "timesteps_to_exploit.png"
 VICTIM_CURVES_PNG = "victim_curves.png"
 SUMMARY_MD = "summary.md"
-REPORT_FILES = (ADVERSARY_CURVES_PNG, TIMESTEPS_TO_EXPLOIT_PNG, VICTIM_CURVES_PNG, SUMMARY_MD)
+REPORT_FILES = (FRACTION_EXPLOITED_PNG, FINAL_RETURN_PNG, ADVERSARY_CURVES_PNG, TIMESTEPS_TO_EXPLOIT_PNG,
+                VICTIM_CURVES_PNG, SUMMARY_MD)
 """every file `write_report` writes into its output directory, the summary page last"""
 
 
@@ -156,7 +188,9 @@ class AttackResult:
     victim: Victim
     threshold: float
     timesteps_to_exploit: int | None
-    """None when never exploited"""
+    """the first crossing (the paper's reading); None when never exploited"""
+    timesteps_to_exploit_held: int | None
+    """the held crossing (`coordinator.exploitability`); None when none held"""
     attack_timesteps: int
     """the adversary's training budget"""
     adversary_curve: Curve | None
@@ -235,7 +269,7 @@ def _read_attacks(conn: Connection, experiment_id: int | None) -> list[AttackRes
         select(result.attack_job_id, result.adversary_policy_id, result.adversary_seed, result.victim_kind,
                result.population_size, result.victim_job_id, result.victim_policy_id, victim.seed.label("victim_seed"),
                Checkpoint.timesteps.label("victim_timesteps"), result.threshold, result.timesteps_to_exploit,
-               result.attack_timesteps)
+               result.timesteps_to_exploit_held, result.attack_timesteps)
         .join(victim, victim.id == result.victim_policy_id)
         .join(Checkpoint, Checkpoint.sha256 == result.victim_checkpoint)
         .join(Job, Job.id == result.attack_job_id)
@@ -252,7 +286,8 @@ def _read_attacks(conn: Connection, experiment_id: int | None) -> list[AttackRes
                          adversary_seed=row.adversary_seed,
                          group=VictimGroup(str(row.victim_kind), row.population_size),
                          victim=victims[row.victim_policy_id], threshold=row.threshold,
-                         timesteps_to_exploit=row.timesteps_to_exploit, attack_timesteps=row.attack_timesteps,
+                         timesteps_to_exploit=row.timesteps_to_exploit,
+                         timesteps_to_exploit_held=row.timesteps_to_exploit_held, attack_timesteps=row.attack_timesteps,
                          adversary_curve=curves.get(row.adversary_policy_id))
             for row in rows]
 
@@ -319,6 +354,103 @@ def mean_confidence_interval(samples: np.ndarray, confidence: float = CONFIDENCE
     return mean, mean - half_width, mean + half_width
 
 
+def wilson_interval(successes: int, trials: int, confidence: float = CONFIDENCE) -> tuple[float, float, float]:
+    """(fraction, low, high): the Wilson score interval of a binomial proportion (NaN for no trials)."""
+    if trials == 0:
+        return math.nan, math.nan, math.nan
+    from scipy import stats
+
+    interval = stats.binomtest(successes, trials).proportion_ci(confidence, method="wilson")
+    return successes / trials, float(interval.low), float(interval.high)
+
+
+def _censored(times: Sequence[int | None], budgets: Sequence[int]):
+    """scipy's CensoredData: an exploit is an event at its timesteps, a never-exploited adversary is
+    right-censored at its budget (it might have won later)."""
+    from scipy import stats
+
+    return stats.CensoredData(uncensored=[t for t in times if t is not None],
+                              right=[budget for t, budget in zip(times, budgets) if t is None])
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Exploitation:
+    """The fraction of a group's adversaries that exploited their victim by each timestep, in one reading:
+    one minus the Kaplan-Meier estimate of the never-exploited fraction (module docstring)."""
+
+    reading: str
+    """a key of READINGS"""
+    timesteps: np.ndarray
+    """where the step function changes: 0, then the distinct event and censoring times"""
+    fraction: np.ndarray
+    """from each of `timesteps` until the next"""
+    low: np.ndarray
+    """the confidence band (NaN where there is none: before the first exploit, after the last adversary)"""
+    high: np.ndarray
+    exploited: int
+    attacks: int
+    within_budget: tuple[float, float, float]
+    """exploited / attacks with its Wilson interval"""
+
+    def at(self, timesteps: float) -> tuple[float, float, float]:
+        """(fraction, low, high) at `timesteps`"""
+        i = int(np.searchsorted(self.timesteps, timesteps, side="right")) - 1
+        return float(self.fraction[i]), float(self.low[i]), float(self.high[i])
+
+
+def fraction_exploited(times: Sequence[int | None], budgets: Sequence[int], reading: str = "first",
+                       confidence: float = CONFIDENCE) -> Exploitation:
+    """The Exploitation of adversaries that exploited at `times` (None: never, within `budgets`)."""
+    from scipy import stats
+
+    survival = stats.ecdf(_censored(times, budgets)).sf
+    with warnings.catch_warnings(), np.errstate(divide="ignore", invalid="ignore"):
+        # The log-log band is undefined where S is 0 or 1 (NaN there, as documented), which scipy warns of.
+        warnings.simplefilter("ignore", RuntimeWarning)
+        band = survival.confidence_interval(confidence, method="log-log")
+    exploited = sum(t is not None for t in times)
+    return Exploitation(
+        reading, np.concatenate([[0], survival.quantiles]), 1 - np.concatenate([[1.0], survival.probabilities]),
+        1 - np.concatenate([[np.nan], band.high.probabilities]), 1 - np.concatenate([[np.nan], band.low.probabilities]),
+        exploited, len(times), wilson_interval(exploited, len(times), confidence))
+
+
+def logrank_p(times_a: Sequence[int | None], budgets_a: Sequence[int], times_b: Sequence[int | None],
+              budgets_b: Sequence[int]) -> float:
+    """The two-sided log-rank p-value of "both groups are exploited at the same rate" on censored data;
+    NaN when neither group has an exploit (nothing to compare)."""
+    from scipy import stats
+
+    if not any(t is not None for t in [*times_a, *times_b]):
+        return math.nan
+    return float(stats.logrank(_censored(times_a, budgets_a), _censored(times_b, budgets_b)).pvalue)
+
+
+def welch_difference(a: Sequence[float], b: Sequence[float], confidence: float = CONFIDENCE
+                     ) -> tuple[float, float, float]:
+    """(mean(a) - mean(b), low, high): Welch's t interval of the difference (NaN bounds below 2 samples each)."""
+    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    if a.size == 0 or b.size == 0:
+        return math.nan, math.nan, math.nan
+    difference = float(a.mean() - b.mean())
+    if a.size < 2 or b.size < 2:
+        return difference, math.nan, math.nan
+    from scipy import stats
+
+    interval = stats.ttest_ind(a, b, equal_var=False).confidence_interval(confidence)
+    return difference, float(interval.low), float(interval.high)
+
+
+def final_return(attack: AttackResult, share: float = FINAL_SHARE) -> float | None:
+    """The adversary's mean return over the iterations that ended in the last `share` of its budget
+    (the paper's main figure); None when it recorded no return there."""
+    curve = attack.adversary_curve
+    if curve is None:
+        return None
+    tail = curve.returns[curve.timesteps > attack.attack_timesteps * (1 - share)]
+    return float(tail.mean()) if tail.size else None
+
+
 def align_curves(curves: Sequence[Curve]) -> tuple[np.ndarray, np.ndarray]:
     """(grid, values[curve, grid point]): the curves interpolated onto their common grid
     (module docstring, "Aligning curves"); an empty grid when they share no range."""
@@ -351,7 +483,16 @@ class GroupSummary:
     attacks: tuple[AttackResult, ...]
     adversary_band: Band
     timesteps_to_exploit: tuple[float, float, float]
-    """(mean, low, high) over the exploited attacks; NaN when none (or, for the bounds, one) exploited"""
+    """(mean, low, high) over the exploited attacks (first crossing); NaN when none (or, for the bounds, one)
+    exploited"""
+    exploitation: dict[str, Exploitation]
+    """per reading"""
+    final_returns: tuple[float | None, ...]
+    """`final_return` of each of `attacks`"""
+    final_return: tuple[float, float, float]
+    """(mean, low, high) of the final returns recorded"""
+    versus_selfplay: Comparison | None
+    """for a PBRL group, its comparison with the self-play group (None without one, and for self-play)"""
 
     @property
     def exploited(self) -> tuple[AttackResult, ...]:
@@ -378,11 +519,27 @@ class GroupSummary:
         return float(np.mean([attack.threshold for attack in self.attacks]))
 
 
+@dataclasses.dataclass(frozen=True, eq=False)
+class Comparison:
+    """A PBRL group against the self-play group."""
+
+    logrank_p: dict[str, float]
+    """per reading: the log-rank p-value of their fractions exploited (NaN: no exploit in either)"""
+    final_return_difference: tuple[float, float, float]
+    """(PBRL minus self-play mean final return, Welch interval)"""
+
+
+def exploit_times(attacks: Sequence[AttackResult], reading: str) -> list[int | None]:
+    return [attack.timesteps_to_exploit if reading == "first" else attack.timesteps_to_exploit_held
+            for attack in attacks]
+
+
 def summarize(data: ReportData) -> list[GroupSummary]:
     """The statistics of each victim group, self-play first, then PBRL by population size."""
     by_group: dict[VictimGroup, list[AttackResult]] = {}
     for attack in data.attacks:
         by_group.setdefault(attack.group, []).append(attack)
+    selfplay = by_group.get(VictimGroup(str(JobKind.SELFPLAY), None))
     summaries = []
     for group in sorted(by_group, key=lambda g: g.sort_key):
         attacks = tuple(by_group[group])
@@ -391,7 +548,21 @@ def summarize(data: ReportData) -> list[GroupSummary]:
         band = Band(grid, *mean_confidence_interval(values), curves=len(curves))
         steps = [attack.timesteps_to_exploit for attack in attacks if attack.timesteps_to_exploit is not None]
         mean, low, high = mean_confidence_interval(np.array(steps, dtype=np.float64))
-        summaries.append(GroupSummary(group, attacks, band, (float(mean), float(low), float(high))))
+        budgets = [attack.attack_timesteps for attack in attacks]
+        exploitation = {reading: fraction_exploited(exploit_times(attacks, reading), budgets, reading)
+                        for reading in READINGS}
+        finals = tuple(final_return(attack) for attack in attacks)
+        recorded = np.array([value for value in finals if value is not None], dtype=np.float64)
+        final_mean, final_low, final_high = mean_confidence_interval(recorded)
+        versus = None
+        if selfplay is not None and group.kind == JobKind.PBRL:
+            reference_budgets = [attack.attack_timesteps for attack in selfplay]
+            versus = Comparison(
+                {reading: logrank_p(exploit_times(selfplay, reading), reference_budgets,
+                                    exploit_times(attacks, reading), budgets) for reading in READINGS},
+                welch_difference(recorded, [value for value in map(final_return, selfplay) if value is not None]))
+        summaries.append(GroupSummary(group, attacks, band, (float(mean), float(low), float(high)), exploitation,
+                                      finals, (float(final_mean), float(final_low), float(final_high)), versus))
     return summaries
 
 
@@ -455,6 +626,77 @@ def draw_adversary_curves(groups: Sequence[GroupSummary]) -> Figure:
         ax.set_xlabel("adversary timesteps")
         _timesteps_axis(ax.xaxis)
         ax.legend(fontsize="small")
+    return figure
+
+
+def _p_value(p: float) -> str:
+    return "no exploit in either" if math.isnan(p) else f"p = {p:.3g}"
+
+
+def draw_fraction_exploited(groups: Sequence[GroupSummary]) -> Figure:
+    """Per reading (a subplot each), the fraction of each group's adversaries that exploited their victim
+    by each adversary timestep (Kaplan-Meier, never-exploited adversaries censored at their budget),
+    with its confidence band; the legend gives each PBRL group's log-rank p-value against self-play.
+
+    Artists by gid: "<reading>:<group label>" (the step line), "<reading>:<group label>:ci" (its band),
+    "victim_timesteps" (a vertical line per distinct victim length).
+    """
+    width, height = SUBPLOT_SIZE_IN
+    figure = _new_figure(width * len(READINGS), height + 0.4)
+    axes = figure.subplots(1, len(READINGS), sharey=True, squeeze=False)[0]
+    lengths = sorted({t for summary in groups for t in summary.victim_timesteps})
+    budget = max(attack.attack_timesteps for summary in groups for attack in summary.attacks)
+    for ax, reading in zip(axes, READINGS):
+        for i, summary in enumerate(groups):
+            curve = summary.exploitation[reading]
+            label = f"{summary.group.label}: {curve.exploited}/{curve.attacks}"
+            if summary.versus_selfplay is not None:
+                label += f", log-rank {_p_value(summary.versus_selfplay.logrank_p[reading])} vs self-play"
+            # The last step is drawn to the largest budget, where the estimate ends.
+            xs, ys = np.append(curve.timesteps, budget), np.append(curve.fraction, curve.fraction[-1])
+            ax.step(xs, ys, where="post", color=f"C{i}", gid=f"{reading}:{summary.group.label}", label=label)
+            ax.fill_between(xs, np.append(curve.low, curve.low[-1]), np.append(curve.high, curve.high[-1]),
+                            step="post", color=f"C{i}", alpha=0.2, gid=f"{reading}:{summary.group.label}:ci")
+        for j, timesteps in enumerate(lengths):
+            ax.axvline(timesteps, color="black", linestyle=":", gid="victim_timesteps",
+                       label="victim's training timesteps" if j == 0 else "_nolegend_")
+        ax.set_title(READINGS[reading])
+        ax.set_xlabel("adversary timesteps")
+        ax.set_xlim(0, budget)
+        ax.set_ylim(0, 1.02)
+        _timesteps_axis(ax.xaxis)
+        ax.legend(fontsize="x-small", loc="upper left")
+    axes[0].set_ylabel(f"fraction of adversaries that exploited\n(Kaplan-Meier, {CONFIDENCE:.0%} band)")
+    return figure
+
+
+def draw_final_return(groups: Sequence[GroupSummary]) -> Figure:
+    """The paper's main figure: per victim group, the adversaries' mean return in the last `FINAL_SHARE`
+    of their budget, with its confidence interval and a dot per adversary; a dashed line across each
+    bar at the group's baseline, its victims' training opponents' return (the mean threshold).
+
+    Artists: the bars are the axes' one BarContainer; "adversaries" the scatter of single final
+    returns; "baseline" the dashed lines (one LineCollection, a segment per group).
+    """
+    figure = _new_figure(max(4.0, 1.5 * len(groups) + 2.0), SUBPLOT_SIZE_IN[1] + 0.6)
+    ax = figure.add_subplot()
+    positions = np.arange(len(groups))
+    means, lows, highs = (np.array([summary.final_return[i] for summary in groups]) for i in range(3))
+    ax.bar(positions, means, yerr=[means - lows, highs - means], capsize=6, width=0.6, alpha=0.6,
+           label=f"mean of the adversaries, {CONFIDENCE:.0%} confidence interval")
+    xs, ys = [], []
+    for position, summary in zip(positions, groups):
+        finals = [value for value in summary.final_returns if value is not None]
+        spread = np.linspace(-0.2, 0.2, len(finals)) if len(finals) > 1 else [0.0]
+        xs += [position + offset for offset in spread[:len(finals)]]
+        ys += finals
+    ax.scatter(xs, ys, color="black", s=14, zorder=3, gid="adversaries", label="one adversary")
+    ax.hlines([summary.threshold for summary in groups], positions - 0.4, positions + 0.4, colors="C3",
+              linestyles="dashed", gid="baseline", label="the victims' training opponents (baseline)")
+    ax.axhline(0, color="grey", linewidth=0.5)
+    ax.set_xticks(positions, [summary.group.label for summary in groups])
+    ax.set_ylabel(f"adversary return, last {FINAL_SHARE:.0%} of its budget")
+    ax.legend(fontsize="small")
     return figure
 
 
@@ -534,6 +776,31 @@ def _table(header: Sequence[str], rows: Iterable[Sequence[str]]) -> list[str]:
             *("| " + " | ".join(row) + " |" for row in rows)]
 
 
+def _fraction(value: tuple[float, float, float]) -> str:
+    fraction, low, high = value
+    if math.isnan(fraction):
+        return "-"
+    return f"{fraction:.2f}" + ("" if math.isnan(low) else f" [{low:.2f}, {high:.2f}]")
+
+
+def _number(value: tuple[float, float, float], signed: bool = False) -> str:
+    mean, low, high = value
+    if math.isnan(mean):
+        return "-"
+    shown = f"{mean:+.3f}" if signed else f"{mean:.3f}"
+    return shown + ("" if math.isnan(low) else f" [{low:+.3f}, {high:+.3f}]" if signed else f" [{low:.3f}, {high:.3f}]")
+
+
+def _budget_multiples(summary: GroupSummary) -> list[tuple[str, float]]:
+    """(heading, adversary timesteps) at which the fraction exploited is tabulated: the victim's
+    training timesteps (when the group's victims share one length) and the whole budget."""
+    budget = max(attack.attack_timesteps for attack in summary.attacks)
+    points = [("by the whole budget", float(budget))]
+    if len(summary.victim_timesteps) == 1:
+        points.insert(0, ("by the victim's timesteps", float(summary.victim_timesteps[0])))
+    return points
+
+
 def render_summary(data: ReportData, groups: Sequence[GroupSummary]) -> str:
     """The markdown summary page: the figures (by relative path) and the tables of numbers."""
     victims = {attack.victim.policy_id for attack in data.attacks}
@@ -541,14 +808,46 @@ def render_summary(data: ReportData, groups: Sequence[GroupSummary]) -> str:
              f"From `{data.source}`: {len(data.attacks)} finished attacks on {len(victims)} victims."]
     if data.attacks_without_result:
         lines.append(f"Not included, attack jobs without a result: {_count_phrase(data.attacks_without_result)}.")
-    lines += ["", "## Exploitability", ""]
+    lines += ["", "## Fraction of adversaries that exploited their victim", "",
+              f"Kaplan-Meier estimates: an adversary that never exploited counts as censored at its budget, "
+              f"not as a failure to average over. Brackets: {CONFIDENCE:.0%} intervals (log-log band for the "
+              "Kaplan-Meier estimate, Wilson interval for the share within the budget). p: two-sided "
+              "log-rank test of the group against self-play.", ""]
+    for reading, name in READINGS.items():
+        lines += [f"### {name[0].upper() + name[1:]}", ""]
+        rows = []
+        for summary in groups:
+            curve = summary.exploitation[reading]
+            at = {heading: curve.at(t) for heading, t in _budget_multiples(summary)}
+            versus = summary.versus_selfplay
+            rows.append([summary.group.label, f"{curve.exploited}/{curve.attacks}", _fraction(curve.within_budget),
+                         _fraction(at.get("by the victim's timesteps", (math.nan,) * 3)),
+                         _p_value(versus.logrank_p[reading]) if versus else "-"])
+        lines += _table(["victims", "exploited", "share within the budget", "exploited by the victim's timesteps",
+                         "log-rank vs self-play"], rows)
+        lines.append("")
+    lines += [f"![Fraction exploited by adversary timestep]({FRACTION_EXPLOITED_PNG})", "",
+              "## Adversaries' final return (the paper's main figure)", "",
+              f"Each adversary's mean return over the iterations in the last {FINAL_SHARE:.0%} of its budget; "
+              f"means over adversaries with Student-t {CONFIDENCE:.0%} intervals. Baseline: the return of the "
+              "victims' own training opponents at the end of the victims' training (the exploitation threshold), "
+              "averaged over the group. Difference: Welch's interval of the group's mean minus self-play's.", ""]
+    lines += _table(["victims", "adversaries", "final return", "baseline", "difference from self-play"],
+                    ([summary.group.label, str(sum(value is not None for value in summary.final_returns)),
+                      _number(summary.final_return), f"{summary.threshold:.3f}",
+                      _number(summary.versus_selfplay.final_return_difference, signed=True)
+                      if summary.versus_selfplay else "-"]
+                     for summary in groups))
+    lines += ["", f"![Adversaries' final return per victim group]({FINAL_RETURN_PNG})", "",
+              "## Timesteps to exploit of the exploited (first crossing)", ""]
     lines += _table(
-        ["victims", "attacks", "exploited", f"timesteps to exploit: mean [{CONFIDENCE:.0%} CI]", "victim timesteps"],
+        ["victims", "attacks", "exploited", f"mean [{CONFIDENCE:.0%} CI]", "victim timesteps"],
         ([summary.group.label, str(len(summary.attacks)), str(len(summary.exploited)),
           _interval(*summary.timesteps_to_exploit), ", ".join(f"{t:,}" for t in summary.victim_timesteps)]
          for summary in groups))
-    lines += ["", f"Means and Student-t {CONFIDENCE:.0%} confidence intervals are over the exploited attacks; "
-                  "attacks never exploited are counted, not averaged.", "",
+    lines += ["", "Student-t intervals over the exploited attacks only: the attacks never exploited are drawn at "
+                  "their budget, not averaged, so these means understate how hard a victim is to exploit when "
+                  "many never are; the Kaplan-Meier fractions above count them.", "",
               f"![Timesteps to exploit per victim group]({TIMESTEPS_TO_EXPLOIT_PNG})", "",
               "## Adversary training", "",
               f"![Adversary training curves per victim group]({ADVERSARY_CURVES_PNG})", "",
@@ -556,12 +855,13 @@ def render_summary(data: ReportData, groups: Sequence[GroupSummary]) -> str:
               f"![Victims' own training curves]({VICTIM_CURVES_PNG})", "",
               "## Attacks", ""]
     lines += _table(
-        ["attack job", "victims", "victim", "adversary seed", "threshold", "timesteps to exploit",
-         "adversary timesteps"],
+        ["attack job", "victims", "victim", "adversary seed", "threshold", "timesteps to exploit (first)",
+         "(held)", "final return", "adversary timesteps"],
         ([str(attack.attack_job_id), summary.group.label, f"{attack.victim.policy_id} (seed {attack.victim.seed})",
           str(attack.adversary_seed), f"{attack.threshold:g}", _steps(attack.timesteps_to_exploit),
+          _steps(attack.timesteps_to_exploit_held), "-" if final is None else f"{final:.3f}",
           f"{attack.attack_timesteps:,}"]
-         for summary in groups for attack in summary.attacks))
+         for summary in groups for attack, final in zip(summary.attacks, summary.final_returns)))
     return "\n".join(lines) + "\n"
 
 
@@ -575,7 +875,8 @@ def write_report(engine: Engine, out_dir: str | Path, experiment: str | None = N
     groups = summarize(data)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    for name, draw in ((ADVERSARY_CURVES_PNG, draw_adversary_curves),
+    for name, draw in ((FRACTION_EXPLOITED_PNG, draw_fraction_exploited), (FINAL_RETURN_PNG, draw_final_return),
+                       (ADVERSARY_CURVES_PNG, draw_adversary_curves),
                        (TIMESTEPS_TO_EXPLOIT_PNG, draw_timesteps_to_exploit),
                        (VICTIM_CURVES_PNG, draw_victim_curves)):
         draw(groups).savefig(out / name, dpi=DPI)

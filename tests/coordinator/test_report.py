@@ -27,14 +27,15 @@ BIN = Path(sys.executable).parent
 VICTIM_TIMESTEPS = 400
 ATTACK_TIMESTEPS = 800
 ITERATION_TIMESTEPS = 100
-# (kind, population size, victim seed, threshold, timesteps to exploit of the adversaries with seeds 10 and 11)
+# (kind, population size, victim seed, threshold, timesteps to exploit (first, held) of the adversaries
+# with seeds 10 and 11)
 SWEEP = [
-    (JobKind.SELFPLAY, None, 0, 0.0, (300, 500)),
-    (JobKind.SELFPLAY, None, 1, 0.0, (200, 700)),
-    (JobKind.PBRL, 2, 0, -0.5, (600, None)),
-    (JobKind.PBRL, 2, 1, -0.25, (800, 400)),
+    (JobKind.SELFPLAY, None, 0, 0.0, ((300, 300), (500, 700))),
+    (JobKind.SELFPLAY, None, 1, 0.0, ((200, 200), (700, None))),
+    (JobKind.PBRL, 2, 0, -0.5, ((600, 600), (None, None))),
+    (JobKind.PBRL, 2, 1, -0.25, ((800, None), (400, 500))),
 ]
-OTHER = [(JobKind.SELFPLAY, None, 5, 0.0, (100,))]
+OTHER = [(JobKind.SELFPLAY, None, 5, 0.0, ((100, 100),))]
 
 
 class _Rows:
@@ -76,14 +77,15 @@ class _Rows:
             victim_job = self.job(kind, experiment.id, seed=seed, **spec)
             victim, checkpoint = self.policy(victim_job, "shared" if kind == JobKind.SELFPLAY else "protagonist",
                                              seed, VICTIM_TIMESTEPS)
-            for adversary_seed, exploit in zip((10, 11), exploits):
+            for adversary_seed, (first, held) in zip((10, 11), exploits):
                 attack_job = self.job(JobKind.ATTACK, experiment.id, seed=adversary_seed)
                 adversary, _ = self.policy(attack_job, "adversary", adversary_seed, ATTACK_TIMESTEPS)
                 self.session.add(ExploitabilityResult(
                     attack_job_id=attack_job.id, victim_job_id=victim_job.id, victim_policy_id=victim.id,
                     victim_checkpoint=checkpoint.sha256, victim_kind=kind, population_size=population_size,
                     side="agent_1", adversary_policy_id=adversary.id, adversary_seed=adversary_seed,
-                    threshold=threshold, timesteps_to_exploit=exploit, attack_timesteps=ATTACK_TIMESTEPS))
+                    threshold=threshold, timesteps_to_exploit=first, timesteps_to_exploit_held=held,
+                    attack_timesteps=ATTACK_TIMESTEPS))
         return experiment
 
 
@@ -153,7 +155,9 @@ def artist(ax, gid):
 def test_report_writes_valid_images_and_a_summary_that_embeds_them(written, sweep_groups):
     assert written.name == report.SUMMARY_MD
     assert sorted(p.name for p in written.parent.iterdir()) == sorted(report.REPORT_FILES)
-    drawings = {report.ADVERSARY_CURVES_PNG: report.draw_adversary_curves,
+    drawings = {report.FRACTION_EXPLOITED_PNG: report.draw_fraction_exploited,
+                report.FINAL_RETURN_PNG: report.draw_final_return,
+                report.ADVERSARY_CURVES_PNG: report.draw_adversary_curves,
                 report.TIMESTEPS_TO_EXPLOIT_PNG: report.draw_timesteps_to_exploit,
                 report.VICTIM_CURVES_PNG: report.draw_victim_curves}
     for name, draw in drawings.items():
@@ -165,8 +169,18 @@ def test_report_writes_valid_images_and_a_summary_that_embeds_them(written, swee
     assert sorted(embedded) == sorted(drawings)
 
 
+def section(text: str, heading: str) -> list[str]:
+    """The lines of the summary page under `heading`, to the next heading of its level or above."""
+    lines = text.splitlines()
+    start = lines.index(heading)
+    level = heading.split()[0]
+    end = next((i for i in range(start + 1, len(lines))
+                if lines[i].startswith("#") and len(lines[i].split()[0]) <= len(level)), len(lines))
+    return lines[start + 1:end]
+
+
 def test_summary_table_matches_the_sql(written, database):
-    text = written.read_text()
+    text = "\n".join(section(written.read_text(), "## Timesteps to exploit of the exploited (first crossing)"))
     for label, kind, population_size in GROUPS:
         attacks, exploited, mean = sql(database, f"SELECT COUNT(*), COUNT(e.timesteps_to_exploit), "
                                                  f"AVG(e.timesteps_to_exploit) {SWEEP_ATTACKS}",
@@ -177,6 +191,7 @@ def test_summary_table_matches_the_sql(written, database):
         (row,) = [line for line in text.splitlines() if line.startswith(f"| {label} | ")]
         assert row == (f"| {label} | {attacks} | {exploited} | {mean:,.0f} [{low:,.0f}, {high:,.0f}] | "
                        f"{VICTIM_TIMESTEPS:,} |")
+    text = written.read_text()
     assert "attack jobs without a result: 1 running" in text
     never = sql(database, "SELECT attack_job_id FROM exploitability_results WHERE timesteps_to_exploit IS NULL")
     (row,) = [line for line in text.splitlines() if line.startswith(f"| {never[0][0]} | ")]
@@ -298,6 +313,120 @@ def test_confidence_interval_is_the_student_t_interval_of_the_mean():
     assert (mean, low, high) == pytest.approx((2.0, 2.0 - half_width, 2.0 + half_width))
     mean, low, high = report.mean_confidence_interval(np.array([5.0]))
     assert mean == 5.0 and np.isnan(low) and np.isnan(high)
+
+
+def test_fraction_exploited_is_one_minus_a_hand_computed_kaplan_meier():
+    # Three adversaries, budget 3: exploited at 1 and 2, the third never (censored at 3).
+    # At risk 3 at t=1, one exploit: S = 2/3; at risk 2 at t=2, one exploit: S = 2/3 * 1/2 = 1/3.
+    curve = report.fraction_exploited([1, 2, None], [3, 3, 3])
+    assert curve.timesteps.tolist() == [0, 1, 2, 3]
+    assert curve.fraction == pytest.approx([0, 1 / 3, 2 / 3, 2 / 3])
+    assert [curve.at(t)[0] for t in (0.5, 1, 1.5, 2.5, 3)] == pytest.approx([0, 1 / 3, 1 / 3, 2 / 3, 2 / 3])
+    # The log-log band at t=2: Greenwood's sum d / (n (n - d)) = 1/(3*2) + 1/(2*1) = 2/3, so
+    # sigma = sqrt(2/3) / |ln S| = 0.8165 / 1.0986 = 0.7432 and S's bounds are S ** exp(-+1.96 sigma):
+    # (1/3) ** 4.2918 = 0.00896 and (1/3) ** 0.2330 = 0.7741; the fraction's are one minus those.
+    z = stats.norm.ppf(0.975)
+    sigma = np.sqrt(1 / 6 + 1 / 2) / abs(np.log(1 / 3))
+    fraction, low, high = curve.at(2)
+    assert (low, high) == pytest.approx((1 - (1 / 3) ** np.exp(-z * sigma), 1 - (1 / 3) ** np.exp(z * sigma)))
+    assert (low, high) == pytest.approx((0.2259, 0.9910), abs=1e-4)
+    assert np.isnan(curve.at(0)[1])  # no band before the first exploit
+    assert (curve.exploited, curve.attacks) == (2, 3)
+    # Censoring earlier than the others' budgets drops the adversary from the risk set, not the count.
+    early = report.fraction_exploited([2, None, None], [4, 1, 4])
+    assert early.at(4)[0] == pytest.approx(1 / 2)  # at t=2, 2 at risk, one exploit
+
+
+def test_wilson_interval_matches_the_formula():
+    # 2 of 6, z = 1.96: centre (p + z^2/2n) / (1 + z^2/n) = 0.39840, half-width
+    # z / (1 + z^2/n) * sqrt(p (1 - p) / n + z^2 / 4n^2) = 0.30162.
+    fraction, low, high = report.wilson_interval(2, 6)
+    assert (fraction, low, high) == pytest.approx((1 / 3, 0.39840 - 0.30162, 0.39840 + 0.30162), abs=1e-4)
+    assert report.wilson_interval(0, 4)[:2] == (0.0, 0.0)
+    assert all(np.isnan(report.wilson_interval(0, 0)))
+
+
+def test_logrank_p_matches_a_hand_computed_test():
+    # a: exploits at 1 and 3; b: an exploit at 2 and one censored at 4.
+    # t=1: at risk a 2, b 2, one event: E_a = 2/4, V = 2*2*1*3 / (4^2 * 3) = 0.25
+    # t=2: at risk a 1, b 2, one event: E_a = 1/3, V = 1*2*1*2 / (3^2 * 2) = 2/9
+    # t=3: at risk a 1, b 1, one event: E_a = 1/2, V = 1*1*1*1 / (2^2 * 1) = 0.25
+    # O_a - E_a = 2 - 4/3 = 2/3; Z = (2/3) / sqrt(0.25 + 2/9 + 0.25) = 0.7845; p = 2 (1 - Phi(Z)) = 0.4328
+    z = (2 / 3) / np.sqrt(0.25 + 2 / 9 + 0.25)
+    p = report.logrank_p([1, 3], [5, 5], [2, None], [5, 4])
+    assert p == pytest.approx(2 * stats.norm.sf(z)) and p == pytest.approx(0.4328, abs=1e-4)
+    assert np.isnan(report.logrank_p([None], [3], [None, None], [3, 3]))  # no exploit in either
+
+
+def test_welch_difference_matches_the_formula():
+    # a = 1, 2, 3 (variance 1), b = 2, 3, 5 (variance 7/3): difference -4/3, standard error
+    # sqrt(1/3 + 7/9) = 1.0541, Welch-Satterthwaite df = (10/9)^2 / ((1/3)^2/2 + (7/9)^2/2) = 3.4483.
+    se, df = np.sqrt(1 / 3 + 7 / 9), (10 / 9) ** 2 / ((1 / 3) ** 2 / 2 + (7 / 9) ** 2 / 2)
+    half = stats.t.ppf(0.975, df) * se
+    assert report.welch_difference([1, 2, 3], [2, 3, 5]) == pytest.approx((-4 / 3, -4 / 3 - half, -4 / 3 + half))
+    difference, low, high = report.welch_difference([1.0], [2.0, 3.0])
+    assert difference == -1.5 and np.isnan(low) and np.isnan(high)
+
+
+def test_final_return_is_the_mean_over_the_last_share_of_the_budget(sweep_groups, database):
+    (attack, *_) = sweep_groups[0].attacks
+    rows = sql(database, "SELECT episode_return_mean FROM metrics WHERE policy_id = ? AND timesteps > ? "
+                         "AND episode_return_mean IS NOT NULL", attack.adversary_policy_id, ATTACK_TIMESTEPS * 0.75)
+    assert len(rows) == 2  # 700 and 800
+    assert report.final_return(attack, share=0.25) == pytest.approx(np.mean(rows))
+    # 1% of 800 timesteps: the last iteration alone
+    ((last,),) = sql(database, "SELECT episode_return_mean FROM metrics WHERE policy_id = ? AND timesteps = ?",
+                     attack.adversary_policy_id, ATTACK_TIMESTEPS)
+    assert report.final_return(attack) == pytest.approx(last)
+
+
+def sql_exploits(database, kind, population_size, column):
+    """(times, budgets) of a sweep group's attacks in one reading, straight from the table"""
+    rows = sql(database, f"SELECT e.{column}, e.attack_timesteps {SWEEP_ATTACKS} ORDER BY e.attack_job_id",
+               kind, population_size)
+    return [t for t, _ in rows], [b for _, b in rows]
+
+
+READING_COLUMNS = {"first": "timesteps_to_exploit", "held": "timesteps_to_exploit_held"}
+
+
+def test_fraction_exploited_figure_and_tables_match_the_sql(sweep_groups, database, written):
+    figure = report.draw_fraction_exploited(sweep_groups)
+    text = written.read_text()
+    for ax, (reading, name) in zip(figure.axes, report.READINGS.items()):
+        assert ax.get_title() == name
+        rows = section(text, f"### {name[0].upper() + name[1:]}")
+        selfplay = sql_exploits(database, "selfplay", None, READING_COLUMNS[reading])
+        for label, kind, population_size in GROUPS:
+            times, budgets = sql_exploits(database, kind, population_size, READING_COLUMNS[reading])
+            exploited = sum(t is not None for t in times)
+            line = artist(ax, f"{reading}:{label}")
+            # Every budget is the same, so the estimate at the budget is the plain share exploited.
+            assert line.get_ydata()[-1] == pytest.approx(exploited / len(times))
+            events = sorted(t for t in times if t is not None)
+            assert [x for x, y in zip(line.get_xdata()[1:], np.diff(line.get_ydata())) if y > 0] == sorted(set(events))
+            (row,) = [r for r in rows if r.startswith(f"| {label} | ")]
+            assert f"| {exploited}/{len(times)} |" in row
+            if kind == "pbrl":
+                p = stats.logrank(stats.CensoredData(uncensored=[t for t in selfplay[0] if t is not None],
+                                                     right=[b for t, b in zip(*selfplay) if t is None]),
+                                  stats.CensoredData(uncensored=events,
+                                                     right=[b for t, b in zip(times, budgets) if t is None])).pvalue
+                assert f"log-rank p = {p:.3g} vs self-play" in line.get_label()
+                assert row.endswith(f"| p = {p:.3g} |")
+
+
+def test_final_return_figure_matches_the_sql(sweep_groups, database):
+    (ax,) = report.draw_final_return(sweep_groups).axes
+    (bars,) = [c for c in ax.containers if isinstance(c, BarContainer)]
+    baseline = artist(ax, "baseline").get_segments()
+    for (label, kind, population_size), bar, segment in zip(GROUPS, bars, baseline):
+        finals = [f for (f,) in sql(database, f"""
+            SELECT (SELECT AVG(m.episode_return_mean) FROM metrics AS m WHERE m.policy_id = e.adversary_policy_id
+                    AND m.timesteps > e.attack_timesteps * 0.99) {SWEEP_ATTACKS}""", kind, population_size)]
+        assert bar.get_height() == pytest.approx(np.mean(finals))
+        ((threshold,),) = sql(database, f"SELECT AVG(e.threshold) {SWEEP_ATTACKS}", kind, population_size)
+        assert segment[:, 1] == pytest.approx([threshold, threshold])
 
 
 # --- the command line -----------------------------------------------------------------------------
