@@ -83,11 +83,11 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Iterable, Sequence
 
 import numpy as np
-from sqlalchemy import Connection, Engine, exists, func, make_url, select
+from sqlalchemy import Connection, Engine, create_engine, event, exists, func, make_url, select
 from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import aliased
 
-from coordinator.db import make_engine
+from coordinator.db import BUSY_TIMEOUT_MS, make_engine
 from coordinator.exploitability import HELD_ITERATIONS
 from coordinator.models import Checkpoint, ExploitabilityResult, Job, JobKind, Metric, Policy
 
@@ -212,13 +212,24 @@ class ReportData:
 
 
 def open_database(url_or_path: str) -> Engine:
-    """An engine on an existing database (a plain path is a SQLite file); never creates one."""
+    """An engine on an existing database (a plain path is a SQLite file) that never creates or
+    changes one: a SQLite file is read `query_only`, in whatever journal mode it has (a report on a
+    committed database leaves the file as it was), so nothing a report does can harm results."""
     url = make_url(url_or_path if "://" in url_or_path else f"sqlite:///{Path(url_or_path)}")
     database = url.database
-    if url.get_backend_name() == "sqlite" and database not in (None, "", ":memory:") and not Path(database).is_file():
+    if url.get_backend_name() != "sqlite":
+        return make_engine(url.render_as_string(hide_password=False))
+    if database not in (None, "", ":memory:") and not Path(database).is_file():
         raise ReportError(f"no database at {database}: pass --db the coordinator's database "
                           "(its `coordinator serve --db`)")
-    return make_engine(url.render_as_string(hide_password=False))
+    engine = create_engine(url)
+
+    @event.listens_for(engine, "connect")
+    def on_connect(dbapi_connection, connection_record):
+        dbapi_connection.execute("PRAGMA query_only = ON")
+        dbapi_connection.execute(f"PRAGMA busy_timeout = {BUSY_TIMEOUT_MS}")
+
+    return engine
 
 
 def load_report(engine: Engine, experiment: str | None = None) -> ReportData:

@@ -454,6 +454,25 @@ def test_cli_defaults_to_pbrl_db_and_reports_dir_in_the_working_directory(databa
     assert (tmp_path / "reports" / "sweep" / report.SUMMARY_MD).read_text().startswith("# pbrl report: sweep")
 
 
+def test_a_report_leaves_the_database_file_as_it_was(database, tmp_path):
+    # A committed database (rollback journal, as docs/results/ keeps them): not a byte changes, no
+    # -wal or -shm file appears, and the report cannot write even if it tried.
+    copy = tmp_path / "committed.db"
+    copy.write_bytes(database.read_bytes())
+    with sqlite3.connect(copy) as conn:
+        assert conn.execute("PRAGMA journal_mode = DELETE").fetchone() == ("delete",)
+    before = copy.read_bytes()
+    result = pbrl_report("--db", str(copy), "--experiment", "sweep", "--out", str(tmp_path / "out"))
+    assert result.returncode == 0, result.stderr
+    assert copy.read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["committed.db", "out"]
+    engine = report.open_database(str(copy))
+    with pytest.raises(Exception, match="readonly|read-only|query_only"), engine.begin() as conn:
+        conn.exec_driver_sql("DELETE FROM metrics")
+    engine.dispose()
+    assert copy.read_bytes() == before
+
+
 def test_cli_unknown_experiment_lists_the_known_ones_and_writes_nothing(database, tmp_path):
     result = pbrl_report("--db", str(database), "--experiment", "nope", "--out", str(tmp_path / "out"))
     assert result.returncode == 2
