@@ -16,8 +16,9 @@ BIN := $(VENV)/bin
 quickstart: setup
 	$(BIN)/pbrl quickstart
 
+# --durations: the slowest tests, printed at the end, to keep the suite within its 10 minutes
 test: setup-test
-	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadgroup
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadgroup --durations=15
 
 bench: setup-test
 	$(BIN)/python tests/benchmarks/bench_envs.py
