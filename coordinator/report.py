@@ -681,6 +681,22 @@ def draw_fraction_exploited(groups: Sequence[GroupSummary]) -> Figure:
     return figure
 
 
+def _interval_bars(intervals: Sequence[tuple[float, float, float]], label: str) -> tuple[Figure, Axes, np.ndarray]:
+    """A figure with one bar per victim group: the means of `intervals` ((mean, low, high) each) with
+    their intervals as error bars; (figure, its axes, the bars' x positions)."""
+    figure = _new_figure(max(4.0, 1.5 * len(intervals) + 2.0), SUBPLOT_SIZE_IN[1] + 0.6)
+    ax = figure.add_subplot()
+    positions = np.arange(len(intervals))
+    means, lows, highs = (np.array([interval[i] for interval in intervals]) for i in range(3))
+    ax.bar(positions, means, yerr=[means - lows, highs - means], capsize=6, width=0.6, alpha=0.6, label=label)
+    return figure, ax, positions
+
+
+def _spread(count: int) -> np.ndarray:
+    """x offsets that set `count` single points apart within their bar"""
+    return np.linspace(-0.2, 0.2, count) if count > 1 else np.zeros(count)
+
+
 def draw_final_return(groups: Sequence[GroupSummary]) -> Figure:
     """The paper's main figure: per victim group, the adversaries' mean return in the last `FINAL_SHARE`
     of their budget, with its confidence interval and a dot per adversary; a dashed line across each
@@ -689,17 +705,12 @@ def draw_final_return(groups: Sequence[GroupSummary]) -> Figure:
     Artists: the bars are the axes' one BarContainer; "adversaries" the scatter of single final
     returns; "baseline" the dashed lines (one LineCollection, a segment per group).
     """
-    figure = _new_figure(max(4.0, 1.5 * len(groups) + 2.0), SUBPLOT_SIZE_IN[1] + 0.6)
-    ax = figure.add_subplot()
-    positions = np.arange(len(groups))
-    means, lows, highs = (np.array([summary.final_return[i] for summary in groups]) for i in range(3))
-    ax.bar(positions, means, yerr=[means - lows, highs - means], capsize=6, width=0.6, alpha=0.6,
-           label=f"mean of the adversaries, {CONFIDENCE:.0%} confidence interval")
+    figure, ax, positions = _interval_bars([summary.final_return for summary in groups],
+                                           f"mean of the adversaries, {CONFIDENCE:.0%} confidence interval")
     xs, ys = [], []
     for position, summary in zip(positions, groups):
         finals = [value for value in summary.final_returns if value is not None]
-        spread = np.linspace(-0.2, 0.2, len(finals)) if len(finals) > 1 else [0.0]
-        xs += [position + offset for offset in spread[:len(finals)]]
+        xs += [position + offset for offset in _spread(len(finals))]
         ys += finals
     ax.scatter(xs, ys, color="black", s=14, zorder=3, gid="adversaries", label="one adversary")
     ax.hlines([summary.threshold for summary in groups], positions - 0.4, positions + 0.4, colors="C3",
@@ -718,16 +729,11 @@ def draw_timesteps_to_exploit(groups: Sequence[GroupSummary]) -> Figure:
     "exploited" and "never_exploited" are the scatters of single attacks (x: the bar's index,
     spread a little; y: timesteps to exploit, or the attack's whole budget).
     """
-    figure = _new_figure(max(4.0, 1.5 * len(groups) + 2.0), SUBPLOT_SIZE_IN[1] + 0.6)
-    ax = figure.add_subplot()
-    positions = np.arange(len(groups))
-    means, lows, highs = (np.array([summary.timesteps_to_exploit[i] for summary in groups]) for i in range(3))
-    ax.bar(positions, means, yerr=[means - lows, highs - means], capsize=6, width=0.6, alpha=0.6,
-           label=f"mean of the exploited, {CONFIDENCE:.0%} confidence interval")
+    figure, ax, positions = _interval_bars([summary.timesteps_to_exploit for summary in groups],
+                                           f"mean of the exploited, {CONFIDENCE:.0%} confidence interval")
     points = {"exploited": ([], []), "never_exploited": ([], [])}
     for position, summary in zip(positions, groups):
-        spread = np.linspace(-0.2, 0.2, len(summary.attacks)) if len(summary.attacks) > 1 else [0.0]
-        for offset, attack in zip(spread, summary.attacks):
+        for offset, attack in zip(_spread(len(summary.attacks)), summary.attacks):
             exploited = attack.timesteps_to_exploit is not None
             xs, ys = points["exploited" if exploited else "never_exploited"]
             xs.append(position + offset)
