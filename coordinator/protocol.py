@@ -22,7 +22,9 @@ extra. A value that the message declares as `bytes` is written as the placeholde
 little-endian, with a dtype from `ALLOWED_DTYPES` (never `object`), and a frame holds exactly
 `prod(shape) * itemsize` bytes. Every raw frame is referenced exactly once. The sender's arrays
 are not copied when they are already contiguous little-endian (pyzmq's `send_array` idea), and
-decoded arrays are read-only views of the received frames: copy one before changing it.
+decoded arrays are read-only views of the received frames: copy one before changing it. Blobs are
+decoded as `bytes` copies, except for the message types a receiver names in `decode`'s
+`blob_views_for`, whose blobs are read-only memoryviews of their frames too.
 
 A field declared as a record type (a dataclass of `RECORD_TYPES`, e.g. the `TaskAssigned`s of a
 `HeartbeatReply`) is a map of exactly its fields, checked like a body and decoded into the record.
@@ -704,8 +706,9 @@ class _Encoding:
 class _Decoding:
     """The raw frames of a message being decoded, and which of them the header used."""
 
-    def __init__(self, frames: list[memoryview]) -> None:
+    def __init__(self, frames: list[memoryview], blob_views: bool = False) -> None:
         self.frames = frames
+        self.blob_views = blob_views
         self.used: set[int] = set()
 
     def take(self, placeholder: object, keys: frozenset[str], path: str) -> memoryview:
@@ -915,7 +918,8 @@ class _Blob(_Codec):
         return {"__frame__": out.add(memoryview(value), path)}
 
     def from_wire(self, value, inp, path, depth):
-        return bytes(inp.take(value, self._KEYS, path))
+        buffer = inp.take(value, self._KEYS, path)
+        return buffer.toreadonly() if inp.blob_views else bytes(buffer)
 
 
 class _Array(_Codec):
@@ -1152,10 +1156,13 @@ def _as_buffers(frames: object, max_header_bytes: int = MAX_HEADER_BYTES) -> lis
     return buffers
 
 
-def decode(frames: Sequence[bytes | memoryview], max_header_bytes: int = MAX_HEADER_BYTES) -> Message:
+def decode(frames: Sequence[bytes | memoryview], max_header_bytes: int = MAX_HEADER_BYTES,
+           blob_views_for: tuple[type, ...] = ()) -> Message:
     """The message in `frames` (header first; any buffers: bytes, memoryview, zmq.Frame). The only
     deserializer of the project: raises ProtocolError, and nothing else, for any malformed input.
-    `max_header_bytes`: a smaller header limit, for a receiver of requests (`MAX_REQUEST_HEADER_BYTES`)."""
+    `max_header_bytes`: a smaller header limit, for a receiver of requests (`MAX_REQUEST_HEADER_BYTES`).
+    `blob_views_for`: message types whose `bytes` fields come as read-only memoryviews of their frames
+    instead of copies (the coordinator's CheckpointUpload: copying a 256 MiB blob took 0.2 s)."""
     buffers = _as_buffers(frames, min(max_header_bytes, MAX_HEADER_BYTES))
     try:
         header = msgpack.unpackb(
@@ -1196,7 +1203,7 @@ def decode(frames: Sequence[bytes | memoryview], max_header_bytes: int = MAX_HEA
             problems.append(f"unexpected {_show(sorted(map(str, extra)))}")
         raise ProtocolError(ErrorCode.BAD_FIELDS, f"{name}: fields {'; '.join(problems)}")
 
-    inp = _Decoding(buffers)
+    inp = _Decoding(buffers, blob_views=cls in blob_views_for)
     values = {field: codec.from_wire(body[field], inp, f"{name}.{field}", 1) for field, codec in codecs}
     unused = sorted(set(range(1, len(buffers))) - inp.used)
     if unused:

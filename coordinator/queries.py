@@ -13,11 +13,11 @@ opened READ ONLY with a statement timeout. The first keyword is checked only to 
 what could never return rows.
 
 Off the event loop: the socket loop hands each Query to `QueryEngine.submit`, which runs it on one
-of `QUERY_THREADS` threads and calls back with the reply (the server posts it to its loop through an
-inproc socket, and the loop sends it); heartbeats and every other request are answered meanwhile.
-At most `MAX_QUERIES_IN_FLIGHT` queries run or wait at once, and at most `MAX_QUERIES_PER_PEER` of
-one connection: a query beyond that is answered at once with Error busy ("try again"), which the
-`pbrl` commands do.
+of `QUERY_THREADS` threads (a `coordinator.offload.Offload`, below the loop in priority) and calls
+back with the reply (the server posts it to its loop, which sends it: `Coordinator._defer`);
+heartbeats and every other request are answered meanwhile. At most `MAX_QUERIES_IN_FLIGHT` queries
+run or wait at once, and at most `MAX_QUERIES_PER_PEER` of one connection: a query beyond that is
+answered at once with Error busy ("try again"), which the `pbrl` commands do.
 
 Budgets: a query is interrupted after its time budget (`QUERY_TIMEOUT_S`, `coordinator serve
 --query-timeout`); its reply is cut at `MAX_QUERY_ROWS` rows or `MAX_QUERY_REPLY_BYTES` (the reply
@@ -33,20 +33,17 @@ are the database operator's settings, not the coordinator's.
 
 from __future__ import annotations
 
-import collections
 import logging
 import re
 import sqlite3
-import os
-import threading
 import time
-from concurrent.futures import ThreadPoolExecutor
 from typing import Any, Callable, Hashable
 
 import msgpack
 from sqlalchemy import Engine, create_engine, event
 from sqlalchemy.exc import SQLAlchemyError
 
+from coordinator.offload import Offload
 from coordinator.protocol import MAX_HEADER_BYTES, Error, ErrorCode, Message, Query, QueryResult
 
 log = logging.getLogger(__name__)
@@ -76,20 +73,6 @@ _FIRST_KEYWORD = re.compile(r"\s*(?:(?:--[^\n]*(?:\n|$)|/\*.*?\*/)\s*)*([A-Za-z]
 _SQLITE_READ_ACTIONS = frozenset({21, 20, 31, 33})  # SQLITE_SELECT, SQLITE_READ, SQLITE_FUNCTION, SQLITE_RECURSIVE
 
 
-QUERY_THREAD_NICENESS = 10
-"""how much lower the operating system puts the query threads than the coordinator's loop (nice
-increment, per thread): a query may use every core the loop leaves idle, but when the loop has a
-request to answer, the scheduler runs it first"""
-
-
-def _yield_to_the_loop() -> None:
-    # Linux schedules threads as tasks of their own: a thread's niceness is set by its id.
-    try:
-        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), QUERY_THREAD_NICENESS)
-    except (AttributeError, OSError):  # another system, or not permitted: the loop just shares
-        pass
-
-
 class QueryEngine:
     """Answers `Query` messages on a read-only engine of the database that `engine` writes."""
 
@@ -99,54 +82,21 @@ class QueryEngine:
             raise ValueError(f"the query timeout must be > 0 seconds, got {timeout_s:g}")
         self.timeout_s = timeout_s
         self.engine = _read_only_engine(engine, timeout_s)
-        self.max_in_flight = max_in_flight
-        self.max_per_peer = max_per_peer
-        self._pool = ThreadPoolExecutor(max_workers=threads, thread_name_prefix="query", initializer=_yield_to_the_loop)
-        self._lock = threading.Lock()
-        self._in_flight: collections.Counter = collections.Counter()  # peer -> queries running or waiting
+        self._offload = Offload("query", threads, max_in_flight, max_per_peer, what="queries")
 
     def close(self) -> None:
-        self._pool.shutdown(wait=True, cancel_futures=True)
+        self._offload.close()
         self.engine.dispose()
 
     @property
     def in_flight(self) -> int:
         """Queries running or waiting for a thread."""
-        with self._lock:
-            return sum(self._in_flight.values())
+        return self._offload.in_flight
 
     def submit(self, msg: Query, peer: Hashable, done: Callable[[Message], None]) -> Error | None:
         """Run `msg` on a query thread and call `done(reply)` there when it ends (never raises into
         the pool); or, when `peer` or everyone has as many queries as allowed, Error busy at once."""
-        with self._lock:
-            total = sum(self._in_flight.values())
-            if total >= self.max_in_flight or self._in_flight[peer] >= self.max_per_peer:
-                mine = self._in_flight[peer]
-                why = (f"this connection has {mine} queries running" if mine >= self.max_per_peer else
-                       f"{total} queries are running or waiting")
-                return Error(ErrorCode.BUSY, f"the coordinator is busy ({why}; at most {self.max_per_peer} per "
-                                             f"connection and {self.max_in_flight} in all): try again in a moment")
-            self._in_flight[peer] += 1
-
-        def run() -> None:
-            try:
-                try:
-                    reply = self.query(msg)
-                except Exception as error:  # noqa: BLE001 -- a bug must cost one query, not its thread
-                    log.exception("query failed")
-                    reply = Error(ErrorCode.INTERNAL, f"{type(error).__name__}: {error}")
-            finally:
-                with self._lock:
-                    self._in_flight[peer] -= 1
-                    if not self._in_flight[peer]:
-                        del self._in_flight[peer]
-            try:
-                done(reply)
-            except Exception:  # noqa: BLE001
-                log.exception("could not deliver a query's reply")
-
-        self._pool.submit(run)
-        return None
+        return self._offload.submit(lambda: self.query(msg), peer, done)
 
     def query(self, msg: Query) -> Message:
         keyword = _FIRST_KEYWORD.match(msg.sql)

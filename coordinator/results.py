@@ -9,12 +9,24 @@ anything is recorded. Lease ends are told to the `coordinator.scheduler.Schedule
 Message flow (see `coordinator.server` for the others)
 ------------------------------------------------------
 MetricsReport      record_metrics with policy ids "<job_id>:<procedure id>" -> Ack("leased")
-CheckpointUpload   hash verified, blob stored, record_checkpoint -> Ack("leased")
+CheckpointUpload   metadata, lease and policy checked (`accept_upload`), hash verified and blob
+                   stored within the quota (`store_upload`), record_checkpoint (`record_upload`)
+                   -> Ack("leased")
 CheckpointRequest  -> CheckpointData, or Error not_found / corrupt_checkpoint
 TaskDone           complete_task and, for an attack, its exploitability_results row, for an evaluate
                    job its evaluations row, in one transaction -> Ack("succeeded")
 TaskFailed         fail_task -> Ack("queued" to be retried, or "failed")
                    (results of a lease not held: Error stale_lease, nothing recorded)
+
+Checkpoints in three steps: `checkpoint_upload` runs them in a row, for a caller of
+`Coordinator.handle`; the socket loop runs the first and the last itself (the database's, short)
+and hands the middle one, the blob's (SHA-256 of up to `protocol.MAX_FRAME_BYTES`, a write and an
+fsync: about a second at 256 MiB), to its blob thread, as it hands it `checkpoint_request`
+(`coordinator.server`, "Off the loop"). Nothing is recorded before the blob is verified and stored;
+nothing is written to the store before the first step passed. The record is fenced by the lease
+when it is made: an upload whose lease ended while its blob was written is refused stale_lease, its
+blob left unrecorded in the store (as one refused for a conflict is: content-addressed, the same
+bytes may be another checkpoint's).
 
 An attack's timesteps-to-exploit is computed here, from the adversary's metrics rows as stored
 (`coordinator.exploitability`): the rows of the current lease epochs, since a successor lease
@@ -28,6 +40,7 @@ from __future__ import annotations
 
 import logging
 import math
+from dataclasses import dataclass
 from typing import Any, Callable
 
 from sqlalchemy import delete, select
@@ -48,6 +61,19 @@ from coordinator.store import (
 log = logging.getLogger(__name__)
 
 _LEASED = str(TaskState.LEASED)
+
+
+@dataclass(frozen=True)
+class AcceptedUpload:
+    """A CheckpointUpload that passed the checks made before its blob is written (`accept_upload`):
+    what `record_upload` records once the blob is stored. Holds no reference to the blob."""
+
+    task_id: int
+    lease_epoch: int
+    sha256: str
+    policy_id: str
+    size_bytes: int
+    metadata: dict[str, Any]
 
 
 class Results:
@@ -76,6 +102,18 @@ class Results:
         return Ack(_LEASED)
 
     def checkpoint_upload(self, msg: CheckpointUpload) -> Message:
+        """CheckpointUpload, the three steps here and now (module docstring)."""
+        accepted = self.accept_upload(msg)
+        if isinstance(accepted, Error):
+            return accepted
+        refused = self.store_upload(msg)
+        if refused is not None:
+            return refused
+        return self.record_upload(accepted)
+
+    def accept_upload(self, msg: CheckpointUpload) -> AcceptedUpload | Error:
+        """The checks of an upload made before its blob is written (metadata, lease, policy): a refused
+        upload leaves nothing in the store. Reads the database; never touches the blob."""
         meta = msg.metadata
         fields = {"policy_id": str, "timesteps": int, "iteration": int}
         wrong = [name for name, kind in fields.items() if type(meta.get(name)) is not kind]
@@ -94,33 +132,45 @@ class Results:
                 return stale_lease(msg.task_id, msg.lease_epoch)
             policy_id = jobs.policy_ref(task.job_id, meta["policy_id"])
             try:
-                # Before the blob is written: a refused upload leaves nothing in the store.
                 with session.begin():
                     leases.check_policy(session, task, policy_id)
             except ValueError as error:
                 return Error(ErrorCode.BAD_CHECKPOINT, f"{error}; nothing was stored")
-            try:
-                self.store.verify_put(msg.sha256, msg.blob)
-            except InvalidHashError as error:
-                return Error(ErrorCode.BAD_HASH, str(error))
-            except HashMismatchError as error:
-                log.warning("task %d: %s", msg.task_id, error)
-                return Error(ErrorCode.HASH_MISMATCH, str(error))
-            except StoreFullError as error:
-                log.error("task %d: %s", msg.task_id, error)
-                return Error(ErrorCode.STORE_FULL, str(error))
+        return AcceptedUpload(msg.task_id, msg.lease_epoch, msg.sha256, policy_id, len(msg.blob), meta)
+
+    def store_upload(self, msg: CheckpointUpload) -> Error | None:
+        """The blob of an accepted upload verified by its hash and written, if it fits the quota: None;
+        or the Error that refuses it, nothing stored. Touches the store only (the blob thread's work)."""
+        try:
+            self.store.verify_put(msg.sha256, msg.blob)
+        except InvalidHashError as error:
+            return Error(ErrorCode.BAD_HASH, str(error))
+        except HashMismatchError as error:
+            log.warning("task %d: %s", msg.task_id, error)
+            return Error(ErrorCode.HASH_MISMATCH, str(error))
+        except StoreFullError as error:
+            log.error("task %d: %s", msg.task_id, error)
+            return Error(ErrorCode.STORE_FULL, str(error))
+        return None
+
+    def record_upload(self, upload: AcceptedUpload) -> Message:
+        """Record an accepted upload whose blob is stored, fenced by its lease: Ack, or the Error that
+        says why nothing was recorded."""
+        meta = upload.metadata
+        with self.sessions() as session:
             try:
                 recorded = leases.record_checkpoint(
-                    session, msg.task_id, msg.lease_epoch, sha256=msg.sha256, policy_id=policy_id,
-                    timesteps=meta["timesteps"], iteration=meta["iteration"], size_bytes=len(msg.blob),
+                    session, upload.task_id, upload.lease_epoch, sha256=upload.sha256, policy_id=upload.policy_id,
+                    timesteps=meta["timesteps"], iteration=meta["iteration"], size_bytes=upload.size_bytes,
                     metadata=meta, now=self.clock())
             except ValueError as error:
                 return Error(ErrorCode.BAD_CHECKPOINT, str(error))
             if not recorded:
-                if held_task(session, msg.task_id, msg.lease_epoch) is None:
-                    return stale_lease(msg.task_id, msg.lease_epoch)
-                return Error(ErrorCode.CHECKPOINT_CONFLICT, f"policy {policy_id} already has another checkpoint at "
-                                                            f"{meta['timesteps']} timesteps; this one was not recorded")
+                if held_task(session, upload.task_id, upload.lease_epoch) is None:
+                    return stale_lease(upload.task_id, upload.lease_epoch)
+                return Error(ErrorCode.CHECKPOINT_CONFLICT,
+                             f"policy {upload.policy_id} already has another checkpoint at {meta['timesteps']} "
+                             f"timesteps; this one was not recorded")
         return Ack(_LEASED)
 
     def checkpoint_request(self, msg: CheckpointRequest) -> Message:

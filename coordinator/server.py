@@ -31,7 +31,26 @@ anything else      Error unexpected_message; a handler's database error or bug: 
 Order: each turn of the loop answers what is waiting, Submit and Cancel last (`Coordinator._drain`):
 they hold the loop longest (an experiment of `jobs.MAX_EXPERIMENT_JOBS` is written in tens of
 milliseconds), so a heartbeat waits behind at most the one in hand; each peer's replies keep the
-order of its requests.
+order of its requests, except the replies that come later (below): a client that sends on before
+one came may have its later requests answered first. Every pbrl client waits for each reply before
+it sends on (a task process's CheckpointUpload, then its TaskDone: the TaskDone finds the checkpoint
+recorded).
+
+Off the loop (`Coordinator._defer`): work that takes long runs on threads of its own, each set a
+`coordinator.offload.Offload` below the loop in priority, and the loop sends the reply when the work
+is done (the threads post it to the loop through an inproc socket); meanwhile it answers everything
+else. Queries run on the query threads (`coordinator.queries`); checkpoint blobs on one blob thread
+(`Coordinator.blobs`): an upload is checked on the loop (metadata, lease, policy), its blob hashed,
+checked against the store's quota and written (with its fsyncs) on the blob thread, then recorded
+on the loop, which answers (`coordinator.results`); a CheckpointRequest's blob is read and re-hashed
+on the blob thread, and sent by the loop. The database stays the loop's: every transaction of its
+engine is BEGIN IMMEDIATE, so a thread that recorded would take SQLite's one write lock, at a lower
+priority, while the loop waited for it. One thread keeps the store's writes in order and its quota's
+count of bytes with a single writer. At most `MAX_BLOB_BYTES_IN_FLIGHT` of blobs is in its hands or
+waiting for it, and 2 requests of one connection (`MAX_BLOB_WORK_PER_PEER`); past that, Error busy
+(the task processes retry). A received upload's blob is a view of its frame, not a copy
+(`protocol.decode`, `blob_views_for`). A caller of `handle` (tests, tools) gets every reply from it,
+the same steps run in a row.
 
 Envelope: a DEALER peer (`coordinator.client`) sends the protocol's frames alone; a REQ peer puts
 an empty delimiter frame first, which the reply carries back.
@@ -72,6 +91,7 @@ WARNING. Over --insecure, and for callers of `handle` that give no peer, the pee
 from __future__ import annotations
 
 import collections
+import functools
 import logging
 import math
 import os
@@ -88,6 +108,7 @@ from zmq.utils.monitor import recv_monitor_message
 from coordinator import access, keys, leases
 from coordinator.db import (DatabaseLock, check_database_location, init_db, open_engine, remove_new_database,
                             session_factory, start_wal_checkpointer)
+from coordinator.offload import Offload
 from coordinator.protocol import (
     DEFAULT_PORT,
     HEARTBEAT_INTERVAL_S,
@@ -117,7 +138,7 @@ from coordinator.protocol import (
 from coordinator.queries import QUERY_TIMEOUT_S, QueryEngine
 from coordinator.results import Results, fill_held_crossings
 from coordinator.scheduler import Scheduler
-from coordinator.store import DEFAULT_STORE_QUOTA_BYTES, BlobStore
+from coordinator.store import DEFAULT_STORE_QUOTA_BYTES, BlobStore, InvalidHashError
 from coordinator.submissions import Submissions
 
 log = logging.getLogger(__name__)
@@ -131,10 +152,20 @@ REPLY_HWM = 16
 """replies queued for one connection (ROUTER SNDHWM) past which libzmq drops them: a client that
 never reads holds at most this many replies (each at most MAX_HEADER_BYTES, CheckpointData aside)"""
 MAX_CHECKPOINT_BYTES_IN_FLIGHT_PER_PEER = 64 * 1024**2
-"""checkpoint bytes sent to one connection and not yet written to it, past which a CheckpointRequest
-is answered Error busy (one blob of any size is always sent when none is pending)"""
+"""checkpoint bytes being read for one connection, or sent to it and not yet written to it, past which
+a CheckpointRequest is answered Error busy (one blob of any size is always sent when none is pending)"""
 MAX_CHECKPOINT_BYTES_IN_FLIGHT = 2 * 1024**3
 """the same, for all connections together"""
+BLOB_THREADS = 1
+"""threads that hash, write and read checkpoint blobs off the loop: one keeps the store's writes in
+order and its quota's count of bytes with a single writer"""
+MAX_BLOB_BYTES_IN_FLIGHT = 512 * 1024**2
+"""bytes of checkpoint blobs in the blob thread's hands or waiting for it (uploads received, blobs
+being read), past which an upload or a CheckpointRequest is answered Error busy (one is always taken
+when none is in hand): what waits holds its memory"""
+MAX_BLOB_WORK_PER_PEER = 2
+"""uploads and CheckpointRequests of one connection in the blob thread's hands or waiting for it;
+one more is answered Error busy"""
 MAX_DRAIN = 1000
 """messages answered in one turn of the loop, before it comes back to the reaper and the stop flag"""
 HEAVY_SHARE = 0.01
@@ -192,8 +223,13 @@ class Coordinator:
             raise
         self.sessions = session_factory(self.engine)
         self.queries = QueryEngine(self.engine, query_timeout_s)
+        self.blobs = Offload("checkpoint", BLOB_THREADS, MAX_BLOB_BYTES_IN_FLIGHT, MAX_BLOB_WORK_PER_PEER,
+                             what="checkpoint uploads and reads", unit="bytes")
+        """the blob thread (module docstring, "Off the loop")"""
         self.store.set_quota(store_quota_bytes)
         self._replies_lock = threading.Lock()
+        self._posted: collections.deque[Callable[[], None]] = collections.deque()
+        """what the offloads' threads left for the loop to run (`_post`), oldest first"""
         self._heavy: collections.deque[list[zmq.Frame]] = collections.deque()
         """Submits and Cancels put aside by `_drain` (frames as received), oldest first"""
         self._held: collections.Counter[bytes] = collections.Counter()
@@ -204,6 +240,8 @@ class Coordinator:
         """whether a request other than a heavy one was answered since the last heavy one"""
         self._blobs_in_flight: dict[bytes, list[tuple[zmq.MessageTracker, int]]] = {}
         """ROUTER identity -> (tracker, bytes) of each CheckpointData libzmq may not have sent yet"""
+        self._blob_bytes_read: collections.Counter[bytes] = collections.Counter()
+        """ROUTER identity -> bytes of the blobs being read for its CheckpointRequests"""
         self.scheduler = Scheduler(self.sessions, leases.Heartbeats(), clock, self.lease_s, heartbeat_interval_s,
                                    heartbeat_timeout_s)
         self.results = Results(self.sessions, self.store, self.scheduler, clock)
@@ -215,7 +253,7 @@ class Coordinator:
             Ready: self.scheduler.ready, Heartbeat: self.scheduler.heartbeat,
             RolloutOffer: _ignoring_peer(self.scheduler.rollout_offer), Disconnect: self._disconnect,
             MetricsReport: _ignoring_peer(self.results.metrics),
-            CheckpointUpload: _ignoring_peer(self.results.checkpoint_upload),
+            CheckpointUpload: self._checkpoint_upload,
             CheckpointRequest: self._checkpoint_request,
             TaskDone: _ignoring_peer(self.results.task_done), TaskFailed: _ignoring_peer(self.results.task_failed),
             Submit: self.submissions.submit, Cancel: self.submissions.cancel,
@@ -239,6 +277,7 @@ class Coordinator:
         self.flush_heartbeats()
         if self._checkpointer is not None:
             self._checkpointer.stop()
+        self.blobs.close()
         self.queries.close()
         self._db_lock.release()
         self.engine.dispose()
@@ -255,10 +294,10 @@ class Coordinator:
         socket.setsockopt(zmq.LINGER, 0)
         # A peer that does not read its replies: past this many queued for it, the ROUTER drops them.
         socket.setsockopt(zmq.SNDHWM, REPLY_HWM)
-        # Query threads post their replies here (zero-copy, inproc); the loop sends them on.
+        # The offloads' threads wake the loop here when they posted a reply (`_post`); it sends it.
         replies = context.socket(zmq.PULL)
         replies.linger = 0
-        replies_address = f"inproc://query-replies-{id(self)}"
+        replies_address = f"inproc://deferred-replies-{id(self)}"
         replies.bind(replies_address)
         self._replies_push = context.socket(zmq.PUSH)
         self._replies_push.linger = 0
@@ -286,7 +325,7 @@ class Coordinator:
                 if handshakes in ready:
                     _log_failed_handshake(recv_monitor_message(handshakes), curve=authenticator is not None)
                 if replies in ready:
-                    self._send_query_replies(replies, socket)
+                    self._run_posted(replies)
                 if socket in ready or self._heavy:
                     self._drain(socket)
                 self._flush_heartbeats_when_due()
@@ -298,6 +337,7 @@ class Coordinator:
             with self._replies_lock:
                 self._replies_push.close()
                 self._replies_push = None
+                self._posted.clear()
             self._socket = None
             replies.close()
             socket.disable_monitor()
@@ -363,72 +403,127 @@ class Coordinator:
         return max(0, min(100, math.ceil((self._heavy_not_before - time.monotonic()) * 1000)))
 
     def _serve_in_turn(self, socket: zmq.Socket, frames: list[zmq.Frame]) -> None:
-        # Who to answer, for a handler whose reply comes later (a Query) or is sent here.
+        # Who to answer, for a handler whose reply comes later (`_defer`) or is sent here.
         self._reply_to = [frames[0].bytes, *([b""] if len(frames) > 1 and len(frames[1]) == 0 else [])]
         try:
             self._serve_one(socket, frames)
         finally:
             self._reply_to = None
 
-    # --- requests answered off the loop's turn: queries (a thread each), checkpoints (bounded in flight) ---
+    # --- replies that come later: work handed off the loop (module docstring, "Off the loop") -----
 
     _reply_to: list[bytes] | None = None
     """the ROUTER identity (and REQ delimiter) of the message in hand, while `serve` handles it"""
     _replies_push: zmq.Socket | None = None
     _socket: zmq.Socket | None = None
 
-    def _query(self, msg: Query, peer: Any = None) -> Message | None:
-        """Query: run on a query thread when served by the loop (the reply is posted back and sent
-        by `_send_query_replies`), or here and now for a caller of `handle` (tests, tools)."""
-        reply_to = self._reply_to
-        if reply_to is None or self._replies_push is None:
-            return self.queries.query(msg)
-        return self.queries.submit(msg, reply_to[0], lambda reply: self._post_reply(reply_to, reply))
+    @property
+    def _deferring(self) -> bool:
+        """Whether a handler hands its work off the loop: while `serve` handles a message. A caller of
+        `handle` (tests, tools) gets the reply here and now."""
+        return self._reply_to is not None and self._replies_push is not None
 
-    def _post_reply(self, reply_to: list[bytes], reply: Message) -> None:
-        """On a query thread: encode `reply` there, and hand it to the loop (dropped after `serve` ended)."""
-        try:
-            frames = encode(reply)
-        except ProtocolError as error:
-            log.error("could not encode the reply to a Query: %s", error)
-            frames = encode(Error(error.code, f"the reply could not be encoded: {error.message}"))
+    def _defer(self, what: str, submit: Callable[[Any, Callable[[Any], None]], Error | None],
+               finish: Callable[[Any], Message | None] | None = None) -> Error | None:
+        """Hand the work of the message in hand (a `what`) off the loop: `submit(peer, done)` gives it to
+        an `Offload`, whose Error busy is the reply at once. Once the work is done, its result is the
+        reply: encoded on the offload's thread and sent by the loop; or, with `finish`, `finish(result)`
+        is run on the loop first, and its return is the reply (None: `finish` sent one itself)."""
+        reply_to = self._reply_to
+
+        def done(result: Any) -> None:  # on the offload's thread
+            if finish is None:
+                frames = _encoded(result, what)
+                self._post(lambda: self._socket.send_multipart([*reply_to, *frames], copy=False))
+            else:
+                self._post(lambda: self._finish(reply_to, what, finish, result))
+
+        return submit(reply_to[0], done)
+
+    def _post(self, action: Callable[[], None]) -> None:
+        """On an offload's thread: have the loop run `action` at its next turn (dropped after `serve` ended)."""
         with self._replies_lock:
             if self._replies_push is not None:
-                self._replies_push.send_multipart([*reply_to, *frames], copy=False)
+                self._posted.append(action)
+                self._replies_push.send(b"")
 
-    def _send_query_replies(self, replies: zmq.Socket, socket: zmq.Socket) -> None:
-        for _ in range(1000):
+    def _run_posted(self, wakeups: zmq.Socket) -> None:
+        """On the loop: run what the offloads' threads posted, in the order they posted it."""
+        while True:
             try:
-                frames = replies.recv_multipart(zmq.NOBLOCK, copy=False)
+                wakeups.recv(zmq.NOBLOCK)
             except zmq.Again:
-                return
-            socket.send_multipart(frames, copy=False)
+                break
+        while self._posted:
+            self._posted.popleft()()
+
+    def _finish(self, reply_to: list[bytes], what: str, finish: Callable[[Any], Message | None], result: Any) -> None:
+        reply = _guarded(what, lambda: finish(result))
+        if reply is not None:
+            self._socket.send_multipart([*reply_to, *_encoded(reply, what)], copy=False)
+
+    def _query(self, msg: Query, peer: Any = None) -> Message | None:
+        """Query: run on a query thread when served by the loop, or here and now for a caller of `handle`."""
+        if not self._deferring:
+            return self.queries.query(msg)
+        return self._defer("Query", functools.partial(self.queries.submit, msg))
+
+    def _checkpoint_upload(self, msg: CheckpointUpload, peer: Any = None) -> Message | None:
+        """CheckpointUpload: checked, then recorded, on the loop, its blob verified and written on the
+        blob thread between (module docstring, "Off the loop"); all here and now for a caller of `handle`."""
+        if not self._deferring:
+            return self.results.checkpoint_upload(msg)
+        accepted = self.results.accept_upload(msg)
+        if isinstance(accepted, Error):
+            return accepted
+        store = functools.partial(self.results.store_upload, msg)
+        return self._defer("CheckpointUpload", functools.partial(self.blobs.submit, store, cost=accepted.size_bytes),
+                           lambda refused: refused if refused is not None else self.results.record_upload(accepted))
 
     def _checkpoint_request(self, msg: CheckpointRequest, peer: Any = None) -> Message | None:
-        """CheckpointRequest: at most `MAX_CHECKPOINT_BYTES_IN_FLIGHT_PER_PEER` of blobs queued for one
-        connection (and `MAX_CHECKPOINT_BYTES_IN_FLIGHT` for all) that libzmq has not sent yet: a
-        peer that asks and never reads holds one blob's memory, not one per request."""
-        reply_to = self._reply_to
-        if reply_to is None or self._socket is None:
+        """CheckpointRequest: the blob read and re-hashed on the blob thread, then sent by the loop (here
+        and now for a caller of `handle`). At most `MAX_CHECKPOINT_BYTES_IN_FLIGHT_PER_PEER` of blobs
+        being read for one connection or queued for it that libzmq has not sent yet (and
+        `MAX_CHECKPOINT_BYTES_IN_FLIGHT` for all): a peer that asks and never reads holds one blob's
+        memory, not one per request."""
+        if not self._deferring:
             return self.results.checkpoint_request(msg)
+        reply_to = self._reply_to
+        identity = reply_to[0]
+        try:
+            blob_bytes = self.store.size(msg.sha256)
+        except InvalidHashError:
+            return self.results.checkpoint_request(msg)  # bad_hash: nothing to read
         for key in list(self._blobs_in_flight):
             pending = [(tracker, size) for tracker, size in self._blobs_in_flight[key] if not tracker.done]
             if pending:
                 self._blobs_in_flight[key] = pending
             else:
                 del self._blobs_in_flight[key]
-        mine = sum(size for _, size in self._blobs_in_flight.get(reply_to[0], ()))
-        everyone = sum(size for blobs in self._blobs_in_flight.values() for _, size in blobs)
+        mine = self._blob_bytes_read[identity] + sum(size for _, size in self._blobs_in_flight.get(identity, ()))
+        everyone = (sum(self._blob_bytes_read.values())
+                    + sum(size for blobs in self._blobs_in_flight.values() for _, size in blobs))
         if mine >= MAX_CHECKPOINT_BYTES_IN_FLIGHT_PER_PEER or everyone >= MAX_CHECKPOINT_BYTES_IN_FLIGHT:
             whose = "this connection has" if mine >= MAX_CHECKPOINT_BYTES_IN_FLIGHT_PER_PEER else "all peers have"
             return Error(ErrorCode.BUSY, f"{whose} {max(mine, everyone):,} bytes of checkpoints not read yet: read "
                                          f"the replies, then try again")
-        reply = self.results.checkpoint_request(msg)
-        if not isinstance(reply, CheckpointData):
-            return reply
-        tracker = self._socket.send_multipart([*reply_to, *encode(reply)], copy=False, track=True)
-        self._blobs_in_flight.setdefault(reply_to[0], []).append((tracker, len(reply.blob)))
-        return None
+
+        def send(reply: Message) -> Message | None:  # on the loop, once the blob was read
+            self._blob_bytes_read[identity] -= blob_bytes
+            if self._blob_bytes_read[identity] <= 0:
+                del self._blob_bytes_read[identity]
+            if not isinstance(reply, CheckpointData):
+                return reply
+            tracker = self._socket.send_multipart([*reply_to, *encode(reply)], copy=False, track=True)
+            self._blobs_in_flight.setdefault(identity, []).append((tracker, len(reply.blob)))
+            return None
+
+        read = functools.partial(self.results.checkpoint_request, msg)
+        refused = self._defer("CheckpointRequest", functools.partial(self.blobs.submit, read, cost=blob_bytes),
+                              send)
+        if refused is None:
+            self._blob_bytes_read[identity] += blob_bytes
+        return refused
 
     def _secure(self, context: zmq.Context, socket: zmq.Socket) -> keys.Authenticator | None:
         """Make `socket` a CURVE server checked by a running authenticator; None when it serves plaintext."""
@@ -480,18 +575,12 @@ class Coordinator:
         """Decode, handle and encode one message from `peer` (`connection`: the ROUTER's identity of
         its connection, for the log); an Error for anything malformed. Never raises."""
         try:
-            message = decode(frames, max_header_bytes=MAX_REQUEST_HEADER_BYTES)
+            message = decode(frames, max_header_bytes=MAX_REQUEST_HEADER_BYTES, blob_views_for=(CheckpointUpload,))
         except ProtocolError as error:
             log.warning("rejected a message from peer %s (%s): %s", connection, peer, error)
             return encode(Error(error.code, error.message))
         reply = self.handle(message, peer)
-        if reply is None:
-            return None
-        try:
-            return encode(reply)
-        except ProtocolError as error:
-            log.error("could not encode the reply to a %s: %s", type(message).__name__, error)
-            return encode(Error(error.code, f"the reply could not be encoded: {error.message}"))
+        return None if reply is None else _encoded(reply, type(message).__name__)
 
     def reap(self) -> list[int]:
         """Requeue (or fail) the tasks of silent workers and expired leases; their ids."""
@@ -527,7 +616,8 @@ class Coordinator:
         if handler is None:
             return Error(ErrorCode.UNEXPECTED_MESSAGE,
                          f"the coordinator does not take {type(message).__name__} messages")
-        try:
+
+        def answer() -> Message | None:
             refused = access.forbidden(message, peer)
             if refused is None and isinstance(message, access.LEASE_BOUND):
                 refused = self.scheduler.check_lease(message.task_id, message.lease_epoch, peer)
@@ -536,16 +626,34 @@ class Coordinator:
                     log.warning("refused a %s from %s: %s", type(message).__name__, peer, refused.message)
                 return refused
             return handler(message, peer)
-        except SQLAlchemyError as error:
-            log.exception("database error while handling a %s", type(message).__name__)
-            return Error(ErrorCode.INTERNAL, f"database error: {type(error).__name__}; see the coordinator's log")
-        except Exception as error:  # a bug must cost one request, not the service
-            log.exception("failed to handle a %s", type(message).__name__)
-            return Error(ErrorCode.INTERNAL, f"{type(error).__name__}: {error}")
+
+        return _guarded(type(message).__name__, answer)
 
     def _disconnect(self, msg: Disconnect, peer: access.Peer) -> None:
         log.info("a peer disconnected (%s): %s", peer, msg.reason)
         return None
+
+
+def _guarded(what: str, answer: Callable[[], Message | None]) -> Message | None:
+    """`answer()`, the reply to a `what`; Error internal for a database error or a bug in it (logged):
+    a bug must cost one request, not the service."""
+    try:
+        return answer()
+    except SQLAlchemyError as error:
+        log.exception("database error while handling a %s", what)
+        return Error(ErrorCode.INTERNAL, f"database error: {type(error).__name__}; see the coordinator's log")
+    except Exception as error:  # noqa: BLE001
+        log.exception("failed to handle a %s", what)
+        return Error(ErrorCode.INTERNAL, f"{type(error).__name__}: {error}")
+
+
+def _encoded(reply: Message, what: str) -> list:
+    """The frames of `reply` to a `what`; those of an Error saying why, when it cannot be encoded (logged)."""
+    try:
+        return encode(reply)
+    except ProtocolError as error:
+        log.error("could not encode the reply to a %s: %s", what, error)
+        return encode(Error(error.code, f"the reply could not be encoded: {error.message}"))
 
 
 _HEAVY_TYPES = tuple(msgpack.packb("type") + msgpack.packb(name) for name in ("Submit", "Cancel"))

@@ -10,6 +10,12 @@ content, so a corrupted or truncated file is never handed out as a checkpoint.
 Hashes arrive from the network, so a name is checked to be exactly 64 lowercase hex digits
 before it is turned into a path: nothing else can name a file, let alone one outside `root`.
 
+Not thread-safe by itself: the coordinator hands all its store work (verifying and writing uploads,
+reading the blobs asked for) to one thread of its own (`Coordinator.blobs`), which keeps the writes
+in order and the quota's count of bytes with a single writer; the loop only asks a blob's `size`.
+The content given to `put` and `verify_put` may be any bytes-like buffer (the coordinator passes a
+view of the received frame, not a copy of it).
+
 This module knows nothing of what a blob holds (checking a checkpoint's format is
 `policies.checkpoint`'s job), nor of the database or sockets. It imports the standard library
 only, so that a worker's checkpoint cache can use `BlobCache` without pulling in the coordinator.
@@ -123,6 +129,13 @@ class BlobStore:
     def has(self, sha256: str) -> bool:
         """Whether a blob of that name is stored (its content is checked by `get`, not here)."""
         return self.path(sha256).is_file()
+
+    def size(self, sha256: str) -> int:
+        """Bytes of the blob named `sha256` as stored, 0 when there is none (one stat, no read)."""
+        try:
+            return self.path(sha256).stat().st_size
+        except FileNotFoundError:
+            return 0
 
     def put(self, data: bytes) -> str:
         """Store `data` and return its hash; storing the same content again writes nothing."""

@@ -3,7 +3,8 @@
 `Lease` wraps the one coordinator client (`coordinator.client.CoordinatorClient`, as a `WORKER`)
 with the task's (task_id, lease_epoch), retries a request with `Backoff` until the coordinator
 answers (it may be restarting, and the lease may still be valid when it is back; it takes a re-sent
-message once), and turns the answers into exceptions:
+message once) and while it answers `Error(busy)` (its blob thread has as many checkpoints in hand
+as it takes: try again in a moment), and turns the other answers into exceptions:
 
 - `Error(stale_lease)`: `StaleLease`, another worker owns the task now; the process stops at once,
   sending nothing more;
@@ -76,6 +77,7 @@ class Lease:
 
     Requests are retried, with backoff, until the coordinator answers: it may be restarting, and
     the lease may still be valid when it is back. The coordinator takes a re-sent message once.
+    A request answered `Error(busy)` is sent again after the same backoff.
     """
 
     def __init__(self, client: CoordinatorClient, task_id: int, lease_epoch: int, parent_pid: int | None = None,
@@ -97,11 +99,16 @@ class Lease:
             self.check_parent()
             try:
                 reply = self.client.request(msg, self._reply_timeout_s)
-                break
             except CoordinatorUnavailable as error:
                 delay = self._backoff.next()
                 log.warning("task %d: %s; retrying %s in %.0f s", self.task_id, error, type(msg).__name__, delay)
                 time.sleep(delay)
+                continue
+            if not (isinstance(reply, Error) and reply.code == ErrorCode.BUSY):
+                break
+            delay = self._backoff.next()
+            log.info("task %d: %s; retrying %s in %.0f s", self.task_id, reply.message, type(msg).__name__, delay)
+            time.sleep(delay)
         self._backoff.reset()
         if isinstance(reply, Error):
             if reply.code == ErrorCode.STALE_LEASE:

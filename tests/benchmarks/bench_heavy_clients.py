@@ -1,6 +1,7 @@
 """Heartbeat latency while other clients run the heaviest requests the coordinator allows.
 
     .venv/bin/python tests/benchmarks/bench_heavy_clients.py [--seconds 30] [--query-timeout 10] [--interval 0.05]
+    .venv/bin/python tests/benchmarks/bench_heavy_clients.py --clients upload [--upload-mib 64]
 
 A `coordinator serve --insecure` on a SQLite file in a temporary directory and a loopback port, as a
 process of its own. One simulated worker (`Ready`, then a `Heartbeat` every `--interval` seconds, one
@@ -12,7 +13,13 @@ requests allowed, back to back:
 - one runs queries whose results fill the size budget (10,000 rows of 1 kB: cut at MAX_QUERY_REPLY_BYTES);
 - one submits the largest experiment allowed (`jobs.MAX_EXPERIMENT_JOBS` children training up to
   `jobs.MAX_EXPERIMENT_POLICIES` policies), again and again;
-- with `--clients ...,cancel`: one submits it and cancels it, again and again (cancel_job is set-based).
+- with `--clients ...,cancel`: one submits it and cancels it, again and again (cancel_job is set-based);
+- with `--clients ...,upload`: one uploads checkpoints of `--upload-mib` MiB (64; the frame limit is
+  256) under a lease of its own, back to back, each of new content (hashed, checked and written with
+  its fsyncs by the coordinator's blob thread, off the loop), heartbeating its lease between them.
+  The store is deleted at the end;
+- with `--clients ...,fetch`: one uploads one such checkpoint, then asks for it back to back
+  (CheckpointRequest: read and re-hashed by the blob thread, sent by the loop).
 
 Printed: heartbeats measured, their latency p50 / p99 / max against the goal (p99 under 50 ms), and
 how many requests of each heavy kind were answered (and how: result, error code).
@@ -22,8 +29,10 @@ from __future__ import annotations
 
 import argparse
 import collections
+import hashlib
 import multiprocessing
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -33,7 +42,9 @@ from pathlib import Path
 import numpy as np
 
 from coordinator.client import CoordinatorClient, NoReply
-from coordinator.protocol import Cancel, Error, Heartbeat, Query, QueryResult, Ready, Submit, Submitted
+from coordinator.protocol import (
+    Cancel, CheckpointRequest, CheckpointUpload, Error, Heartbeat, HeartbeatReply, Query, QueryResult, Ready, Submit, Submitted,
+)
 
 GOAL_P99_MS = 50.0
 RECURSIVE = "WITH RECURSIVE c(x) AS (SELECT 1 UNION ALL SELECT x + 1 FROM c) SELECT count(*) FROM c"
@@ -46,11 +57,46 @@ LARGEST = {"kind": "experiment", "env": "simple_push_comm10", "victim_timesteps"
            "overrides": {"batch_size": 200, "minibatch_size": 100, "num_envs": 8, "num_epochs": 2}}
 
 
-def heavy(kind: str, address: str, stop_at: float, counts) -> None:
+UPLOADER_JOB = {"kind": "selfplay", "env": "simple_push_comm10", "timesteps": 200,
+                "overrides": {"batch_size": 200, "minibatch_size": 100, "num_envs": 8, "num_epochs": 2}}
+
+
+def take_a_lease(address: str) -> tuple[int, int]:
+    """The lease of a job of its own, for the upload client: claimed by a fake worker before the
+    measured worker registers (which would claim it otherwise)."""
     with CoordinatorClient(address) as client:
+        client.request(Ready("bench-uploader", "here", 1, "cpu", 1))
+        client.request(Submit(dict(UPLOADER_JOB, name="bench-uploads")))
+        for _ in range(100):
+            reply = client.request(Heartbeat("bench-uploader", []))
+            if isinstance(reply, HeartbeatReply) and reply.tasks:
+                return reply.tasks[0].task_id, reply.tasks[0].lease_epoch
+            time.sleep(0.1)
+    raise SystemExit("the upload client's fake worker claimed no task")
+
+
+def heavy(kind: str, address: str, stop_at: float, counts, lease=None, upload_mib: int = 64) -> None:
+    content = bytearray(os.urandom(upload_mib * 1024**2)) if kind in ("upload", "fetch") else None
+    uploaded = 0
+    with CoordinatorClient(address) as client:
+        if kind == "fetch":
+            fetched = hashlib.sha256(content).hexdigest()
+            meta = {"policy_id": "agent_0", "timesteps": 10**9, "iteration": 10**9}
+            reply = client.request(CheckpointUpload(*lease, fetched, meta, bytes(content)), timeout_s=120)
+            assert not isinstance(reply, Error), reply
         while time.time() < stop_at:
             try:
-                if kind == "submit":
+                if kind == "fetch":
+                    reply = client.request(CheckpointRequest(fetched), timeout_s=120)
+                elif kind == "upload":
+                    uploaded += 1
+                    content[:8] = uploaded.to_bytes(8, "little")  # new content, a new blob
+                    blob = bytes(content)
+                    meta = {"policy_id": "agent_0", "timesteps": uploaded, "iteration": uploaded}
+                    reply = client.request(CheckpointUpload(*lease, hashlib.sha256(blob).hexdigest(), meta, blob),
+                                           timeout_s=120)
+                    client.request(Heartbeat("bench-uploader", [lease]), timeout_s=60)  # renews the lease
+                elif kind == "submit":
                     reply = client.request(Submit(LARGEST), timeout_s=60)
                 elif kind == "cancel":
                     reply = client.request(Submit(LARGEST), timeout_s=60)
@@ -74,7 +120,9 @@ def main() -> None:
     parser.add_argument("--query-timeout", type=float, default=10.0)
     parser.add_argument("--interval", type=float, default=0.05, help="seconds between the worker's heartbeats")
     parser.add_argument("--clients", default="cte,cte,big,submit",
-                        help="the heavy clients, comma-separated: cte, big, submit, cancel (default: cte,cte,big,submit)")
+                        help="the heavy clients, comma-separated: cte, big, submit, cancel, upload, fetch "
+                             "(default: cte,cte,big,submit)")
+    parser.add_argument("--upload-mib", type=int, default=64, help="size of the upload client's checkpoints (MiB)")
     args = parser.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix="bench-heavy-"))
     import socket
@@ -95,12 +143,15 @@ def main() -> None:
                     break
                 except NoReply:
                     pass
+            kinds = args.clients.split(",")
+            lease = take_a_lease(address) if {"upload", "fetch"} & set(kinds) else None
             worker.request(Ready("bench-worker", "here", 1, "cpu", 1))
             manager = multiprocessing.Manager()
             counts = manager.dict()
             stop_at = time.time() + args.seconds
-            clients = [multiprocessing.Process(target=heavy, args=(kind, address, stop_at, counts))
-                       for kind in args.clients.split(",")]
+            clients = [multiprocessing.Process(target=heavy, args=(kind, address, stop_at, counts, lease,
+                                                                   args.upload_mib))
+                       for kind in kinds]
             for client in clients:
                 client.start()
             time.sleep(1.0)  # let the heavy load start
@@ -114,8 +165,9 @@ def main() -> None:
                 client.join(args.query_timeout + 60)
         ms = np.array(latencies) * 1000
         p50, p99, worst = np.percentile(ms, 50), np.percentile(ms, 99), ms.max()
+        uploads = f", checkpoints of {args.upload_mib} MiB" if {"upload", "fetch"} & set(kinds) else ""
         print(f"heartbeats measured: {len(ms)} over {args.seconds:g} s, heavy clients {args.clients} (query budget "
-              f"{args.query_timeout:g} s)")
+              f"{args.query_timeout:g} s{uploads})")
         print(f"{'':24}{'p50':>10}{'p99':>10}{'max':>10}{'goal p99':>12}")
         print(f"{'heartbeat reply (ms)':24}{p50:10.1f}{p99:10.1f}{worst:10.1f}{GOAL_P99_MS:12.0f}   "
               f"{'met' if p99 < GOAL_P99_MS else 'MISSED'}")
@@ -124,6 +176,7 @@ def main() -> None:
     finally:
         server.terminate()
         server.wait(10)
+        shutil.rmtree(tmp / "store", ignore_errors=True)
 
 
 if __name__ == "__main__":

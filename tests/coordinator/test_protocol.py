@@ -556,3 +556,15 @@ def test_every_field_limit_names_a_field_of_a_message():
 
     known = {f"{cls.__name__}.{f.name}" for cls in MESSAGE_TYPES for f in fields(cls)}
     assert set(FIELD_LIMITS) <= known, sorted(set(FIELD_LIMITS) - known)
+
+
+def test_blobs_of_the_named_types_are_decoded_as_read_only_views_of_their_frames():
+    upload = CheckpointUpload(task_id=3, lease_epoch=1, sha256=SHA, metadata={}, blob=b"weights")
+    frames = [bytearray(frame) for frame in encode(upload)]
+    viewed = decode(frames, blob_views_for=(CheckpointUpload,))
+    assert isinstance(viewed.blob, memoryview) and viewed.blob.readonly and bytes(viewed.blob) == b"weights"
+    frames[1][0:1] = b"W"  # a view, not a copy
+    assert bytes(viewed.blob) == b"Weights"
+    assert type(decode(frames).blob) is bytes
+    data = encode(CheckpointData(sha256=SHA, blob=b"weights"))
+    assert type(decode(data, blob_views_for=(CheckpointUpload,)).blob) is bytes

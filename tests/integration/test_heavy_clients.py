@@ -5,11 +5,13 @@ refused or bounded, and, last, a legitimate job beside them that completes.
 One coordinator serves the whole module (`--query-timeout 2 --store-quota 100M`). A fake worker (a
 plain client sending Ready and Heartbeat) holds the lease of one job, so that uploads can be tried
 under a real lease; its job is failed afterwards, and a real `worker join` then runs the legitimate
-job to the end.
+job to the end. The 64 MiB upload beside heartbeats has a coordinator of its own (`roomy`: room in
+its store).
 """
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -26,6 +28,7 @@ from coordinator.protocol import (
     PROTOCOL_VERSION, Ack, CheckpointData, CheckpointRequest, CheckpointUpload, Error, ErrorCode, Heartbeat,
     HeartbeatReply, Query, QueryResult, Ready, Registered, Submit, TaskFailed, decode, encode,
 )
+from coordinator.store import BlobStore
 from harness import BIN, TINY, check_results, free_port, service, wait_for
 
 QUERY_TIMEOUT_S = 2.0
@@ -65,12 +68,12 @@ class Live:
         return [p for p in (self.svc.tmp / "store").glob("??/*") if not p.name.startswith(".")]
 
 
-@pytest.fixture(scope="module")
-def live(tmp_path_factory):
-    tmp = tmp_path_factory.mktemp("heavy")
+@contextlib.contextmanager
+def serving(tmp: Path, extra: list[str]):
+    """A `coordinator serve` with `extra` flags, and a fake worker holding the lease of one job."""
     host = f"127.0.0.1:{free_port()}"
     with service(tmp) as svc:
-        svc.coordinator(f"tcp://{host}", extra=["--query-timeout", str(QUERY_TIMEOUT_S), "--store-quota", "100M"])
+        svc.coordinator(f"tcp://{host}", extra=extra)
         live = Live(svc, host)
 
         def answers():
@@ -94,6 +97,19 @@ def live(tmp_path_factory):
         yield live
         live.client.close()
         live.worker.close()
+
+
+@pytest.fixture(scope="module")
+def live(tmp_path_factory):
+    with serving(tmp_path_factory.mktemp("heavy"),
+                 ["--query-timeout", str(QUERY_TIMEOUT_S), "--store-quota", "100M"]) as live:
+        yield live
+
+
+@pytest.fixture
+def roomy(tmp_path):
+    with serving(tmp_path, []) as live:
+        yield live
 
 
 def timed(fn):
@@ -318,6 +334,44 @@ def test_uploads_past_the_quota_are_refused_and_unread_checkpoints_are_bounded(l
           f"(unbounded: 400 MiB)")
     dealer.close()
     assert grown < 200 * MiB
+
+
+def test_heartbeats_are_answered_while_a_64_mib_upload_is_hashed_and_written(roomy, tmp_path):
+    """The blob of an upload is hashed, checked and written off the loop (coordinator.server, "Off
+    the loop"): heartbeats sent meanwhile are answered in a small part of the blob's time."""
+    blob = os.urandom(64 * MiB)
+    sha = hashlib.sha256(blob).hexdigest()
+    # The blob's work, here: what held the loop for every upload before it moved off.
+    start = time.perf_counter()
+    BlobStore(tmp_path / "here").verify_put(sha, blob)
+    blob_s = time.perf_counter() - start
+    message = CheckpointUpload(*roomy.lease, sha, {"policy_id": "agent_0", "timesteps": 200, "iteration": 1}, blob)
+    outcome = {}
+
+    def send():
+        with CoordinatorClient(roomy.address) as uploader:
+            start = time.perf_counter()
+            outcome["reply"] = uploader.request(message, timeout_s=120)
+            outcome["s"] = time.perf_counter() - start
+
+    roomy.heartbeat()
+    uploading = threading.Thread(target=send)
+    latencies = []
+    uploading.start()
+    while uploading.is_alive():
+        reply, elapsed = timed(roomy.heartbeat)
+        assert isinstance(reply, HeartbeatReply), reply
+        latencies.append(elapsed)
+        time.sleep(0.01)
+    uploading.join()
+    assert outcome["reply"] == Ack("leased"), outcome
+    worst = max(latencies)
+    print(f"64 MiB upload answered in {outcome['s'] * 1000:.0f} ms (its blob's hash, check and write alone: "
+          f"{blob_s * 1000:.0f} ms here); {len(latencies)} heartbeats meanwhile, median "
+          f"{sorted(latencies)[len(latencies) // 2] * 1000:.1f} ms, worst {worst * 1000:.1f} ms")
+    assert len(latencies) >= 3
+    assert worst < 1.0 and worst < max(blob_s / 2, 0.1)
+    assert roomy.request(Query("SELECT size_bytes FROM checkpoints")).rows == [[64 * MiB]]
 
 
 def test_a_deeply_nested_safetensors_header_is_a_checkpoint_error():
