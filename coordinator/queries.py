@@ -25,10 +25,11 @@ travels in the header frame). On SQLite a single value is bounded too: the read-
 refuse any string or blob over `MAX_QUERY_VALUE_BYTES` (SQLITE_LIMIT_LENGTH), so that
 `randomblob(300000000)` fails at once instead of allocating 300 MB, and keep at most
 `QUERY_CACHE_KIB` of pages in memory (sorts and recursive CTEs spill to temporary files).
-PostgreSQL streams the rows (a server-side cursor) and stops at the row and byte budgets; what is
-not bounded there is a single value (the server builds it, psycopg receives it whole: up to
-PostgreSQL's 1 GB per value) and the server's own memory (its work_mem per sort or hash), which
-are the database operator's settings, not the coordinator's.
+PostgreSQL streams the rows (a server-side cursor) and stops at the row and byte budgets; a single
+row is bounded by the server: the query runs wrapped (`_bounded_rows`) so that a row over
+`MAX_QUERY_VALUE_BYTES` (pg_column_size) fails on the server before it is sent, instead of reaching
+psycopg whole (up to PostgreSQL's 1 GB per value). The server's own memory (its work_mem per sort
+or hash) is the database operator's setting, not the coordinator's.
 """
 
 from __future__ import annotations
@@ -53,7 +54,10 @@ MAX_QUERY_ROWS = 10_000
 MAX_QUERY_REPLY_BYTES = MAX_HEADER_BYTES // 2
 """packed size of the rows at which a Query reply is cut short: the reply travels in the header frame"""
 MAX_QUERY_VALUE_BYTES = 1024**2
-"""the largest string or blob a query may build or read on SQLite (SQLITE_LIMIT_LENGTH)"""
+"""the largest string or blob a query may build or read on SQLite (SQLITE_LIMIT_LENGTH), and the
+largest row (as stored, pg_column_size) a query may return on PostgreSQL"""
+_ROW_TOO_BIG = "pbrl: a result row of bytes"
+"""the text of the error the PostgreSQL wrapper raises (`_bounded_rows`), found again in its message"""
 QUERY_CACHE_KIB = 8 * 1024
 """page cache of a read-only SQLite connection, KiB (PRAGMA cache_size)"""
 QUERY_TIMEOUT_S = 10.0
@@ -113,7 +117,7 @@ class QueryEngine:
                     conn.exec_driver_sql("SET TRANSACTION READ ONLY")
                     conn.exec_driver_sql(f"SET LOCAL statement_timeout = {int(self.timeout_s * 1000)}")
                     conn = conn.execution_options(stream_results=True, max_row_buffer=1000)
-                result = conn.exec_driver_sql(msg.sql)
+                result = conn.exec_driver_sql(msg.sql if conn.dialect.name == "sqlite" else _bounded_rows(msg.sql))
                 if not result.returns_rows:
                     return Error(ErrorCode.BAD_QUERY, "the statement returns no rows")
                 columns = [str(name) for name in result.keys()]
@@ -134,12 +138,27 @@ class QueryEngine:
             elif "too big" in detail:
                 detail += (f": a query may build or read strings and blobs of at most {MAX_QUERY_VALUE_BYTES:,} "
                            f"bytes")
+            elif _ROW_TOO_BIG in detail:
+                size = re.search(_ROW_TOO_BIG + r" (\d+)", detail)
+                detail = (f"a result row of {int(size[1]) if size else 'more than'} bytes: a query may return rows "
+                          f"of at most {MAX_QUERY_VALUE_BYTES:,} bytes")
             return Error(ErrorCode.BAD_QUERY, detail)
         note = None
         if truncated:
             note = (f"only the first {len(rows)} rows are returned (at most {MAX_QUERY_ROWS} rows and "
                     f"{MAX_QUERY_REPLY_BYTES} bytes); narrow the query or read the database directly")
         return QueryResult(columns, rows, truncated, note)
+
+
+def _bounded_rows(sql: str) -> str:
+    """PostgreSQL: `sql` as a subquery whose every row the server measures before sending it, failing
+    the query when one is over `MAX_QUERY_VALUE_BYTES`. The failing cast depends on the row, so the
+    planner cannot fold it into an error for every query; the outer query only filters, so the
+    rows keep their order and columns."""
+    body = sql.strip().rstrip(";")
+    return (f"SELECT pbrl_q.* FROM ({body}\n) AS pbrl_q WHERE CASE WHEN pg_column_size(pbrl_q.*) > "
+            f"{MAX_QUERY_VALUE_BYTES} THEN CAST('{_ROW_TOO_BIG} ' || pg_column_size(pbrl_q.*) AS integer) "
+            "ELSE 1 END = 1")
 
 
 def _json_value(value: Any) -> Any:
