@@ -21,19 +21,16 @@ def peak_rss_mib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
-@pytest.mark.parametrize("sql", {
-    "sqlite": "SELECT hex(randomblob(150000000))",
-    "postgresql": "SELECT repeat('x', 150000000)",
-}.items(), ids=lambda item: item[0])
-def test_a_value_over_the_bound_is_refused_before_it_reaches_the_coordinator(queries, engine, sql):
-    dialect, text = sql
-    if engine.dialect.name != dialect:
-        pytest.skip(f"{dialect}'s function")
+HUGE = {"sqlite": "SELECT hex(randomblob(150000000))", "postgresql": "SELECT repeat('x', 150000000)"}
+"""a 150 MB (300 MB as hex) value, in each database's functions"""
+
+
+def test_a_value_over_the_bound_is_refused_before_it_reaches_the_coordinator(queries, engine):
     before = peak_rss_mib()
-    reply = queries.query(Query(text))
+    reply = queries.query(Query(HUGE[engine.dialect.name]))
     assert isinstance(reply, Error) and reply.code == ErrorCode.BAD_QUERY, reply
     assert f"{MAX_QUERY_VALUE_BYTES:,} bytes" in reply.message
-    # 150 MB (300 MB as hex) would have passed through the process whole.
+    # The value would have passed through the process whole.
     assert peak_rss_mib() - before < 100
 
 
