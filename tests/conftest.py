@@ -1,6 +1,16 @@
 """Suite-wide settings."""
 
-import torch
+import os
+
+# Before torch loads its OpenMP runtime, for this process and every one a test starts (they inherit
+# the environment): the integration tests run coordinators, workers, task, rollout and helper
+# processes, two tests at a time, on a 2-core machine, each task with threads of its own. OpenMP's
+# default is to spin while it waits for work, so oversubscribed threads burn the cores that the
+# threads they wait for need: three service tests took 203 s side by side, 64 s with PASSIVE (a wait
+# policy changes no result, only how idle threads wait).
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import torch  # noqa: E402
 
 # The tests' models are tiny: one intra-op thread is faster than two threads waiting on each
 # other, and it makes the seeded, bit-for-bit comparisons independent of the machine's cores.
