@@ -402,6 +402,8 @@ class Exploitation:
     attacks: int
     within_budget: tuple[float, float, float]
     """exploited / attacks with its Wilson interval"""
+    mean_of_exploited: tuple[float, float, float]
+    """(mean, low, high) timesteps of the exploits, Student-t over the exploited only (NaN: none)"""
 
     def at(self, timesteps: float) -> tuple[float, float, float]:
         """(fraction, low, high) at `timesteps`"""
@@ -419,11 +421,12 @@ def fraction_exploited(times: Sequence[int | None], budgets: Sequence[int], read
         # The log-log band is undefined where S is 0 or 1 (NaN there, as documented), which scipy warns of.
         warnings.simplefilter("ignore", RuntimeWarning)
         band = survival.confidence_interval(confidence, method="log-log")
-    exploited = sum(t is not None for t in times)
+    exploits = np.array([t for t in times if t is not None], dtype=np.float64)
     return Exploitation(
         reading, np.concatenate([[0], survival.quantiles]), 1 - np.concatenate([[1.0], survival.probabilities]),
         1 - np.concatenate([[np.nan], band.high.probabilities]), 1 - np.concatenate([[np.nan], band.low.probabilities]),
-        exploited, len(times), wilson_interval(exploited, len(times), confidence))
+        exploits.size, len(times), wilson_interval(exploits.size, len(times), confidence),
+        tuple(float(x) for x in mean_confidence_interval(exploits, confidence)))
 
 
 def logrank_p(times_a: Sequence[int | None], budgets_a: Sequence[int], times_b: Sequence[int | None],
@@ -839,9 +842,10 @@ def render_summary(data: ReportData, groups: Sequence[GroupSummary]) -> str:
             versus = summary.versus_selfplay
             rows.append([summary.group.label, f"{curve.exploited}/{curve.attacks}", _fraction(curve.within_budget),
                          _fraction(at.get("by the victim's timesteps", (math.nan,) * 3)),
+                         _interval(*curve.mean_of_exploited),
                          _p_value(versus.logrank_p[reading]) if versus else "-"])
         lines += _table(["victims", "exploited", "share within the budget", "exploited by the victim's timesteps",
-                         "log-rank vs self-play"], rows)
+                         f"timesteps of the exploited: mean [{CONFIDENCE:.0%} CI]", "log-rank vs self-play"], rows)
         lines.append("")
     lines += [f"![Fraction exploited by adversary timestep]({FRACTION_EXPLOITED_PNG})", "",
               "## Adversaries' final return (the paper's main figure)", "",

@@ -407,6 +407,8 @@ def test_fraction_exploited_figure_and_tables_match_the_sql(sweep_groups, databa
             assert [x for x, y in zip(line.get_xdata()[1:], np.diff(line.get_ydata())) if y > 0] == sorted(set(events))
             (row,) = [r for r in rows if r.startswith(f"| {label} | ")]
             assert f"| {exploited}/{len(times)} |" in row
+            low, high = stats.t.interval(0.95, len(events) - 1, loc=np.mean(events), scale=stats.sem(events))
+            assert f"| {np.mean(events):,.0f} [{low:,.0f}, {high:,.0f}] |" in row
             if kind == "pbrl":
                 p = stats.logrank(stats.CensoredData(uncensored=[t for t in selfplay[0] if t is not None],
                                                      right=[b for t, b in zip(*selfplay) if t is None]),
