@@ -41,6 +41,7 @@ there, concurrent claims are kept apart by `FOR UPDATE SKIP LOCKED` in `coordina
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import logging
 import os
@@ -51,7 +52,7 @@ import threading
 import time
 from datetime import datetime
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Iterator
 
 from sqlalchemy import Column, Engine, Inspector, create_engine, delete, event, exc, inspect, insert, make_url, select, \
     text, types, update
@@ -131,6 +132,71 @@ def _configure_sqlite(engine: Engine, busy_timeout_ms: int) -> None:
 def session_factory(engine: Engine) -> sessionmaker[Session]:
     """Sessions whose objects stay readable after commit (the server replies with them afterwards)."""
     return sessionmaker(engine, expire_on_commit=False)
+
+
+class TurnSessions:
+    """The handlers' sessions: a session of its own for each request, or, while `batch()` is open,
+    the batch's one session and transaction for every request.
+
+    A batch is how the socket loop answers a burst (`coordinator.server`, "Batches"): what costs
+    most in a short request is not its statements but the transaction around them (BEGIN
+    IMMEDIATE, COMMIT, a connection checked out and in), and a batch pays for it once. A SAVEPOINT
+    per request would cost as much again, so a batch is optimistic instead: an exception that
+    leaves a request's `with sessions()` block (a database error, or a result refused after some of
+    its writes) marks the batch `spoiled`, and its owner rolls the whole batch back (`batch()`
+    exits by an exception) and handles its requests again one at a time, each in a transaction of
+    its own. A handler that turns an exception into an Error lets it leave its session's block
+    first, so that its writes are rolled back with it either way. Each request of a batch starts
+    with an empty identity map, as a session of its own would. Nothing of a batch is visible
+    outside it before `batch()` exits, which commits it; its replies must not leave before that.
+    Called like the `sessionmaker` it wraps: `with sessions() as session`."""
+
+    def __init__(self, factory: sessionmaker[Session]):
+        self.factory = factory
+        """the sessionmaker, for work outside any request (a start's, a tool's)"""
+        self._session: Session | None = None
+        self.spoiled = False
+        """whether a request of the open batch raised out of its session's block (class docstring)"""
+
+    def __call__(self) -> contextlib.AbstractContextManager[Session]:
+        if self._session is None:
+            return self.factory()
+        return self._in_batch(self._session)
+
+    @contextlib.contextmanager
+    def _in_batch(self, session: Session) -> Iterator[Session]:
+        try:
+            yield session
+            session.flush()
+        except BaseException:
+            self.spoiled = True
+            raise
+        finally:
+            session.expunge_all()
+
+    def begin(self) -> contextlib.AbstractContextManager[Session]:
+        """A session in a transaction of its own, as `sessionmaker.begin`; never inside a batch."""
+        if self._session is not None:
+            raise RuntimeError("a transaction of its own cannot be begun inside a batch")
+        return self.factory.begin()
+
+    @property
+    def batching(self) -> bool:
+        return self._session is not None
+
+    @contextlib.contextmanager
+    def batch(self) -> Iterator[None]:
+        """One transaction for the requests handled inside: committed at exit, rolled back when the
+        block raises (and when the commit fails, which raises)."""
+        if self._session is not None:
+            raise RuntimeError("a batch is already open")
+        self.spoiled = False
+        with self.factory() as session, session.begin():
+            self._session = session
+            try:
+                yield
+            finally:
+                self._session = None
 
 
 def init_db(engine: Engine, lock: DatabaseLock | None = None) -> None:

@@ -3,7 +3,7 @@
 Owns every change of a task's or job's state, the fenced writes of results (metrics,
 checkpoints), and the heartbeats received but not yet written (`Heartbeats`). Each public function
 is one transaction of the `Session` it is given, or a part of the transaction that its caller
-began with `session.begin()` (`_transaction`), so that the steps of one request commit together;
+began with `session.begin()` (`transaction`), so that the steps of one request commit together;
 `Heartbeats.flush` (which `reap_expired` calls first) always commits a transaction of its own, so
 that what it clears from memory is written. Every function takes the time as `now` (UTC epoch
 seconds), so that tests and a restarted coordinator control the clock. No sockets:
@@ -120,7 +120,7 @@ class UnknownWorker(LookupError):
     """A worker that never registered (or whose row is gone) asked for work."""
 
 
-def _transaction(session: Session) -> ContextManager[Any]:
+def transaction(session: Session) -> ContextManager[Any]:
     """The transaction a step on `session` runs in: the one its caller began with `session.begin()`,
     else one of its own, committed when the step ends."""
     current = session.get_transaction()
@@ -318,7 +318,7 @@ def register_worker(session: Session, worker_id: str, hostname: str, cores: int,
     """
     values = {"hostname": hostname, "cores": cores, "device": device, "procs": procs, "last_heartbeat": now,
               "state": WorkerState.ALIVE}
-    with _transaction(session):
+    with transaction(session):
         conn = session.connection()
         if key_name is not None:
             bound = conn.execute(_WORKER_KEY, {"worker_id": worker_id}).one_or_none()
@@ -333,7 +333,7 @@ def register_worker(session: Session, worker_id: str, hostname: str, cores: int,
 
 def worker_key(session: Session, worker_id: str) -> tuple[bool, str | None]:
     """(whether the worker is registered, the key that registered it or None)."""
-    with _transaction(session):
+    with transaction(session):
         row = session.connection().execute(_WORKER_KEY, {"worker_id": worker_id}).one_or_none()
     return (False, None) if row is None else (True, row.key_name)
 
@@ -344,7 +344,7 @@ _LEASE_OWNER = select(Task.lease_owner, Worker.key_name).join(Worker, Worker.id 
 
 def lease_owner(session: Session, task_id: int, lease_epoch: int) -> tuple[str, str | None] | None:
     """(worker id, its key name) of the worker holding the lease; None if the lease is not held."""
-    with _transaction(session):
+    with transaction(session):
         row = session.connection().execute(_LEASE_OWNER, {"task_id": task_id, "epoch": lease_epoch}).one_or_none()
     return None if row is None else (row.lease_owner, row.key_name)
 
@@ -373,7 +373,7 @@ class Heartbeats:
         registered. Reads the database only for a worker not known in memory."""
         known = self._workers.get(worker_id)
         if known is None:
-            with _transaction(session):
+            with transaction(session):
                 rows = session.connection().execute(_WORKER_AND_ITS_LEASES, {"worker_id": worker_id}).all()
             if not rows:
                 raise UnknownWorker(f"worker {worker_id!r} is not registered; register it before heartbeating")
@@ -461,7 +461,7 @@ def claim_task(session: Session, worker_id: str, now: float, lease_s: float,
     params: dict[str, Any] = {"worker_id": worker_id, "expires_at": now + lease_s}
     if kinds is not None:
         params["kinds"] = list(kinds)
-    with _transaction(session):
+    with transaction(session):
         conn = session.connection()
         row = conn.execute(_CLAIM if kinds is None else _CLAIM_OF_KINDS, params).one_or_none()
         if row is None:
@@ -480,7 +480,7 @@ def complete_task(session: Session, task_id: int, lease_epoch: int, result: dict
                   now: float) -> Completion | None:
     """Mark a task succeeded with the worker's `result`, and its job too if that was its last task;
     None, changing nothing, if the lease is not held."""
-    with _transaction(session):
+    with transaction(session):
         conn = session.connection()
         task = conn.execute(_COMPLETE_TASK, {"task_id": task_id, "epoch": lease_epoch, "task_result": result,
                                              "now": now}).one_or_none()
@@ -499,7 +499,7 @@ def fail_task(session: Session, task_id: int, lease_epoch: int, error: str, retr
 
     Returns the task's new state, or None, changing nothing, if the lease is not held.
     """
-    with _transaction(session):
+    with transaction(session):
         conn = session.connection()
         task = _held_task(conn, task_id, lease_epoch)
         if task is None:
@@ -516,7 +516,7 @@ def reap_expired(session: Session, heartbeats: Heartbeats, now: float,
     Returns the ids of the tasks taken back.
     """
     heartbeats.flush(session)
-    with _transaction(session):
+    with transaction(session):
         conn = session.connection()
         conn.execute(
             update(Worker)
@@ -552,7 +552,7 @@ def cancel_job(session: Session, job_id: int, now: float) -> bool:
     experiment's victim) is in the set: it ends cancelled, as it did when the jobs were ended one by
     one (failed by its victim, then cancelled).
     """
-    with _transaction(session):
+    with transaction(session):
         conn = session.connection()
         row = conn.execute(select(Job.state, Job.parent_id).where(Job.id == job_id)).one_or_none()
         if row is None or row.state in TERMINAL_JOB_STATES:
@@ -674,7 +674,7 @@ def record_metrics(session: Session, task_id: int, lease_epoch: int, records: It
     lease are not counted again (module docstring: the metrics rule). Raises ValueError, writing
     nothing, for a record that is malformed or names a policy the task does not train.
     """
-    with _transaction(session):
+    with transaction(session):
         task = _held_task(session.connection(), task_id, lease_epoch)
         if task is None:
             return 0
@@ -737,7 +737,7 @@ def _update_progress(session: Session, job_id: int, policy_ids: Iterable[str]) -
 
 def delete_metrics_after(session: Session, policy_id: str, iteration: int) -> int:
     """Delete a policy's metrics rows past `iteration` (its resume checkpoint's); returns how many."""
-    with _transaction(session):
+    with transaction(session):
         deleted = session.execute(
             delete(Metric).where(Metric.policy_id == policy_id, Metric.iteration > iteration)
             .execution_options(synchronize_session="fetch")
@@ -759,7 +759,7 @@ def record_checkpoint(session: Session, task_id: int, lease_epoch: int, *, sha25
     blob that this one may not replace (module docstring). Raises ValueError for a policy the task
     does not train.
     """
-    with _transaction(session):
+    with transaction(session):
         task = _held_task(session.connection(), task_id, lease_epoch)
         if task is None:
             return False

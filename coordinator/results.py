@@ -132,7 +132,7 @@ class Results:
                 return stale_lease(msg.task_id, msg.lease_epoch)
             policy_id = jobs.policy_ref(task.job_id, meta["policy_id"])
             try:
-                with session.begin():
+                with leases.transaction(session):
                     leases.check_policy(session, task, policy_id)
             except ValueError as error:
                 return Error(ErrorCode.BAD_CHECKPOINT, f"{error}; nothing was stored")
@@ -186,21 +186,21 @@ class Results:
 
     def task_done(self, msg: TaskDone) -> Message:
         now = self.clock()
-        with self.sessions() as session:
-            try:
-                # One transaction: an attack's or evaluation's result row is recorded exactly when
-                # its task succeeds (rows are keyed by their job, so a re-run's replaces the first).
-                # A stale lease writes nothing; a result that cannot be recorded rolls all back.
-                with session.begin():
-                    done = leases.complete_task(session, msg.task_id, msg.lease_epoch, msg.result, now)
-                    if done is None:
-                        return stale_lease(msg.task_id, msg.lease_epoch)
-                    if done.job_kind == JobKind.ATTACK:
-                        _write_exploitability(session, session.get(Job, done.job_id), msg.result, now)
-                    elif done.job_kind == JobKind.EVALUATE:
-                        _write_evaluation(session, session.get(Job, done.job_id), msg.result, now)
-            except (LookupError, ValueError) as error:
-                return Error(ErrorCode.BAD_RESULT, str(error.args[0]))
+        try:
+            # One transaction: an attack's or evaluation's result row is recorded exactly when its
+            # task succeeds (rows are keyed by their job, so a re-run's replaces the first). A stale
+            # lease writes nothing; a result that cannot be recorded rolls all back (the exception
+            # leaves the session's block, as `coordinator.db.TurnSessions` asks).
+            with self.sessions() as session, leases.transaction(session):
+                done = leases.complete_task(session, msg.task_id, msg.lease_epoch, msg.result, now)
+                if done is None:
+                    return stale_lease(msg.task_id, msg.lease_epoch)
+                if done.job_kind == JobKind.ATTACK:
+                    _write_exploitability(session, session.get(Job, done.job_id), msg.result, now)
+                elif done.job_kind == JobKind.EVALUATE:
+                    _write_evaluation(session, session.get(Job, done.job_id), msg.result, now)
+        except (LookupError, ValueError) as error:
+            return Error(ErrorCode.BAD_RESULT, str(error.args[0]))
         self.scheduler.lease_ended((msg.task_id, msg.lease_epoch))
         self.scheduler.may_be_claimable()
         log.info("task %d of job %d done; job %s", msg.task_id, done.job_id, done.job_state)

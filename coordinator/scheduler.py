@@ -154,10 +154,17 @@ class Scheduler:
         self.heartbeats.forget()
         self._drop_offers_not_held()
 
+    def batch_lost(self) -> None:
+        """A batch's commit failed (`coordinator.server`, "Batches"): what its requests changed in memory
+        is not in the database. Everything kept of leases and keys is read again."""
+        self.leases_ended()
+        self.worker_keys.clear()
+        self.may_be_claimable()
+
     def _drop_offers_not_held(self) -> None:
         if not self.offers:
             return
-        with self.sessions() as session, session.begin():
+        with self.sessions() as session, leases.transaction(session):
             held = set(map(tuple, session.execute(
                 select(Task.id, Task.lease_epoch).where(Task.id.in_([task_id for task_id, _ in self.offers]),
                                                         Task.state == TaskState.LEASED))))
@@ -171,12 +178,13 @@ class Scheduler:
         if bad is not None:
             log.warning("refused Ready of worker %.200r from %s: %s", msg.worker_id, peer, bad)
             return Error(ErrorCode.BAD_WORKER, f"Ready refused: {bad}")
-        with self.sessions() as session:
-            try:
+        try:
+            # The exception leaves the session's block, as `coordinator.db.TurnSessions` asks.
+            with self.sessions() as session:
                 new = leases.register_worker(session, msg.worker_id, msg.hostname, msg.cores, msg.device,
                                              msg.procs, self.clock(), key_name=peer.name)
-            except leases.NotYourWorker as error:
-                return self._not_your_worker(msg, peer, error.key_name)
+        except leases.NotYourWorker as error:
+            return self._not_your_worker(msg, peer, error.key_name)
         if peer.name is not None:
             self.worker_keys[msg.worker_id] = peer.name
         self.heartbeats.registered(msg.worker_id, msg.procs, new)
@@ -326,7 +334,7 @@ class Scheduler:
     def _claim(self, session: Session, worker_id: str, count: int, now: float) -> list[TaskAssigned]:
         """Lease up to `count` tasks to `worker_id`, in one transaction; their assignments."""
         assigned, unstartable = [], False
-        with session.begin():
+        with leases.transaction(session):
             for _ in range(count):
                 task = leases.claim_task(session, worker_id, now, self.lease_s)
                 if task is None:
@@ -408,7 +416,7 @@ def _bad_heartbeat(msg: Heartbeat) -> str | None:
 def held_task(session: Session, task_id: int, lease_epoch: int) -> Task | None:
     """The task if (task_id, lease_epoch) is its current lease. `leases` checks again when it writes;
     this check is what tells a stale lease apart from a result that changed nothing."""
-    with session.begin():
+    with leases.transaction(session):
         return session.scalars(select(Task).where(Task.id == task_id, Task.lease_epoch == lease_epoch,
                                                   Task.state == TaskState.LEASED)).one_or_none()
 

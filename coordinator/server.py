@@ -52,6 +52,16 @@ waiting for it, and 2 requests of one connection (`MAX_BLOB_WORK_PER_PEER`); pas
 (`protocol.decode`, `blob_views_for`). A caller of `handle` (tests, tools) gets every reply from it,
 the same steps run in a row.
 
+Batches (`Coordinator._serve_one`): a cluster's bursts (a thousand workers joining at once, or all
+finishing equal tasks in the same second) are Readys, claiming Heartbeats and TaskDones, each a few
+statements whose cost is mostly the transaction around them. Consecutive messages of those types
+(`BATCHED`) are handled in one transaction (`coordinator.db.TurnSessions`), each in a SAVEPOINT of
+its own, so that a request that fails rolls back alone; the batch commits, and only then are its
+replies sent: when a message of another type comes, when nothing more waits, or after
+`MAX_BATCH_MESSAGES` or `MAX_BATCH_S`, whichever comes first. The price of a batch is at most that
+long a wait for its first reply. A batch whose commit fails is answered Error internal, each of its
+requests, and the in-memory mirrors of the leases are dropped and read again (`Scheduler.batch_lost`).
+
 Envelope: a DEALER peer (`coordinator.client`) sends the protocol's frames alone; a REQ peer puts
 an empty delimiter frame first, which the reply carries back.
 
@@ -91,6 +101,8 @@ WARNING. Over --insecure, and for callers of `handle` that give no peer, the pee
 from __future__ import annotations
 
 import collections
+import contextlib
+import dataclasses
 import functools
 import logging
 import math
@@ -106,7 +118,7 @@ from sqlalchemy.exc import SQLAlchemyError
 from zmq.utils.monitor import recv_monitor_message
 
 from coordinator import access, keys, leases
-from coordinator.db import (DatabaseLock, check_database_location, init_db, open_engine, remove_new_database,
+from coordinator.db import (DatabaseLock, TurnSessions, check_database_location, init_db, open_engine, remove_new_database,
                             session_factory, start_wal_checkpointer)
 from coordinator.offload import Offload
 from coordinator.protocol import (
@@ -168,6 +180,13 @@ MAX_BLOB_WORK_PER_PEER = 2
 one more is answered Error busy"""
 MAX_DRAIN = 1000
 """messages answered in one turn of the loop, before it comes back to the reaper and the stop flag"""
+BATCHED = (Ready, Heartbeat, TaskDone)
+"""the messages handled in batches, one transaction each (module docstring, "Batches")"""
+MAX_BATCH_MESSAGES = 256
+"""the most messages in one batch"""
+MAX_BATCH_S = 0.005
+"""the longest a batch stays open: its first reply waits for its commit, so at most this long plus the
+message in hand and the commit"""
 HEAVY_SHARE = 0.01
 """the most of the loop's time that Submits and Cancels (`_is_heavy`) take while other requests
 keep coming: after a heavy request of t seconds, the next one waits (1 / HEAVY_SHARE - 1) * t
@@ -221,7 +240,13 @@ class Coordinator:
             self.engine.dispose()
             remove_new_database(new_database)
             raise
-        self.sessions = session_factory(self.engine)
+        self.sessions = TurnSessions(session_factory(self.engine))
+        """every handler's sessions: batched by the loop (module docstring, "Batches")"""
+        self._batch: list[_Batched] = []
+        """the requests of the open batch and their replies, sent once it commits"""
+        self._batch_opened = 0.0
+        """monotonic time the open batch began"""
+        self._batch_transaction: contextlib.AbstractContextManager | None = None
         self.queries = QueryEngine(self.engine, query_timeout_s)
         self.blobs = Offload("checkpoint", BLOB_THREADS, MAX_BLOB_BYTES_IN_FLIGHT, MAX_BLOB_WORK_PER_PEER,
                              what="checkpoint uploads and reads", unit="bytes")
@@ -356,6 +381,12 @@ class Coordinator:
         often than `HEAVY_SHARE` of the loop's time allows: a heartbeat waits behind at most the
         one heavy request in hand, and rarely meets one. A peer with a request put aside has its
         later ones put aside after it, so that each peer's replies keep the order of its requests."""
+        try:
+            self._drain_in_order(socket)
+        finally:
+            self._end_batch(socket)
+
+    def _drain_in_order(self, socket: zmq.Socket) -> None:
         received = 0
         while True:
             while received < MAX_DRAIN:
@@ -371,6 +402,7 @@ class Coordinator:
                 else:
                     self._serve_in_turn(socket, frames)
                     self._cheap_since_heavy = True
+            self._end_batch(socket)
             if not self._heavy or (self._cheap_since_heavy and time.monotonic() < self._heavy_not_before):
                 return
             frames = self._heavy.popleft()
@@ -554,9 +586,63 @@ class Coordinator:
         if not body:
             log.warning("dropped an empty message from peer %s", identity.hex())
             return
-        reply = self.handle_frames(body, peer=self._peer_of(body[0]), connection=identity.hex())
-        if reply is not None:
-            socket.send_multipart([identity, *envelope, *reply], copy=False)
+        peer = self._peer_of(body[0])
+        message, refused = self._decode(body, peer, identity.hex())
+        batched = isinstance(message, BATCHED)
+        if batched:
+            self._begin_batch()
+        else:
+            self._end_batch(socket)  # replies keep the order of the requests
+        reply = refused or self.handle(message, peer)
+        if not batched:
+            if reply is not None:
+                socket.send_multipart([identity, *envelope, *_encoded(reply, _what(message))], copy=False)
+            return
+        self._batch.append(_Batched([identity, *envelope], message, peer, reply))
+        if len(self._batch) >= MAX_BATCH_MESSAGES or time.monotonic() - self._batch_opened >= MAX_BATCH_S:
+            self._end_batch(socket)
+
+    def _begin_batch(self) -> None:
+        if self._batch_transaction is None:
+            self._batch_transaction = self.sessions.batch()
+            self._batch_transaction.__enter__()
+            self._batch_opened = time.monotonic()
+
+    def _end_batch(self, socket: zmq.Socket) -> None:
+        """Commit the open batch, then send its replies. A spoiled batch (`TurnSessions`), or one whose
+        commit failed, is rolled back and its requests handled again, each in a transaction of its own."""
+        if self._batch_transaction is None:
+            return
+        batch, self._batch = self._batch, []
+        transaction, self._batch_transaction = self._batch_transaction, None
+        committed = False
+        try:
+            if self.sessions.spoiled:
+                transaction.__exit__(_SpoiledBatch, _SpoiledBatch(), None)  # rolls back
+            else:
+                transaction.__exit__(None, None, None)
+                committed = True
+        except SQLAlchemyError:
+            log.exception("could not commit a batch of %d requests; handling them again one at a time", len(batch))
+        if not committed:
+            # What the batch's requests changed in memory is not in the database; what each
+            # request now changes is, and its reply says so.
+            self.scheduler.batch_lost()
+            for request in batch:
+                request.reply = self.handle(request.message, request.peer)
+        for request in batch:
+            if request.reply is not None:
+                socket.send_multipart([*request.envelope, *_encoded(request.reply, _what(request.message))],
+                                      copy=False)
+
+    def _decode(self, frames: list, peer: access.Peer, connection: str) -> tuple[Message | None, Error | None]:
+        """(the message of `frames`, None), or (None, the Error that answers it) when it cannot be
+        decoded (logged)."""
+        try:
+            return decode(frames, max_header_bytes=MAX_REQUEST_HEADER_BYTES, blob_views_for=(CheckpointUpload,)), None
+        except ProtocolError as error:
+            log.warning("rejected a message from peer %s (%s): %s", connection, peer, error)
+            return None, Error(error.code, error.message)
 
     def _peer_of(self, frame: zmq.Frame) -> access.Peer:
         """Who sent the message `frame` is part of: the client key's name, which the authenticator
@@ -574,11 +660,9 @@ class Coordinator:
     def handle_frames(self, frames: list, peer: access.Peer = access.LOCAL, connection: str = "-") -> list | None:
         """Decode, handle and encode one message from `peer` (`connection`: the ROUTER's identity of
         its connection, for the log); an Error for anything malformed. Never raises."""
-        try:
-            message = decode(frames, max_header_bytes=MAX_REQUEST_HEADER_BYTES, blob_views_for=(CheckpointUpload,))
-        except ProtocolError as error:
-            log.warning("rejected a message from peer %s (%s): %s", connection, peer, error)
-            return encode(Error(error.code, error.message))
+        message, refused = self._decode(frames, peer, connection)
+        if refused is not None:
+            return encode(refused)
         reply = self.handle(message, peer)
         return None if reply is None else _encoded(reply, type(message).__name__)
 
@@ -632,6 +716,25 @@ class Coordinator:
     def _disconnect(self, msg: Disconnect, peer: access.Peer) -> None:
         log.info("a peer disconnected (%s): %s", peer, msg.reason)
         return None
+
+
+@dataclasses.dataclass
+class _Batched:
+    """A request of the open batch (module docstring, "Batches")."""
+
+    envelope: list[bytes]
+    """the ROUTER identity (and REQ delimiter) its reply goes to"""
+    message: Message
+    peer: access.Peer
+    reply: Message | None
+
+
+class _SpoiledBatch(Exception):
+    """Raised into a batch's transaction to roll it back."""
+
+
+def _what(message: Message | None) -> str:
+    return "undecodable message" if message is None else type(message).__name__
 
 
 def _guarded(what: str, answer: Callable[[], Message | None]) -> Message | None:

@@ -13,6 +13,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from sqlalchemy import event, func, inspect, select, text, update
+from sqlalchemy.exc import OperationalError
 
 from coordinator import leases
 from coordinator.models import Checkpoint, ExploitabilityResult, Job, JobDependency, Metric, Policy, Task, Worker
@@ -22,6 +23,7 @@ from coordinator.protocol import (
     Ack, Cancelled, ErrorCode, HeartbeatReply, OfferTaken, Query, Ready, Registered, RolloutAssigned,
     RolloutOffer, Submit, Submitted, TaskDone, TaskFailed, decode, encode,
 )
+from coordinator import server
 from coordinator.server import Coordinator
 
 PUSH = {"agents": ["adversary_0", "agent_0"], "symmetric": False}
@@ -467,6 +469,7 @@ class FakeRouter:
         self.waiting = [self.frames(identity, message) for identity, message in messages]
         self.arrive_after = arrive_after or {}
         self.sent = []
+        self.replies = []
 
     @staticmethod
     def frames(identity, message):
@@ -480,7 +483,9 @@ class FakeRouter:
         return self.waiting.pop(0)
 
     def send_multipart(self, frames, copy=True):
-        self.sent.append((frames[0], type(decode(frames[1:])).__name__))
+        reply = decode([bytes(frame) for frame in frames[1:]])
+        self.sent.append((frames[0], type(reply).__name__))
+        self.replies.append((frames[0], reply))
         for identity, message in self.arrive_after.get(len(self.sent), ()):
             self.waiting.append(self.frames(identity, message))
 
@@ -499,6 +504,95 @@ def test_a_drain_answers_submit_and_cancel_after_the_rest(coord):
     coord._heavy_not_before = 0.0  # the loop's time has come for it
     coord._drain(socket)
     assert socket.sent[5:] == [(b"c", "Error")]
+
+
+@contextlib.contextmanager
+def commits(coord, fail_first=False):
+    """The COMMITs the coordinator's engine runs inside the block; `fail_first`: the first one fails,
+    as a full disk would fail it."""
+    seen = []
+
+    def on_commit(conn):
+        seen.append(conn)
+        if fail_first and len(seen) == 1:
+            raise OperationalError("COMMIT", {}, Exception("disk I/O error"))
+
+    event.listen(coord.engine, "commit", on_commit)
+    try:
+        yield seen
+    finally:
+        event.remove(coord.engine, "commit", on_commit)
+
+
+@pytest.fixture
+def unhurried_batches(monkeypatch):
+    """Batches that end only when nothing more waits, however slow this machine is today."""
+    monkeypatch.setattr(server, "MAX_BATCH_S", 60.0)
+
+
+def selfplay_jobs(coord, count):
+    return [submit(coord, kind="selfplay", env="laser_tag", game=LASER, timesteps=20000) for _ in range(count)]
+
+
+def test_a_burst_of_claims_and_completions_is_answered_in_one_transaction(coord, unhurried_batches):
+    jobs = selfplay_jobs(coord, 4)
+    workers = [f"w{i}".encode() for i in range(4)]
+    socket = FakeRouter(*((w, Ready(w.decode(), "host", 2, "cpu", 1)) for w in workers))
+    with commits(coord) as seen:
+        coord._drain(socket)
+    assert len(seen) == 1 and [kind for _, kind in socket.sent] == ["Registered"] * 4
+    socket = FakeRouter(*((w, Heartbeat(w.decode(), [])) for w in workers))
+    with commits(coord) as seen:
+        coord._drain(socket)
+    tasks = {w: reply.tasks[0] for w, reply in socket.replies}
+    assert len(seen) == 1 and sorted(task.job_id for task in tasks.values()) == jobs
+    # Completions and the heartbeats after them, interleaved: still one transaction, and the
+    # heartbeats see the completions made before them in it.
+    socket = FakeRouter(*((w, message) for w in workers for message in (
+        TaskDone(tasks[w].task_id, tasks[w].lease_epoch, {}),
+        Heartbeat(w.decode(), [(tasks[w].task_id, tasks[w].lease_epoch)]))))
+    with commits(coord) as seen:
+        coord._drain(socket)
+    assert len(seen) == 1
+    assert [(w, kind) for w, kind in socket.sent] == [(w, kind) for w in workers for kind in ("Ack", "HeartbeatReply")]
+    assert all(reply.stale for _, reply in socket.replies[1::2])  # the lease each reported is over
+    with coord.sessions() as session:
+        assert set(session.scalars(select(Job.state))) == {"succeeded"}
+
+
+def test_a_result_refused_in_a_batch_rolls_back_alone(coord, unhurried_batches):
+    attack_job, attack = start_attack(coord)
+    other = selfplay_jobs(coord, 1)[0]
+    join(coord, "w2")
+    socket = FakeRouter((b"w1", TaskDone(attack.task_id, attack.lease_epoch, {"timesteps_to_exploit": 20000})),
+                        (b"w2", Heartbeat("w2", [])))
+    coord._drain(socket)
+    (_, refused), (_, claimed) = socket.replies
+    assert refused.code == ErrorCode.BAD_RESULT and "threshold" in refused.message
+    assert [task.job_id for task in claimed.tasks] == [other]
+    # The refused completion changed nothing; the claim beside it is recorded, and the memory of both
+    # workers' leases agrees with the database.
+    assert row(coord, Task, attack.task_id).state == "leased" and row(coord, Job, attack_job).state == "running"
+    assert row(coord, Task, claimed.tasks[0].task_id).lease_owner == "w2"
+    assert heartbeat(coord, "w1", [lease_of(attack)]) == idle()
+    assert heartbeat(coord, "w2", [lease_of(claimed.tasks[0])]) == idle()
+
+
+def test_a_batch_whose_commit_fails_is_answered_one_request_at_a_time(coord, unhurried_batches):
+    jobs = selfplay_jobs(coord, 3)
+    for worker in ("w0", "w1", "w2"):
+        join(coord, worker)
+    socket = FakeRouter(*((w.encode(), Heartbeat(w, [])) for w in ("w0", "w1", "w2")))
+    with commits(coord, fail_first=True) as seen:
+        coord._drain(socket)
+    # The batch's commit failed: each heartbeat was handled again in transactions of its own (the
+    # leases kept in memory read again first), and its reply is what those recorded.
+    assert len(seen) >= 1 + 3
+    claimed = {w.decode(): reply.tasks[0] for w, reply in socket.replies}
+    assert sorted(task.job_id for task in claimed.values()) == jobs
+    for worker, task in claimed.items():
+        assert row(coord, Task, task.task_id).lease_owner == worker
+        assert heartbeat(coord, worker, [lease_of(task)]) == idle()
 
 
 def test_heavy_requests_run_back_to_back_when_nothing_else_comes(coord):
