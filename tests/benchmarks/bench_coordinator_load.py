@@ -1,13 +1,16 @@
 """Coordinator load: many simulated workers heartbeating and completing short tasks.
 
     .venv/bin/python tests/benchmarks/bench_coordinator_load.py [--workers 1000] [--procs 4] [--seconds 60] [--tasks 5000]
-        [--task-seconds 0] [--task-spread 0.5] [--join-seconds 1] [--profile]
+        [--task-seconds 0] [--task-spread 0.5] [--join-seconds 1] [--db URL] [--profile]
 
 A coordinator (`Coordinator.serve`, exactly what `coordinator serve` runs, on a SQLite file in a
-temporary directory and a loopback TCP port) runs in a process of its own. `--tasks` self-play jobs
-are submitted first through the real path: one `pbrl submit` command line, which builds the spec
-(with the `game` field that only the CLI can add), then the same stored spec again with `Submit`
-messages over `coordinator.client`. Then `--workers` simulated workers, spread over `--procs` client
+temporary directory, or on the empty database `--db` names, e.g. PostgreSQL, and a loopback TCP port)
+runs in a process of its own. `--tasks` self-play jobs are made first: up to 200 through the real
+path, one `pbrl submit` command line, which builds the spec (with the `game` field that only the CLI
+can add), then the same stored spec again with `Submit` messages over `coordinator.client`; the rest
+are copies of the first job's rows, made by SQL while no coordinator runs (ten thousand Submits take
+minutes, and how the rows got there does not change what the load measures). Then the coordinator
+of the load phase starts on that database, and `--workers` simulated workers, spread over `--procs` client
 processes (one asyncio loop each, a coroutine per worker), talk to it as a real worker does: one
 DEALER socket each, `Ready` at a uniformly drawn moment of the first `--join-seconds`, then a
 `Heartbeat` every heartbeat interval (the interval the coordinator's reply to Ready gives, counted
@@ -61,13 +64,15 @@ import time
 import numpy as np
 import zmq
 import zmq.asyncio
-from sqlalchemy import event
+from sqlalchemy import create_engine, event, func, insert, inspect, make_url, select
 
 from coordinator.client import CoordinatorClient
 from coordinator.protocol import (
     HEARTBEAT_INTERVAL_S, HEARTBEAT_LIVENESS, Ack, Error, ErrorCode, Heartbeat, HeartbeatReply, Query, Ready,
     Registered, Submit, Submitted, TaskAssigned, TaskDone, decode, encode, heartbeat_delay,
 )
+from coordinator.db import open_engine
+from coordinator.models import Job, Policy, Task
 from coordinator.server import Coordinator
 
 GOAL_P99_MS = 50.0
@@ -78,6 +83,8 @@ LATENCY_WINDOW_S = 5.0
 ENV = "laser_tag"
 TIMESTEPS = 20_000  # one paper-preset iteration: the smallest valid self-play job
 DRAIN_S = 30.0
+SUBMITTED = 200
+"""jobs submitted through the real path; the others are copies of their rows (`clone_jobs`)"""
 """how long clients wait, after the load stops, for replies to requests still in flight"""
 AGENT_TIMEOUT_S = HEARTBEAT_INTERVAL_S * HEARTBEAT_LIVENESS
 """how long `worker.agent` waits for a reply before it presumes the coordinator gone and reconnects"""
@@ -98,7 +105,8 @@ class TimedCoordinator(Coordinator):
         self.handle_s: dict[str, list[float]] = collections.defaultdict(list)
         # per bucket: [SQL statements, their seconds, commits, their seconds]
         self.sql: dict[str, list[float]] = collections.defaultdict(lambda: [0, 0.0, 0, 0.0])
-        self.frames_s = 0.0  # decode + handle + encode, all messages
+        self.frames_s = 0.0  # the loop answering what waits on its socket: receive, decode, handle, encode, send
+        self.batch_sizes: list[int] = []
         self.reap_s = 0.0
         self.flush_s = 0.0
         self._bucket = "startup"
@@ -127,11 +135,11 @@ class TimedCoordinator(Coordinator):
 
         dialect.do_commit = timed_commit
 
-    def handle(self, message):
+    def handle(self, message, *args, **kwargs):
         # Heartbeats that hand out a task do much more (claim, resume point) than empty ones.
         self._bucket = type(message).__name__
         start = time.perf_counter()
-        reply = super().handle(message)
+        reply = super().handle(message, *args, **kwargs)
         elapsed = time.perf_counter() - start
         name = self._bucket
         if isinstance(message, Heartbeat) and isinstance(reply, HeartbeatReply):
@@ -140,12 +148,25 @@ class TimedCoordinator(Coordinator):
         self.handle_s[name].append(elapsed)
         return reply
 
-    def handle_frames(self, frames, peer="-"):
+    def _drain(self, *args, **kwargs):
         start = time.perf_counter()
         try:
-            return super().handle_frames(frames, peer)
+            return super()._drain(*args, **kwargs)
         finally:
             self.frames_s += time.perf_counter() - start
+
+    def _end_batch(self, *args, **kwargs):
+        # The commit of a batch, and the sending of its replies, once they come (`coordinator.server`,
+        # "Batches"): counted as a message type of its own, one per batch.
+        if self._batch_transaction is None:
+            return super()._end_batch(*args, **kwargs)
+        self._bucket = "batch commit + replies"
+        self.batch_sizes.append(len(self._batch))
+        start = time.perf_counter()
+        try:
+            return super()._end_batch(*args, **kwargs)
+        finally:
+            self.handle_s[self._bucket].append(time.perf_counter() - start)
 
     def reap(self):
         self._bucket = "reap"
@@ -184,6 +205,7 @@ def serve(db_url: str, store: str, bind: str, log_path: str, profile: bool, star
         results.put({"wall_s": wall_s, "cpu_s": cpu_s, "frames_s": coordinator.frames_s,
                      "reap_s": coordinator.reap_s, "flush_s": coordinator.flush_s,
                      "handle_s": dict(coordinator.handle_s), "sql": dict(coordinator.sql),
+                     "batch_sizes": coordinator.batch_sizes,
                      "profile": None if profiler is None else profile_text(profiler)})
 
 
@@ -329,6 +351,61 @@ async def run_client(index: int, count: int, endpoint: str, stop, tasks_done, ta
 # --- setting up and reporting ------------------------------------------------------------------------
 
 
+def start_coordinator(mp, db_url: str, tmp: str, endpoint: str, profile: bool):
+    """A coordinator process serving `db_url` on `endpoint`, once it answers: (process, stop, results)."""
+    started, stop, results = mp.Event(), mp.Event(), mp.Queue()
+    # daemon: should setting up fail, the main process must not wait for the coordinator at exit
+    server = mp.Process(daemon=True, target=serve, args=(db_url, f"{tmp}/store", endpoint,
+                                                         f"{tmp}/coordinator.log", profile, started, stop, results))
+    server.start()
+    if not started.wait(60):
+        raise RuntimeError("the coordinator did not start")
+    return server, stop, results
+
+
+def check_empty(db_url: str) -> None:
+    """Refuse a database that holds tables: the benchmark fills it with thousands of jobs."""
+    engine = create_engine(db_url)
+    try:
+        tables = inspect(engine).get_table_names()
+    finally:
+        engine.dispose()
+    if tables:
+        sys.exit(f"bench_coordinator_load: {make_url(db_url).render_as_string(hide_password=True)} holds tables "
+                 f"({', '.join(tables[:5])}...): give an empty database (e.g. `createdb pbrl_bench`)")
+
+
+def clone_jobs(db_url: str, count: int) -> float:
+    """Copy job 1's rows (its job, policies and task, exactly as Submit wrote them) until there are
+    `count` jobs; the seconds it took. Submitting ten thousand jobs one message at a time takes
+    minutes, and how they got there does not change what the load phase measures."""
+    engine = open_engine(db_url)
+    start = time.perf_counter()
+    jobs_t, policies_t, tasks_t = Job.__table__, Policy.__table__, Task.__table__
+    try:
+        with engine.begin() as conn:
+            existing = conn.scalar(select(func.count()).select_from(jobs_t))
+            if count <= existing:
+                return 0.0
+            job = dict(conn.execute(select(jobs_t).where(jobs_t.c.id == 1)).mappings().one())
+            policies = conn.execute(select(policies_t).where(policies_t.c.job_id == 1)).mappings().all()
+            tasks = conn.execute(select(tasks_t).where(tasks_t.c.job_id == 1)).mappings().all()
+            del job["id"]
+            ids = conn.execute(insert(jobs_t).returning(jobs_t.c.id, sort_by_parameter_order=True),
+                               [job] * (count - existing)).scalars().all()
+
+            def renamed(policy_id: str | None, job_id: int) -> str | None:
+                return None if policy_id is None else f"{job_id}:{policy_id.split(':', 1)[1]}"
+
+            conn.execute(insert(policies_t), [{**p, "id": renamed(p["id"], i), "job_id": i}
+                                              for i in ids for p in policies])
+            conn.execute(insert(tasks_t), [{**{k: v for k, v in t.items() if k != "id"}, "job_id": i,
+                                            "policy_id": renamed(t["policy_id"], i)} for i in ids for t in tasks])
+    finally:
+        engine.dispose()
+    return time.perf_counter() - start
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -377,7 +454,7 @@ def report_server(stats: dict) -> None:
     # (zmq I/O, WAL checkpoints) and whatever else runs on the machine share its cores.
     print(f"\ncoordinator side: CPU {stats['cpu_s']:.1f} s (all its threads) in {stats['wall_s']:.1f} s served; "
           f"loop busy {busy_s:.1f} s "
-          f"({busy_s / stats['wall_s']:.0%}); decode+encode {stats['frames_s'] - total:.1f} s, "
+          f"({busy_s / stats['wall_s']:.0%}); receiving, decoding, encoding, sending {stats['frames_s'] - total:.1f} s, "
           f"reaper {stats['reap_s']:.1f} s, heartbeat writes {stats['flush_s']:.1f} s")
     print(f"{'handle(), by message':24s}{'count':>8s}{'total s':>9s}{'share':>7s}{'mean ms':>9s}{'p99 ms':>8s}"
           f"{'max ms':>8s}{'SQL/msg':>8s}{'SQL ms':>8s}{'commits':>8s}{'commit ms':>10s}")
@@ -387,7 +464,12 @@ def report_server(stats: dict) -> None:
         print(f"{name:24s}{times.size:8d}{times.sum():9.1f}{times.sum() / total:7.0%}{times.mean() * 1000:9.2f}"
               f"{np.percentile(times, 99) * 1000:8.1f}{times.max() * 1000:8.1f}{statements / times.size:8.1f}"
               f"{sql_s / times.size * 1000:8.2f}{commits / times.size:8.1f}{commit_s / times.size * 1000:10.2f}")
-    print("(SQL ms, commits and commit ms are per message; the rest of a message's time is Python: ORM, logging)")
+    print("(SQL ms, commits and commit ms are per message; the rest of a message's time is Python: ORM, logging;\n"
+          " the batched messages' commits are the batches')")
+    sizes = np.asarray(stats["batch_sizes"])
+    if sizes.size:
+        print(f"batches               {sizes.size}, of {sizes.mean():.1f} messages on average (p99 "
+              f"{np.percentile(sizes, 99):.0f}, max {sizes.max()})")
     if stats["profile"] is not None:
         print("\ncoordinator loop under cProfile (it slows the loop, so the figures above are not comparable):")
         print(stats["profile"])
@@ -409,24 +491,31 @@ def main() -> None:
     parser.add_argument("--join-seconds", type=float, default=1.0, dest="join_s",
                         help="the workers send their Ready spread over this many seconds (default 1)")
     parser.add_argument("--profile", action="store_true", help="profile the coordinator's loop with cProfile")
+    parser.add_argument("--db", metavar="URL", help="an empty database to run on, e.g. postgresql+psycopg://... "
+                                                      "(default: a SQLite file in a temporary directory)")
     args = parser.parse_args()
     if not 0 <= args.task_spread < 1:
         parser.error(f"--task-spread must be in [0, 1), not {args.task_spread:g}")
     mp = multiprocessing.get_context("spawn")
 
     with tempfile.TemporaryDirectory(prefix="bench-coordinator-") as tmp:
+        db_url = args.db or f"sqlite:///{tmp}/pbrl.db"
+        check_empty(db_url)
         endpoint = f"tcp://127.0.0.1:{free_port()}"
-        started, stop, server_results = mp.Event(), mp.Event(), mp.Queue()
-        # daemon: should setting up fail, the main process must not wait for the coordinator at exit
-        server = mp.Process(daemon=True, target=serve,
-                            args=(f"sqlite:///{tmp}/pbrl.db", f"{tmp}/store", endpoint, f"{tmp}/coordinator.log",
-                                  args.profile, started, stop, server_results))
-        server.start()
-        if not started.wait(60):
-            raise RuntimeError("the coordinator did not start")
-        submit_s = submit_jobs(endpoint, args.tasks)
-        print(f"submitted {args.tasks} self-play jobs: 1 with `pbrl submit`, then {args.tasks - 1} Submit messages "
-              f"of its spec in {submit_s:.1f} s ({(args.tasks - 1) / submit_s:.0f} jobs/s)", flush=True)
+        # The jobs: SUBMITTED through the real path, the rest copies of their rows (`clone_jobs`),
+        # made while no coordinator runs; then the coordinator of the load phase starts on them.
+        server, stop, server_results = start_coordinator(mp, db_url, tmp, endpoint, profile=False)
+        submitted = min(args.tasks, SUBMITTED)
+        submit_s = submit_jobs(endpoint, submitted)
+        stop.set()
+        server_results.get()
+        server.join()
+        clone_s = clone_jobs(db_url, args.tasks)
+        print(f"{args.tasks} self-play jobs on {make_url(db_url).get_backend_name()}: 1 submitted with `pbrl submit`, "
+              f"then {submitted - 1} Submit messages of its spec in {submit_s:.1f} s "
+              f"({(submitted - 1) / max(submit_s, 1e-9):.0f} jobs/s), the other {args.tasks - submitted} copied "
+              f"row by row from the first in {clone_s:.1f} s", flush=True)
+        server, stop, server_results = start_coordinator(mp, db_url, tmp, endpoint, args.profile)
 
         client_stop, tasks_done, client_results = mp.Event(), mp.Value("l", 0), mp.Queue()
         shares = [args.workers // args.procs + (i < args.workers % args.procs) for i in range(args.procs)]
