@@ -29,8 +29,11 @@
 #
 #   PBRL_DIR    database, store, keys and logs (default: $SLURM_SUBMIT_DIR/pbrl-state)
 #   PBRL_PORT   the coordinator's TCP port (default: 5555)
+#   PBRL_BIND   the address it listens on (default: 0.0.0.0, every interface, so that the other
+#               nodes reach it; 127.0.0.1 for an allocation of one node)
 #   PBRL_DB     the database (default: SQLite in PBRL_DIR; if the shared filesystem's locking
 #               is unreliable, as on some NFS and Lustre mounts, a postgresql+psycopg:// URL)
+#   PBRL_STORE  the checkpoint store (default: PBRL_DIR/store; on the shared filesystem too)
 #   PBRL_CACHE  each node's checkpoint cache (default: /tmp/pbrl-cache-USER, node-local)
 #   PBRL_DEVICE cuda to train on GPUs (add --gpus-per-node to the #SBATCH lines)
 set -euo pipefail
@@ -132,7 +135,8 @@ alive() { [[ -n $1 ]] && kill -0 "$1" 2>/dev/null; }
 # --- start ----------------------------------------------------------------------------------------
 
 echo "$PROG: coordinator on $PBRL_HOST, workers on ${nodes[*]}; state in $dir"
-coordinator serve --db "${PBRL_DB:-$dir/pbrl.db}" --store "$dir/store" --bind "tcp://0.0.0.0:$port" \
+coordinator serve --db "${PBRL_DB:-$dir/pbrl.db}" --store "${PBRL_STORE:-$dir/store}" \
+    --bind "tcp://${PBRL_BIND:-0.0.0.0}:$port" \
     --keys "$keys" >>"$dir/logs/coordinator-$SLURM_JOB_ID.log" 2>&1 &
 coordinator_pid=$!
 

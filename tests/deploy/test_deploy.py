@@ -4,8 +4,9 @@
   ZeroMQ over loopback with CURVE keys, a SQLite file) run tiny self-play jobs, and a Ctrl-C to
   the script's process group, as a terminal sends it, is a warm stop: the job still running
   finishes, and no process of the script outlives it.
-- deploy/slurm/pbrl-cluster.sbatch runs for real too, with one-node stand-ins for `srun` and
-  `scontrol`: it submits a job, waits for it, and stops everything it started.
+- deploy/slurm/pbrl-cluster.sbatch runs with one-node stand-ins for `srun` and `scontrol` too (it
+  submits a job, waits for it, and stops everything it started), so that it is checked on machines
+  without Slurm; tests/deploy/test_slurm.py submits both Slurm recipes to a real Slurm cluster.
 - Manifests and compose files are parsed and their wiring checked: the paths the commands name
   lie on the volumes mounted there, the worker reaches the coordinator's service and port, the
   keys are where the flags say. Every command they run is checked against the real CLI: its
@@ -27,22 +28,18 @@ import signal
 import socket
 import sqlite3
 import subprocess
-import sys
 import threading
-import time
 from pathlib import Path
 
 import pytest
 import yaml
+from deploy_helpers import BIN, DEPLOY, JOB_S, REPO, START_S, TINY_SELFPLAY, clean_env, free_port, pbrl, submit
 
 try:
     import tomllib
 except ModuleNotFoundError:  # Python 3.10
     import tomli as tomllib
 
-REPO = Path(__file__).resolve().parents[2]
-DEPLOY = REPO / "deploy"
-BIN = Path(sys.executable).parent
 LOCAL_SCRIPT = DEPLOY / "local" / "pbrl-local.sh"
 LOCAL_READY = "pbrl-local: ready."
 CLUSTER_SCRIPT = DEPLOY / "slurm" / "pbrl-cluster.sbatch"
@@ -50,30 +47,9 @@ SHELL_SCRIPTS = sorted([*DEPLOY.rglob("*.sh"), *DEPLOY.rglob("*.sbatch")])
 UNITS = sorted(DEPLOY.glob("systemd/*.service"))
 CONSOLE_SCRIPTS = set(tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["scripts"])
 
-# A tiny Simple Push comm10 run, as in tests/integration: 200 env steps per iteration, 2 iterations.
-TINY_SELFPLAY = ["selfplay", "--env", "simple_push_comm10", "--timesteps", "400", "--checkpoint-every", "200",
-                 "--set", "batch_size=200", "--set", "minibatch_size=100", "--set", "num_envs=8",
-                 "--set", "num_epochs=2", "--set", "hidden_sizes=[32,32]"]
-# Bounds for processes that hang, never for speed.
-START_S = 120
-JOB_S = 240
 
 
 # --- processes ------------------------------------------------------------------------------------
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def clean_env(**extra: str) -> dict[str, str]:
-    """This environment with the virtualenv first on PATH and no PBRL_* settings of the caller's."""
-    env = {k: v for k, v in os.environ.items() if not k.startswith("PBRL_")}
-    env["PATH"] = f"{BIN}{os.pathsep}{env.get('PATH', '')}"
-    env.update(extra)
-    return env
 
 
 def descendants(pid: int) -> set[int]:
@@ -191,17 +167,6 @@ def scripts():
             script.kill()
 
 
-def pbrl(*args: str, env: dict[str, str], timeout_s: float = JOB_S + 30) -> subprocess.CompletedProcess:
-    return subprocess.run([str(BIN / "pbrl"), *args], env=env, capture_output=True, text=True, timeout=timeout_s)
-
-
-def submit(host: str, env: dict[str, str], *flags: str) -> int:
-    """A tiny self-play job (later flags win); returns its id."""
-    done = pbrl("submit", *TINY_SELFPLAY, "--host", host, *flags, env=env)
-    assert done.returncode == 0, done.stderr
-    return int(done.stdout.strip().splitlines()[-1])
-
-
 def task_rows(db: Path, job_id: int) -> list[tuple[str, int]]:
     with sqlite3.connect(db) as con:
         return con.execute("SELECT state, attempts FROM tasks WHERE job_id = ?", (job_id,)).fetchall()
@@ -316,7 +281,7 @@ def test_cluster_sbatch_submits_a_job_waits_for_it_and_stops(tmp_path, scripts):
         (fakes / name).write_text(text)
         (fakes / name).chmod(0o755)
     state = tmp_path / "state"
-    env = clean_env(PBRL_DIR=str(state), PBRL_PORT=str(free_port()), SLURM_JOB_ID="4242",
+    env = clean_env(PBRL_DIR=str(state), PBRL_PORT=str(free_port()), PBRL_BIND="127.0.0.1", SLURM_JOB_ID="4242",
                     SLURM_SUBMIT_DIR=str(tmp_path), SLURM_JOB_NODELIST="127.0.0.1", SLURM_JOB_NUM_NODES="1",
                     SLURM_CPUS_ON_NODE="1", PBRL_CACHE=str(tmp_path / "cache"))
     env["PATH"] = f"{fakes}{os.pathsep}{env['PATH']}"
