@@ -8,7 +8,7 @@ do. Every authorized key has a role (stored with it in the key directory, `coord
 | Ready, Heartbeat (its own worker ids only)                       | yes    | no          | yes   |
 | MetricsReport, CheckpointUpload, TaskDone, TaskFailed,           | yes    | no          | yes   |
 | RolloutOffer (under a lease of its own workers only)             |        |             |       |
-| CheckpointRequest                                                | yes    | no          | yes   |
+| CheckpointRequest                                                | yes    | yes         | yes   |
 | Submit, Query                                                    | no     | yes         | yes   |
 | Cancel                                                           | no     | its own jobs| any   |
 | Disconnect                                                       | yes    | yes         | yes   |
@@ -77,7 +77,9 @@ _ANYONE = frozenset(Role)
 
 MAY_SEND: dict[type, frozenset[Role]] = {
     Ready: _WORKERS, Heartbeat: _WORKERS, RolloutOffer: _WORKERS, MetricsReport: _WORKERS,
-    CheckpointUpload: _WORKERS, TaskDone: _WORKERS, TaskFailed: _WORKERS, CheckpointRequest: _WORKERS,
+    CheckpointUpload: _WORKERS, TaskDone: _WORKERS, TaskFailed: _WORKERS,
+    # A checkpoint is a result, as readable to a user as the rows that name it (`pbrl render`).
+    CheckpointRequest: _ANYONE,
     Submit: _USERS, Query: _USERS, Cancel: _USERS,
     Disconnect: _ANYONE,
 }

@@ -97,7 +97,7 @@ def results_under(task):
 # --- the role matrix ----------------------------------------------------------------------------------
 
 
-WORKER_MESSAGES = [Ready("wx", "host", 2, "cpu", 1), Heartbeat("wx", []), CheckpointRequest("0" * 64),
+WORKER_MESSAGES = [Ready("wx", "host", 2, "cpu", 1), Heartbeat("wx", []),
                    MetricsReport(1, 1, []), CheckpointUpload(1, 1, "0" * 64, {}, b""), TaskDone(1, 1, {}),
                    TaskFailed(1, 1, "x", True), RolloutOffer(1, 1, "tcp://h:1", b"", b"", b"", 1)]
 USER_MESSAGES = [Submit(dict(SPEC)), Query("SELECT 1"), Cancel(1)]
@@ -120,7 +120,16 @@ def test_a_worker_key_cannot_submit_query_or_cancel(coord, message):
     assert snapshot(coord) == before
 
 
-@pytest.mark.parametrize("message", WORKER_MESSAGES + USER_MESSAGES, ids=lambda m: type(m).__name__)
+def test_every_role_may_fetch_a_checkpoint(coord):
+    # A user renders and evaluates checkpoints of its results; a worker plays against them.
+    sha = "0" * 64
+    for peer in (ALICE, GPU01):
+        reply = refused(coord.handle(CheckpointRequest(sha), peer), ErrorCode.NOT_FOUND)
+        assert sha in reply.message
+
+
+@pytest.mark.parametrize("message", [*WORKER_MESSAGES, CheckpointRequest("0" * 64), *USER_MESSAGES],
+                         ids=lambda m: type(m).__name__)
 def test_a_key_of_unknown_role_may_do_nothing(coord, message):
     before = snapshot(coord)
     reply = refused(coord.handle(message, NOBODY), ErrorCode.FORBIDDEN)
