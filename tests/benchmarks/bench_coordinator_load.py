@@ -64,7 +64,7 @@ import time
 import numpy as np
 import zmq
 import zmq.asyncio
-from sqlalchemy import create_engine, event, func, insert, inspect, make_url, select
+from sqlalchemy import create_engine, event, func, insert, inspect, make_url, select, text
 
 from coordinator.client import CoordinatorClient
 from coordinator.protocol import (
@@ -401,6 +401,11 @@ def clone_jobs(db_url: str, count: int) -> float:
                                               for i in ids for p in policies])
             conn.execute(insert(tasks_t), [{**{k: v for k, v in t.items() if k != "id"}, "job_id": i,
                                             "policy_id": renamed(t["policy_id"], i)} for i in ids for t in tasks])
+        if engine.dialect.name == "postgresql":
+            # What autovacuum does within a minute of such an insert: without statistics, the
+            # planner takes the thousands of rows copied in for a handful and scans them.
+            with engine.connect().execution_options(isolation_level="AUTOCOMMIT") as conn:
+                conn.execute(text("ANALYZE"))
     finally:
         engine.dispose()
     return time.perf_counter() - start
