@@ -31,7 +31,7 @@ A field declared as a record type (a dataclass of `RECORD_TYPES`, e.g. the `Task
 A `float` field takes a finite float only (an int is refused: say 1.0).
 
 Fields declared `JsonValue` (specs, results, metadata, metric records) hold JSON-like data only:
-None, bool, int, float, str, lists and maps with str keys. They end up in the database's JSON
+None, bool, int, finite float, str, lists and maps with str keys. They end up in the database's JSON
 columns, so bytes and arrays are refused there; tuples arrive as lists.
 
 `decode` trusts nothing: it checks the sizes of all frames (`MAX_FRAME_BYTES`,
@@ -874,8 +874,12 @@ def _json_problem(value: object, depth: int, budget: list[int]) -> tuple[str, st
     if isinstance(value, str):
         return None if len(value) <= MAX_TEXT_CHARS else ("", f"{len(value)} characters, over MAX_TEXT_CHARS "
                                                                f"({MAX_TEXT_CHARS})")
-    if value is None or isinstance(value, (bool, float)):
+    if value is None or isinstance(value, bool):
         return None
+    if isinstance(value, float):
+        # JSON has no NaN or infinity, and neither has PostgreSQL's jsonb: refused here, by name,
+        # rather than by the database as an internal error.
+        return None if math.isfinite(value) else ("", f"{value} is not a finite number (JSON has no NaN or infinity)")
     if _is_int(value):
         return None if _INT_MIN <= value <= _INT_MAX else ("", f"{_show(value)} is outside the signed 64-bit "
                                                                f"integers")

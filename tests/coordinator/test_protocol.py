@@ -285,6 +285,9 @@ def test_wrongly_shaped_rollout_seats_are_rejected(seats):
     ({b"kind": "pbrl"}, ["key", "bytes"]),
     ({"when": msgpack.Timestamp(0, 0)}, ["spec['when']", "Timestamp"]),
     ([1, 2], ["expected dict", "list"]),
+    # JSON has no NaN or infinity (nor has PostgreSQL's jsonb, which would fail the write instead)
+    ({"threshold": float("nan")}, ["spec['threshold']", "nan", "not a finite number"]),
+    ({"curve": [1.0, float("-inf")]}, ["spec['curve'][1]", "-inf", "not a finite number"]),
 ])
 def test_json_fields_hold_only_json(spec, words):
     expect(ErrorCode.BAD_VALUE, craft({"v": V, "type": "Submit", "body": {"spec": spec}}), *words)
