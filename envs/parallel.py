@@ -2,6 +2,14 @@
 
 The games are written once, vectorized; this adapter runs a one-copy `VecEnv` and presents it
 with PettingZoo's contract (`agents` empties when the episode ends, observations unbatched).
+
+`render_mode="rgb_array"` makes `render()` return the board as a uint8 `(height, width, 3)`
+frame, drawn in numpy by the game's `render` module (`envs.laser_tag.render`,
+`envs.simple_push.render`). There is no `"human"` mode: pbrl opens no windows (it runs on servers
+and needs no display library); write the frames to a video with `pbrl render`, or show them with
+any image viewer. The frame after an episode's last step cannot be drawn: the vectorized env
+has already started that copy's next episode (its auto-reset), so `render()` then raises and
+asks for `reset()`.
 """
 
 from __future__ import annotations
@@ -15,15 +23,40 @@ from pettingzoo import ParallelEnv
 from envs.vector import VecEnv
 
 
+RENDER_MODES = ("rgb_array",)
+
+
+def renderer(vec_env: VecEnv, copy: int = 0):
+    """The object that draws copy `copy` of `vec_env` (its game's `render` module), None for a game
+    that cannot be drawn. It has `reset()`, `before_step(actions)`, `after_step(rewards, infos)`
+    (so that it can draw what a step did, a Laser Tag beam say) and `frame()`."""
+    # Imported here: the games' packages import the registry, which imports this module.
+    from envs.laser_tag.core import LaserTagVecEnv
+    from envs.laser_tag.render import LaserTagRenderer
+    from envs.simple_push.core import SimplePushVecEnv
+    from envs.simple_push.render import SimplePushRenderer
+
+    for game, drawing in ((LaserTagVecEnv, LaserTagRenderer), (SimplePushVecEnv, SimplePushRenderer)):
+        if isinstance(vec_env, game):
+            return drawing(vec_env, copy)
+    return None
+
+
 class VecParallelEnv(ParallelEnv):
     """PettingZoo's `ParallelEnv` over copy 0 of a `VecEnv` built with `num_envs=1`."""
 
-    def __init__(self, vec_env: VecEnv):
+    def __init__(self, vec_env: VecEnv, render_mode: str | None = None):
         if vec_env.num_envs != 1:
             raise ValueError(f"VecParallelEnv needs a VecEnv with num_envs=1, got {vec_env.num_envs}")
         self.vec_env = vec_env
-        self.metadata = {"name": vec_env.name, "render_modes": []}
-        self.render_mode = None
+        self._renderer = renderer(vec_env)
+        modes = list(RENDER_MODES) if self._renderer is not None else []
+        if render_mode is not None and render_mode not in modes:
+            why = ("pbrl draws frames as arrays only and opens no window: use render_mode='rgb_array' and show "
+                   "or save the frames (pbrl render writes a video)" if modes else f"{vec_env.name} cannot be drawn")
+            raise ValueError(f"{vec_env.name} has no render_mode {render_mode!r} ({why}); its render modes: {modes}")
+        self.metadata = {"name": vec_env.name, "render_modes": modes}
+        self.render_mode = render_mode
         self.possible_agents = list(vec_env.possible_agents)
         self.agents: list[str] = []
 
@@ -42,13 +75,19 @@ class VecParallelEnv(ParallelEnv):
             warnings.warn(f"{self.vec_env.name} ignores reset options {ignored}; it takes {sorted(self.vec_env.reset_options)}")
         obs, infos = self.vec_env.reset(seed=seed, options={k: v for k, v in options.items() if k not in ignored})
         self.agents = list(self.possible_agents)
+        if self.render_mode is not None:
+            self._renderer.reset()
         return {a: obs[a][0] for a in self.agents}, {a: _first(infos) for a in self.agents}
 
     def step(self, actions: dict[str, Any]):
         if not self.agents:
             raise RuntimeError("step() called on a finished episode; call reset() first")
         batched = {a: np.asarray(actions[a])[None] for a in self.possible_agents if a in actions}
+        if self.render_mode is not None:
+            self._renderer.before_step(batched)
         obs, rewards, terminations, truncations, infos = self.vec_env.step(batched)
+        if self.render_mode is not None:
+            self._renderer.after_step(rewards, infos)
         if infos["done"][0]:
             obs = infos["final_observation"]
         agents = self.agents
@@ -62,6 +101,15 @@ class VecParallelEnv(ParallelEnv):
         if infos["done"][0]:
             self.agents = []
         return out
+
+    def render(self) -> np.ndarray | None:
+        """The frame of the board now (`render_mode="rgb_array"`), None without a render mode."""
+        if self.render_mode is None:
+            return None
+        if not self.agents:
+            raise RuntimeError("render(): the episode is over and the env has already reset its copy (the "
+                               "vectorized auto-reset), so its last state cannot be drawn; call reset() first")
+        return self._renderer.frame()
 
     def close(self):
         pass

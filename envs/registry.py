@@ -74,6 +74,6 @@ def make_vec(name: str, num_envs: int, seed: int | None = None, **options: Any) 
     return env_spec.factory(num_envs=num_envs, seed=seed, **{**options, **env_spec.fixed_options})
 
 
-def make(name: str, **options: Any) -> VecParallelEnv:
-    """One copy of environment `name` as a PettingZoo `ParallelEnv`."""
-    return VecParallelEnv(make_vec(name, num_envs=1, **options))
+def make(name: str, render_mode: str | None = None, **options: Any) -> VecParallelEnv:
+    """One copy of environment `name` as a PettingZoo `ParallelEnv` (`render_mode`: None or "rgb_array")."""
+    return VecParallelEnv(make_vec(name, num_envs=1, **options), render_mode=render_mode)
