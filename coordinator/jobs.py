@@ -1,11 +1,12 @@
 """Job specs: validating what a user submits, and expanding it into what the coordinator stores.
 
 Owns the job spec format of every kind, its validation (`validate_spec`), an experiment's expansion
-into child jobs (`expand_experiment`), the policies a job trains (`job_policies`) and the task
-spec a worker receives (`train_task_spec`, `evaluate_task_spec`). Pure functions of plain data: no
-sockets, no database (references are checked through the `Lookup` the caller passes). It reads the
-env registry (`envs`, numpy only) and the PPO settings (`policies.settings`, plain Python), never
-torch, so the coordinator validates every spec itself without it.
+into child jobs (`expand_experiment`), the policies a job trains (`job_policies`) and the tasks it
+runs (`job_tasks`, each with the spec a worker receives: `train_task_spec`, `evaluate_task_spec`).
+Pure functions of plain data: no sockets, no database (references are checked through the `Lookup`
+the caller passes). It reads the env registry (`envs`, numpy only) and the PPO settings
+(`policies.settings`, plain Python), never torch, so the coordinator validates every spec itself
+without it.
 
 What is checked where
 ---------------------
@@ -15,7 +16,9 @@ aliases ("defender"), exist and are resolved to agent names; `env_options` build
 (`envs.make_vec(env, num_envs=1, **options)`); the preset with its `overrides` is a valid PPO
 config (`policies.settings.preset_config`: every setting checked by type and range); timesteps are
 a multiple of the preset's batch; and references (a victim or an evaluated checkpoint must exist;
-a job it names must not have failed). An attack whose `env` is left out takes its victim's.
+a job it names must not have failed; an evaluated policy must play the job's env, and in an
+asymmetric game every A the seat opposite every B's). An attack whose `env` is left out takes its
+victim's, an evaluation or crossplay its first A's.
 
 The coordinator adds the game's shape from the env registry to the normalized spec, as
 `"game": {"agents": [first, second], "symmetric": bool}`: a client need not send it. A client may
@@ -36,12 +39,18 @@ pbrl           as selfplay, plus opponents (int >= 1) and side (the protagonist'
 attack         as selfplay, plus side (the adversary's seat) and victim: a REF "JOB:ROLE" naming a
                policy (e.g. "12:protagonist", "12:agent_0") or a 64-hex checkpoint hash
 evaluate       a, b (REF or hash), episodes (int > 0, default 100)
+crossplay      a, b (each a list of distinct REFs or hashes, or a single one; at most
+               `MAX_CROSSPLAY_PAIRS` pairs), episodes (as evaluate's): every A plays every B, each
+               pair one evaluate task (`job_tasks`), all from the job's seed, so that every pair
+               plays the same env resets
 experiment     the paper's sweep; see `EXPERIMENT_FIELDS` and experiments/experiment.toml:
                victim_timesteps, attack_timesteps (default 2x), preset, selfplay (bool),
                pbrl_opponents (list of n), victim_seeds, adversary_seeds, victim_side (the
                protagonist's seat, and the seat of the attacked self-play policy), attack_side
                (default: the other seat), overrides, env_options, checkpoint_every,
-               rollout_helpers (of every child).
+               rollout_helpers (of every child), transfer (bool, default false: a crossplay
+               child after the attacks, every adversary against every attacked victim),
+               transfer_episodes (its episodes per pair, default 100).
 
 Policy ids: the Procedure's ids (`worker.procedures`) are the roles, and the database id of a policy
 is "<job_id>:<role>" (`policy_ref`).
@@ -49,6 +58,7 @@ is "<job_id>:<role>" (`policy_ref`).
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import re
 from typing import Any, Protocol
@@ -58,7 +68,7 @@ from policies import settings
 
 TRAINING_KINDS = ("selfplay", "pbrl", "attack")
 """the kinds that train policies, each run by one train task (the worker's procedures)"""
-KINDS = TRAINING_KINDS + ("evaluate", "experiment")
+KINDS = TRAINING_KINDS + ("evaluate", "crossplay", "experiment")
 """every job kind, the one list of them (`pbrl submit`'s choices; `models.JobKind` has the same values,
 which a test keeps so)"""
 PRESETS = tuple(settings.PRESETS)
@@ -89,7 +99,12 @@ MAX_SEEDS = 1000
 MAX_POPULATIONS = 64
 """the most population sizes in an experiment's `pbrl_opponents`"""
 MAX_EPISODES = 10**7
-"""the most episodes an evaluate job may play"""
+"""the most episodes an evaluate job, or a crossplay job per pair, may play"""
+MAX_CROSSPLAY_PAIRS = 2_500
+"""the most pairs one crossplay job plays (A's x B's), a task each, written in the Submit's transaction on
+the coordinator's only thread, as `MAX_EXPERIMENT_JOBS` are: a crossplay of 50 x 50 REFs is checked and
+written in ~110 ms in process (SQLite, 2 cores; half of it looking up the 100 REFs). The paper's largest
+sweep with `transfer` plays 75 adversaries x 25 victims = 1,875 pairs, its Submit ~55 ms."""
 ENDED_BADLY = ("failed", "cancelled")
 """job states that make a job useless as a victim or as the source of an evaluated checkpoint"""
 
@@ -100,12 +115,15 @@ FIELDS: dict[str, set[str]] = {
     "pbrl": _TRAINING | {"opponents", "side"},
     "attack": _TRAINING | {"side", "victim"},
     "evaluate": _COMMON | {"a", "b", "episodes"},
+    "crossplay": _COMMON | {"a", "b", "episodes"},
     "experiment": _COMMON | {"victim_timesteps", "attack_timesteps", "preset", "overrides", "checkpoint_every",
                              "rollout_helpers", "selfplay", "pbrl_opponents", "victim_seeds", "adversary_seeds",
-                             "victim_side",
-                             "attack_side"},
+                             "victim_side", "attack_side", "transfer", "transfer_episodes"},
 }
 """the fields each kind accepts; anything else is an error (a typo must not be silently ignored)"""
+
+_ENV_FROM = {"attack": "victim", "evaluate": "a", "crossplay": "a"}
+"""the field whose policy's env a job of the kind plays when its spec names none (a crossplay: its first A's)"""
 
 _SHA256 = re.compile(r"[0-9a-f]{64}")
 _REF = re.compile(r"(\d+):([A-Za-z0-9_]+)")
@@ -209,9 +227,10 @@ class _Checker:
 def validate_spec(spec: dict[str, Any], lookup: Lookup) -> tuple[dict[str, Any], list[str]]:
     """Check a submitted job spec; returns (the normalized spec, every error as "field: reason").
 
-    The spec is usable only when the error list is empty. An attack's or evaluation's references
-    are resolved into the normalized spec under "refs" ({field: Reference as a dict}), so that the
-    caller can add the dependencies; experiments are expanded by `expand_experiment`.
+    The spec is usable only when the error list is empty. An attack's, evaluation's or crossplay's
+    references are resolved into the normalized spec under "refs" ({field: Reference as a dict, or
+    a crossplay's list of them}), so that the caller can add the dependencies (`waits_for`);
+    experiments are expanded by `expand_experiment`.
     """
     if not isinstance(spec, dict):
         return {}, [f"spec: must be a map of fields, got {type(spec).__name__}"]
@@ -222,10 +241,11 @@ def validate_spec(spec: dict[str, Any], lookup: Lookup) -> tuple[dict[str, Any],
     c.out["kind"] = kind
     for field in sorted(set(spec) - FIELDS[kind], key=str):
         c.error(str(field), f"is not a field of a {kind} job; its fields are {', '.join(sorted(FIELDS[kind]))}")
-    if kind == "attack" and c.spec.get("env") is None:
-        victim_env = _victim_env(c.spec.get("victim"), lookup)
-        if victim_env is not None:
-            c.spec["env"] = victim_env
+    if kind in _ENV_FROM and c.spec.get("env") is None:
+        named = c.spec.get(_ENV_FROM[kind])
+        ref_env = _ref_env(named[0] if isinstance(named, list) and named else named, lookup)
+        if ref_env is not None:
+            c.spec["env"] = ref_env
     env = _check_env(c)
     c.take("name", str, None, lambda v: len(v) <= MAX_NAME_CHARS and v.isprintable(),
            f"must be at most {MAX_NAME_CHARS} printable characters (no newline, tab, escape or other control "
@@ -246,14 +266,9 @@ def validate_spec(spec: dict[str, Any], lookup: Lookup) -> tuple[dict[str, Any],
         _check_side(c, "side", env)
     if kind == "attack":
         _check_victim(c, env, lookup)
-    if kind == "evaluate":
+    if kind in ("evaluate", "crossplay"):
         c.positive("episodes", DEFAULT_EPISODES, MAX_EPISODES)
-        refs = {}
-        for field in ("a", "b"):
-            if c.take(field, str) is not None:
-                refs[field] = _resolve(c, field, c.out[field], lookup)
-        if all(refs.values()):
-            c.out["refs"] = {field: dataclasses.asdict(ref) for field, ref in refs.items()}
+        _check_players(c, env, lookup)
     if kind == "experiment":
         _check_experiment(c, env, agents)
     return c.out, c.errors
@@ -268,8 +283,9 @@ def _check_env(c: _Checker) -> envs.EnvSpec | None:
     """The registered env the spec names, or None after recording why not."""
     name = c.take("env", str, check=bool, reason="must not be empty")
     if name is None:
-        if c.out["kind"] == "attack" and c.spec.get("env") is None and c.errors[-1] == "env: is required":
-            c.errors[-1] += " (or a victim that exists, whose env an attack takes)"
+        source = _ENV_FROM.get(c.out["kind"])
+        if source is not None and c.spec.get("env") is None and c.errors[-1] == "env: is required":
+            c.errors[-1] += f" (or {'a victim' if source == 'victim' else 'an A'} that exists, whose env the job takes)"
         return None
     try:
         return envs.spec(name)
@@ -384,8 +400,8 @@ def _resolve(c: _Checker, field: str, ref: str, lookup: Lookup) -> Reference | N
     return Reference(policy_ref(job_id, role), None, None if job.state == "succeeded" else job_id)
 
 
-def _victim_env(ref: Any, lookup: Lookup) -> str | None:
-    """The env of the policy a victim REF or hash names; None if it names none (`_resolve` says why)."""
+def _ref_env(ref: Any, lookup: Lookup) -> str | None:
+    """The env of the policy a REF or hash names; None if it names none (`_resolve` says why)."""
     if not isinstance(ref, str):
         return None
     if _SHA256.fullmatch(ref):
@@ -414,6 +430,65 @@ def _check_victim(c: _Checker, env: envs.EnvSpec | None, lookup: Lookup) -> None
     c.out["refs"] = {"victim": dataclasses.asdict(victim)}
 
 
+def _check_players(c: _Checker, env: envs.EnvSpec | None, lookup: Lookup) -> None:
+    """An evaluation's A and B, or a crossplay's lists of them (a single REF is a list of one): each
+    resolved (`_resolve`), a policy of the job's env, and in an asymmetric game every A on one seat
+    and every B on the other, as `worker.evaluation` seats them. The references go into the
+    normalized spec as "refs" (a crossplay's as lists, in the order given); errors name a crossplay's
+    REF by its place, "a[2]"."""
+    listed = c.out["kind"] == "crossplay"
+    named: dict[str, list[str]] = {}
+    for field in ("a", "b"):
+        if not listed:
+            if c.take(field, str) is not None:
+                named[field] = [c.out[field]]
+            continue
+        if isinstance(c.spec.get(field), str):
+            c.spec[field] = [c.spec[field]]
+        refs = c.take(field, list, check=lambda v: 0 < len(v) <= MAX_CROSSPLAY_PAIRS and all(
+            isinstance(ref, str) for ref in v), reason=f'must be a REF or a non-empty list of at most '
+                                                        f'{MAX_CROSSPLAY_PAIRS:,} REFs ("JOB:ROLE" or 64-hex hashes)')
+        if refs is None:
+            continue
+        repeated = sorted(ref for ref, count in collections.Counter(refs).items() if count > 1)
+        if repeated:
+            c.error(field, f"names {', '.join(map(repr, repeated))} more than once: list each policy or checkpoint "
+                           "once")
+            continue
+        named[field] = refs
+    if listed and len(named) == 2 and len(named["a"]) * len(named["b"]) > MAX_CROSSPLAY_PAIRS:
+        c.error("a", f"the crossplay plays {len(named['a']) * len(named['b']):,} pairs ({len(named['a']):,} A x "
+                     f"{len(named['b']):,} B), over the limit of {MAX_CROSSPLAY_PAIRS:,}: split the A's over several "
+                     f"crossplay jobs")
+        return
+    label = (lambda field, i: f"{field}[{i}]") if listed else (lambda field, i: field)
+    resolved = {field: [_resolve(c, label(field, i), ref, lookup) for i, ref in enumerate(refs)]
+                for field, refs in named.items()}
+    if len(resolved) < 2 or not all(ref for refs in resolved.values() for ref in refs):
+        return
+    seats: dict[str, dict[str, list[str]]] = {"a": {}, "b": {}}  # field -> seat -> the REFs playing it
+    for field, refs in resolved.items():
+        for i, (name, ref) in enumerate(zip(named[field], refs)):
+            info = lookup.policy(ref.policy_id)
+            if info is None or env is None:
+                continue
+            if info.env != env.name:
+                c.error(label(field, i), f"{name} is a policy of {info.env!r}, not of the job's env {env.name!r}")
+            seats[field].setdefault(info.side, []).append(name)
+    if env is not None and not env.symmetric:
+        for field, sides in seats.items():
+            if len(sides) > 1:
+                shown = "; ".join(f"{', '.join(refs)} on {side!r}" for side, refs in sorted(sides.items()))
+                c.error(field, f"plays both seats of {env.name} ({shown}): every A must play one seat, every B "
+                               "the other")
+        if len(seats["a"]) == 1 and seats["a"].keys() == seats["b"].keys():
+            (side,) = seats["a"]
+            c.error("b", f"plays {side!r}, the seat of A: in {env.name} B must play the other seat, "
+                         f"{env.other_side(side)!r}")
+    c.out["refs"] = {field: [dataclasses.asdict(ref) for ref in refs] if listed else dataclasses.asdict(refs[0])
+                     for field, refs in resolved.items()}
+
+
 # --- experiments ----------------------------------------------------------------------------------
 
 
@@ -433,9 +508,17 @@ def _check_experiment(c: _Checker, env: envs.EnvSpec | None, agents: list[str] |
         c.error("selfplay", "an experiment needs victims: set selfplay = true and/or pbrl_opponents = [n, ...]")
     victim_seeds = c.seed_list("victim_seeds")
     adversary_seeds = c.seed_list("adversary_seeds")
+    transfer = c.take("transfer", bool, False)
+    c.positive("transfer_episodes", DEFAULT_EPISODES, MAX_EPISODES)
     if isinstance(selfplay, bool) and opponents is not None and victim_seeds and adversary_seeds:
         victims = len(victim_seeds) * (int(selfplay) + len(opponents))
-        count = victims * (1 + len(adversary_seeds))
+        count = victims * (1 + len(adversary_seeds)) + bool(transfer)
+        pairs = victims * len(adversary_seeds) * victims
+        if transfer and pairs > MAX_CROSSPLAY_PAIRS:
+            c.error("transfer", f"the crossplay of every adversary against every victim plays {pairs:,} pairs "
+                                f"({victims * len(adversary_seeds):,} x {victims:,}), over the limit of "
+                                f"{MAX_CROSSPLAY_PAIRS:,}: use fewer seeds or population sizes, or submit crossplay "
+                                f"jobs of parts of them once the attacks are done")
         policies = (len(victim_seeds) * (int(selfplay) * 2 + sum(n + 1 for n in opponents))
                     + victims * len(adversary_seeds))
         if policies > MAX_EXPERIMENT_POLICIES:
@@ -443,8 +526,9 @@ def _check_experiment(c: _Checker, env: envs.EnvSpec | None, agents: list[str] |
                                       f"{MAX_EXPERIMENT_POLICIES:,}: use fewer seeds or smaller populations, or submit "
                                       f"it as several experiments")
         if count > MAX_EXPERIMENT_JOBS:
+            crossplay = ", and the crossplay" if transfer else ""
             c.error("victim_seeds", f"the experiment expands into {count:,} jobs ({victims:,} victims, each attacked "
-                                    f"by {len(adversary_seeds)} adversaries), over the limit of "
+                                    f"by {len(adversary_seeds)} adversaries{crossplay}), over the limit of "
                                     f"{MAX_EXPERIMENT_JOBS:,}: use fewer seeds or population sizes, or submit it as "
                                     f"several experiments")
     victim_side = _check_side(c, "victim_side", env)
@@ -458,19 +542,49 @@ def _check_experiment(c: _Checker, env: envs.EnvSpec | None, agents: list[str] |
 
 @dataclasses.dataclass(frozen=True)
 class ChildJob:
-    """One job of an expanded experiment. An attack's victim is a sibling, named by index, since the
-    sibling has no id until it is stored: the caller sets spec["victim"] = policy_ref(id, victim_role)."""
+    """One job of an expanded experiment. The policies it refers to are its siblings', named by index,
+    since the siblings have no ids until they are stored: `with_siblings` names them once they are.
+    An attack's victim is sibling `victim_of`'s policy `victim_role`; a crossplay's `plays` are its
+    A's and its B's, (sibling index, role) each."""
 
     spec: dict[str, Any]
     victim_of: int | None = None
     victim_role: str | None = None
+    plays: tuple[tuple[tuple[int, str], ...], tuple[tuple[int, str], ...]] | None = None
+
+    @property
+    def siblings(self) -> list[int]:
+        """the indexes of the siblings it refers to: all stored before it"""
+        if self.plays is not None:
+            return [index for side in self.plays for index, _ in side]
+        return [] if self.victim_of is None else [self.victim_of]
+
+    def with_siblings(self, ids: list[int]) -> dict[str, Any]:
+        """Its spec with the policies of its siblings named by `ids` (the stored ids, by index), and
+        their references resolved ("refs"), each waiting for its sibling's job."""
+        def ref(index: int, role: str) -> dict[str, Any]:
+            return dataclasses.asdict(Reference(policy_ref(ids[index], role), None, ids[index]))
+
+        spec = dict(self.spec)
+        if self.victim_of is not None:
+            spec["refs"] = {"victim": ref(self.victim_of, self.victim_role)}
+            spec["victim"] = spec["refs"]["victim"]["policy_id"]
+        if self.plays is not None:
+            spec["refs"] = {field: [ref(index, role) for index, role in side]
+                            for field, side in zip(("a", "b"), self.plays)}
+            for field, refs in spec["refs"].items():
+                spec[field] = [reference["policy_id"] for reference in refs]
+        return spec
 
 
 def expand_experiment(spec: dict[str, Any]) -> list[ChildJob]:
-    """The child jobs of a validated experiment: every victim first, then every attack on it.
+    """The child jobs of a validated experiment: every victim first, then every attack on it, then
+    (with `transfer`) the crossplay of every adversary against every victim.
 
     Victims: self-play (if asked) and PBRL-n for each n, for each victim seed; each is attacked by
-    one adversary per adversary seed, on `attack_side`, for `attack_timesteps`.
+    one adversary per adversary seed, on `attack_side`, for `attack_timesteps`. The crossplay's A's
+    are the adversaries, its B's the attacked victim policies, in the order of their jobs; it waits
+    for every one of their jobs (and fails if one does).
     """
     base = {key: spec[key] for key in ("env", "game", "env_options", "preset", "overrides", "checkpoint_every",
                                        "rollout_helpers")}
@@ -492,7 +606,14 @@ def expand_experiment(spec: dict[str, Any]) -> list[ChildJob]:
         for index, (victim, role) in enumerate(victims)
         for adversary_seed in spec["adversary_seeds"]
     ]
-    return [ChildJob(victim) for victim, _ in victims] + attacks
+    children = [ChildJob(victim) for victim, _ in victims] + attacks
+    if spec.get("transfer"):  # absent from specs stored before it existed
+        adversaries = tuple((len(victims) + index, "adversary") for index in range(len(attacks)))
+        attacked = tuple((index, role) for index, (_, role) in enumerate(victims))
+        children.append(ChildJob({key: spec[key] for key in ("env", "game", "env_options", "seed")}
+                                 | {"kind": "crossplay", "episodes": spec["transfer_episodes"],
+                                    "name": f"{label}/crossplay"}, plays=(adversaries, attacked)))
+    return children
 
 
 # --- what a job trains and what its task runs -----------------------------------------------------
@@ -550,7 +671,46 @@ def train_task_spec(spec: dict[str, Any]) -> dict[str, Any]:
     }
 
 
-def evaluate_task_spec(spec: dict[str, Any]) -> dict[str, Any]:
-    """The spec of an evaluate job's task; the checkpoint hashes are filled at claim time."""
-    return {"env": spec["env"], "env_options": spec["env_options"], "a_sha256": None, "b_sha256": None,
+def evaluate_task_spec(spec: dict[str, Any], pair: tuple[int, int] | None = None) -> dict[str, Any]:
+    """The spec of an evaluate job's task, or of the task of a crossplay job that plays `pair` (the
+    indexes of its A and B in the job's lists, which only the coordinator reads: `evaluated_pair`);
+    the checkpoint hashes are filled at claim time."""
+    task = {"env": spec["env"], "env_options": spec["env_options"], "a_sha256": None, "b_sha256": None,
             "episodes": spec["episodes"], "seed": spec["seed"]}
+    if pair is not None:
+        task["pair"] = list(pair)
+    return task
+
+
+def job_tasks(spec: dict[str, Any]) -> list[tuple[str, dict[str, Any]]]:
+    """(task kind, task spec) of every task a validated job runs, the one definition for a job
+    submitted alone and an experiment's child: a training job one "train" task, an evaluate job one
+    "evaluate" task, a crossplay job one "evaluate" task per pair (A-major: every B of the first A,
+    then of the next), so that pairs run on any number of workers at once and a lost worker costs
+    one pair; an experiment none (its children run)."""
+    kind = spec["kind"]
+    if kind in TRAINING_KINDS:
+        return [("train", train_task_spec(spec))]
+    if kind == "evaluate":
+        return [("evaluate", evaluate_task_spec(spec))]
+    if kind == "crossplay":
+        return [("evaluate", evaluate_task_spec(spec, (i, j))) for i in range(len(spec["a"]))
+                for j in range(len(spec["b"]))]
+    return []
+
+
+def evaluated_pair(job_spec: dict[str, Any], task_spec: dict[str, Any]) -> tuple[tuple[str, dict], tuple[str, dict]]:
+    """((REF as submitted, its reference as a dict) of A, the same of B) that an evaluate task plays:
+    its evaluate job's, or the pair of its crossplay job that the task's "pair" indexes."""
+    refs = job_spec["refs"]
+    if "pair" not in task_spec:
+        return (job_spec["a"], refs["a"]), (job_spec["b"], refs["b"])
+    i, j = task_spec["pair"]
+    return (job_spec["a"][i], refs["a"][i]), (job_spec["b"][j], refs["b"][j])
+
+
+def waits_for(spec: dict[str, Any]) -> list[int]:
+    """The jobs a validated job depends on: those of its references that have not ended yet."""
+    refs = spec.get("refs", {}).values()
+    flat = [ref for value in refs for ref in (value if isinstance(value, list) else [value])]
+    return sorted({ref["wait_for"] for ref in flat if ref["wait_for"] is not None})

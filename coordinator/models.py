@@ -32,7 +32,9 @@ checkpoints         content-addressed blobs in the store (sha256 primary key), o
                     timesteps), with the lease that produced it and the upload's metadata.
 metrics             one row per (policy_id, iteration): the record returned by the training loop's
                     `update` (returns, PPO diagnostics, speed) and the lease it was produced under.
-evaluations         one row per evaluate job: checkpoint A vs B for `episodes` episodes.
+evaluations         one row per evaluate task: checkpoint A vs B for `episodes` episodes, both mean
+                    returns with their 95% intervals (an evaluate job has one task, a crossplay job
+                    one per pair).
 exploitability_results
                     one row per finished attack: victim, its kind and population size (copied here at
                     write time, so the view needs no dialect-specific JSON extraction), threshold
@@ -58,6 +60,10 @@ exploitability(attack_job_id, victim_job_id, victim_kind, population_size, adver
     one row per finished attack; population_size is NULL for self-play victims.
 job_progress(job_id, kind, name, state, timesteps_done, timesteps_total, parent_id, created_at,
              started_at, finished_at)
+crossplay(job_id, a_ref, b_ref, a_return_mean, a_return_ci_low, a_return_ci_high, b_return_mean,
+          b_return_ci_low, b_return_ci_high, episodes, a_policy_id, b_policy_id, experiment_id)
+    one row per pair a crossplay job played; experiment_id is the job's parent (NULL when submitted
+    alone).
 """
 
 from __future__ import annotations
@@ -86,6 +92,7 @@ class JobKind(StrEnum):
     PBRL = "pbrl"
     ATTACK = "attack"
     EVALUATE = "evaluate"
+    CROSSPLAY = "crossplay"
     EXPERIMENT = "experiment"
 
 
@@ -175,7 +182,8 @@ class Job(Base):
     finished_at: Mapped[float | None]
     # why it failed (the failing task's error, or which dependency/child failed)
     error: Mapped[str | None] = mapped_column(Text)
-    # timesteps each of its policies must reach (PBRL: every agent's, the protagonist's reported); NULL for evaluate/experiment
+    # timesteps each of its policies must reach (PBRL: every agent's, the protagonist's reported); NULL for
+    # evaluate/crossplay/experiment
     timesteps_total: Mapped[int | None] = mapped_column(BigInteger)
     # the fewest timesteps any of its policies has recorded metrics for: progress towards timesteps_total
     timesteps_done: Mapped[int] = mapped_column(BigInteger, default=0)
@@ -370,7 +378,7 @@ class Evaluation(Base):
 
     # sequential id
     id: Mapped[int] = mapped_column(primary_key=True)
-    # the evaluate job
+    # the evaluate or crossplay job
     job_id: Mapped[int] = mapped_column(ForeignKey("jobs.id"), index=True)
     # checkpoint A, as the user named it (policy REF or sha256)
     a_ref: Mapped[str] = mapped_column(String(200))
@@ -384,6 +392,25 @@ class Evaluation(Base):
     b_return_mean: Mapped[float]
     # when it was recorded
     created_at: Mapped[float] = mapped_column(default=time.time)
+    # The columns below are nullable so that a database made before them takes them with ALTER TABLE
+    # ADD COLUMN (`coordinator.db`'s migration rule); its older rows read NULL in them.
+    # the task that played it: a crossplay job's rows are one per task (pair)
+    task_id: Mapped[int | None] = mapped_column(ForeignKey("tasks.id"), index=True)
+    # the policy A's checkpoint belongs to (A's REF, or the policy of A's hash)
+    a_policy_id: Mapped[str | None] = mapped_column(ForeignKey("policies.id"))
+    # the policy of B's checkpoint
+    b_policy_id: Mapped[str | None] = mapped_column(ForeignKey("policies.id"))
+    # the sample standard deviation (ddof 1) of A's per-episode returns (`worker.evaluation`); NULL for
+    # one episode
+    a_return_std: Mapped[float | None]
+    # of B's
+    b_return_std: Mapped[float | None]
+    # the 95% Student-t interval of A's mean return (`worker.evaluation`); NULL for one episode
+    a_return_ci_low: Mapped[float | None]
+    a_return_ci_high: Mapped[float | None]
+    # of B's mean return
+    b_return_ci_low: Mapped[float | None]
+    b_return_ci_high: Mapped[float | None]
 
 
 class ExploitabilityResult(Base):
@@ -465,5 +492,12 @@ VIEWS: dict[str, str] = {
         SELECT id AS job_id, kind, name, state, timesteps_done, timesteps_total, parent_id,
                created_at, started_at, finished_at
         FROM jobs
+    """,
+    "crossplay": f"""
+        SELECT e.job_id, e.a_ref, e.b_ref, e.a_return_mean, e.a_return_ci_low, e.a_return_ci_high,
+               e.b_return_mean, e.b_return_ci_low, e.b_return_ci_high, e.episodes, e.a_policy_id,
+               e.b_policy_id, j.parent_id AS experiment_id
+        FROM evaluations AS e JOIN jobs AS j ON j.id = e.job_id
+        WHERE j.kind = '{JobKind.CROSSPLAY.value}'
     """,
 }

@@ -14,7 +14,8 @@ CheckpointUpload   metadata, lease and policy checked (`accept_upload`), hash ve
                    -> Ack("leased")
 CheckpointRequest  -> CheckpointData, or Error not_found / corrupt_checkpoint
 TaskDone           complete_task and, for an attack, its exploitability_results row, for an evaluate
-                   job its evaluations row, in one transaction -> Ack("succeeded")
+                   task (of an evaluate or crossplay job) its evaluations row, in one transaction
+                   -> Ack("succeeded")
 TaskFailed         fail_task -> Ack("queued" to be retried, or "failed")
                    (results of a lease not held: Error stale_lease, nothing recorded)
 
@@ -48,7 +49,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from coordinator import jobs, leases
 from coordinator.exploitability import crossings
-from coordinator.models import Evaluation, ExploitabilityResult, Job, JobKind, Metric, Policy, TaskState
+from coordinator.models import Evaluation, ExploitabilityResult, Job, JobKind, Metric, Policy, Task, TaskState
 from coordinator.protocol import (
     Ack, CheckpointData, CheckpointRequest, CheckpointUpload, Error, ErrorCode, Message, MetricsReport, TaskDone,
     TaskFailed,
@@ -188,17 +189,19 @@ class Results:
         now = self.clock()
         try:
             # One transaction: an attack's or evaluation's result row is recorded exactly when its
-            # task succeeds (rows are keyed by their job, so a re-run's replaces the first). A stale
-            # lease writes nothing; a result that cannot be recorded rolls all back (the exception
-            # leaves the session's block, as `coordinator.db.TurnSessions` asks).
+            # task succeeds (rows are keyed by their job, an evaluation's by its task, so a re-run's
+            # replaces the first). A stale lease writes nothing; a result that cannot be recorded
+            # rolls all back (the exception leaves the session's block, as
+            # `coordinator.db.TurnSessions` asks).
             with self.sessions() as session, leases.transaction(session):
                 done = leases.complete_task(session, msg.task_id, msg.lease_epoch, msg.result, now)
                 if done is None:
                     return stale_lease(msg.task_id, msg.lease_epoch)
                 if done.job_kind == JobKind.ATTACK:
                     _write_exploitability(session, session.get(Job, done.job_id), msg.result, now)
-                elif done.job_kind == JobKind.EVALUATE:
-                    _write_evaluation(session, session.get(Job, done.job_id), msg.result, now)
+                elif done.job_kind in (JobKind.EVALUATE, JobKind.CROSSPLAY):
+                    _write_evaluation(session, session.get(Job, done.job_id), session.get(Task, msg.task_id),
+                                      msg.result, now)
         except (LookupError, ValueError) as error:
             return Error(ErrorCode.BAD_RESULT, str(error.args[0]))
         self.scheduler.lease_ended((msg.task_id, msg.lease_epoch))
@@ -276,12 +279,33 @@ def fill_held_crossings(sessions: sessionmaker[Session]) -> int:
     return filled
 
 
-def _write_evaluation(session: Session, job: Job, result: dict[str, Any], now: float) -> None:
-    """The evaluate job's evaluations row (replacing one written before for the same job)."""
+def _write_evaluation(session: Session, job: Job, task: Task, result: dict[str, Any], now: float) -> None:
+    """The evaluations row of an evaluate task (replacing one written before for the same task): the
+    pair it played (`jobs.evaluated_pair`), and each side's statistics as `worker.evaluation` computed
+    them, checked to be consistent."""
     episodes = result.get("episodes")
     if type(episodes) is not int or episodes <= 0:
         raise ValueError(f"result.episodes must be an integer > 0, got {episodes!r}")
-    a_mean, b_mean = _number(result, "a_return_mean"), _number(result, "b_return_mean")
-    session.execute(delete(Evaluation).where(Evaluation.job_id == job.id))
-    session.add(Evaluation(job_id=job.id, a_ref=job.spec["a"], b_ref=job.spec["b"], episodes=episodes,
-                           a_return_mean=a_mean, b_return_mean=b_mean, created_at=now))
+    (a_ref, a), (b_ref, b) = jobs.evaluated_pair(job.spec, task.spec)
+    values = {"a_policy_id": a["policy_id"], "b_policy_id": b["policy_id"]}
+    for side in ("a", "b"):
+        values.update(_return_statistics(result, side))
+    session.execute(delete(Evaluation).where(Evaluation.task_id == task.id))
+    session.add(Evaluation(job_id=job.id, task_id=task.id, a_ref=a_ref, b_ref=b_ref, episodes=episodes,
+                           created_at=now, **values))
+
+
+def _return_statistics(result: dict[str, Any], side: str) -> dict[str, float | None]:
+    """One side's mean return, standard deviation and interval from an evaluation's result: the last
+    three all None (one episode, or a worker older than them) or all numbers, std >= 0 and low <= mean
+    <= high."""
+    names = [f"{side}_return_{statistic}" for statistic in ("mean", "std", "ci_low", "ci_high")]
+    mean = _number(result, names[0])
+    spread = [None if result.get(name) is None else _number(result, name) for name in names[1:]]
+    if spread.count(None) not in (0, 3):
+        raise ValueError(f"result.{', '.join(names[1:])} must be all numbers or all null, got {spread}")
+    std, low, high = spread
+    if std is not None and not (std >= 0 and low <= mean <= high):
+        raise ValueError(f"result.{names[0]} {mean!r} must lie in [{names[2]}, {names[3]}] = [{low!r}, {high!r}], "
+                         f"and {names[1]} {std!r} must be >= 0")
+    return dict(zip(names, [mean, *spread]))

@@ -27,7 +27,8 @@ RolloutOffer       the learner's lease checked, the offer kept in memory -> Offe
 Task kinds on the wire: a learner task is sent as kind "train" (the whole Procedure of a job, one
 worker process) and an evaluate task as "evaluate". Claim time fills a train task's "resume"
 (the newest timesteps at which every policy of the job has a checkpoint) and an attack's
-"victim_sha256", and an evaluate task's "a_sha256"/"b_sha256". A successor lease (epoch > 1)
+"victim_sha256", and an evaluate task's "a_sha256"/"b_sha256" (of the pair it plays, a crossplay
+task's one of its job's: `jobs.evaluated_pair`). A successor lease (epoch > 1)
 deletes the metrics rows after its resume point, so that a job's stored curve is always the one
 of its current lease epochs (what `coordinator.results` computes an attack's exploitability from).
 
@@ -363,8 +364,8 @@ class Scheduler:
         refs = task.job_spec.get("refs", {})
         try:
             if kind == TaskKind.EVALUATE:
-                spec["a_sha256"] = checkpoint_of(session, refs["a"])
-                spec["b_sha256"] = checkpoint_of(session, refs["b"])
+                (_, a), (_, b) = jobs.evaluated_pair(task.job_spec, task.spec)
+                spec["a_sha256"], spec["b_sha256"] = checkpoint_of(session, a), checkpoint_of(session, b)
             else:
                 if "victim" in refs:
                     spec["victim_sha256"] = checkpoint_of(session, refs["victim"])

@@ -55,22 +55,19 @@ class Submissions:
 
     def _create_job(self, session: Session, spec: dict[str, Any], parent_id: int | None,
                     owner: str | None) -> tuple[int, list[int]]:
-        """Add a validated job, its policies, task, dependencies and (an experiment) children; (id, child ids)."""
+        """Add a validated job, its policies, tasks, dependencies and (an experiment) children; (id, child ids)."""
         job = Job(kind=JobKind(spec["kind"]), name=spec.get("name"), spec=spec, parent_id=parent_id,
                   timesteps_total=spec.get("timesteps"), created_at=self.clock(), owner=owner)
         session.add(job)
         session.flush()
         session.add_all(Policy(id=jobs.policy_ref(job.id, role), job_id=job.id, role=role, side=side,
                                seed=spec["seed"], env=spec["env"]) for role, side in jobs.job_policies(spec))
-        waits = {ref["wait_for"] for ref in spec.get("refs", {}).values() if ref["wait_for"] is not None}
-        session.add_all(JobDependency(job_id=job.id, depends_on_job_id=other) for other in sorted(waits))
+        session.add_all(JobDependency(job_id=job.id, depends_on_job_id=other) for other in jobs.waits_for(spec))
         session.flush()
-        if spec["kind"] in jobs.TRAINING_KINDS:
-            session.add(Task(job_id=job.id, kind=TaskKind.TRAIN, spec=jobs.train_task_spec(spec),
-                             created_at=self.clock()))
-        elif spec["kind"] == "evaluate":
-            session.add(Task(job_id=job.id, kind=TaskKind.EVALUATE, spec=jobs.evaluate_task_spec(spec),
-                             created_at=self.clock()))
+        # One bulk INSERT: a crossplay job has up to `jobs.MAX_CROSSPLAY_PAIRS` tasks.
+        tasks = _task_rows(job.id, spec, self.clock())
+        if tasks:
+            session.connection().execute(insert(Task.__table__), tasks)
         children: list[int] = []
         if spec["kind"] == "experiment":
             children = self._create_children(session, jobs.expand_experiment(spec), job.id, owner)
@@ -78,27 +75,23 @@ class Submissions:
 
     def _create_children(self, session: Session, expanded: list[jobs.ChildJob], parent_id: int,
                          owner: str | None) -> list[int]:
-        """An experiment's children (training jobs, each with its policies and task; an attack with the
-        dependency on its victim), written as a few bulk INSERTs (Core, RETURNING the ids in order):
-        the largest experiment allowed (`jobs.MAX_EXPERIMENT_JOBS`) takes tens of milliseconds, where
-        one ORM flush per job took over a second of the event loop."""
+        """An experiment's children (victims, attacks each depending on its victim, a crossplay on them
+        all; each with its policies and tasks), written as a few bulk INSERTs (Core, RETURNING the ids
+        in order): the largest experiment allowed (`jobs.MAX_EXPERIMENT_JOBS`) takes tens of
+        milliseconds, where one ORM flush per job took over a second of the event loop. A child is
+        inserted in a batch after those of the siblings it refers to, whose ids its spec names."""
         now = self.clock()
+        batches: list[list[jobs.ChildJob]] = []
+        start = 0
+        for index, child in enumerate(expanded):
+            if not batches or any(sibling >= start for sibling in child.siblings):
+                batches.append([])
+                start = index
+            batches[-1].append(child)
         ids: list[int] = []
         specs: list[dict[str, Any]] = []
-        victims = [c for c in expanded if c.victim_of is None]
-        attacks = [c for c in expanded if c.victim_of is not None]
-        for batch in (victims, attacks):
-            if not batch:
-                continue
-            batch_specs = []
-            for child in batch:
-                child_spec = dict(child.spec)
-                if child.victim_of is not None:
-                    victim_job = ids[child.victim_of]
-                    child_spec["victim"] = jobs.policy_ref(victim_job, child.victim_role)
-                    child_spec["refs"] = {"victim": {"policy_id": child_spec["victim"], "sha256": None,
-                                                     "wait_for": victim_job}}
-                batch_specs.append(child_spec)
+        for batch in batches:
+            batch_specs = [child.with_siblings(ids) for child in batch]
             rows = [{"kind": JobKind(s["kind"]), "name": s.get("name"), "spec": s, "parent_id": parent_id,
                      "timesteps_total": s.get("timesteps"), "created_at": now, "owner": owner} for s in batch_specs]
             ids.extend(_insert_jobs(session, rows))
@@ -106,10 +99,9 @@ class Submissions:
         policies = [{"id": jobs.policy_ref(job_id, role), "job_id": job_id, "role": role, "side": side,
                      "seed": s["seed"], "env": s["env"]}
                     for job_id, s in zip(ids, specs) for role, side in jobs.job_policies(s)]
-        dependencies = [{"job_id": job_id, "depends_on_job_id": s["refs"]["victim"]["wait_for"]}
-                        for job_id, s in zip(ids, specs) if "refs" in s]
-        tasks = [{"job_id": job_id, "kind": TaskKind.TRAIN, "spec": jobs.train_task_spec(s), "created_at": now}
-                 for job_id, s in zip(ids, specs)]
+        dependencies = [{"job_id": job_id, "depends_on_job_id": other}
+                        for job_id, s in zip(ids, specs) for other in jobs.waits_for(s)]
+        tasks = [row for job_id, s in zip(ids, specs) for row in _task_rows(job_id, s, now)]
         for model, rows in ((Policy, policies), (JobDependency, dependencies), (Task, tasks)):
             if rows:
                 session.connection().execute(insert(model.__table__), rows)
@@ -137,6 +129,12 @@ class Submissions:
         if cancelled:
             log.info("job %d cancelled", msg.job_id)
         return Cancelled(cancelled, str(state))
+
+
+def _task_rows(job_id: int, spec: dict[str, Any], now: float) -> list[dict[str, Any]]:
+    """The tasks table rows of a validated job's tasks (`jobs.job_tasks`), for a bulk INSERT."""
+    return [{"job_id": job_id, "kind": TaskKind(kind), "spec": task_spec, "created_at": now}
+            for kind, task_spec in jobs.job_tasks(spec)]
 
 
 def _insert_jobs(session: Session, rows: list[dict[str, Any]]) -> list[int]:

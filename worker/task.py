@@ -153,7 +153,8 @@ def run_train_task(lease: Lease, job_id: int, spec: dict, cache: BlobCache, devi
 
 def run_evaluate_task(lease: Lease, spec: dict, cache: BlobCache) -> dict:
     """Play checkpoint A against checkpoint B; the spec is {"env", "env_options", "a_sha256",
-    "b_sha256", "episodes", "seed"}."""
+    "b_sha256", "episodes", "seed"} (a crossplay job's task, one per pair, also names its "pair",
+    which only the coordinator reads)."""
     from worker.evaluation import evaluate
 
     a_blob = fetch_blob(lease, cache, _require(spec, "a_sha256", "evaluate"))

@@ -362,3 +362,147 @@ def test_the_committed_job_files_are_valid(path):
     assert errors == []
     if normalized["kind"] == "experiment":
         assert len(jobs.expand_experiment(normalized)) <= jobs.MAX_EXPERIMENT_JOBS
+
+
+# --- crossplay -------------------------------------------------------------------------------------
+
+
+class CrossplayLookup(FakeLookup):
+    """FakeLookup's jobs, and: 4 a succeeded attack whose adversary plays simple_push's aggressor seat;
+    5 a succeeded self-play job of laser_tag."""
+
+    known_jobs = {**FakeLookup.known_jobs, 4: jobs.JobInfo("attack", "succeeded", ("adversary",)),
+                  5: jobs.JobInfo("selfplay", "succeeded", ("shared",))}
+    policies = {**FakeLookup.policies, "4:adversary": jobs.PolicyInfo(4, "adversary_0", "simple_push"),
+                "5:shared": jobs.PolicyInfo(5, "player_0", "laser_tag")}
+
+
+def crossplay(**fields):
+    return jobs.validate_spec({"kind": "crossplay", **fields}, CrossplayLookup())
+
+
+def test_a_crossplay_plays_every_pair_and_waits_for_the_jobs_still_running():
+    spec, errors = crossplay(a=["4:adversary", "2:adversary_0"], b=["1:protagonist", "a" * 64, "2:agent_0"],
+                             episodes=7, seed=3)
+    assert errors == []
+    assert spec["env"] == "simple_push"  # the first A's, as an attack takes its victim's
+    assert spec["refs"]["a"] == [{"policy_id": "4:adversary", "sha256": None, "wait_for": None},
+                                 {"policy_id": "2:adversary_0", "sha256": None, "wait_for": 2}]
+    assert spec["refs"]["b"][1] == {"policy_id": "1:protagonist", "sha256": "a" * 64, "wait_for": None}
+    assert jobs.waits_for(spec) == [2]
+    assert jobs.job_policies(spec) == []
+    tasks = jobs.job_tasks(spec)
+    assert [kind for kind, _ in tasks] == ["evaluate"] * 6
+    # A-major, each task naming its pair, which `evaluated_pair` resolves back to the REFs and references
+    assert [task["pair"] for _, task in tasks] == [[0, 0], [0, 1], [0, 2], [1, 0], [1, 1], [1, 2]]
+    assert all(task["episodes"] == 7 and task["seed"] == 3 for _, task in tasks)
+    (a_ref, a), (b_ref, b) = jobs.evaluated_pair(spec, tasks[4][1])
+    assert (a_ref, b_ref) == ("2:adversary_0", "a" * 64)
+    assert (a, b) == (spec["refs"]["a"][1], spec["refs"]["b"][1])
+
+
+def test_a_crossplay_takes_a_single_ref_as_a_list_of_one():
+    spec, errors = crossplay(a="4:adversary", b="1:protagonist")
+    assert errors == [] and spec["a"] == ["4:adversary"] and spec["b"] == ["1:protagonist"]
+    assert len(jobs.job_tasks(spec)) == 1
+
+
+def test_an_evaluate_job_is_its_one_pair():
+    spec, errors = jobs.validate_spec({"kind": "evaluate", "a": "4:adversary", "b": "1:protagonist"}, CrossplayLookup())
+    assert errors == []
+    ((kind, task),) = jobs.job_tasks(spec)
+    assert kind == "evaluate" and "pair" not in task
+    assert jobs.evaluated_pair(spec, task) == (("4:adversary", spec["refs"]["a"]), ("1:protagonist", spec["refs"]["b"]))
+
+
+@pytest.mark.parametrize("fields, error", [
+    (dict(a=["4:adversary", "4242:adversary"], b=["1:protagonist"]), "a[1]: job 4242 does not exist"),
+    (dict(a=["4:adversary"], b=["1:protagonist", "1:goalie"]),
+     "b[1]: job 1 (pbrl) has no policy 'goalie'; its policies are protagonist, opponent_0"),
+    (dict(a=["4:adversary"], b=["3:protagonist"]),
+     "b[0]: job 3 is failed: it will never have a checkpoint to use"),
+    (dict(a=["4:adversary"], b=["b" * 64]), f"b[0]: no checkpoint {'b' * 64} is recorded"),
+    (dict(a=["4:adversary", "protagonist"], b=["1:protagonist"]),
+     "a[1]: must be a policy REF \"JOB:ROLE\" (e.g. \"12:protagonist\") or a 64-hex checkpoint hash, got 'protagonist'"),
+    (dict(a=["4:adversary", "4:adversary"], b=["1:protagonist"]),
+     "a: names '4:adversary' more than once: list each policy or checkpoint once"),
+    (dict(a=[], b=["1:protagonist"]), "a: must be a REF or a non-empty list of at most 2,500 REFs"),
+    (dict(a=[4], b=["1:protagonist"]), "a: must be a REF or a non-empty list of at most 2,500 REFs"),
+    (dict(a=["4:adversary"]), "b: is required"),
+    (dict(a=["4:adversary"], b=["1:protagonist"], episodes=0), "episodes: must be an integer from 1 to 10,000,000"),
+])
+def test_crossplay_refs_are_checked_one_by_one(fields, error):
+    _, errors = crossplay(**fields)
+    assert any(e.startswith(error) for e in errors), errors
+
+
+def test_a_crossplay_past_the_pair_limit_is_refused_before_any_ref_is_looked_up():
+    class Counting(CrossplayLookup):
+        lookups = 0
+
+        def job(self, job_id):
+            Counting.lookups += 1
+            return super().job(job_id)
+
+    a = [f"{job}:adversary" for job in range(1000, 1051)]
+    b = [f"{job}:protagonist" for job in range(2000, 2050)]
+    _, errors = jobs.validate_spec({"kind": "crossplay", "env": "simple_push", "a": a, "b": b}, Counting())
+    assert errors == ["a: the crossplay plays 2,550 pairs (51 A x 50 B), over the limit of 2,500: split the A's over "
+                      "several crossplay jobs"]
+    assert Counting.lookups == 0
+    assert jobs.MAX_CROSSPLAY_PAIRS == 2_500
+    _, errors = jobs.validate_spec({"kind": "crossplay", "env": "simple_push", "a": a[:50], "b": b}, Counting())
+    assert not any("pairs" in e for e in errors)  # 2,500 pairs: allowed (the jobs do not exist, which is said)
+
+
+def test_crossplay_policies_must_play_the_jobs_env_and_opposite_seats():
+    _, errors = crossplay(a=["4:adversary"], b=["1:protagonist", "5:shared"])
+    assert "b[1]: 5:shared is a policy of 'laser_tag', not of the job's env 'simple_push'" in errors
+    _, errors = crossplay(env="laser_tag", a=["4:adversary"], b=["5:shared"])
+    assert errors == ["a[0]: 4:adversary is a policy of 'simple_push', not of the job's env 'laser_tag'"]
+    # Simple Push is asymmetric: every A on one seat, every B on the other
+    _, errors = crossplay(a=["4:adversary", "1:protagonist"], b=["2:agent_0"])
+    assert "a: plays both seats of simple_push (4:adversary on 'adversary_0'; 1:protagonist on 'agent_0'): every A " \
+           "must play one seat, every B the other" in errors
+    _, errors = crossplay(a=["4:adversary"], b=["2:adversary_0"])
+    assert errors == ["b: plays 'adversary_0', the seat of A: in simple_push B must play the other seat, 'agent_0'"]
+    # the rule is the evaluate job's too
+    _, errors = jobs.validate_spec({"kind": "evaluate", "a": "4:adversary", "b": "2:adversary_0"}, CrossplayLookup())
+    assert errors == ["b: plays 'adversary_0', the seat of A: in simple_push B must play the other seat, 'agent_0'"]
+
+
+def test_an_experiment_with_transfer_adds_a_crossplay_of_every_adversary_against_every_victim():
+    spec, errors = jobs.validate_spec(experiment(transfer=True, transfer_episodes=20, seed=9), FakeLookup())
+    assert errors == []
+    children = jobs.expand_experiment(spec)
+    victims = [i for i, c in enumerate(children) if c.spec["kind"] in ("selfplay", "pbrl")]
+    attacks = [i for i, c in enumerate(children) if c.spec["kind"] == "attack"]
+    (cross,) = [c for c in children if c.spec["kind"] == "crossplay"]
+    assert children[-1] is cross and len(children) == len(victims) + len(attacks) + 1
+    adversaries, attacked = cross.plays
+    assert [index for index, _ in adversaries] == attacks and {role for _, role in adversaries} == {"adversary"}
+    assert [index for index, _ in attacked] == victims
+    assert [role for _, role in attacked] == [children[i].victim_role for i in attacks[::3]]  # 3 adversaries each
+    assert cross.spec == {"kind": "crossplay", "env": "simple_push", "game": PUSH, "env_options": {}, "seed": 9,
+                          "episodes": 20, "name": "sweep/crossplay"}
+    # once the siblings are stored (ids 100, 101, ...), it names their policies and waits for all of them
+    ids = list(range(100, 100 + len(children) - 1))
+    named = cross.with_siblings(ids)
+    assert named["a"] == [f"{ids[i]}:adversary" for i in attacks]
+    assert named["b"] == [jobs.policy_ref(ids[i], role) for i, role in attacked]
+    assert jobs.waits_for(named) == sorted(ids)
+    assert len(jobs.job_tasks(named)) == len(attacks) * len(victims)
+    without, _ = jobs.validate_spec(experiment(), FakeLookup())
+    assert not any(c.spec["kind"] == "crossplay" for c in jobs.expand_experiment(without))
+
+
+def test_transfer_counts_its_job_and_its_pairs_against_the_limits():
+    # the largest experiment allowed has 250 jobs: its crossplay would be the 251st, and 200 x 50 pairs
+    errors = jobs.validate_spec(experiment(pbrl_opponents=list(range(18, 27)), victim_seeds=list(range(5)),
+                                           adversary_seeds=list(range(4)), transfer=True), FakeLookup())[1]
+    assert ("transfer: the crossplay of every adversary against every victim plays 10,000 pairs (200 x 50), over the "
+            "limit of 2,500: use fewer seeds or population sizes, or submit crossplay jobs of parts of them once the "
+            "attacks are done") in errors
+    assert any("expands into 251 jobs (50 victims, each attacked by 4 adversaries, and the crossplay)" in e
+               for e in errors), errors
+    assert "transfer" in fields_of(jobs.validate_spec(experiment(transfer="yes"), FakeLookup())[1])

@@ -14,6 +14,7 @@ from coordinator.models import (
     VIEWS,
     Base,
     Checkpoint,
+    Evaluation,
     ExploitabilityResult,
     Job,
     JobKind,
@@ -211,3 +212,72 @@ def test_a_missing_not_null_column_refuses_the_start_and_changes_nothing(engine)
     with pytest.raises(SchemaMismatch, match=r"table workers has no column cores \(INTEGER, NOT NULL\)"):
         init_db(engine)
     assert "job_progress" not in inspect(engine).get_view_names()  # rolled back: not even the views recreated
+
+
+# --- the crossplay view, and the evaluations table of an older pbrl --------------------------------------
+
+# `evaluations` as pbrl made it before crossplay (one row per evaluate job, no spread, no interval).
+OLDER_EVALUATIONS = """
+CREATE TABLE evaluations (
+    id {id_type} NOT NULL PRIMARY KEY,
+    job_id INTEGER NOT NULL REFERENCES jobs (id),
+    a_ref VARCHAR(200) NOT NULL,
+    b_ref VARCHAR(200) NOT NULL,
+    episodes INTEGER NOT NULL,
+    a_return_mean FLOAT NOT NULL,
+    b_return_mean FLOAT NOT NULL,
+    created_at FLOAT NOT NULL
+)
+"""
+NEW_EVALUATION_COLUMNS = {"task_id", "a_policy_id", "b_policy_id", "a_return_std", "b_return_std", "a_return_ci_low",
+                          "a_return_ci_high", "b_return_ci_low", "b_return_ci_high"}
+
+
+def test_the_crossplay_view_has_the_evaluations_of_crossplay_jobs_only(engine):
+    with session_factory(engine)() as session, session.begin():
+        experiment = Job(kind=JobKind.EXPERIMENT, spec={})
+        session.add(experiment)
+        session.flush()
+        cross, alone = Job(kind=JobKind.CROSSPLAY, spec={}, parent_id=experiment.id), Job(kind=JobKind.EVALUATE,
+                                                                                          spec={})
+        session.add_all([cross, alone])
+        session.flush()
+        for job, a_mean in ((cross, 1.5), (alone, 2.5)):
+            session.add(Evaluation(job_id=job.id, a_ref="3:adversary", b_ref="1:shared", episodes=10,
+                                   a_return_mean=a_mean, b_return_mean=-a_mean, a_return_ci_low=a_mean - 0.25,
+                                   a_return_ci_high=a_mean + 0.25, b_return_ci_low=-a_mean - 0.25,
+                                   b_return_ci_high=-a_mean + 0.25))
+    columns, rows = read(engine, "SELECT * FROM crossplay")
+    assert columns == ["job_id", "a_ref", "b_ref", "a_return_mean", "a_return_ci_low", "a_return_ci_high",
+                       "b_return_mean", "b_return_ci_low", "b_return_ci_high", "episodes", "a_policy_id",
+                       "b_policy_id", "experiment_id"]
+    assert rows == [(cross.id, "3:adversary", "1:shared", 1.5, 1.25, 1.75, -1.5, -1.75, -1.25, 10, None, None,
+                     experiment.id)]
+
+
+def test_an_older_evaluations_table_gains_the_new_columns_at_the_start_and_keeps_its_rows(engine, tmp_path):
+    with session_factory(engine)() as session, session.begin():
+        job = Job(kind=JobKind.EVALUATE, spec={})
+        session.add(job)
+    with engine.begin() as conn:
+        conn.execute(text("DROP VIEW crossplay"))
+        conn.execute(text("DROP TABLE evaluations"))
+        conn.execute(text(OLDER_EVALUATIONS.format(id_type="SERIAL" if engine.dialect.name == "postgresql"
+                                                   else "INTEGER")))
+        conn.execute(text(f"INSERT INTO evaluations (job_id, a_ref, b_ref, episodes, a_return_mean, b_return_mean, "
+                          f"created_at) VALUES ({job.id}, '1:shared', '2:shared', 100, 0.5, -0.5, 7.0)"))
+    assert not NEW_EVALUATION_COLUMNS & {column["name"] for column in inspect(engine).get_columns("evaluations")}
+    # what `coordinator serve` runs at its start (the migration rule of coordinator.db)
+    from coordinator.server import Coordinator
+
+    Coordinator(engine.url.render_as_string(hide_password=False), str(tmp_path / "store"), insecure=True).close()
+    found = {column["name"]: column for column in inspect(engine).get_columns("evaluations")}
+    assert NEW_EVALUATION_COLUMNS <= set(found) and all(found[name]["nullable"] for name in NEW_EVALUATION_COLUMNS)
+    columns, rows = read(engine, f"SELECT id, a_return_mean, {', '.join(sorted(NEW_EVALUATION_COLUMNS))} "
+                                 "FROM evaluations")
+    assert rows == [(1, 0.5) + (None,) * len(NEW_EVALUATION_COLUMNS)]
+    assert read(engine, "SELECT COUNT(*) AS n FROM crossplay")[1] == [(0,)]
+    with session_factory(engine)() as session, session.begin():
+        session.add(Evaluation(job_id=job.id, a_ref="1:shared", b_ref="2:shared", episodes=2, a_return_mean=1.0,
+                               b_return_mean=-1.0, a_return_std=0.5, a_return_ci_low=-3.5, a_return_ci_high=5.5))
+    assert read(engine, "SELECT a_return_ci_high FROM evaluations WHERE id = 2")[1] == [(5.5,)]
