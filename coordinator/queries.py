@@ -1,4 +1,6 @@
-"""`Query`: read-only SQL on the coordinator's database, for `pbrl jobs`, `show`, `wait`, `query`.
+"""`Query`: read-only SQL on the coordinator's database, for `pbrl jobs`, `show`, `wait`, `query`
+(and `pbrl dashboard`, which runs the same engine in its own process); and what `pbrl show` and the
+dashboard read about one job (`job_details`).
 
 Message flow (see `coordinator.server` for the others)
 ------------------------------------------------------
@@ -34,6 +36,7 @@ or hash) is the database operator's setting, not the coordinator's.
 
 from __future__ import annotations
 
+import json
 import logging
 import re
 import sqlite3
@@ -150,6 +153,67 @@ class QueryEngine:
         return QueryResult(columns, rows, truncated, note)
 
 
+def job_details(rows_of: Callable[[str], list[dict[str, Any]]], job_id: int) -> dict[str, Any] | None:
+    """What `pbrl show` says about one job (None when there is none): its row, policies, tasks,
+    dependencies, children, results, checkpoints and leases. `rows_of(sql)` runs one read-only
+    query and returns its rows as dicts (a coordinator's Query, or a local `QueryEngine`).
+
+    `leases`: one entry per (task, lease epoch) that recorded metrics or checkpoints, from those
+    rows: the iterations and timesteps it recorded, when, and whether it resumed (its first
+    iteration is not the first). The worker is known only for a task's current epoch
+    (`tasks.lease_owner`); the database keeps no older owners."""
+    job_id = int(job_id)
+    found = rows_of(f"SELECT * FROM jobs WHERE id = {job_id}")
+    if not found:
+        return None
+    details = {
+        "job": found[0],
+        "policies": rows_of(f"SELECT id, role, side, seed, env, timesteps, latest_checkpoint FROM policies "
+                            f"WHERE job_id = {job_id} ORDER BY id"),
+        "tasks": rows_of(f"SELECT id, kind, state, attempts, max_attempts, lease_owner, lease_epoch, "
+                         f"last_error, result FROM tasks WHERE job_id = {job_id} ORDER BY id"),
+        "depends_on": [r["depends_on_job_id"] for r in rows_of(
+            f"SELECT depends_on_job_id FROM job_dependencies WHERE job_id = {job_id}")],
+        "children": [r["id"] for r in rows_of(f"SELECT id FROM jobs WHERE parent_id = {job_id} ORDER BY id")],
+        "exploitability": rows_of(f"SELECT * FROM exploitability WHERE attack_job_id = {job_id}"),
+        "evaluations": rows_of(f"SELECT * FROM evaluations WHERE job_id = {job_id} ORDER BY id"),
+        "checkpoints": rows_of(f"SELECT c.sha256, c.policy_id, c.timesteps, c.iteration, c.size_bytes, c.created_at, "
+                               f"c.task_id, c.lease_epoch FROM checkpoints AS c JOIN policies AS p "
+                               f"ON p.id = c.policy_id WHERE p.job_id = {job_id} ORDER BY c.policy_id, c.timesteps"),
+    }
+    # JSON columns come back as their stored text; show them as the structures they are.
+    for row in [details["job"], *details["tasks"]]:
+        for key in ("spec", "result"):
+            if isinstance(row.get(key), str):
+                row[key] = json.loads(row[key])
+    details["leases"] = _leases(rows_of, job_id, details["tasks"])
+    return details
+
+
+def _leases(rows_of: Callable[[str], list[dict[str, Any]]], job_id: int,
+            tasks: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """`job_details`' leases, ordered by task and epoch."""
+    leases: dict[tuple[int, int], dict[str, Any]] = {}
+    for row in rows_of(f"SELECT task_id, lease_epoch, MIN(iteration) AS first_iteration, MAX(iteration) AS "
+                       f"last_iteration, MAX(timesteps) AS timesteps, MIN(recorded_at) AS first_recorded_at, "
+                       f"MAX(recorded_at) AS last_recorded_at FROM metrics WHERE job_id = {job_id} "
+                       f"GROUP BY task_id, lease_epoch"):
+        leases[row["task_id"], row["lease_epoch"]] = {**row, "checkpoints": 0}
+    for row in rows_of(f"SELECT c.task_id, c.lease_epoch, COUNT(*) AS checkpoints FROM checkpoints AS c "
+                       f"JOIN policies AS p ON p.id = c.policy_id WHERE p.job_id = {job_id} "
+                       f"GROUP BY c.task_id, c.lease_epoch"):
+        leases.setdefault((row["task_id"], row["lease_epoch"]), {
+            "task_id": row["task_id"], "lease_epoch": row["lease_epoch"], "first_iteration": None,
+            "last_iteration": None, "timesteps": None, "first_recorded_at": None, "last_recorded_at": None,
+        })["checkpoints"] = row["checkpoints"]
+    current = {task["id"]: (task["lease_epoch"], task["lease_owner"]) for task in tasks}
+    for (task_id, epoch), lease in leases.items():
+        current_epoch, owner = current.get(task_id, (None, None))
+        lease["worker"] = owner if epoch == current_epoch else None
+        lease["resumed"] = bool(lease["first_iteration"] and lease["first_iteration"] > 1)
+    return [leases[key] for key in sorted(leases)]
+
+
 def _bounded_rows(sql: str) -> str:
     """PostgreSQL: `sql` as a subquery whose every row the server measures before sending it, failing
     the query when one is over `MAX_QUERY_VALUE_BYTES`. The failing cast depends on the row, so the
@@ -162,11 +226,14 @@ def _bounded_rows(sql: str) -> str:
 
 
 def _json_value(value: Any) -> Any:
-    """A database value as JSON-like data for the reply (blobs as hex, decimals and dates as text)."""
+    """A database value as JSON-like data for the reply (blobs as hex, decimals and dates as text;
+    a JSON column as its JSON text, which PostgreSQL's driver would have parsed and SQLite's not)."""
     if value is None or isinstance(value, (bool, int, float, str)):
         return value
     if isinstance(value, (bytes, memoryview)):
         return bytes(value).hex()
+    if isinstance(value, (dict, list)):
+        return json.dumps(value)
     return str(value)
 
 

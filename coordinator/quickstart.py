@@ -9,8 +9,10 @@ SQLite database and checkpoint store under the output directory, plaintext on lo
     attacks   an adversary controlling the defender against each victim's aggressor,
               adversary seeds 0 and 1, 300,000 timesteps each (twice the victim's, as in the paper);
 
-shows a progress bar per job, prints the `exploitability` view and writes the report
-(`pbrl report`) to OUT/report/. About 5 minutes on 2 idle cores.
+shows a progress bar per job, serves the dashboard (`pbrl dashboard`, on 127.0.0.1:8765, or another
+port if that one is taken) while it runs, prints the `exploitability` view and writes the report
+(`pbrl report`, with one episode per victim group played from the store) to OUT/report/. About 5
+minutes on 2 idle cores.
 
 Re-running resumes: the database and store persist in OUT, so the same experiment is found by its
 name and not submitted again; tasks of an interrupted run are taken back after the (short)
@@ -29,6 +31,7 @@ import threading
 import time
 from pathlib import Path
 
+from coordinator import dashboard
 from coordinator.client import CoordinatorClient
 from coordinator.models import TERMINAL_JOB_STATES, JobState
 from coordinator.progress import JobBars
@@ -81,6 +84,7 @@ def run_quickstart(out_dir: str | os.PathLike = "runs/quickstart", progress: boo
     stop = threading.Event()
     serving = threading.Thread(target=coordinator.serve, args=(stop,), name="coordinator", daemon=True)
     serving.start()
+    served = _serve_dashboard(out / "pbrl.db")
     worker_log = open(out / "worker.log", "a")
     # The worker is its own process, as on a cluster: torch is imported there, never here.
     worker = subprocess.Popen(
@@ -91,6 +95,7 @@ def run_quickstart(out_dir: str | os.PathLike = "runs/quickstart", progress: boo
             experiment_id = _submit_once(client, experiment)
             print(f"quickstart: experiment {experiment_id} on {experiment['env']} in {out}/ (logs: "
                   f"{out / 'coordinator.log'}, {out / 'worker.log'}); Ctrl-C stops, re-running resumes", flush=True)
+            print(f"quickstart: dashboard at {served.url} while it runs", flush=True)
             state = _watch(client, experiment_id, worker, progress)
             rows = _rows(client, f"SELECT victim_kind, population_size, victim_seed, adversary_seed, threshold, "
                                  f"timesteps_to_exploit, attack_timesteps FROM exploitability "
@@ -99,6 +104,7 @@ def run_quickstart(out_dir: str | os.PathLike = "runs/quickstart", progress: boo
     finally:
         _stop(worker)
         worker_log.close()
+        served.stop()
         stop.set()
         serving.join(timeout=10)
         logger.removeHandler(coordinator_log)
@@ -109,7 +115,9 @@ def run_quickstart(out_dir: str | os.PathLike = "runs/quickstart", progress: boo
         # Lazy: matplotlib is only needed once there is something to draw.
         from coordinator.report import write_report
 
-        print(f"report: {write_report(coordinator.engine, out / 'report', experiment=experiment['name'])}")
+        # With the store: one episode per victim group too, the victim against its strongest adversary.
+        summary = write_report(coordinator.engine, out / "report", experiment=experiment["name"], store=out / "store")
+        print(f"report: {summary}")
     finally:
         coordinator.close()
     if state != JobState.SUCCEEDED:
@@ -130,6 +138,18 @@ def _stop(worker: subprocess.Popen) -> None:
     except subprocess.TimeoutExpired:
         worker.kill()
         worker.wait()
+
+
+def _serve_dashboard(db: Path) -> dashboard.Background:
+    """The dashboard on the quickstart's database, at its default address or, if another program
+    holds that port, at a free one."""
+    from coordinator.report import open_database
+
+    try:
+        sock = dashboard.bind(dashboard.DEFAULT_HOST, dashboard.DEFAULT_PORT)
+    except dashboard.DashboardError:
+        sock = dashboard.bind(dashboard.DEFAULT_HOST, 0)
+    return dashboard.Background(dashboard.Reader(open_database(str(db))), sock)
 
 
 def _free_port() -> int:

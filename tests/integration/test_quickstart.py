@@ -62,6 +62,8 @@ def test_quickstart_runs_reports_and_resumes_after_an_interrupt(tmp_path):
     assert second.stdout.count("not exploited") == sum(t is None for *_, t in rows)
     summary = out / "report" / "summary.md"
     assert summary.exists() and list((out / "report").glob("*.png"))
+    # one episode per victim group, played from the store: self-play and PBRL-2
+    assert sorted(p.name for p in (out / "report").glob("episode_*.gif")) == ["episode_pbrl2.gif", "episode_selfplay.gif"]
 
     # Finished: a third run submits nothing and reports the same table again.
     third = subprocess.run(command(out), capture_output=True, text=True, timeout=120)
