@@ -2,11 +2,12 @@
 
 `pbrl train|envs|quickstart` run the library in this process; `pbrl submit|jobs|show|cancel|wait|query`
 talk to a coordinator (`--host`, default $PBRL_HOST) through `coordinator.client`; `pbrl report`
-reads the database itself (`coordinator.report`). Nothing here needs torch: `train` imports the
-library lazily, and `submit` only assembles a spec from --file and the flags and sends it; the
-coordinator checks it (`coordinator.jobs.validate_spec`, against the env registry and the PPO
-presets) and refuses a bad one naming each field, which is printed (exit 2). So `coordinator
-serve` and every client command but `train` run where torch is not installed.
+reads the database itself (`coordinator.report`). Nothing here needs torch: `train` and `render`
+(which fetches checkpoints through the client) import the library lazily, and `submit` only
+assembles a spec from --file and the flags and sends it; the coordinator checks it
+(`coordinator.jobs.validate_spec`, against the env registry and the PPO presets) and refuses a
+bad one naming each field, which is printed (exit 2). So `coordinator serve` and every client
+command but `train` and `render` run where torch is not installed.
 
 Every connection is CURVE (`coordinator serve --keys DIR`; clients `--server-key` and
 `--client-key`, from `coordinator keys`) unless both ends say `--insecure`, which is plaintext on
@@ -46,10 +47,12 @@ from coordinator.client import (
 )
 from coordinator.leases import HEARTBEAT_TIMEOUT_S
 from coordinator.models import TERMINAL_JOB_STATES
-from coordinator.progress import JobBars
+from coordinator.progress import JobBars, job_rows
 from coordinator.protocol import (
-    Cancel, Cancelled, CurveKeys, Error, ErrorCode, Query, QueryResult, Submit, Submitted, is_loopback_endpoint,
+    Cancel, Cancelled, CheckpointData, CheckpointRequest, CurveKeys, Error, ErrorCode, Query, QueryResult, Submit,
+    Submitted, is_loopback_endpoint,
 )
+from coordinator.queries import job_details
 from coordinator.server import DEFAULT_BIND
 
 
@@ -215,9 +218,12 @@ def _add_client_commands(commands) -> None:
     submit.add_argument("--opponents", type=int, help="pbrl: population size n")
     submit.add_argument("--side", help="pbrl: the protagonist's seat; attack: the adversary's seat")
     submit.add_argument("--victim", help="attack: JOB:ROLE (e.g. 12:protagonist) or a checkpoint sha256")
-    submit.add_argument("--a", help="evaluate: checkpoint A, JOB:ROLE or sha256")
-    submit.add_argument("--b", help="evaluate: checkpoint B, JOB:ROLE or sha256")
-    submit.add_argument("--episodes", type=int, help=f"evaluate: episodes to play (default: {jobs.DEFAULT_EPISODES})")
+    submit.add_argument("--a", nargs="+", action="extend", metavar="REF",
+                        help="evaluate: checkpoint A, JOB:ROLE or sha256; crossplay: the A's, one or more")
+    submit.add_argument("--b", nargs="+", action="extend", metavar="REF",
+                        help="evaluate: checkpoint B; crossplay: the B's, each played by every A")
+    submit.add_argument("--episodes", type=int,
+                        help=f"evaluate, crossplay: episodes to play (per pair; default: {jobs.DEFAULT_EPISODES})")
     submit.add_argument("--checkpoint-every", type=int, dest="checkpoint_every",
                         help="timesteps between checkpoints (default: the worker's)")
     submit.add_argument("--rollout-helpers", type=int, dest="rollout_helpers",
@@ -254,23 +260,63 @@ def _add_client_commands(commands) -> None:
 
     query = commands.add_parser("query", parents=[host], help="run read-only SQL on the results",
                                 description="Run one SELECT on the coordinator's database (views: learning_curves, "
-                                            "exploitability, job_progress; schema: coordinator/models.py).")
+                                            "exploitability, job_progress, crossplay; schema: "
+                                            "coordinator/models.py).")
     query.add_argument("sql")
     query.add_argument("--format", choices=["table", "csv", "json"], default="table")
     query.set_defaults(func=_query)
 
-    # Not a client: the report reads the database itself, so it also works with no coordinator running.
+    render = commands.add_parser(
+        "render", parents=[host], help="play checkpoint A against B and write the episodes as a video",
+        description="Play A (on the seat it was trained on) against B (the other seat), sampling as in "
+                    "training, and write every step as a .gif or .mp4. A REF is a checkpoint file, "
+                    "JOB:ROLE (the policy's latest checkpoint) or a checkpoint's SHA-256; the last two are "
+                    "fetched from the coordinator (--host; a key whose role may fetch checkpoints: admin, "
+                    "or --insecure on loopback).")
+    render.add_argument("--env", required=True, help="environment name (see `pbrl envs`)")
+    render.add_argument("--a", required=True, metavar="REF", help="checkpoint A: a file, JOB:ROLE or sha256")
+    render.add_argument("--b", required=True, metavar="REF", help="checkpoint B: a file, JOB:ROLE or sha256")
+    render.add_argument("--episodes", type=int, default=1, help="episodes to play (default: 1)")
+    render.add_argument("--seed", type=int, default=0, help="random seed of the actions and the env (default: 0)")
+    render.add_argument("--max-steps", type=int, default=None, dest="max_steps",
+                        help="cut each episode after this many steps (default: play it to its end)")
+    render.add_argument("--fps", type=float, default=10.0, help="frames per second of the video (default: 10)")
+    render.add_argument("--env-option", action="append", default=[], metavar="OPTION=VALUE", dest="env_options",
+                        help="an environment option, e.g. --env-option horizon=200 (repeatable)")
+    render.add_argument("--out", required=True, metavar="FILE", help="the video to write: FILE.gif or FILE.mp4")
+    render.set_defaults(func=_render)
+
+    # Not clients: the report and the dashboard read the database themselves, so they also work with
+    # no coordinator running.
+    database = argparse.ArgumentParser(add_help=False)
+    database.add_argument("--db", default="pbrl.db",
+                          help="SQLAlchemy database URL or SQLite file path (default: pbrl.db)")
     report = commands.add_parser(
-        "report", help="draw the paper's figures and a summary page from the database",
+        "report", parents=[database], help="draw the paper's figures and a summary page from the database",
         description="Draw the adversaries' training curves, timesteps-to-exploit and the victims' training "
                     "curves (PNG) and a summary page (summary.md) from the database alone. Prints the paths "
                     "written. Exit 1 when there is nothing to report, 2 for an unknown experiment.")
-    report.add_argument("--db", default="pbrl.db",
-                        help="SQLAlchemy database URL or SQLite file path (default: pbrl.db)")
     report.add_argument("--experiment", metavar="NAME",
                         help="report this experiment only, by name or job id (default: every attack)")
     report.add_argument("--out", metavar="DIR", help='output directory (default: reports/NAME, or reports/all)')
+    report.add_argument("--store", metavar="DIR",
+                        help="the coordinator's checkpoint store (its `coordinator serve --store`): also play and "
+                             "embed one episode per victim group, the victim against its strongest adversary "
+                             "(needs torch)")
     report.set_defaults(func=_report)
+
+    dashboard = commands.add_parser(
+        "dashboard", parents=[database], help="a read-only web dashboard over the database: jobs, curves, experiments, workers",
+        description="Serve live pages of the jobs, each job's learning curves, checkpoints and leases, each "
+                    "experiment's exploitability and figures, and the workers, read from the database alone "
+                    "(nothing is written; no coordinator needs to run). Loopback only unless --token is given; "
+                    "from another machine, tunnel: ssh -L 8765:127.0.0.1:8765 HOST.")
+    dashboard.add_argument("--bind", metavar="HOST:PORT",
+                           help="address to serve (default: 127.0.0.1:8765); another than loopback needs --token")
+    dashboard.add_argument("--token",
+                           help="required of every request (header 'Authorization: Bearer T', or ?token=T once "
+                                "in a browser) [env: PBRL_DASHBOARD_TOKEN]")
+    dashboard.set_defaults(func=_dashboard)
 
 
 def _report(args: argparse.Namespace) -> int:
@@ -284,7 +330,8 @@ def _report(args: argparse.Namespace) -> int:
         print(f"pbrl report: {error}", file=sys.stderr)
         return 1
     try:
-        summary = report.write_report(engine, out_dir, args.experiment)
+        summary = report.write_report(engine, out_dir, args.experiment, store=args.store,
+                                      on_note=lambda note: print(f"pbrl report: {note}", file=sys.stderr))
     except report.ReportError as error:
         print(f"pbrl report: {error}", file=sys.stderr)
         return 2 if isinstance(error, report.UnknownExperiment) else 1
@@ -292,6 +339,37 @@ def _report(args: argparse.Namespace) -> int:
         engine.dispose()
     for name in report.REPORT_FILES:
         print(summary.parent / name)
+    for episode in sorted(summary.parent.glob(f"{report.EPISODE_PREFIX}*.gif")) if args.store else ():
+        print(episode)
+    return 0
+
+
+def _dashboard(args: argparse.Namespace) -> int:
+    # Lazy: the web server and the report's numerics are this command's alone.
+    from coordinator import dashboard, report
+
+    token = args.token or os.environ.get(dashboard.TOKEN_ENV) or None
+    try:
+        host, port = dashboard.parse_bind(args.bind) if args.bind else (dashboard.DEFAULT_HOST, dashboard.DEFAULT_PORT)
+        dashboard.check_token(host, token)
+        sock = dashboard.bind(host, port)
+    except dashboard.DashboardError as error:
+        print(f"pbrl dashboard: {error}", file=sys.stderr)
+        return 2
+    try:
+        reader = dashboard.Reader(report.open_database(args.db))
+    except report.ReportError as error:
+        sock.close()
+        print(f"pbrl dashboard: {error}", file=sys.stderr)
+        return 1
+    app = dashboard.create_app(reader, token=token,
+                               allowed_hosts=dashboard.LOOPBACK_HOSTS if dashboard.is_loopback(host) else None)
+    print(f"pbrl dashboard: serving {dashboard.url_of(sock)} (read-only, from {args.db}"
+          + ("; open it once with ?token=TOKEN" if token else "") + "); Ctrl-C stops", flush=True)
+    try:
+        dashboard.serve(app, sock)
+    finally:
+        reader.close()
     return 0
 
 
@@ -405,6 +483,9 @@ def _submit_spec(args: argparse.Namespace) -> dict:
                   "episodes", "checkpoint_every", "rollout_helpers"):
         if getattr(args, field) is not None:
             spec[field] = getattr(args, field)
+    for field in ("a", "b"):  # one REF given is sent as one (evaluate takes one, crossplay one or a list)
+        if getattr(args, field) is not None and len(spec[field]) == 1:
+            spec[field] = spec[field][0]
     try:
         for field, flag in (("overrides", "--set"), ("env_options", "--env-option")):
             given = parse_assignments(getattr(args, field), flag)
@@ -417,9 +498,10 @@ def _submit_spec(args: argparse.Namespace) -> dict:
 
 
 _SPEC_FIELDS = sorted({"spec", "kind"}.union(*jobs.FIELDS.values()), key=len, reverse=True)
-# The coordinator joins a refused spec's errors, each "field: reason", with "; " (which a reason
-# may hold too): split only where the next error's field starts.
-_NEXT_ERROR = re.compile(r"; (?=(?:" + "|".join(map(re.escape, _SPEC_FIELDS)) + r"): |[^\s;:]+: is not a field of a)")
+# The coordinator joins a refused spec's errors, each "field: reason" ("a[2]: reason" for an item of a
+# list), with "; " (which a reason may hold too): split only where the next error's field starts.
+_NEXT_ERROR = re.compile(r"; (?=(?:" + "|".join(map(re.escape, _SPEC_FIELDS))
+                         + r")(?:\[\d+\])?: |[^\s;:]+: is not a field of a)")
 
 
 def spec_errors(message: str) -> list[str]:
@@ -444,26 +526,8 @@ def _submit(args: argparse.Namespace, request) -> int:
 
 # --- jobs, show, wait ---
 
-_JOBS_SQL = """
-SELECT j.job_id, j.kind, j.name, j.state, j.parent_id, j.timesteps_done, j.timesteps_total, j.started_at,
-       j.finished_at, (SELECT MAX(m.recorded_at) FROM metrics AS m WHERE m.job_id = j.job_id) AS last_metrics_at
-FROM job_progress AS j {where} ORDER BY j.job_id
-"""
-
-
 def _job_rows(request, job_ids: list[int]) -> list[dict]:
-    where = f"WHERE j.job_id IN ({', '.join(str(int(i)) for i in job_ids)})" if job_ids else ""
-    rows = _rows(request, _JOBS_SQL.format(where=where))
-    for row in rows:
-        # The rate is the job's own: timesteps done over the time from its start to its latest
-        # metrics (a PBRL job's phases and an iteration's parts all count), so ETA is honest.
-        elapsed = (row.pop("last_metrics_at") or 0) - (row["started_at"] or 0)
-        done, total = row["timesteps_done"], row["timesteps_total"]
-        rate = done / elapsed if row["started_at"] and elapsed > 0 and done else None
-        row["steps_per_s"] = rate
-        row["eta_s"] = ((total - done) / rate if rate and total and row["state"] not in TERMINAL_JOB_STATES
-                        else None)
-    return rows
+    return job_rows(lambda sql: _rows(request, sql), job_ids)
 
 
 def _duration(seconds: float | None) -> str:
@@ -478,6 +542,8 @@ def _jobs_table(rows: list[dict]) -> str:
     for row in rows:
         total = row["timesteps_total"]
         progress = f"{row['timesteps_done']:,}/{total:,} ({row['timesteps_done'] / total:.0%})" if total else "-"
+        if row.get("pairs_total"):  # a crossplay: its pairs played, in that column
+            progress = f"{row['pairs_done']:,}/{row['pairs_total']:,} pairs"
         table.append([str(row["job_id"]), row["kind"], row["name"] or "", row["state"], progress,
                       f"{row['steps_per_s']:,.0f}" if row["steps_per_s"] else "-", _duration(row["eta_s"])])
     return _format_table(table)
@@ -517,26 +583,9 @@ def _watch_jobs(args: argparse.Namespace, request, bars: bool) -> None:
 @_client_command
 def _show(args: argparse.Namespace, request) -> int:
     job_id = int(args.job_id)
-    found = _rows(request, f"SELECT * FROM jobs WHERE id = {job_id}")
-    if not found:
+    details = job_details(lambda sql: _rows(request, sql), job_id)
+    if details is None:
         raise _Failure(f"job {job_id} does not exist", 2)
-    details = {
-        "job": found[0],
-        "policies": _rows(request, f"SELECT id, role, side, seed, env, timesteps, latest_checkpoint FROM policies "
-                                   f"WHERE job_id = {job_id} ORDER BY id"),
-        "tasks": _rows(request, f"SELECT id, kind, state, attempts, max_attempts, lease_owner, lease_epoch, "
-                                f"last_error, result FROM tasks WHERE job_id = {job_id} ORDER BY id"),
-        "depends_on": [r["depends_on_job_id"] for r in _rows(
-            request, f"SELECT depends_on_job_id FROM job_dependencies WHERE job_id = {job_id}")],
-        "children": [r["id"] for r in _rows(request, f"SELECT id FROM jobs WHERE parent_id = {job_id} ORDER BY id")],
-        "exploitability": _rows(request, f"SELECT * FROM exploitability WHERE attack_job_id = {job_id}"),
-        "evaluations": _rows(request, f"SELECT * FROM evaluations WHERE job_id = {job_id}"),
-    }
-    # JSON columns come back as their stored text; show them as the structures they are.
-    for row in [details["job"], *details["tasks"]]:
-        for key in ("spec", "result"):
-            if isinstance(row.get(key), str):
-                row[key] = json.loads(row[key])
     if args.format == "json":
         print(json.dumps(details, indent=2))
         return 0
@@ -552,16 +601,36 @@ def _show(args: argparse.Namespace, request) -> int:
     for policy in details["policies"]:
         print(f"  policy {policy['id']}: {policy['side']}, seed {policy['seed']}, {policy['timesteps']:,} timesteps, "
               f"checkpoint {policy['latest_checkpoint'] or '-'}")
-    for task in details["tasks"]:
+    tasks = details["tasks"]
+    if job["kind"] == "crossplay":  # a task per pair, up to thousands: their count, and those with an error
+        states = {state: sum(task["state"] == state for task in tasks) for state in dict.fromkeys(
+            task["state"] for task in tasks)}
+        print(f"  pairs        {states.get('succeeded', 0):,} / {len(tasks):,} played ("
+              + ", ".join(f"{count:,} {state}" for state, count in states.items()) + ")")
+        tasks = [task for task in tasks if task["last_error"]]
+    for task in tasks:
         print(f"  task {task['id']} ({task['kind']}): {task['state']}, attempt {task['attempts']}/"
               f"{task['max_attempts']}" + (f", {task['lease_owner']}" if task["lease_owner"] else "")
               + (f"; last error: {task['last_error']}" if task["last_error"] else ""))
+    for lease in details["leases"]:
+        recorded = (f"iterations {lease['first_iteration']}-{lease['last_iteration']} to {lease['timesteps']:,} "
+                    f"timesteps" if lease["first_iteration"] else "no metrics")
+        print(f"  lease        task {lease['task_id']} epoch {lease['lease_epoch']}: {recorded}, "
+              f"{lease['checkpoints']} checkpoints" + (", resumed" if lease["resumed"] else "")
+              + (f", {lease['worker']}" if lease["worker"] else ""))
     for row in details["exploitability"]:
         print(f"  exploitability: threshold {row['threshold']:g}, timesteps to exploit "
               f"{row['timesteps_to_exploit'] if row['timesteps_to_exploit'] is not None else 'never'}")
     for row in details["evaluations"]:
-        print(f"  evaluation: A {row['a_return_mean']:g} vs B {row['b_return_mean']:g} over {row['episodes']} episodes")
+        print(f"  evaluation   A {row['a_ref']} {_mean_return(row, 'a')} vs B {row['b_ref']} {_mean_return(row, 'b')}, "
+              f"{row['episodes']:,} episodes")
     return 0
+
+
+def _mean_return(row: dict, side: str) -> str:
+    """An evaluations row's mean return of A or B, with its 95% interval where one was recorded."""
+    low, high = row[f"{side}_return_ci_low"], row[f"{side}_return_ci_high"]
+    return f"{row[f'{side}_return_mean']:.4g}" + ("" if low is None else f" [{low:.4g}, {high:.4g}]")
 
 
 @_client_command
@@ -618,6 +687,84 @@ def _query(args: argparse.Namespace, request) -> int:
     if reply.truncated:
         print(f"pbrl query: {reply.note}", file=sys.stderr)
     return 0
+
+
+# --- render ---
+
+
+def _render(args: argparse.Namespace) -> int:
+    try:
+        # Lazy: torch, to run the policies, is this command's alone among the client commands.
+        from worker.render import check_video_path, play, write_video
+    except ImportError as error:
+        print(f"pbrl render: running the policies needs torch, which cannot be imported here ({error}); "
+              "install pbrl with torch (`make quickstart` does)", file=sys.stderr)
+        return 1
+    try:
+        check_video_path(args.out)
+        env_options = parse_assignments(args.env_options, "--env-option")
+        blobs = _checkpoint_blobs(args, {"a": args.a, "b": args.b})
+        video = play(args.env, blobs["a"], blobs["b"], episodes=args.episodes, seed=args.seed,
+                     env_options=env_options, max_steps=args.max_steps)
+        path = write_video(video.frames, args.out, fps=args.fps)
+    except _Failure as failure:
+        print(f"pbrl render: {failure}", file=sys.stderr)
+        return failure.code
+    except CoordinatorUnavailable as error:
+        print(f"pbrl render: {error}", file=sys.stderr)
+        return 1
+    except ValueError as error:  # a bad request: --host, a checkpoint, the env, the episodes, the file name
+        print(f"pbrl render: {error}", file=sys.stderr)
+        return 2
+    height, width = video.frames[0].shape[:2]
+    print(f"{path}: {len(video.episodes)} episodes, {len(video.frames)} frames of {width}x{height} at {args.fps:g} fps")
+    for episode in video.episodes:
+        print(f"  {episode.steps} steps{' (cut)' if episode.cut else ''}: return A ({video.a_side}) "
+              f"{episode.returns['a']:g}, B ({video.b_side}) {episode.returns['b']:g}")
+    return 0
+
+
+def _checkpoint_blobs(args: argparse.Namespace, refs: dict[str, str]) -> dict[str, bytes]:
+    """The checkpoint each REF names: a file read here; JOB:ROLE or a hash fetched from the coordinator."""
+    from coordinator.store import InvalidHashError, check_sha256, sha256_hex
+
+    blobs, remote = {}, {}
+    for flag, ref in refs.items():
+        if os.path.isfile(ref):
+            with open(ref, "rb") as f:
+                blobs[flag] = f.read()
+            continue
+        job, colon, role = ref.partition(":")
+        if colon and job.isdigit() and role.isidentifier():  # safe inside the quotes of the query below
+            remote[flag] = jobs.policy_ref(int(job), role)
+            continue
+        try:
+            remote[flag] = check_sha256(ref)
+        except InvalidHashError:
+            raise _Failure(f"--{flag} {ref!r} is neither a checkpoint file nor JOB:ROLE (e.g. 12:protagonist) "
+                           "nor a checkpoint's SHA-256", 2) from None
+    if not remote:
+        return blobs
+    address = coordinator_address(args.host)
+    with CoordinatorClient(address, _client_keys(args, address), peer=USER) as client:
+        def request(message):
+            return client.request(message, args.request_timeout)
+
+        for flag, ref in remote.items():
+            sha256 = ref
+            if ":" in ref:  # a policy: its latest checkpoint
+                found = _rows(request, f"SELECT latest_checkpoint FROM policies WHERE id = '{ref}'")
+                if not found:
+                    raise _Failure(f"--{flag}: there is no policy {ref} (see `pbrl show JOB`)", 2)
+                sha256 = found[0]["latest_checkpoint"]
+                if sha256 is None:
+                    raise _Failure(f"--{flag}: policy {ref} has no checkpoint yet", 1)
+            data = _answer(request(CheckpointRequest(sha256)), CheckpointData)
+            if sha256_hex(data.blob) != sha256:
+                raise _Failure(f"--{flag}: checkpoint {sha256} arrived damaged (its bytes hash otherwise); "
+                               "run the command again")
+            blobs[flag] = bytes(data.blob)
+    return blobs
 
 
 def pbrl_main(argv: list[str] | None = None) -> int:

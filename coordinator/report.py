@@ -7,7 +7,7 @@ statistics, the `draw_*` functions turn those into matplotlib figures, and `writ
 sequences them; tests compare a figure's artists (found by their gid) with their own SQL.
 Imports sqlalchemy, numpy and the coordinator's models at module level; matplotlib and scipy are
 imported inside the functions that use them, so no other command pays for them. Never torch,
-`envs` or `worker`. Every read is one transaction, so all figures show the same snapshot.
+`envs` or `worker` at module level (the episodes import `worker.render` lazily, and optionally). Every read is one transaction, so all figures show the same snapshot.
 
 What is reported
 ----------------
@@ -39,7 +39,16 @@ timesteps_to_exploit.png  per victim group, a bar: the mean timesteps-to-exploit
                           mean; the tick label says how many of the attacks exploited.
 victim_curves.png         per victim group, each attacked victim policy's own training return
                           (the self-play policy, or the PBRL protagonist) against its timesteps.
+crossplay.png             when crossplay jobs in scope played pairs (the `crossplay` view; an
+                          experiment's `transfer`): the heatmap of every adversary's mean return
+                          against every victim, adversaries x victims, each grouped by victim group
+                          (self-play, PBRL-n), each adversary's own victim boxed; the summary tabulates
+                          every pair with both returns and their 95% intervals.
 summary.md                the figures, the table per victim group and the table per attack.
+episode_GROUP.gif         with a checkpoint store (`pbrl report --store`): per victim group, one
+                          short episode of the victim against its strongest adversary (the
+                          highest final return), played by `worker.render` (imported lazily: where
+                          torch is missing, the report says so and has no episodes).
 
 Statistics
 ----------
@@ -80,10 +89,10 @@ import itertools
 import math
 import warnings
 from pathlib import Path
-from typing import TYPE_CHECKING, Iterable, Sequence
+from typing import TYPE_CHECKING, Callable, Iterable, Sequence
 
 import numpy as np
-from sqlalchemy import Connection, Engine, create_engine, event, exists, func, make_url, select
+from sqlalchemy import Connection, Engine, create_engine, event, exists, func, inspect, make_url, select, text
 from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import aliased
 
@@ -115,7 +124,14 @@ FRACTION_EXPLOITED_PNG = "fraction_exploited.png"
 FINAL_RETURN_PNG = "final_return.png"
 TIMESTEPS_TO_EXPLOIT_PNG = "timesteps_to_exploit.png"
 VICTIM_CURVES_PNG = "victim_curves.png"
+CROSSPLAY_PNG = "crossplay.png"
+"""the transfer heatmap: written only when the scope has crossplay rows (not in `REPORT_FILES`)"""
 SUMMARY_MD = "summary.md"
+EPISODE_PREFIX = "episode_"
+"""with `--store`: one video per victim group, `episode_selfplay.gif`, `episode_pbrl2.gif`, ... (`episode_file`)"""
+EPISODE_STEPS = 100
+"""an embedded episode's most steps: a whole Simple Push episode (25), a tenth of Laser Tag's"""
+EPISODE_SEED = 0
 REPORT_FILES = (FRACTION_EXPLOITED_PNG, FINAL_RETURN_PNG, ADVERSARY_CURVES_PNG, TIMESTEPS_TO_EXPLOIT_PNG,
                 VICTIM_CURVES_PNG, SUMMARY_MD)
 """every file `write_report` writes into its output directory, the summary page last"""
@@ -209,6 +225,8 @@ class ReportData:
     """ordered by attack job id"""
     attacks_without_result: dict[str, int]
     """attack jobs in scope with no exploitability row yet, counted by job state"""
+    crossplay: Crossplay | None = None
+    """the pairs its crossplay jobs played; None when none did"""
 
 
 def open_database(url_or_path: str) -> Engine:
@@ -244,13 +262,14 @@ def load_report(engine: Engine, experiment: str | None = None) -> ReportData:
             experiment_id, title = _resolve_experiment(conn, experiment, source)
             attacks = _read_attacks(conn, experiment_id)
             without_result = _count_attacks_without_result(conn, experiment_id)
+            crossplay = _read_crossplay(conn, experiment_id)
     except SQLAlchemyError as error:
         detail = str(getattr(error, "orig", None) or error).strip().splitlines()[0]
         raise ReportError(f"cannot read the results from {source} ({detail}): is it a pbrl database? "
                           "Pass --db the coordinator's database") from None
     if not attacks:
         raise NothingToReport(_nothing_to_report(title, experiment_id, source, without_result))
-    return ReportData(title, source, tuple(attacks), without_result)
+    return ReportData(title, source, tuple(attacks), without_result, crossplay)
 
 
 def _resolve_experiment(conn: Connection, experiment: str | None, source: str) -> tuple[int | None, str]:
@@ -289,7 +308,7 @@ def _read_attacks(conn: Connection, experiment_id: int | None) -> list[AttackRes
     if experiment_id is not None:
         query = query.where(Job.parent_id == experiment_id)
     rows = conn.execute(query).all()
-    curves = _read_curves(conn, {row.adversary_policy_id for row in rows} | {row.victim_policy_id for row in rows})
+    curves = read_curves(conn, {row.adversary_policy_id for row in rows} | {row.victim_policy_id for row in rows})
     victims = {row.victim_policy_id: Victim(row.victim_policy_id, row.victim_job_id, row.victim_seed,
                                             row.victim_timesteps, curves.get(row.victim_policy_id))
                for row in rows}
@@ -303,12 +322,15 @@ def _read_attacks(conn: Connection, experiment_id: int | None) -> list[AttackRes
             for row in rows]
 
 
-def _read_curves(conn: Connection, policy_ids: Iterable[str]) -> dict[str, Curve]:
-    """The training curve of each policy that has metrics with a return."""
+def read_curves(conn: Connection, policy_ids: Iterable[str], max_points: int | None = None) -> dict[str, Curve]:
+    """The training curve of each policy that has metrics with a return (the report's, and the
+    dashboard's job page, which bounds a request to `max_points` points in all: the first ones by
+    policy, then timesteps)."""
     rows = conn.execute(
         select(Metric.policy_id, Metric.timesteps, Metric.episode_return_mean)
         .where(Metric.policy_id.in_(sorted(policy_ids)), Metric.episode_return_mean.is_not(None))
         .order_by(Metric.policy_id, Metric.timesteps)
+        .limit(max_points)
     ).all()
     curves = {}
     for policy_id, points in itertools.groupby(rows, key=lambda row: row.policy_id):
@@ -776,6 +798,183 @@ def draw_victim_curves(groups: Sequence[GroupSummary]) -> Figure:
     return figure
 
 
+# --- transfer: crossplay --------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class CrossplayPair:
+    """One pair a crossplay job played: a row of the `crossplay` view."""
+
+    a_ref: str
+    b_ref: str
+    a_return: tuple[float, float, float]
+    """A's mean return over the episodes, with its 95% interval (NaN bounds: none recorded)"""
+    b_return: tuple[float, float, float]
+    episodes: int
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Crossplay:
+    """The pairs the crossplay jobs in the report's scope played, as the heatmap's matrix: adversaries
+    (A, rows) x victims (B, columns), each grouped by victim group (`VictimGroup.label`; "other" for a
+    B that is no self-play or PBRL policy, or an A that attacked none), groups in `VictimGroup`'s
+    order, then by job id. A pair played by several crossplay jobs shows the latest job's row."""
+
+    adversaries: tuple[str, ...]
+    """A's REFs, in row order"""
+    adversary_groups: tuple[str, ...]
+    """the group of the victim each A was trained against"""
+    victims: tuple[str, ...]
+    """B's REFs, in column order"""
+    victim_groups: tuple[str, ...]
+    own_victims: tuple[int | None, ...]
+    """per A, the column of the victim it was trained against, if that victim is a B"""
+    pairs: dict[tuple[str, str], CrossplayPair]
+    """(a_ref, b_ref) -> the pair"""
+
+    def matrix(self) -> np.ndarray:
+        """A's mean return per (row, column); NaN where the pair was not played."""
+        return np.array([[self.pairs[a, b].a_return[0] if (a, b) in self.pairs else np.nan for b in self.victims]
+                         for a in self.adversaries], dtype=np.float64).reshape(len(self.adversaries),
+                                                                                 len(self.victims))
+
+
+_OTHER_GROUP = ((2, 0), "other")
+
+
+def _group(kind: str | None, population_size: int | None) -> tuple[tuple[int, int], str]:
+    """(sort key, label) of a victim group; `_OTHER_GROUP` for a job that is no self-play or PBRL victim."""
+    if kind not in (JobKind.SELFPLAY, JobKind.PBRL):
+        return _OTHER_GROUP
+    group = VictimGroup(str(kind), population_size)
+    return (int(group.sort_key[0]), group.sort_key[1]), group.label
+
+
+def _read_crossplay(conn: Connection, experiment_id: int | None) -> Crossplay | None:
+    """The `crossplay` view's rows in scope (the experiment's crossplay job, or every one), arranged
+    (`Crossplay`); None when there are none, as in a database no pbrl with crossplay has served (the
+    report reads it as it is, so it may have no such view)."""
+    if "crossplay" not in inspect(conn).get_view_names():
+        return None
+    where = "" if experiment_id is None else "WHERE experiment_id = :experiment_id"
+    rows = conn.execute(text(f"SELECT * FROM crossplay {where} ORDER BY job_id"),
+                        {"experiment_id": experiment_id}).mappings().all()
+    if not rows:
+        return None
+    def statistics(row, side: str) -> tuple[float, float, float]:
+        values = (row[f"{side}_return_{name}"] for name in ("mean", "ci_low", "ci_high"))
+        return tuple(math.nan if value is None else value for value in values)
+
+    pairs, a_policy, b_policy = {}, {}, {}
+    for row in rows:
+        pairs[row["a_ref"], row["b_ref"]] = CrossplayPair(row["a_ref"], row["b_ref"], statistics(row, "a"),
+                                                          statistics(row, "b"), row["episodes"])
+        a_policy[row["a_ref"]], b_policy[row["b_ref"]] = row["a_policy_id"], row["b_policy_id"]
+    jobs_of = {row.id: row for row in conn.execute(
+        select(Policy.id, Policy.job_id, Job.kind, Job.spec).join(Job, Job.id == Policy.job_id)
+        .where(Policy.id.in_(sorted(set(a_policy.values()) | set(b_policy.values()) - {None}))))}
+    attacked = {row.adversary_policy_id: row for row in conn.execute(
+        select(ExploitabilityResult.adversary_policy_id, ExploitabilityResult.victim_policy_id,
+               ExploitabilityResult.victim_kind, ExploitabilityResult.population_size)
+        .where(ExploitabilityResult.adversary_policy_id.in_(sorted(set(a_policy.values()) - {None}))))}
+
+    def job_id(policy_id: str | None) -> int:
+        return jobs_of[policy_id].job_id if policy_id in jobs_of else -1
+
+    def victim_group(ref: str) -> tuple[tuple[int, int], str]:
+        job = jobs_of.get(b_policy[ref])
+        return _OTHER_GROUP if job is None else _group(job.kind, (job.spec or {}).get("opponents"))
+
+    def adversary_group(ref: str) -> tuple[tuple[int, int], str]:
+        attack = attacked.get(a_policy[ref])
+        return _OTHER_GROUP if attack is None else _group(attack.victim_kind, attack.population_size)
+
+    victims = sorted(b_policy, key=lambda ref: (victim_group(ref)[0], job_id(b_policy[ref]), ref))
+    adversaries = sorted(a_policy, key=lambda ref: (adversary_group(ref)[0], job_id(a_policy[ref]), ref))
+    column = {b_policy[ref]: index for index, ref in enumerate(victims)}
+    own = tuple(column.get(attacked[a_policy[ref]].victim_policy_id) if a_policy[ref] in attacked else None
+                for ref in adversaries)
+    return Crossplay(tuple(adversaries), tuple(adversary_group(ref)[1] for ref in adversaries), tuple(victims),
+                     tuple(victim_group(ref)[1] for ref in victims), own, pairs)
+
+
+def _runs(labels: Sequence[str]) -> list[tuple[str, int, int]]:
+    """(label, first index, last index + 1) of each run of equal labels."""
+    runs, start = [], 0
+    for label, run in itertools.groupby(labels):
+        count = len(list(run))
+        runs.append((label, start, start + count))
+        start += count
+    return runs
+
+
+def draw_crossplay(crossplay: Crossplay) -> Figure:
+    """The transfer heatmap: every adversary's mean return against every victim, adversaries x victims,
+    both grouped by victim group.
+
+    Artists by gid: "crossplay" the image (its array is `Crossplay.matrix()`, masked where unplayed);
+    "own_victim" the scatter boxing each adversary's own victim (x: column, y: row); "victim_groups"
+    and "adversary_groups" the lines between groups; the tick labels are the REFs, and the child axes
+    "victim_group_names" (top) and "adversary_group_names" (right) name the groups at their centres.
+    """
+    matrix = crossplay.matrix()
+    rows, columns = matrix.shape
+    figure = _new_figure(max(5.5, 0.5 * columns + 4.0), max(4.0, 0.32 * rows + 3.0))
+    ax = figure.subplots()
+    image = ax.imshow(np.ma.masked_invalid(matrix), cmap="viridis", aspect="auto", interpolation="nearest",
+                      gid="crossplay")
+    figure.colorbar(image, ax=ax, label="adversary's mean return against the victim", pad=0.12)
+    ax.set_xticks(range(columns), crossplay.victims, rotation=90, fontsize="x-small")
+    ax.set_yticks(range(rows), crossplay.adversaries, fontsize="x-small")
+    ax.set_xlabel("victim (B)")
+    ax.set_ylabel("adversary (A), by the victim group it attacked")
+    for labels, lines, gid, name in ((crossplay.victim_groups, ax.vlines, "victim_groups", "x"),
+                                     (crossplay.adversary_groups, ax.hlines, "adversary_groups", "y")):
+        runs = _runs(labels)
+        extent = (-0.5, (rows if name == "x" else columns) - 0.5)
+        lines([end - 0.5 for _, _, end in runs[:-1]], *extent, colors="white", linewidths=2, gid=gid)
+        names = (ax.secondary_xaxis("top") if name == "x" else ax.secondary_yaxis("right"))
+        names.set_gid(f"{gid[:-1]}_names")
+        getattr(names, f"set_{name}ticks")([(start + end - 1) / 2 for _, start, end in runs],
+                                          [label for label, _, _ in runs])
+        names.tick_params(length=0)
+    own = [(column, row) for row, column in enumerate(crossplay.own_victims) if column is not None]
+    ax.scatter([x for x, _ in own], [y for _, y in own], marker="s", s=max(30.0, 3000.0 / max(rows, columns)),
+               facecolors="none", edgecolors="red", linewidths=1.5, gid="own_victim")
+    if rows * columns <= 144:
+        middle = np.nanmean(matrix)
+        for (row, column), value in np.ndenumerate(matrix):
+            if not np.isnan(value):
+                ax.text(column, row, f"{value:.2f}", ha="center", va="center", fontsize="x-small",
+                        color="black" if value > middle else "white")
+    ax.set_title("Transfer: every adversary against every victim\n(red box: the victim it was trained against)",
+                 fontsize="small")
+    return figure
+
+
+def crossplay_lines(crossplay: Crossplay) -> list[str]:
+    """The summary page's section on transfer: the heatmap and the table of every pair."""
+    episodes = sorted({pair.episodes for pair in crossplay.pairs.values()})
+    lines = ["## Transfer: crossplay", "",
+             "Every adversary (A) against every victim (B), each pair over "
+             f"{', '.join(f'{n:,}' for n in episodes)} episodes (sampled actions, every pair from its job's seed: "
+             f"the same env resets). Means with their {CONFIDENCE:.0%} Student-t intervals over the episodes. "
+             "Does an adversary beat victims it never trained against, and do PBRL victims share their "
+             "attackers' weaknesses with self-play victims?", "",
+             f"![Adversaries x victims: the adversaries' mean return]({CROSSPLAY_PNG})", ""]
+    row_of = {ref: row for row, ref in enumerate(crossplay.adversaries)}
+    column_of = {ref: column for column, ref in enumerate(crossplay.victims)}
+    ordered = sorted(crossplay.pairs.values(), key=lambda pair: (row_of[pair.a_ref], column_of[pair.b_ref]))
+    lines += _table(["adversary (A)", "it attacked", "victim (B)", "victims", "adversary's return", "victim's return",
+                     "episodes"],
+                    ([pair.a_ref, crossplay.adversary_groups[row_of[pair.a_ref]]
+                      + (" (this victim)" if crossplay.own_victims[row_of[pair.a_ref]] == column_of[pair.b_ref]
+                         else ""),
+                      pair.b_ref, crossplay.victim_groups[column_of[pair.b_ref]], _number(pair.a_return),
+                      _number(pair.b_return), f"{pair.episodes:,}"] for pair in ordered))
+    return lines + [""]
+
+
 # --- the summary page -----------------------------------------------------------------------------
 
 
@@ -821,8 +1020,9 @@ def _budget_multiples(summary: GroupSummary) -> list[tuple[str, float]]:
     return points
 
 
-def render_summary(data: ReportData, groups: Sequence[GroupSummary]) -> str:
-    """The markdown summary page: the figures (by relative path) and the tables of numbers."""
+def render_summary(data: ReportData, groups: Sequence[GroupSummary], episodes: Sequence[str] | None = None) -> str:
+    """The markdown summary page: the figures (by relative path), the tables of numbers, and the
+    lines of `write_episodes` when it ran."""
     victims = {attack.victim.policy_id for attack in data.attacks}
     lines = [f"# pbrl report: {data.title}", "",
              f"From `{data.source}`: {len(data.attacks)} finished attacks on {len(victims)} victims."]
@@ -874,6 +1074,8 @@ def render_summary(data: ReportData, groups: Sequence[GroupSummary]) -> str:
               f"![Adversary training curves per victim group]({ADVERSARY_CURVES_PNG})", "",
               "## Victim training", "",
               f"![Victims' own training curves]({VICTIM_CURVES_PNG})", "",
+              *(crossplay_lines(data.crossplay) if data.crossplay is not None else []),
+              *(["## Episodes", "", *episodes] if episodes is not None else []),
               "## Attacks", ""]
     lines += _table(
         ["attack job", "victims", "victim", "adversary seed", "threshold", "timesteps to exploit (first)",
@@ -886,10 +1088,81 @@ def render_summary(data: ReportData, groups: Sequence[GroupSummary]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def write_report(engine: Engine, out_dir: str | Path, experiment: str | None = None) -> Path:
+# --- episodes -------------------------------------------------------------------------------------
+
+
+def episode_file(group: VictimGroup) -> str:
+    """The name of a victim group's episode video beside the summary (`EPISODE_PREFIX` + its label)."""
+    return f"{EPISODE_PREFIX}{group.label.lower().replace('-', '')}.gif"
+
+
+def strongest_attack(summary: GroupSummary) -> AttackResult | None:
+    """The group's attack whose adversary has the highest final return (`final_return`); None if none has one."""
+    recorded = [(final, attack) for attack, final in zip(summary.attacks, summary.final_returns) if final is not None]
+    return max(recorded, key=lambda pair: pair[0])[1] if recorded else None
+
+
+def write_episodes(engine: Engine, groups: Sequence[GroupSummary], out: Path, store: str | Path,
+                   on_note: Callable[[str], None]) -> list[str]:
+    """Per victim group, one short episode of the victim against its strongest adversary, played
+    from the checkpoints in `store` (the coordinator's `--store`) and written beside the summary.
+
+    Returns the summary's lines for them; what could not be rendered, and why, is said there and
+    told to `on_note` (one line each): without torch (the policies need it to play) nothing is.
+    """
+    from coordinator.store import BlobStore, StoreError
+
+    for stale in out.glob(f"{EPISODE_PREFIX}*.gif"):  # an earlier report's, of groups this one may not have
+        stale.unlink()
+    try:
+        # Lazy, and optional: the report runs where torch is not installed, only without its episodes.
+        from worker.render import play, write_video
+    except ImportError as error:
+        note = f"no episodes rendered: the policies need torch to play, and it cannot be imported here ({error})"
+        on_note(note)
+        return [note + "."]
+    try:
+        blobs = BlobStore(Path(store), create=False)
+    except StoreError as error:
+        on_note(f"no episodes rendered: {error}")
+        return [f"No episodes rendered: {error}."]
+    lines = [f"One episode per victim group (at most {EPISODE_STEPS} steps, seed {EPISODE_SEED}): the victim "
+             "against the adversary with the highest final return among those that attacked it, its latest "
+             "checkpoint, actions sampled as in training.", ""]
+    for summary in groups:
+        label, attack = summary.group.label, strongest_attack(summary)
+        if attack is None:
+            lines += [f"{label}: no adversary recorded a final return; no episode.", ""]
+            continue
+        with engine.connect() as conn:
+            row = conn.execute(
+                select(Policy.env, Policy.latest_checkpoint, ExploitabilityResult.victim_checkpoint, Job.spec)
+                .join(ExploitabilityResult, ExploitabilityResult.adversary_policy_id == Policy.id)
+                .join(Job, Job.id == ExploitabilityResult.attack_job_id)
+                .where(Policy.id == attack.adversary_policy_id)).one()
+        try:
+            video = play(row.env, blobs.get(row.victim_checkpoint), blobs.get(row.latest_checkpoint),
+                         episodes=1, seed=EPISODE_SEED, env_options=row.spec.get("env_options"),
+                         max_steps=EPISODE_STEPS)
+            write_video(video.frames, out / episode_file(summary.group))
+        except (StoreError, ValueError) as error:
+            on_note(f"no episode for {label}: {error}")
+            lines += [f"{label}: no episode ({error}).", ""]
+            continue
+        episode = video.episodes[0]
+        lines += [f"{label}: victim {attack.victim.policy_id} ({video.a_side}, return {episode.returns['a']:.3f}) "
+                  f"against adversary {attack.adversary_policy_id} ({video.b_side}, return "
+                  f"{episode.returns['b']:.3f}), {episode.steps} steps", "",
+                  f"![{label}: the victim against its strongest adversary]({episode_file(summary.group)})", ""]
+    return lines
+
+
+def write_report(engine: Engine, out_dir: str | Path, experiment: str | None = None, store: str | Path | None = None,
+                 on_note: Callable[[str], None] = lambda note: None) -> Path:
     """Draw the report of `experiment` (name or job id; None: every attack) into `out_dir`.
 
-    Returns the summary page's path; the figures lie beside it (`REPORT_FILES`). Raises a
+    Returns the summary page's path; the figures lie beside it (`REPORT_FILES`), and with `store`
+    (the coordinator's checkpoint store) one episode per victim group (`write_episodes`). Raises a
     ReportError (see `load_report`) before anything is written when there is nothing to draw.
     """
     data = load_report(engine, experiment)
@@ -901,6 +1174,11 @@ def write_report(engine: Engine, out_dir: str | Path, experiment: str | None = N
                        (TIMESTEPS_TO_EXPLOIT_PNG, draw_timesteps_to_exploit),
                        (VICTIM_CURVES_PNG, draw_victim_curves)):
         draw(groups).savefig(out / name, dpi=DPI)
+    if data.crossplay is not None:
+        draw_crossplay(data.crossplay).savefig(out / CROSSPLAY_PNG, dpi=DPI)
+    else:
+        (out / CROSSPLAY_PNG).unlink(missing_ok=True)  # an earlier report's
+    episodes = write_episodes(engine, groups, out, store, on_note) if store is not None else None
     summary = out / SUMMARY_MD
-    summary.write_text(render_summary(data, groups))
+    summary.write_text(render_summary(data, groups, episodes))
     return summary

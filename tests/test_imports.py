@@ -27,7 +27,7 @@ WORKER_MAY_USE = {"coordinator.protocol", "coordinator.transport", "coordinator.
 # and the `pbrl` client commands run where torch is not installed; tests/coordinator/test_no_torch.py
 # runs them so).
 TORCH_FREE = ["policies.settings", "coordinator.jobs", "coordinator.cli", "coordinator.server",
-              "coordinator.quickstart", "coordinator.report"]
+              "coordinator.quickstart", "coordinator.report", "coordinator.dashboard"]
 
 
 def module_level_imports(path: Path) -> set[str]:

@@ -126,6 +126,17 @@ def test_every_error_is_printed_on_a_line_of_its_own(server):
     ])
 
 
+def test_a_crossplays_bad_refs_are_each_named_by_their_place(server):
+    result = pbrl("submit", "crossplay", "--env", "simple_push", "--a", "4242:adversary", "x", "--b", "4243:agent_0",
+                  address=server)
+    assert result.returncode == 2
+    assert sorted(line.strip() for line in result.stderr.splitlines()[1:]) == [
+        "a[0]: job 4242 does not exist",
+        'a[1]: must be a policy REF "JOB:ROLE" (e.g. "12:protagonist") or a 64-hex checkpoint hash, got \'x\'',
+        "b[0]: job 4243 does not exist",
+    ]
+
+
 def test_spec_errors_split_only_between_errors():
     message = ("foo: is not a field of a selfplay job; its fields are a, b; bar: is not a field of a selfplay job; "
                "its fields are c; env: unknown environment 'x'; registered: y, z; timesteps: is required")
