@@ -73,6 +73,7 @@ from coordinator.protocol import (
 )
 from coordinator.db import open_engine
 from coordinator.models import Job, Policy, Task
+from coordinator import server as server_module
 from coordinator.server import Coordinator
 
 GOAL_P99_MS = 50.0
@@ -185,8 +186,13 @@ class TimedCoordinator(Coordinator):
             self.flush_s += time.perf_counter() - start
 
 
-def serve(db_url: str, store: str, bind: str, log_path: str, profile: bool, started, stop, results) -> None:
-    """The coordinator process: serve until `stop`, then put its timings (and profile) on `results`."""
+def serve(db_url: str, store: str, bind: str, log_path: str, profile: bool, batch_messages: int | None, started,
+          stop, results) -> None:
+    """The coordinator process: serve until `stop`, then put its timings (and profile) on `results`.
+    `batch_messages`: `coordinator.server.MAX_BATCH_MESSAGES` for this run (1: every request a
+    transaction of its own, as before batches existed); None keeps the server's."""
+    if batch_messages is not None:
+        server_module.MAX_BATCH_MESSAGES = batch_messages
     # What `coordinator serve` logs by default (INFO), to a file: logging is part of its cost.
     logging.basicConfig(filename=log_path, level=logging.INFO,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
@@ -351,12 +357,13 @@ async def run_client(index: int, count: int, endpoint: str, stop, tasks_done, ta
 # --- setting up and reporting ------------------------------------------------------------------------
 
 
-def start_coordinator(mp, db_url: str, tmp: str, endpoint: str, profile: bool):
+def start_coordinator(mp, db_url: str, tmp: str, endpoint: str, profile: bool, batch_messages: int | None = None):
     """A coordinator process serving `db_url` on `endpoint`, once it answers: (process, stop, results)."""
     started, stop, results = mp.Event(), mp.Event(), mp.Queue()
     # daemon: should setting up fail, the main process must not wait for the coordinator at exit
     server = mp.Process(daemon=True, target=serve, args=(db_url, f"{tmp}/store", endpoint,
-                                                         f"{tmp}/coordinator.log", profile, started, stop, results))
+                                                         f"{tmp}/coordinator.log", profile, batch_messages, started,
+                                                         stop, results))
     server.start()
     if not started.wait(60):
         raise RuntimeError("the coordinator did not start")
@@ -496,6 +503,10 @@ def main() -> None:
     parser.add_argument("--join-seconds", type=float, default=1.0, dest="join_s",
                         help="the workers send their Ready spread over this many seconds (default 1)")
     parser.add_argument("--profile", action="store_true", help="profile the coordinator's loop with cProfile")
+    parser.add_argument("--batch-messages", type=int, metavar="N",
+                        help=f"the most requests the coordinator answers in one transaction (default: the "
+                             f"server's, {server_module.MAX_BATCH_MESSAGES}; 1: one transaction per request, "
+                             f"as before batches)")
     parser.add_argument("--db", metavar="URL", help="an empty database to run on, e.g. postgresql+psycopg://... "
                                                       "(default: a SQLite file in a temporary directory)")
     args = parser.parse_args()
@@ -520,7 +531,7 @@ def main() -> None:
               f"then {submitted - 1} Submit messages of its spec in {submit_s:.1f} s "
               f"({(submitted - 1) / max(submit_s, 1e-9):.0f} jobs/s), the other {args.tasks - submitted} copied "
               f"row by row from the first in {clone_s:.1f} s", flush=True)
-        server, stop, server_results = start_coordinator(mp, db_url, tmp, endpoint, args.profile)
+        server, stop, server_results = start_coordinator(mp, db_url, tmp, endpoint, args.profile, args.batch_messages)
 
         client_stop, tasks_done, client_results = mp.Event(), mp.Value("l", 0), mp.Queue()
         shares = [args.workers // args.procs + (i < args.workers % args.procs) for i in range(args.procs)]
@@ -563,6 +574,9 @@ def main() -> None:
                f"{args.task_s * (1 - args.task_spread):g}-{args.task_s * (1 + args.task_spread):g} s")
     print(f"workers simulated     {args.workers} ({args.procs} client processes), heartbeat every "
           f"{HEARTBEAT_INTERVAL_S:g} s, one task at a time each, tasks {lengths}, joining over {args.join_s:g} s")
+    batch = args.batch_messages or server_module.MAX_BATCH_MESSAGES
+    print(f"coordinator           batches of at most {batch} request(s) per transaction"
+          f"{' (none: one transaction per request)' if batch == 1 else ''}, on {make_url(db_url).get_backend_name()}")
     print(f"load phase            {load_s:.1f} s (stops at {args.tasks} tasks done or {args.seconds:g} s)")
     print(f"tasks completed       {succeeded} of {args.tasks} (recorded as succeeded by the coordinator)")
     print(f"task-completion rate  {rate:.0f} tasks/s "
