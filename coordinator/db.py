@@ -154,13 +154,21 @@ class TurnSessions:
     def __init__(self, factory: sessionmaker[Session]):
         self.factory = factory
         """the sessionmaker, for work outside any request (a start's, a tool's)"""
+        self._batching = False
+        self._batch_stack = contextlib.ExitStack()
+        """the open batch's session and transaction, once a request asked for them"""
         self._session: Session | None = None
         self.spoiled = False
         """whether a request of the open batch raised out of its session's block (class docstring)"""
 
     def __call__(self) -> contextlib.AbstractContextManager[Session]:
-        if self._session is None:
+        if not self._batching:
             return self.factory()
+        if self._session is None:
+            # Begun by the batch's first request that asks: a batch of heartbeats that claim nothing
+            # (most of them) costs no session at all.
+            self._session = self._batch_stack.enter_context(self.factory())
+            self._batch_stack.enter_context(self._session.begin())
         return self._in_batch(self._session)
 
     @contextlib.contextmanager
@@ -176,27 +184,26 @@ class TurnSessions:
 
     def begin(self) -> contextlib.AbstractContextManager[Session]:
         """A session in a transaction of its own, as `sessionmaker.begin`; never inside a batch."""
-        if self._session is not None:
+        if self._batching:
             raise RuntimeError("a transaction of its own cannot be begun inside a batch")
         return self.factory.begin()
 
     @property
     def batching(self) -> bool:
-        return self._session is not None
+        return self._batching
 
     @contextlib.contextmanager
     def batch(self) -> Iterator[None]:
         """One transaction for the requests handled inside: committed at exit, rolled back when the
         block raises (and when the commit fails, which raises)."""
-        if self._session is not None:
+        if self._batching:
             raise RuntimeError("a batch is already open")
-        self.spoiled = False
-        with self.factory() as session, session.begin():
-            self._session = session
-            try:
+        self._batching, self.spoiled = True, False
+        try:
+            with self._batch_stack:  # the transaction's end (commit, or rollback on an exception), then the session's
                 yield
-            finally:
-                self._session = None
+        finally:
+            self._batching, self._session = False, None
 
 
 def init_db(engine: Engine, lock: DatabaseLock | None = None) -> None:

@@ -215,12 +215,16 @@ def _claim_statement(of_kinds: bool):
     )
     other = aliased(Task)
     policy_busy = exists().where(other.policy_id == candidate.policy_id, other.state == _LEASED)
+    # A task of no policy (NULL: every task today) never waits for one; saying so first spares
+    # PostgreSQL the search, which with statistics older than the last burst of claims scans every
+    # leased task for each candidate (0.6 ms at 1000 leases, against 0.06).
+    policy_free = candidate.policy_id.is_(None) | ~policy_busy
     top = (
         select(candidate.id)
         .join(Job, Job.id == candidate.job_id)
         .where(candidate.state == _QUEUED,
                Job.state.in_([state_literal(JobState.QUEUED), state_literal(JobState.RUNNING)]),
-               ~blocked, ~policy_busy)
+               ~blocked, policy_free)
         .order_by(candidate.priority.desc(), candidate.id)
         .limit(1)
         # PostgreSQL: lock the chosen row and let concurrent claimers skip it. SQLite renders

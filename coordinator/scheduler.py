@@ -369,7 +369,9 @@ class Scheduler:
             else:
                 if "victim" in refs:
                     spec["victim_sha256"] = checkpoint_of(session, refs["victim"])
-                spec["resume"], superseded = _resume_point(session, job_id)
+                # A job's checkpoints are recorded only under the leases of its train task: its first
+                # lease has none to resume from (and the burst of a cluster's first claims one query less).
+                spec["resume"], superseded = (None, {}) if epoch == 1 else _resume_point(session, job_id)
         except LookupError as error:
             problem = str(error.args[0])
         if problem is not None:

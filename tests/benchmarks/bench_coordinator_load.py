@@ -54,6 +54,7 @@ import logging
 import multiprocessing
 import os
 import pstats
+import queue
 import random
 import socket
 import subprocess
@@ -320,6 +321,8 @@ async def run_client(index: int, count: int, endpoint: str, stop, tasks_done, ta
     # asyncio waits on the sockets through epoll, at a cost per reply: a zmq poll costs per socket
     # polled, and with hundreds in flight it took the CPU that the coordinator on this machine needs.
     context = zmq.asyncio.Context()
+    # libzmq's default cap is 1023 sockets per context; a client process may simulate thousands.
+    context.set(zmq.MAX_SOCKETS, count + 64)
     stats, stopping, rng = ClientStats(), asyncio.Event(), random.Random(index)
     sockets = []
     for _ in range(count):
@@ -355,6 +358,18 @@ async def run_client(index: int, count: int, endpoint: str, stop, tasks_done, ta
 
 
 # --- setting up and reporting ------------------------------------------------------------------------
+
+
+def collect(results, clients) -> dict:
+    """The next client's outcome; a client process that died instead fails the benchmark at once."""
+    while True:
+        try:
+            return results.get(timeout=1)
+        except queue.Empty:
+            dead = [c for c in clients if c.exitcode not in (None, 0)]
+            if dead:
+                raise RuntimeError(f"{len(dead)} client process(es) failed (exit codes "
+                                   f"{[c.exitcode for c in dead]}); see their tracebacks above") from None
 
 
 def start_coordinator(mp, db_url: str, tmp: str, endpoint: str, profile: bool, batch_messages: int | None = None):
@@ -548,7 +563,7 @@ def main() -> None:
             time.sleep(0.1)
         load_s = time.monotonic() - load_started
         client_stop.set()
-        outcomes = [client_results.get() for _ in clients]
+        outcomes = [collect(client_results, clients) for _ in clients]
         for c in clients:
             c.join()
         succeeded, rate = completion_rate(endpoint)
@@ -596,14 +611,18 @@ def main() -> None:
     # a cluster does that once. Steady state is what the coordinator then sustains.
     joined_s = args.join_s + JOIN_SLACK_S
     steady = every[every_sent_at >= joined_s]
+    joining = every[every_sent_at < joined_s]
+    print(f"{f'the join (first {joined_s:g} s)':24s}{joining.size:8d}{percentiles_ms(joining)}")
     print(f"{f'all after {joined_s:g} s (joined)':24s}{steady.size:8d}{percentiles_ms(steady)}")
     windows = np.floor(every_sent_at / LATENCY_WINDOW_S).astype(int)
     print("p99 by send time:     " + ", ".join(
         f"{w * LATENCY_WINDOW_S:g}-{(w + 1) * LATENCY_WINDOW_S:g} s {np.percentile(every[windows == w], 99) * 1000:.0f} ms"
         for w in np.unique(windows)))
     p99 = np.percentile(steady, 99) * 1000 if steady.size else float("inf")
+    join_p99 = np.percentile(joining, 99) * 1000 if joining.size else float("nan")
     print(f"\ngoal: p99 < {GOAL_P99_MS:g} ms once joined: p99 = {p99:.1f} ms: "
-          f"{'PASS' if p99 < GOAL_P99_MS else 'MISS'} (with the join: {np.percentile(every, 99) * 1000:.1f} ms)")
+          f"{'PASS' if p99 < GOAL_P99_MS else 'MISS'}; the join's: {join_p99:.1f} ms: "
+          f"{'PASS' if join_p99 < GOAL_P99_MS else 'MISS'}")
     print(f"client CPU            {sum(o['cpu_s'] for o in outcomes):.1f} s in their loops ({args.procs} processes); "
           f"{os.cpu_count()} cores here, load average {load_average:.1f} when the load started")
     report_server(stats)

@@ -667,6 +667,20 @@ def test_a_plain_heartbeat_runs_no_sql(coord):
     assert seen == []
 
 
+def test_a_first_claim_looks_for_no_resume_point(coord, clock):
+    # A job's checkpoints are recorded only under its train task's leases: the first has none to
+    # resume from, and a successor's resume point is still looked up (and found).
+    submit(coord, kind="selfplay", env="laser_tag", game=LASER, timesteps=40000)
+    join(coord)
+    with statements(coord) as seen:
+        (first,) = heartbeat(coord).tasks
+    assert first.spec["resume"] is None and not any("checkpoints" in statement for statement in seen)
+    upload(coord, first, "shared", 20000, 1)
+    ok(coord.handle(TaskFailed(first.task_id, first.lease_epoch, "lost", True)), Ack)
+    (second,) = heartbeat(coord).tasks
+    assert second.lease_epoch == 2 and set(second.spec["resume"]) == {"shared"}
+
+
 @pytest.mark.parametrize("seed", range(4))
 def test_heartbeat_replies_match_the_database_through_every_kind_of_lease_change(coord, clock, seed):
     """The leases a heartbeat is answered from are kept in memory (`leases.Heartbeats`): after a
