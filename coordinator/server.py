@@ -54,13 +54,16 @@ the same steps run in a row.
 
 Batches (`Coordinator._serve_one`): a cluster's bursts (a thousand workers joining at once, or all
 finishing equal tasks in the same second) are Readys, claiming Heartbeats and TaskDones, each a few
-statements whose cost is mostly the transaction around them. Consecutive messages of those types
-(`BATCHED`) are handled in one transaction (`coordinator.db.TurnSessions`), each in a SAVEPOINT of
-its own, so that a request that fails rolls back alone; the batch commits, and only then are its
-replies sent: when a message of another type comes, when nothing more waits, or after
-`MAX_BATCH_MESSAGES` or `MAX_BATCH_S`, whichever comes first. The price of a batch is at most that
-long a wait for its first reply. A batch whose commit fails is answered Error internal, each of its
-requests, and the in-memory mirrors of the leases are dropped and read again (`Scheduler.batch_lost`).
+statements whose cost is mostly the transaction around them. When such a message finds others
+waiting behind it, it and the messages of those types (`BATCHED`) that follow are handled in one
+transaction (`coordinator.db.TurnSessions`), and the batch commits, and only then are its replies
+sent: when a message of another type comes, when nothing more waits, or after `MAX_BATCH_MESSAGES`
+or `MAX_BATCH_S`, whichever comes first. The price of a batch is at most that long a wait for its
+first reply, which is why a request with none waiting behind it is answered alone, at once. A
+batch is optimistic: a request that raises out of its session's block spoils it, and the whole
+batch is rolled back and its requests handled again one at a time, each in a transaction of its
+own; so is a batch whose commit fails, after the in-memory mirrors of the leases are dropped and
+read again (`Scheduler.batch_lost`).
 
 Envelope: a DEALER peer (`coordinator.client`) sends the protocol's frames alone; a REQ peer puts
 an empty delimiter frame first, which the reply carries back.
@@ -588,7 +591,9 @@ class Coordinator:
             return
         peer = self._peer_of(body[0])
         message, refused = self._decode(body, peer, identity.hex())
-        batched = isinstance(message, BATCHED)
+        # Only a backlog is batched: a request that finds no other waiting behind it is answered at
+        # once, in a transaction of its own, since a batch's replies wait for its end.
+        batched = isinstance(message, BATCHED) and (self._batch_transaction is not None or _more_waiting(socket))
         if batched:
             self._begin_batch()
         else:
@@ -731,6 +736,11 @@ class _Batched:
 
 class _SpoiledBatch(Exception):
     """Raised into a batch's transaction to roll it back."""
+
+
+def _more_waiting(socket: zmq.Socket) -> bool:
+    """Whether another message has arrived on `socket` and waits to be received (libzmq's POLLIN)."""
+    return bool(socket.getsockopt(zmq.EVENTS) & zmq.POLLIN)
 
 
 def _what(message: Message | None) -> str:

@@ -24,42 +24,10 @@ from coordinator.protocol import (
     RolloutOffer, Submit, Submitted, TaskDone, TaskFailed, decode, encode,
 )
 from coordinator import server
-from coordinator.server import Coordinator
+from handling import TIMEOUT_S, ok, start_coordinator
 
 PUSH = {"agents": ["adversary_0", "agent_0"], "symmetric": False}
 LASER = {"agents": ["player_0", "player_1"], "symmetric": True}
-TIMEOUT_S = 5.0
-
-
-class Clock:
-    def __init__(self):
-        self.now = 1000.0
-
-    def __call__(self):
-        return self.now
-
-
-@pytest.fixture
-def clock():
-    return Clock()
-
-
-def start_coordinator(tmp_path, clock):
-    return Coordinator(f"sqlite:///{tmp_path / 'pbrl.db'}", str(tmp_path / "store"), heartbeat_timeout_s=TIMEOUT_S,
-                       clock=clock, insecure=True)
-
-
-@pytest.fixture
-def coord(tmp_path, clock):
-    coordinator = start_coordinator(tmp_path, clock)
-    yield coordinator
-    coordinator.close()
-
-
-def ok(reply, kind=None):
-    assert reply is not None and not isinstance(reply, Error), reply
-    assert kind is None or isinstance(reply, kind), reply
-    return reply
 
 
 def submit(coord, **spec):
@@ -476,6 +444,11 @@ class FakeRouter:
         import zmq
         return [zmq.Frame(identity), *(zmq.Frame(bytes(frame)) for frame in encode(message))]
 
+    def getsockopt(self, option):
+        import zmq
+        assert option == zmq.EVENTS
+        return zmq.POLLIN if self.waiting else 0
+
     def recv_multipart(self, flags=0, copy=True):
         import zmq
         if not self.waiting:
@@ -558,6 +531,18 @@ def test_a_burst_of_claims_and_completions_is_answered_in_one_transaction(coord,
     assert all(reply.stale for _, reply in socket.replies[1::2])  # the lease each reported is over
     with coord.sessions() as session:
         assert set(session.scalars(select(Job.state))) == {"succeeded"}
+
+
+def test_a_request_with_none_waiting_behind_it_is_answered_at_once(coord, unhurried_batches):
+    # Each heartbeat arrives only once the one before was answered: nothing to batch with, so each
+    # is its own transaction and its reply leaves before the next comes in.
+    selfplay_jobs(coord, 2)
+    join(coord, "w0")
+    join(coord, "w1")
+    socket = FakeRouter((b"w0", Heartbeat("w0", [])), arrive_after={1: [(b"w1", Heartbeat("w1", []))]})
+    with commits(coord) as seen:
+        coord._drain(socket)
+    assert len(seen) == 2 and [len(reply.tasks) for _, reply in socket.replies] == [1, 1]
 
 
 def test_a_result_refused_in_a_batch_rolls_back_alone(coord, unhurried_batches):
