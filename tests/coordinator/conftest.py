@@ -1,4 +1,4 @@
-"""The coordinator tests' fixtures: the database (a real SQLite file, and a real PostgreSQL server
+"""The coordinator tests' fixtures: a coordinator driven through `handle` (`coord`, on `clock`), the database (a real SQLite file, and a real PostgreSQL server
 too when PBRL_TEST_POSTGRES_URL is set), and a real `coordinator serve` process."""
 
 import dataclasses
@@ -11,12 +11,29 @@ from pathlib import Path
 import pytest
 from sqlalchemy import text
 
+# pytest's importlib mode does not put test directories on sys.path: this one's `handling` module.
+sys.path.insert(0, str(Path(__file__).parent))
+from handling import Clock, start_coordinator  # noqa: E402
+
 from coordinator.client import CoordinatorClient, NoReply
 from coordinator.db import init_db, make_engine
 from coordinator.models import VIEWS, Base
 from coordinator.protocol import Query, QueryResult
 
 POSTGRES_URL = os.environ.get("PBRL_TEST_POSTGRES_URL")
+
+
+@pytest.fixture
+def clock():
+    return Clock()
+
+
+@pytest.fixture
+def coord(tmp_path, clock):
+    """A coordinator over a real SQLite file, driven through `handle` (no sockets), on `clock`."""
+    coordinator = start_coordinator(tmp_path, clock)
+    yield coordinator
+    coordinator.close()
 
 
 def _drop_all(engine):

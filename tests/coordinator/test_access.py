@@ -16,11 +16,11 @@ from coordinator import access, scheduler
 from coordinator.access import LOCAL, Peer, Role
 from coordinator.models import Checkpoint, ExploitabilityResult, Job, Metric, Task, Worker
 from coordinator.protocol import (
-    Ack, Cancel, Cancelled, CheckpointRequest, CheckpointUpload, Disconnect, Error, ErrorCode, Heartbeat,
+    Ack, Cancel, Cancelled, CheckpointRequest, CheckpointUpload, Disconnect, ErrorCode, Heartbeat,
     HeartbeatReply, MetricsReport, OfferTaken, Query, QueryResult, Ready, Registered, RolloutOffer, Submit, Submitted,
     TaskDone, TaskFailed,
 )
-from coordinator.server import Coordinator
+from handling import ok, refused
 
 LASER = {"agents": ["player_0", "player_1"], "symmetric": True}
 SPEC = {"kind": "selfplay", "env": "laser_tag", "game": LASER, "timesteps": 20000}
@@ -33,30 +33,6 @@ ROOT = Peer("root", Role.ADMIN)
 NOBODY = Peer("ghost", None)
 
 
-class Clock:
-    now = 1000.0
-
-    def __call__(self):
-        return self.now
-
-
-@pytest.fixture
-def coord(tmp_path):
-    coordinator = Coordinator(f"sqlite:///{tmp_path / 'pbrl.db'}", str(tmp_path / "store"), heartbeat_timeout_s=5.0,
-                              clock=Clock(), insecure=True)
-    yield coordinator
-    coordinator.close()
-
-
-def ok(reply, kind=None):
-    assert reply is not None and not isinstance(reply, Error), reply
-    assert kind is None or isinstance(reply, kind), reply
-    return reply
-
-
-def refused(reply, code):
-    assert isinstance(reply, Error) and reply.code == code, reply
-    return reply
 
 
 def snapshot(coord):

@@ -5,7 +5,6 @@ experiment's `transfer`. Checkpoint blobs are opaque bytes here: the coordinator
 
 import hashlib
 
-import pytest
 from sqlalchemy import select
 
 from coordinator import jobs
@@ -15,23 +14,9 @@ from coordinator.protocol import (
     Ack, CheckpointUpload, Error, ErrorCode, Heartbeat, HeartbeatReply, Query, Ready, Registered, Submit, Submitted,
     TaskDone,
 )
-from coordinator.server import Coordinator
+from handling import ok
 
 LASER = {"agents": ["player_0", "player_1"], "symmetric": True}
-
-
-@pytest.fixture
-def coord(tmp_path):
-    coordinator = Coordinator(f"sqlite:///{tmp_path / 'pbrl.db'}", str(tmp_path / "store"), heartbeat_timeout_s=5.0,
-                              clock=lambda: 1000.0, insecure=True)
-    yield coordinator
-    coordinator.close()
-
-
-def ok(reply, kind=None):
-    assert reply is not None and not isinstance(reply, Error), reply
-    assert kind is None or isinstance(reply, kind), reply
-    return reply
 
 
 def submit(coord, **spec):
