@@ -316,6 +316,10 @@ def _add_client_commands(commands) -> None:
     dashboard.add_argument("--token",
                            help="required of every request (header 'Authorization: Bearer T', or ?token=T once "
                                 "in a browser) [env: PBRL_DASHBOARD_TOKEN]")
+    dashboard.add_argument("--store", metavar="DIR",
+                           help="the coordinator's checkpoint store (its `coordinator serve --store`): also show "
+                                "each experiment's episode per victim group, as `pbrl report --store` draws it "
+                                "(needs torch)")
     dashboard.set_defaults(func=_dashboard)
 
 
@@ -357,7 +361,7 @@ def _dashboard(args: argparse.Namespace) -> int:
         print(f"pbrl dashboard: {error}", file=sys.stderr)
         return 2
     try:
-        reader = dashboard.Reader(report.open_database(args.db))
+        reader = dashboard.Reader(report.open_database(args.db), store=args.store)
     except report.ReportError as error:
         sock.close()
         print(f"pbrl dashboard: {error}", file=sys.stderr)

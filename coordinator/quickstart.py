@@ -84,7 +84,7 @@ def run_quickstart(out_dir: str | os.PathLike = "runs/quickstart", progress: boo
     stop = threading.Event()
     serving = threading.Thread(target=coordinator.serve, args=(stop,), name="coordinator", daemon=True)
     serving.start()
-    served = _serve_dashboard(out / "pbrl.db")
+    served = _serve_dashboard(out / "pbrl.db", out / "store")
     worker_log = open(out / "worker.log", "a")
     # The worker is its own process, as on a cluster: torch is imported there, never here.
     worker = subprocess.Popen(
@@ -140,16 +140,16 @@ def _stop(worker: subprocess.Popen) -> None:
         worker.wait()
 
 
-def _serve_dashboard(db: Path) -> dashboard.Background:
-    """The dashboard on the quickstart's database, at its default address or, if another program
-    holds that port, at a free one."""
+def _serve_dashboard(db: Path, store: Path) -> dashboard.Background:
+    """The dashboard on the quickstart's database and store, at its default address or, if another
+    program holds that port, at a free one."""
     from coordinator.report import open_database
 
     try:
         sock = dashboard.bind(dashboard.DEFAULT_HOST, dashboard.DEFAULT_PORT)
     except dashboard.DashboardError:
         sock = dashboard.bind(dashboard.DEFAULT_HOST, 0)
-    return dashboard.Background(dashboard.Reader(open_database(str(db))), sock)
+    return dashboard.Background(dashboard.Reader(open_database(str(db)), store=store), sock)
 
 
 def _free_port() -> int:

@@ -89,7 +89,7 @@ import itertools
 import math
 import warnings
 from pathlib import Path
-from typing import TYPE_CHECKING, Callable, Iterable, Sequence
+from typing import TYPE_CHECKING, Any, Callable, Iterable, Sequence
 
 import numpy as np
 from sqlalchemy import Connection, Engine, create_engine, event, exists, func, inspect, make_url, select, text
@@ -99,6 +99,7 @@ from sqlalchemy.orm import aliased
 from coordinator.db import BUSY_TIMEOUT_MS, make_engine
 from coordinator.exploitability import HELD_ITERATIONS
 from coordinator.models import Checkpoint, ExploitabilityResult, Job, JobKind, Metric, Policy
+from coordinator.store import BlobStore, StoreError
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
@@ -1102,25 +1103,50 @@ def strongest_attack(summary: GroupSummary) -> AttackResult | None:
     return max(recorded, key=lambda pair: pair[0])[1] if recorded else None
 
 
+def episode_player() -> Callable[..., Any] | str:
+    """`worker.render.play`, or why it cannot be had here: the policies need torch to play, and the
+    report (and the dashboard) run where torch is not installed, only without episodes."""
+    try:
+        from worker.render import play  # lazy: `coordinator` never imports torch at module level
+    except ImportError as error:
+        return f"no episodes rendered: the policies need torch to play, and it cannot be imported here ({error})"
+    return play
+
+
+def play_strongest(engine: Engine, summary: GroupSummary, blobs: BlobStore, play: Callable[..., Any]) -> Any:
+    """One short episode (`EPISODE_STEPS`, `EPISODE_SEED`) of the group's victim against its strongest
+    adversary's latest checkpoint, as `play` returns it; None when no adversary recorded a final
+    return. Raises StoreError or ValueError for a checkpoint that cannot be played."""
+    attack = strongest_attack(summary)
+    if attack is None:
+        return None
+    with engine.connect() as conn:
+        row = conn.execute(
+            select(Policy.env, Policy.latest_checkpoint, ExploitabilityResult.victim_checkpoint, Job.spec)
+            .join(ExploitabilityResult, ExploitabilityResult.adversary_policy_id == Policy.id)
+            .join(Job, Job.id == ExploitabilityResult.attack_job_id)
+            .where(Policy.id == attack.adversary_policy_id)).one()
+    return play(row.env, blobs.get(row.victim_checkpoint), blobs.get(row.latest_checkpoint), episodes=1,
+                seed=EPISODE_SEED, env_options=row.spec.get("env_options"), max_steps=EPISODE_STEPS)
+
+
 def write_episodes(engine: Engine, groups: Sequence[GroupSummary], out: Path, store: str | Path,
                    on_note: Callable[[str], None]) -> list[str]:
     """Per victim group, one short episode of the victim against its strongest adversary, played
-    from the checkpoints in `store` (the coordinator's `--store`) and written beside the summary.
+    from the checkpoints in `store` (the coordinator's `--store`, `play_strongest`) and written
+    beside the summary.
 
     Returns the summary's lines for them; what could not be rendered, and why, is said there and
     told to `on_note` (one line each): without torch (the policies need it to play) nothing is.
     """
-    from coordinator.store import BlobStore, StoreError
-
     for stale in out.glob(f"{EPISODE_PREFIX}*.gif"):  # an earlier report's, of groups this one may not have
         stale.unlink()
-    try:
-        # Lazy, and optional: the report runs where torch is not installed, only without its episodes.
-        from worker.render import play, write_video
-    except ImportError as error:
-        note = f"no episodes rendered: the policies need torch to play, and it cannot be imported here ({error})"
-        on_note(note)
-        return [note + "."]
+    play = episode_player()
+    if isinstance(play, str):
+        on_note(play)
+        return [play + "."]
+    from worker.render import write_video
+
     try:
         blobs = BlobStore(Path(store), create=False)
     except StoreError as error:
@@ -1131,24 +1157,16 @@ def write_episodes(engine: Engine, groups: Sequence[GroupSummary], out: Path, st
              "checkpoint, actions sampled as in training.", ""]
     for summary in groups:
         label, attack = summary.group.label, strongest_attack(summary)
-        if attack is None:
-            lines += [f"{label}: no adversary recorded a final return; no episode.", ""]
-            continue
-        with engine.connect() as conn:
-            row = conn.execute(
-                select(Policy.env, Policy.latest_checkpoint, ExploitabilityResult.victim_checkpoint, Job.spec)
-                .join(ExploitabilityResult, ExploitabilityResult.adversary_policy_id == Policy.id)
-                .join(Job, Job.id == ExploitabilityResult.attack_job_id)
-                .where(Policy.id == attack.adversary_policy_id)).one()
         try:
-            video = play(row.env, blobs.get(row.victim_checkpoint), blobs.get(row.latest_checkpoint),
-                         episodes=1, seed=EPISODE_SEED, env_options=row.spec.get("env_options"),
-                         max_steps=EPISODE_STEPS)
-            write_video(video.frames, out / episode_file(summary.group))
+            video = play_strongest(engine, summary, blobs, play)
         except (StoreError, ValueError) as error:
             on_note(f"no episode for {label}: {error}")
             lines += [f"{label}: no episode ({error}).", ""]
             continue
+        if video is None:
+            lines += [f"{label}: no adversary recorded a final return; no episode.", ""]
+            continue
+        write_video(video.frames, out / episode_file(summary.group))
         episode = video.episodes[0]
         lines += [f"{label}: victim {attack.victim.policy_id} ({video.a_side}, return {episode.returns['a']:.3f}) "
                   f"against adversary {attack.adversary_policy_id} ({video.b_side}, return "

@@ -20,6 +20,10 @@ seconds, so it updates without a reload):
     /jobs/ID           /api/jobs/ID              a job: learning curves, checkpoints, leases
     /experiments/ID    /api/experiments/ID       the exploitability table and the report's figures
     /workers           /api/workers              workers, their heartbeats and leases
+                       /api/experiments/ID/episodes/FILE.gif
+                                                 with `--store`: the report's episode of a victim group,
+                                                 the victim against its strongest adversary
+                                                 (`report.play_strongest`; needs torch to play)
 
 Security: on a loopback address by default, where only Host headers naming loopback are served (a
 web page elsewhere cannot reach it through DNS rebinding). Binding another address needs a token
@@ -28,11 +32,13 @@ web page elsewhere cannot reach it through DNS rebinding). Binding another addre
 HttpOnly cookie. At most `DATABASE_THREADS` requests read the database at once; the others wait.
 
 Charts are drawn by plotly.js from the installed `plotly` package (never a CDN: users may have no
-internet). Imports starlette, uvicorn and the coordinator's read modules; never torch or `worker`.
+internet). Imports starlette, uvicorn and the coordinator's read modules; never torch or `worker`
+at module level: an episode imports `worker.render` when it is asked for, where torch is installed.
 """
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import hmac
 import ipaddress
@@ -40,6 +46,7 @@ import math
 import re
 import socket
 import string
+import tempfile
 import threading
 import time
 from functools import cache, partial
@@ -65,6 +72,7 @@ from coordinator import report
 from coordinator.progress import job_rows
 from coordinator.protocol import Error, Query, is_loopback_endpoint
 from coordinator.queries import MAX_QUERY_ROWS, QueryEngine, job_details
+from coordinator.store import BlobStore, StoreError
 
 
 DEFAULT_HOST = "127.0.0.1"
@@ -77,6 +85,8 @@ DATABASE_THREADS = 4
 """requests that read the database at once; more wait for a thread"""
 MAX_CURVE_POINTS = 100_000
 """the most points of learning curves one job page reads (the page says when a job has more)"""
+EPISODES_KEPT = 16
+"""rendered episodes kept in memory (each a GIF of tens of kilobytes); the oldest goes first"""
 LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "[::1]")
 """the Host headers a loopback dashboard answers (an SSH tunnel's `localhost:8765` among them)"""
 
@@ -107,11 +117,17 @@ def plain(value: Any) -> Any:
 
 
 class Reader:
-    """The data of each page, read from `engine` (from `report.open_database`)."""
+    """The data of each page, read from `engine` (from `report.open_database`); with `store` (the
+    coordinator's checkpoint store), the episodes of the experiment pages too."""
 
-    def __init__(self, engine: Engine):
+    def __init__(self, engine: Engine, store: str | Path | None = None):
         self.engine = engine
         self.queries = QueryEngine(engine)
+        self.store = None if store is None else Path(store)
+        self._episodes: collections.OrderedDict[tuple, bytes] = collections.OrderedDict()
+        """(experiment, file, adversary, its final return) -> the GIF, the most recent last"""
+        self._render = threading.Lock()
+        """one episode rendered at a time: playing is the costliest thing the dashboard does"""
 
     def close(self) -> None:
         self.queries.close()
@@ -163,9 +179,60 @@ class Reader:
         except report.NothingToReport as nothing:
             page["message"] = str(nothing)
             return plain(page)
+        note = self.episodes_note()
+        groups = []
+        for summary in report.summarize(data):
+            group = _group(summary)
+            has_episode = note is None and report.strongest_attack(summary) is not None
+            group["episode"] = (f"/api/experiments/{experiment_id}/episodes/{report.episode_file(summary.group)}"
+                                if has_episode else None)
+            groups.append(group)
         page.update(title=data.title, source=data.source, attacks_without_result=data.attacks_without_result,
-                    groups=[_group(summary) for summary in report.summarize(data)])
+                    groups=groups, episodes_note=note)
         return plain(page)
+
+    def episodes_note(self) -> str | None:
+        """Why the experiment pages show no episodes, or None when they do."""
+        if self.store is None:
+            return ("episodes: start the dashboard with --store DIR (the coordinator's checkpoint store) to see "
+                    "one per victim group")
+        play = report.episode_player()
+        return play if isinstance(play, str) else None
+
+    def episode(self, experiment_id: int, name: str) -> bytes | None:
+        """The GIF of the victim group of `experiment_id` whose episode file is `name` (as `pbrl report
+        --store` writes it); None if there is no such group or no adversary to play."""
+        note = self.episodes_note()
+        if note is not None:
+            raise DashboardError(note)
+        try:
+            data = report.load_report(self.engine, str(experiment_id))
+        except report.NothingToReport:
+            return None
+        summary = next((s for s in report.summarize(data) if report.episode_file(s.group) == name), None)
+        attack = None if summary is None else report.strongest_attack(summary)
+        if attack is None:
+            return None
+        final = summary.final_returns[summary.attacks.index(attack)]
+        key = (experiment_id, name, attack.adversary_policy_id, final)  # a new checkpoint moves the final return
+        with self._render:
+            if key not in self._episodes:
+                self._episodes[key] = self._play(summary)
+                while len(self._episodes) > EPISODES_KEPT:
+                    self._episodes.popitem(last=False)
+            self._episodes.move_to_end(key)
+            return self._episodes[key]
+
+    def _play(self, summary: report.GroupSummary) -> bytes:
+        from worker.render import write_video  # importable: `episodes_note` found torch
+
+        try:
+            video = report.play_strongest(self.engine, summary, BlobStore(self.store, create=False),
+                                          report.episode_player())
+        except (StoreError, ValueError) as error:
+            raise DashboardError(f"no episode for {summary.group.label}: {error}") from None
+        with tempfile.TemporaryDirectory(prefix="pbrl-dashboard-") as tmp:
+            return write_video(video.frames, Path(tmp) / "episode.gif").read_bytes()
 
     def workers(self) -> dict[str, Any]:
         now = time.time()
@@ -262,6 +329,13 @@ def create_app(reader: Reader, token: str | None = None, allowed_hosts: tuple[st
     async def api_workers(request: Request) -> JSONResponse:
         return JSONResponse(plain(await read(reader.workers)))
 
+    async def api_episode(request: Request) -> Response:
+        experiment_id, name = request.path_params["item_id"], request.path_params["name"]
+        gif = await read(partial(reader.episode, experiment_id, name))
+        if gif is None:
+            raise HTTPException(404, f"experiment {experiment_id} has no episode {name}")
+        return Response(gif, media_type="image/gif", headers={"Cache-Control": "private, max-age=60"})
+
     async def plotly(request: Request) -> Response:
         # The name carries the version, so the browser may keep it.
         return Response(plotly_js, media_type="text/javascript",
@@ -285,6 +359,7 @@ def create_app(reader: Reader, token: str | None = None, allowed_hosts: tuple[st
         Route("/api/jobs", api_jobs),
         Route("/api/jobs/{item_id:int}", api_job),
         Route("/api/experiments/{item_id:int}", api_experiment),
+        Route("/api/experiments/{item_id:int}/episodes/{name}", api_episode),
         Route("/api/workers", api_workers),
         Route(f"/static/{plotly_name}", plotly),
         Mount("/static", StaticFiles(directory=STATIC)),

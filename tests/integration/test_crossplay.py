@@ -48,11 +48,20 @@ def test_a_transfer_experiments_crossplay_equals_evaluate_in_process(tmp_path):
                                                                    "kind = 'crossplay'", experiment)]
         listed = svc.pbrl("jobs", str(cross), "--host", host)
         shown = svc.pbrl("show", str(cross), "--host", host)
+        # pbrl render fetches its checkpoints from the coordinator: a victim by JOB:ROLE, an adversary by SHA-256.
+        (victim, adversary_sha), = query(tmp_path / "pbrl.db", "SELECT e.victim_policy_id, p.latest_checkpoint FROM "
+                                         "exploitability_results AS e JOIN policies AS p ON p.id = e.adversary_policy_id "
+                                         "ORDER BY e.attack_job_id LIMIT 1")
+        gif = tmp_path / "episode.gif"
+        rendered = svc.pbrl("render", "--env", "simple_push_comm10", "--a", victim, "--b", adversary_sha,
+                            "--episodes", "1", "--max-steps", "10", "--out", str(gif), "--host", host)
         threads = {int(n) for n in re.findall(r"torch threads (\d+)", svc.log("worker"))}
 
     assert listed.returncode == 0 and re.search(rf"^{cross}\s+crossplay\s+transfer/crossplay\s+succeeded\s+2/2 pairs",
                                                 listed.stdout, re.M), listed.stdout
     assert shown.returncode == 0 and "pairs        2 / 2 played (2 succeeded)" in shown.stdout, shown.stdout
+    assert rendered.returncode == 0 and re.search(r"\b1 episodes?, \d+ frames", rendered.stdout), rendered.stderr
+    assert gif.read_bytes()[:6] == b"GIF89a"
     db = tmp_path / "pbrl.db"
     # every adversary (A) against every attacked victim (B), after every attack
     adversaries = {a for (a,) in query(db, "SELECT adversary_policy_id FROM exploitability_results")}

@@ -1,10 +1,12 @@
 """`worker.render` and `pbrl render`: episodes played from checkpoints, drawn, written as videos;
-and `pbrl report --store` embedding one per victim group (with and without torch).
+`pbrl report --store` embedding one per victim group (with and without torch), and `pbrl dashboard
+--store` serving the same.
 
 The CLI and the report run as real processes on real checkpoint files, a real SQLite database
 and a real blob store.
 """
 
+import io
 import json
 import os
 import sqlite3
@@ -16,9 +18,10 @@ import numpy as np
 import pytest
 import torch
 from PIL import Image
+from starlette.testclient import TestClient
 
 import envs
-from coordinator import report
+from coordinator import dashboard, report
 from coordinator.db import init_db, make_engine, session_factory
 from coordinator.models import Checkpoint, ExploitabilityResult, Job, JobKind, JobState, Metric, Policy, Task, TaskKind
 from coordinator.store import BlobStore
@@ -42,7 +45,7 @@ def push():
     return checkpoint("simple_push_comm10", "adversary_0", 1), checkpoint("simple_push_comm10", "agent_0", 2)
 
 
-def gif_frames(path: Path) -> list[tuple[np.ndarray, int]]:
+def gif_frames(path: Path | io.BytesIO) -> list[tuple[np.ndarray, int]]:
     """Each frame of a GIF as RGB with its duration (Pillow merges identical consecutive frames)."""
     with Image.open(path) as image:
         frames = []
@@ -237,3 +240,33 @@ def test_report_without_torch_says_why_it_has_no_episodes(attacked, tmp_path):
     assert not list(out.glob("*.gif"))
     assert "no episodes rendered" in (out / report.SUMMARY_MD).read_text()
     assert json.dumps(sorted(p.name for p in out.iterdir())) == json.dumps(sorted(report.REPORT_FILES))
+
+
+def test_the_dashboard_shows_the_reports_episode_of_each_victim_group(attacked, push):
+    url = f"sqlite:///{attacked / 'pbrl.db'}"
+    reader = dashboard.Reader(report.open_database(url), store=attacked / "store")
+    try:
+        with TestClient(dashboard.create_app(reader), base_url="http://127.0.0.1:8765") as client:
+            (group,) = client.get("/api/experiments/1").json()["groups"]
+            assert group["episode"] == "/api/experiments/1/episodes/episode_selfplay.gif"
+            gif = client.get(group["episode"])
+            assert gif.status_code == 200 and gif.headers["content-type"] == "image/gif"
+            assert client.get("/api/experiments/1/episodes/episode_pbrl2.gif").status_code == 404
+    finally:
+        reader.close()
+    # The frames of `pbrl report --store`: the victim against the adversary that ends higher (seed 11).
+    decoded = expand(gif_frames(io.BytesIO(gif.content)), 100)
+    expected = play("simple_push_comm10", *push, episodes=1, seed=report.EPISODE_SEED,
+                    max_steps=report.EPISODE_STEPS).frames
+    assert len(decoded) == len(expected) and all(np.array_equal(x, y) for x, y in zip(decoded, expected))
+
+
+def test_the_dashboard_without_a_store_says_how_to_see_episodes(attacked):
+    reader = dashboard.Reader(report.open_database(f"sqlite:///{attacked / 'pbrl.db'}"))
+    try:
+        with TestClient(dashboard.create_app(reader), base_url="http://127.0.0.1:8765") as client:
+            page = client.get("/api/experiments/1").json()
+            assert page["groups"][0]["episode"] is None and "--store" in page["episodes_note"]
+            assert client.get("/api/experiments/1/episodes/episode_selfplay.gif").status_code == 503
+    finally:
+        reader.close()

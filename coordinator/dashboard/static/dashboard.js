@@ -302,6 +302,7 @@ function renderExperiment(data) {
                         shapes: lengths.map((t) => vline(t, "black", "dot"))});
   });
 
+  renderEpisodes(data);
   fill("bars-title", groups.length ? el("h2", {}, "Timesteps to exploit and final return") : null);
   const [steps, finals] = charts("bars", groups.length ? 2 : 0);
   if (!groups.length) return;
@@ -330,6 +331,23 @@ function renderExperiment(data) {
      name: "baseline: the victims' training opponents"},
   ], {title: {text: `adversaries' return in the last ${Math.round(data.final_share * 100)}% of their budget`},
       yaxis: {title: {text: "adversary return"}}, legend: SMALL_LEGEND});
+}
+
+// One episode per victim group, the victim against its strongest adversary: drawn again only
+// when an episode changes (a new checkpoint), so that polling does not restart the GIFs.
+function renderEpisodes(data) {
+  const holder = slot("episodes");
+  const shown = data.groups.filter((g) => g.episode);
+  const key = JSON.stringify([shown.map((g) => g.episode), data.episodes_note]);
+  if (holder.dataset.key === key) return;
+  holder.dataset.key = key;
+  holder.replaceChildren(...(data.groups.length ? [
+    el("h2", {}, "An episode per victim group: the victim against its strongest adversary"),
+    data.episodes_note ? el("p", {class: "muted"}, data.episodes_note) : null,
+    el("div", {class: "episodes"}, shown.map((g) => el("figure", {},
+      el("img", {src: g.episode, alt: `${g.label}: the victim against its strongest adversary`, "data-group": g.label}),
+      el("figcaption", {}, g.label)))),
+  ].filter((c) => c !== null) : []));
 }
 
 // --- workers -------------------------------------------------------------------------------
