@@ -59,7 +59,7 @@ from sqlalchemy import Column, Engine, Inspector, create_engine, delete, event, 
 from sqlalchemy.orm import Session, sessionmaker
 from sqlalchemy.schema import CreateColumn
 
-from coordinator.models import VIEWS, Base, CoordinatorLock
+from coordinator.models import VIEWS, Base, CoordinatorLock, LeaseRecord
 
 log = logging.getLogger(__name__)
 
@@ -72,7 +72,7 @@ LOCK_HEARTBEAT_INTERVAL_S = 2.0
 LOCK_TIMEOUT_S = 3 * LOCK_HEARTBEAT_INTERVAL_S
 """a lock whose heartbeat is older than this is taken over by the next coordinator to start: its holder is
 gone (killed, or its host down). A holder on the same host whose process is gone is taken over at once."""
-ADDED_TABLES = frozenset({CoordinatorLock.__tablename__})
+ADDED_TABLES = frozenset({CoordinatorLock.__tablename__, LeaseRecord.__tablename__})
 """tables added to the schema after its first release: a database that lacks them gets them, empty, at the
 start (`check_schema`). Any other missing table means the database is not pbrl's, or is damaged."""
 SQLITE_HEADER = b"SQLite format 3\x00"

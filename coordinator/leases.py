@@ -92,6 +92,7 @@ from coordinator.models import (
     JobDependency,
     JobKind,
     JobState,
+    LeaseRecord,
     Metric,
     Policy,
     Task,
@@ -258,6 +259,9 @@ _START_JOB = (
                Job.id == select(_parent.parent_id).where(_parent.id == bindparam("job_id")).scalar_subquery()))
     .values(state=JobState.RUNNING, started_at=bindparam("now"))
 )
+
+_RECORD_LEASE = insert(LeaseRecord)
+"""the lease's row in the history (`coordinator.models.LeaseRecord`), in the claim's transaction"""
 
 _LEASED_TASK_COLUMNS = (Task.id, Task.job_id, Task.kind, Task.policy_id, Task.attempts, Task.max_attempts,
                         Task.lease_owner, Task.lease_epoch, Task.lease_expires_at)
@@ -474,6 +478,8 @@ def claim_task(session: Session, worker_id: str, now: float, lease_s: float,
             return None
         task = ClaimedTask(*row)
         conn.execute(_START_JOB, {"job_id": task.job_id, "now": now})
+        conn.execute(_RECORD_LEASE, {"task_id": task.id, "lease_epoch": task.lease_epoch, "worker_id": worker_id,
+                                     "claimed_at": now})
     return task
 
 

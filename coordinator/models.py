@@ -41,6 +41,8 @@ exploitability_results
                     and timesteps_to_exploit, first and held (NULL when never exploited).
 coordinator_lock    at most one row: the coordinator serving the database (host, pid, token, started_at,
                     heartbeat_at); a second coordinator on the same database is refused.
+lease_history       one row per lease ever granted, (task_id, lease_epoch): the worker that held it and
+                    when it was claimed (a task keeps only its current owner).
 
 Task and job lifecycles
 -----------------------
@@ -445,6 +447,20 @@ class ExploitabilityResult(Base):
     attack_timesteps: Mapped[int] = mapped_column(BigInteger)
     # when it was recorded
     created_at: Mapped[float] = mapped_column(default=time.time)
+
+
+class LeaseRecord(Base):
+    """One row per lease ever granted: which worker held each (task, epoch), written by the claim in
+    its transaction. `tasks.lease_owner` is only the current one; this is the history that `pbrl
+    show` and the dashboard list."""
+
+    __tablename__ = "lease_history"
+
+    task_id: Mapped[int] = mapped_column(ForeignKey("tasks.id"), primary_key=True)
+    lease_epoch: Mapped[int] = mapped_column(primary_key=True)
+    worker_id: Mapped[str] = mapped_column(ForeignKey("workers.id"))
+    # when the claim leased it
+    claimed_at: Mapped[float]
 
 
 class CoordinatorLock(Base):

@@ -153,15 +153,18 @@ class QueryEngine:
         return QueryResult(columns, rows, truncated, note)
 
 
-def job_details(rows_of: Callable[[str], list[dict[str, Any]]], job_id: int) -> dict[str, Any] | None:
+def job_details(rows_of: Callable[[str], list[dict[str, Any]]], job_id: int,
+                lease_history: bool = True) -> dict[str, Any] | None:
     """What `pbrl show` says about one job (None when there is none): its row, policies, tasks,
     dependencies, children, results, checkpoints and leases. `rows_of(sql)` runs one read-only
     query and returns its rows as dicts (a coordinator's Query, or a local `QueryEngine`).
 
-    `leases`: one entry per (task, lease epoch) that recorded metrics or checkpoints, from those
-    rows: the iterations and timesteps it recorded, when, and whether it resumed (its first
-    iteration is not the first). The worker is known only for a task's current epoch
-    (`tasks.lease_owner`); the database keeps no older owners."""
+    `leases`: one entry per (task, lease epoch) granted (`lease_history`: its worker and when it
+    was claimed) or that recorded metrics or checkpoints: the iterations and timesteps it
+    recorded, when, and whether it resumed (its first iteration is not the first). A database
+    that no coordinator of this pbrl has served yet has no `lease_history` table (say
+    `lease_history=False`), nor does one keep the leases granted before it had one: there the
+    worker is known only for a task's current epoch (`tasks.lease_owner`)."""
     job_id = int(job_id)
     found = rows_of(f"SELECT * FROM jobs WHERE id = {job_id}")
     if not found:
@@ -186,31 +189,39 @@ def job_details(rows_of: Callable[[str], list[dict[str, Any]]], job_id: int) -> 
         for key in ("spec", "result"):
             if isinstance(row.get(key), str):
                 row[key] = json.loads(row[key])
-    details["leases"] = _leases(rows_of, job_id, details["tasks"])
+    details["leases"] = _leases(rows_of, job_id, details["tasks"], lease_history)
     return details
 
 
 def _leases(rows_of: Callable[[str], list[dict[str, Any]]], job_id: int,
-            tasks: list[dict[str, Any]]) -> list[dict[str, Any]]:
+            tasks: list[dict[str, Any]], lease_history: bool) -> list[dict[str, Any]]:
     """`job_details`' leases, ordered by task and epoch."""
     leases: dict[tuple[int, int], dict[str, Any]] = {}
+
+    def lease(task_id: int, epoch: int) -> dict[str, Any]:
+        return leases.setdefault((task_id, epoch), {
+            "task_id": task_id, "lease_epoch": epoch, "first_iteration": None, "last_iteration": None,
+            "timesteps": None, "first_recorded_at": None, "last_recorded_at": None, "checkpoints": 0,
+            "worker": None, "claimed_at": None})
+
     for row in rows_of(f"SELECT task_id, lease_epoch, MIN(iteration) AS first_iteration, MAX(iteration) AS "
                        f"last_iteration, MAX(timesteps) AS timesteps, MIN(recorded_at) AS first_recorded_at, "
                        f"MAX(recorded_at) AS last_recorded_at FROM metrics WHERE job_id = {job_id} "
                        f"GROUP BY task_id, lease_epoch"):
-        leases[row["task_id"], row["lease_epoch"]] = {**row, "checkpoints": 0}
+        lease(row["task_id"], row["lease_epoch"]).update(row)
     for row in rows_of(f"SELECT c.task_id, c.lease_epoch, COUNT(*) AS checkpoints FROM checkpoints AS c "
                        f"JOIN policies AS p ON p.id = c.policy_id WHERE p.job_id = {job_id} "
                        f"GROUP BY c.task_id, c.lease_epoch"):
-        leases.setdefault((row["task_id"], row["lease_epoch"]), {
-            "task_id": row["task_id"], "lease_epoch": row["lease_epoch"], "first_iteration": None,
-            "last_iteration": None, "timesteps": None, "first_recorded_at": None, "last_recorded_at": None,
-        })["checkpoints"] = row["checkpoints"]
-    current = {task["id"]: (task["lease_epoch"], task["lease_owner"]) for task in tasks}
-    for (task_id, epoch), lease in leases.items():
-        current_epoch, owner = current.get(task_id, (None, None))
-        lease["worker"] = owner if epoch == current_epoch else None
-        lease["resumed"] = bool(lease["first_iteration"] and lease["first_iteration"] > 1)
+        lease(row["task_id"], row["lease_epoch"])["checkpoints"] = row["checkpoints"]
+    if lease_history:
+        for row in rows_of(f"SELECT h.task_id, h.lease_epoch, h.worker_id, h.claimed_at FROM lease_history AS h "
+                           f"JOIN tasks AS t ON t.id = h.task_id WHERE t.job_id = {job_id}"):
+            lease(row["task_id"], row["lease_epoch"]).update(worker=row["worker_id"], claimed_at=row["claimed_at"])
+    for task in tasks:
+        if (task["id"], task["lease_epoch"]) in leases and leases[task["id"], task["lease_epoch"]]["worker"] is None:
+            leases[task["id"], task["lease_epoch"]]["worker"] = task["lease_owner"]
+    for entry in leases.values():
+        entry["resumed"] = bool(entry["first_iteration"] and entry["first_iteration"] > 1)
     return [leases[key] for key in sorted(leases)]
 
 

@@ -56,7 +56,7 @@ from typing import Any, Callable
 import anyio
 import numpy as np
 import uvicorn
-from sqlalchemy import Engine
+from sqlalchemy import Engine, inspect
 from starlette.applications import Starlette
 from starlette.datastructures import MutableHeaders
 from starlette.exceptions import HTTPException
@@ -69,6 +69,7 @@ from starlette.routing import Mount, Route
 from starlette.staticfiles import StaticFiles
 
 from coordinator import report
+from coordinator.models import LeaseRecord
 from coordinator.progress import job_rows
 from coordinator.protocol import Error, Query, is_loopback_endpoint
 from coordinator.queries import MAX_QUERY_ROWS, QueryEngine, job_details
@@ -124,6 +125,8 @@ class Reader:
         self.engine = engine
         self.queries = QueryEngine(engine)
         self.store = None if store is None else Path(store)
+        self.has_lease_history = inspect(engine).has_table(LeaseRecord.__tablename__)
+        """False for a database no coordinator of this pbrl has served yet (`queries.job_details`)"""
         self._episodes: collections.OrderedDict[tuple, bytes] = collections.OrderedDict()
         """(experiment, file, adversary, its final return) -> the GIF, the most recent last"""
         self._render = threading.Lock()
@@ -152,7 +155,7 @@ class Reader:
         return {"now": time.time(), "jobs": jobs, "truncated": MAX_QUERY_ROWS in (len(jobs), len(edges))}
 
     def job(self, job_id: int) -> dict[str, Any] | None:
-        details = job_details(self.rows, job_id)
+        details = job_details(self.rows, job_id, lease_history=self.has_lease_history)
         if details is None:
             return None
         (progress,) = job_rows(self.rows, [job_id])

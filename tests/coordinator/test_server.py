@@ -16,7 +16,9 @@ from sqlalchemy import event, func, inspect, select, text, update
 from sqlalchemy.exc import OperationalError
 
 from coordinator import leases
-from coordinator.models import Checkpoint, ExploitabilityResult, Job, JobDependency, Metric, Policy, Task, Worker
+from coordinator.models import (Checkpoint, ExploitabilityResult, Job, JobDependency, LeaseRecord, Metric, Policy, Task,
+                                Worker)
+from coordinator.queries import job_details
 from coordinator.results import fill_held_crossings
 from coordinator.protocol import (
     PROTOCOL_VERSION, Cancel, CheckpointRequest, CheckpointUpload, CheckpointData, Error, Heartbeat, MetricsReport,
@@ -650,6 +652,29 @@ def test_a_plain_heartbeat_runs_no_sql(coord):
     with statements(coord) as seen:
         assert heartbeat(coord, leases=[(task.task_id, task.lease_epoch)]) == idle()
     assert seen == []
+
+
+def test_every_lease_is_kept_in_the_history_with_its_worker(coord, clock):
+    # The task keeps only its current owner; the history keeps every epoch's, shown by `pbrl show`
+    # and the dashboard even for a lease that recorded nothing.
+    job = submit(coord, kind="selfplay", env="laser_tag", game=LASER, timesteps=40000)
+    join(coord, "w1")
+    (first,) = heartbeat(coord, "w1").tasks
+    clock.now += TIMEOUT_S + 1  # w1 falls silent
+    join(coord, "w2")
+    coord.reap()
+    (second,) = heartbeat(coord, "w2").tasks
+    with coord.sessions() as session:
+        rows = session.execute(select(LeaseRecord.task_id, LeaseRecord.lease_epoch, LeaseRecord.worker_id,
+                                      LeaseRecord.claimed_at).order_by(LeaseRecord.lease_epoch)).all()
+    assert [tuple(r) for r in rows] == [(first.task_id, 1, "w1", 1000.0), (second.task_id, 2, "w2", clock.now)]
+    def rows_of(sql):
+        reply = coord.handle(Query(sql))
+        return [dict(zip(reply.columns, row)) for row in reply.rows]
+
+    leases = job_details(rows_of, job)["leases"]
+    assert [(lease["lease_epoch"], lease["worker"], lease["first_iteration"]) for lease in leases] == [
+        (1, "w1", None), (2, "w2", None)]
 
 
 def test_a_first_claim_looks_for_no_resume_point(coord, clock):

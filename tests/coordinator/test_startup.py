@@ -237,13 +237,14 @@ def test_a_missing_table_is_refused_and_another_applications_database_too(tmp_pa
         assert [row[0] for row in conn.execute("SELECT name FROM sqlite_master")] == ["invoices"]
 
 
-def test_a_missing_nullable_column_and_the_lock_table_are_added_in_place(tmp_path, answering):
+def test_a_missing_nullable_column_and_the_added_tables_are_added_in_place(tmp_path, answering):
     db = tmp_path / "pbrl.db"
     make_database(db)
     with sqlite3.connect(db) as conn:
         conn.execute("INSERT INTO jobs (kind, state, spec, created_at, timesteps_done) "
                      "VALUES ('selfplay', 'failed', '{}', 1.0, 0)")
         conn.execute("DROP TABLE coordinator_lock")  # as a database made before the lock existed
+        conn.execute("DROP TABLE lease_history")  # and before the lease history
     rebuild_table(db, "jobs", drop="error")
     log = tmp_path / "coordinator.log"
     with started(db, tmp_path / "store", log, answering) as (address, _):
@@ -254,7 +255,7 @@ def test_a_missing_nullable_column_and_the_lock_table_are_added_in_place(tmp_pat
                                              timeout_s=10), Submitted)
     text = log.read_text()
     assert re.search(r"INFO coordinator\.db: database .*pbrl\.db: added the column jobs\.error \(TEXT, nullable\)", text)
-    assert "added the table coordinator_lock" in text
+    assert "added the table coordinator_lock" in text and "added the table lease_history" in text
 
 
 # --- one coordinator per database -------------------------------------------------------------------------

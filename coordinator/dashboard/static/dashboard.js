@@ -180,12 +180,12 @@ function renderJob(data) {
     data.policies.map((p) => el("tr", {}, cell(p.id), cell(p.side), num(p.seed), num(count(p.timesteps)),
                                  cell(p.latest_checkpoint ? p.latest_checkpoint.slice(0, 12) : "-")))));
   fill("leases", el("h2", {}, "Leases"),
-    el("p", {class: "muted"}, "each lease a worker held, from what it recorded; the worker is known for the current lease"),
-    table(["task", "epoch", "worker", "iterations", "to timesteps", "checkpoints", "resumed", "from", "to"],
-      data.leases.map((l) => el("tr", {}, num(l.task_id), num(l.lease_epoch), cell(l.worker || "-"),
+    el("p", {class: "muted"}, "every lease granted: the worker that held it, when it was claimed, and what it recorded"),
+    table(["task", "epoch", "worker", "claimed", "iterations", "to timesteps", "checkpoints", "resumed", "recorded from", "to"],
+      data.leases.map((l) => el("tr", {}, num(l.task_id), num(l.lease_epoch), cell(l.worker || "-"), cell(when(l.claimed_at)),
         cell(l.first_iteration ? `${l.first_iteration}–${l.last_iteration}` : "-"), num(count(l.timesteps)),
         num(l.checkpoints), cell(l.resumed ? `yes, after iteration ${l.first_iteration - 1}` : "no"),
-        cell(when(l.first_recorded_at)), cell(when(l.last_recorded_at)))), "no lease has recorded anything yet"));
+        cell(when(l.first_recorded_at)), cell(when(l.last_recorded_at)))), "no lease granted yet"));
   fill("tasks", el("h2", {}, "Tasks"), table(["task", "kind", "state", "attempt", "worker", "epoch", "last error"],
     data.tasks.map((t) => el("tr", {}, num(t.id), cell(t.kind), cell(state(t.state)),
       num(`${t.attempts}/${t.max_attempts}`), cell(t.lease_owner || "-"), num(t.lease_epoch), cell(t.last_error, "error")))));
