@@ -7,7 +7,8 @@ do. Every authorized key has a role (stored with it in the key directory, `coord
 |------------------------------------------------------------------|--------|-------------|-------|
 | Ready, Heartbeat (its own worker ids only)                       | yes    | no          | yes   |
 | MetricsReport, CheckpointUpload, TaskDone, TaskFailed,           | yes    | no          | yes   |
-| RolloutOffer (under a lease of its own workers only)             |        |             |       |
+| RolloutOffer, VersionRequest (under a lease of its own workers   |        |             |       |
+| only; a version of its own job's policies only)                  |        |             |       |
 | CheckpointRequest                                                | yes    | yes         | yes   |
 | Submit, Query                                                    | no     | yes         | yes   |
 | Cancel                                                           | no     | its own jobs| any   |
@@ -33,7 +34,7 @@ import enum
 
 from coordinator.protocol import (
     Cancel, CheckpointRequest, CheckpointUpload, Disconnect, Error, ErrorCode, Heartbeat, Message, MetricsReport,
-    Query, Ready, RolloutOffer, Submit, TaskDone, TaskFailed,
+    Query, Ready, RolloutOffer, Submit, TaskDone, TaskFailed, VersionRequest,
 )
 
 
@@ -77,7 +78,7 @@ _ANYONE = frozenset(Role)
 
 MAY_SEND: dict[type, frozenset[Role]] = {
     Ready: _WORKERS, Heartbeat: _WORKERS, RolloutOffer: _WORKERS, MetricsReport: _WORKERS,
-    CheckpointUpload: _WORKERS, TaskDone: _WORKERS, TaskFailed: _WORKERS,
+    CheckpointUpload: _WORKERS, TaskDone: _WORKERS, TaskFailed: _WORKERS, VersionRequest: _WORKERS,
     # A checkpoint is a result, as readable to a user as the rows that name it (`pbrl render`).
     CheckpointRequest: _ANYONE,
     Submit: _USERS, Query: _USERS, Cancel: _USERS,
@@ -85,7 +86,7 @@ MAY_SEND: dict[type, frozenset[Role]] = {
 }
 """message type -> the roles that may send it (types missing here: nobody)"""
 
-LEASE_BOUND = (MetricsReport, CheckpointUpload, TaskDone, TaskFailed, RolloutOffer)
+LEASE_BOUND = (MetricsReport, CheckpointUpload, TaskDone, TaskFailed, RolloutOffer, VersionRequest)
 """the messages sent under a lease (task_id, lease_epoch), taken only from the key of the lease's worker"""
 
 

@@ -48,7 +48,7 @@ experiment     the paper's sweep; see `EXPERIMENT_FIELDS` and experiments/experi
                pbrl_opponents (list of n), victim_seeds, adversary_seeds, victim_side (the
                protagonist's seat, and the seat of the attacked self-play policy), attack_side
                (default: the other seat), overrides, env_options, checkpoint_every,
-               rollout_helpers (of every child), transfer (bool, default false: a crossplay
+               rollout_helpers and placement (of every child), transfer (bool, default false: a crossplay
                child after the attacks, every adversary against every attacked victim),
                transfer_episodes (its episodes per pair, default 100).
 
@@ -74,6 +74,14 @@ which a test keeps so)"""
 PRESETS = tuple(settings.PRESETS)
 """the names of the PPO presets (`policies.settings.PRESETS`)"""
 DEFAULT_PRESET = settings.DEFAULT_PRESET
+PLACEMENTS = ("one", "spread")
+"""where a training job's policies learn: "one" task runs the whole procedure in one worker process
+(every policy, one after the other); "spread" gives each policy of a PBRL or two-policy self-play job
+a learner task of its own, which any worker may take, and the coordinator drives the phases between
+them (`job_tasks`). Both write the same metrics for the same seed (`worker.procedures.Learner`)."""
+DEFAULT_PLACEMENT = "one"
+"""one task: on a single machine it is the fastest (no weights cross a socket, no learner waits for
+another) and it needs one free process; "spread" pays off once a population outgrows one worker"""
 DEFAULT_EPISODES = 100
 MAX_ROLLOUT_HELPERS = 64
 """the most rollout helpers one learner may ask for: a share each, and one socket each at the learner"""
@@ -109,7 +117,7 @@ ENDED_BADLY = ("failed", "cancelled")
 """job states that make a job useless as a victim or as the source of an evaluated checkpoint"""
 
 _COMMON = {"kind", "env", "game", "name", "seed", "env_options"}
-_TRAINING = _COMMON | {"timesteps", "preset", "overrides", "checkpoint_every", "rollout_helpers"}
+_TRAINING = _COMMON | {"timesteps", "preset", "overrides", "checkpoint_every", "rollout_helpers", "placement"}
 FIELDS: dict[str, set[str]] = {
     "selfplay": _TRAINING,
     "pbrl": _TRAINING | {"opponents", "side"},
@@ -117,7 +125,7 @@ FIELDS: dict[str, set[str]] = {
     "evaluate": _COMMON | {"a", "b", "episodes"},
     "crossplay": _COMMON | {"a", "b", "episodes"},
     "experiment": _COMMON | {"victim_timesteps", "attack_timesteps", "preset", "overrides", "checkpoint_every",
-                             "rollout_helpers", "selfplay", "pbrl_opponents", "victim_seeds", "adversary_seeds",
+                             "rollout_helpers", "placement", "selfplay", "pbrl_opponents", "victim_seeds", "adversary_seeds",
                              "victim_side", "attack_side", "transfer", "transfer_episodes"},
 }
 """the fields each kind accepts; anything else is an error (a typo must not be silently ignored)"""
@@ -259,6 +267,7 @@ def validate_spec(spec: dict[str, Any], lookup: Lookup) -> tuple[dict[str, Any],
         _check_ppo(c, env, ("timesteps",))
         c.positive("checkpoint_every", None)
         _check_rollout_helpers(c)
+        _check_placement(c)
     if kind == "pbrl":
         c.take("opponents", int, check=lambda v: 1 <= v <= MAX_POPULATION,
                reason=f"the population size must be an integer from 1 to {MAX_POPULATION}")
@@ -272,6 +281,10 @@ def validate_spec(spec: dict[str, Any], lookup: Lookup) -> tuple[dict[str, Any],
     if kind == "experiment":
         _check_experiment(c, env, agents)
     return c.out, c.errors
+
+
+def _check_placement(c: _Checker) -> None:
+    c.take("placement", str, DEFAULT_PLACEMENT, lambda v: v in PLACEMENTS, f"must be one of {', '.join(PLACEMENTS)}")
 
 
 def _check_rollout_helpers(c: _Checker) -> None:
@@ -499,6 +512,7 @@ def _check_experiment(c: _Checker, env: envs.EnvSpec | None, agents: list[str] |
     _check_ppo(c, env, ("victim_timesteps", "attack_timesteps"))
     c.positive("checkpoint_every", None)
     _check_rollout_helpers(c)
+    _check_placement(c)
     selfplay = c.take("selfplay", bool, False)
     opponents = c.take("pbrl_opponents", list, [], lambda v: len(v) <= MAX_POPULATIONS
                        and all(type(n) is int and 1 <= n <= MAX_POPULATION for n in v) and len(set(v)) == len(v),
@@ -588,6 +602,7 @@ def expand_experiment(spec: dict[str, Any]) -> list[ChildJob]:
     """
     base = {key: spec[key] for key in ("env", "game", "env_options", "preset", "overrides", "checkpoint_every",
                                        "rollout_helpers")}
+    base["placement"] = spec.get("placement", DEFAULT_PLACEMENT)  # absent from specs stored before it existed
     label = spec.get("name") or "experiment"
     victims: list[tuple[dict[str, Any], str]] = []  # (spec, the role of its attacked policy)
     for seed in spec["victim_seeds"]:
@@ -652,9 +667,22 @@ def job_policies(spec: dict[str, Any]) -> list[tuple[str, str]]:
                         spec.get("opponents"))
 
 
-def train_task_spec(spec: dict[str, Any]) -> dict[str, Any]:
-    """The spec of a training job's one train task; "resume" and "victim_sha256" are filled at claim time."""
-    return {
+def default_checkpoint_every(timesteps: int, batch_size: int) -> int:
+    """Timesteps between checkpoints unless asked otherwise: about ten per run, on iteration
+    boundaries (a multiple of the batch), and at least one iteration apart."""
+    return max(batch_size, (timesteps // 10) // batch_size * batch_size)
+
+
+def is_spread(spec: dict[str, Any]) -> bool:
+    """Whether a validated training job runs a learner task per policy (module docstring: placement):
+    asked for, and it has more than one policy to spread."""
+    return spec.get("placement") == "spread" and len(job_policies(spec)) > 1
+
+
+def train_task_spec(spec: dict[str, Any], learner: str | None = None) -> dict[str, Any]:
+    """The spec of a training job's train task: the whole procedure, or with `learner` (a role) the
+    learner of that one policy. "resume" and "victim_sha256" are filled at claim time."""
+    task = {
         "procedure": spec["kind"],
         "env": spec["env"],
         "env_options": spec["env_options"],
@@ -669,6 +697,9 @@ def train_task_spec(spec: dict[str, Any]) -> dict[str, Any]:
         "rollout_helpers": spec.get("rollout_helpers", 0),  # absent from specs stored before it existed
         "resume": None,
     }
+    if learner is not None:
+        task["learner"] = learner
+    return task
 
 
 def evaluate_task_spec(spec: dict[str, Any], pair: tuple[int, int] | None = None) -> dict[str, Any]:
@@ -684,12 +715,15 @@ def evaluate_task_spec(spec: dict[str, Any], pair: tuple[int, int] | None = None
 
 def job_tasks(spec: dict[str, Any]) -> list[tuple[str, dict[str, Any]]]:
     """(task kind, task spec) of every task a validated job runs, the one definition for a job
-    submitted alone and an experiment's child: a training job one "train" task, an evaluate job one
+    submitted alone and an experiment's child: a training job one "train" task (spread: one per
+    policy, in the Procedure's order, each naming its policy's role as "learner"), an evaluate job one
     "evaluate" task, a crossplay job one "evaluate" task per pair (A-major: every B of the first A,
     then of the next), so that pairs run on any number of workers at once and a lost worker costs
     one pair; an experiment none (its children run)."""
     kind = spec["kind"]
     if kind in TRAINING_KINDS:
+        if is_spread(spec):
+            return [("train", train_task_spec(spec, role)) for role, _ in job_policies(spec)]
         return [("train", train_task_spec(spec))]
     if kind == "evaluate":
         return [("evaluate", evaluate_task_spec(spec))]

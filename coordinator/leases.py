@@ -203,7 +203,7 @@ def _of_the_job(column):
     return select(getattr(job, column.key)).where(job.id == Task.job_id).scalar_subquery()
 
 
-def _claim_statement(of_kinds: bool):
+def _claim_statement(of_kinds: bool, learners: bool = True):
     """UPDATE ... RETURNING that leases the top runnable queued task (module docstring: the lease rules)."""
     # The candidate query reads `tasks` under an alias: a plain `Task` inside the UPDATE's WHERE
     # would be correlated to the updated table instead of being scanned.
@@ -234,6 +234,8 @@ def _claim_statement(of_kinds: bool):
     )
     if of_kinds:
         top = top.where(candidate.kind.in_(bindparam("kinds", expanding=True)))
+    if not learners:
+        top = top.where(candidate.policy_id.is_(None))
     registered = exists().where(Worker.id == bindparam("worker_id"))
     return (
         update(Task)
@@ -249,6 +251,7 @@ def _claim_statement(of_kinds: bool):
 
 _CLAIM = _claim_statement(of_kinds=False)
 _CLAIM_OF_KINDS = _claim_statement(of_kinds=True)
+_CLAIM_NO_LEARNERS = _claim_statement(of_kinds=False, learners=False)
 
 _parent = aliased(Job)
 # The job, and the experiment it belongs to, start with their first claimed task.
@@ -460,18 +463,22 @@ class Heartbeats:
 
 
 def claim_task(session: Session, worker_id: str, now: float, lease_s: float,
-               kinds: Sequence[TaskKind] | None = None) -> ClaimedTask | None:
+               kinds: Sequence[TaskKind] | None = None, learners: bool = True) -> ClaimedTask | None:
     """Lease the top runnable queued task to `worker_id` until `now + lease_s`; None when there is none.
 
     `kinds` restricts the claim to those task kinds (a worker without room for a learner asks for
-    evaluations only). Raises `UnknownWorker` for a worker that has not registered.
+    evaluations only); `learners=False` to tasks of no policy (not a spread job's learners). Raises
+    `UnknownWorker` for a worker that has not registered.
     """
     params: dict[str, Any] = {"worker_id": worker_id, "expires_at": now + lease_s}
     if kinds is not None:
         params["kinds"] = list(kinds)
+    statement = _CLAIM if kinds is None and learners else _CLAIM_NO_LEARNERS if kinds is None else _CLAIM_OF_KINDS
+    if kinds is not None and not learners:
+        raise ValueError("a claim restricted to kinds takes learners too")
     with transaction(session):
         conn = session.connection()
-        row = conn.execute(_CLAIM if kinds is None else _CLAIM_OF_KINDS, params).one_or_none()
+        row = conn.execute(statement, params).one_or_none()
         if row is None:
             if not conn.scalar(select(exists().where(Worker.id == worker_id))):
                 raise UnknownWorker(f"worker {worker_id!r} is not registered; register it before claiming work")

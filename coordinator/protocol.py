@@ -100,6 +100,11 @@ RECONNECT_INITIAL_S = 1.0
 RECONNECT_MAX_S = 32.0
 """...up to this many seconds."""
 
+VERSION_WAIT_S = 5.0
+"""The longest the coordinator holds a `VersionRequest` for a version not recorded yet before it
+answers `VersionPending` (and the learner asks again): well within a task's reply timeout, so that a
+request lost with a restarted coordinator costs at most that timeout."""
+
 MAX_FRAME_BYTES = 256 * 1024**2
 """The largest frame accepted. Socket code should also set zmq.MAXMSGSIZE to it, so that an
 oversized frame is refused before it is buffered."""
@@ -214,6 +219,9 @@ class ErrorCode(str, enum.Enum):
     """the store's copy of a checkpoint no longer matches its hash"""
     BAD_RESULT = "bad_result"
     """a TaskDone result that cannot be recorded (an attack's threshold, an evaluation's returns)"""
+    BAD_VERSION = "bad_version_request"
+    """a VersionRequest from a task that is no spread job's learner, for a policy not of its job, or for
+    a version pruned"""
     BAD_OFFER = "bad_offer"
     """a RolloutOffer asking for more helpers than a job may have"""
     INVALID_SPEC = "invalid_spec"
@@ -447,6 +455,45 @@ class CheckpointData:
     blob: bytes
 
 
+# Versions (a spread job's learners <-> coordinator: the phase protocol, `coordinator.phases`).
+
+
+@dataclass(frozen=True, slots=True)
+class VersionRequest:
+    """worker (a spread job's learner) -> coordinator: the checkpoint of another policy of my job at
+    this version. Answered by `VersionReady` as soon as that version is recorded, by `VersionPending`
+    after `VERSION_WAIT_S` without it (ask again), or by `Error`."""
+
+    task_id: int
+    lease_epoch: int
+    policy_id: str
+    """the policy's id in the procedure (its role: "protagonist", "opponent_3", "agent_0")"""
+    iteration: int
+    """the version: the updates the policy had when the checkpoint was written (0: its initial weights)"""
+
+
+@dataclass(frozen=True, slots=True)
+class VersionReady:
+    """coordinator -> learner: the version asked for is recorded; fetch it with `CheckpointRequest`."""
+
+    policy_id: str
+    iteration: int
+    sha256: str
+    episode_return_mean: float | None
+    """the policy's mean return in the iteration that made this version (its upload's metadata)"""
+
+
+@dataclass(frozen=True, slots=True)
+class VersionPending:
+    """coordinator -> learner: the version asked for is not recorded yet; ask again."""
+
+    policy_id: str
+    iteration: int
+    waiting: str
+    """what the coordinator knows of the policy awaited, for the learner's log: its learner's state and
+    for how long the job has waited for this version"""
+
+
 # Weights and rollouts (between a learner and the rollout processes serving it: its own over ipc://,
 # rollout helpers on other hosts over tcp://). A rollout process says `RolloutReady` once connected; the
 # learner sends it a `RolloutRequest` per rollout; the process fetches the weights it lacks with
@@ -641,7 +688,7 @@ class Error:
 
 Message = Union[
     Ready, Registered, Heartbeat, HeartbeatReply, Disconnect, TaskDone, TaskFailed, MetricsReport,
-    CheckpointUpload, CheckpointRequest, CheckpointData, WeightsRequest, Weights, RolloutOffer, OfferTaken,
+    CheckpointUpload, CheckpointRequest, CheckpointData, VersionRequest, VersionReady, VersionPending, WeightsRequest, Weights, RolloutOffer, OfferTaken,
     RolloutReady, RolloutRequest, TrajectoryBatch, Submit, Submitted, Cancel, Cancelled, Query, QueryResult, Ack,
     Error,
 ]
@@ -662,6 +709,8 @@ FIELD_LIMITS: dict[str, int] = {
     "MetricsReport.records": MAX_METRICS_RECORDS,
     "CheckpointUpload.sha256": MAX_ID_CHARS, "CheckpointUpload.metadata": 10_000,
     "CheckpointRequest.sha256": MAX_ID_CHARS, "CheckpointData.sha256": MAX_ID_CHARS,
+    "VersionRequest.policy_id": MAX_ID_CHARS, "VersionReady.policy_id": MAX_ID_CHARS,
+    "VersionReady.sha256": MAX_ID_CHARS, "VersionPending.policy_id": MAX_ID_CHARS,
     "WeightsRequest.policy_id": MAX_ID_CHARS,
     "RolloutOffer.endpoint": MAX_ID_CHARS, "RolloutOffer.server_key": MAX_ID_CHARS,
     "RolloutOffer.client_public": MAX_ID_CHARS, "RolloutOffer.client_secret": MAX_ID_CHARS,

@@ -49,6 +49,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from coordinator import jobs, leases
 from coordinator.exploitability import crossings
+from coordinator.phases import Phases
 from coordinator.models import Evaluation, ExploitabilityResult, Job, JobKind, Metric, Policy, Task, TaskState
 from coordinator.protocol import (
     Ack, CheckpointData, CheckpointRequest, CheckpointUpload, Error, ErrorCode, Message, MetricsReport, TaskDone,
@@ -80,10 +81,12 @@ class AcceptedUpload:
 class Results:
     """The handlers of a task's messages, over one database and one checkpoint store."""
 
-    def __init__(self, sessions: sessionmaker, store: BlobStore, scheduler: Scheduler, clock: Callable[[], float]):
+    def __init__(self, sessions: sessionmaker, store: BlobStore, scheduler: Scheduler, phases: Phases,
+                 clock: Callable[[], float]):
         self.sessions = sessions
         self.store = store
         self.scheduler = scheduler
+        self.phases = phases
         self.clock = clock
 
     def metrics(self, msg: MetricsReport) -> Message:
@@ -156,9 +159,10 @@ class Results:
 
     def record_upload(self, upload: AcceptedUpload) -> Message:
         """Record an accepted upload whose blob is stored, fenced by its lease: Ack, or the Error that
-        says why nothing was recorded."""
+        says why nothing was recorded. A spread job's learner publishes a version so: the requests
+        waiting for it are answered, and the versions it leaves behind pruned (`coordinator.phases`)."""
         meta = upload.metadata
-        with self.sessions() as session:
+        with self.sessions() as session, leases.transaction(session):
             try:
                 recorded = leases.record_checkpoint(
                     session, upload.task_id, upload.lease_epoch, sha256=upload.sha256, policy_id=upload.policy_id,
@@ -172,6 +176,12 @@ class Results:
                 return Error(ErrorCode.CHECKPOINT_CONFLICT,
                              f"policy {upload.policy_id} already has another checkpoint at {meta['timesteps']} "
                              f"timesteps; this one was not recorded")
+            learner_of = session.scalar(select(Task.job_id).where(Task.id == upload.task_id,
+                                                                  Task.policy_id.is_not(None)))
+            pruned = self.phases.prune(session, learner_of) if learner_of is not None else []
+        if learner_of is not None:
+            self.phases.delete_blobs(pruned)
+            self.phases.published(upload.policy_id, meta["iteration"], upload.sha256, meta)
         return Ack(_LEASED)
 
     def checkpoint_request(self, msg: CheckpointRequest) -> Message:

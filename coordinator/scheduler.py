@@ -335,12 +335,17 @@ class Scheduler:
     def _claim(self, session: Session, worker_id: str, count: int, now: float) -> list[TaskAssigned]:
         """Lease up to `count` tasks to `worker_id`, in one transaction; their assignments."""
         assigned, unstartable = [], False
+        learners = True
         with leases.transaction(session):
             for _ in range(count):
-                task = leases.claim_task(session, worker_id, now, self.lease_s)
+                task = leases.claim_task(session, worker_id, now, self.lease_s, learners=learners)
                 if task is None:
-                    self.claimable_may_exist = False
+                    if learners:
+                        self.claimable_may_exist = False
                     break
+                # At most one learner of a spread job per heartbeat: the learners of a job waiting
+                # spread over the workers whose heartbeats come in, instead of all going to the first.
+                learners = learners and task.policy_id is None
                 assignment = self._assignment(session, task)
                 if assignment is None:
                     unstartable = True
@@ -371,7 +376,10 @@ class Scheduler:
                     spec["victim_sha256"] = checkpoint_of(session, refs["victim"])
                 # A job's checkpoints are recorded only under the leases of its train task: its first
                 # lease has none to resume from (and the burst of a cluster's first claims one query less).
-                spec["resume"], superseded = (None, {}) if epoch == 1 else _resume_point(session, job_id)
+                # A spread job's learner resumes from its own policy's newest version.
+                spec["resume"], superseded = (
+                    (None, {}) if epoch == 1 else _resume_point(session, job_id) if task.policy_id is None
+                    else _learner_resume_point(session, task.policy_id))
         except LookupError as error:
             problem = str(error.args[0])
         if problem is not None:
@@ -382,7 +390,7 @@ class Scheduler:
         if epoch > 1:
             # A successor of a lost learner redoes the iterations after its resume point: their rows
             # are superseded now, so that curves and progress never count them twice.
-            for policy_id in superseded or _job_policy_ids(session, job_id):
+            for policy_id in superseded or ([task.policy_id] if task.policy_id else _job_policy_ids(session, job_id)):
                 leases.delete_metrics_after(session, policy_id, superseded.get(policy_id, 0))
         return TaskAssigned(task_id, epoch, job_id, str(kind), spec)
 
@@ -461,6 +469,16 @@ _RESUME_CHECKPOINTS = (
 
 def _job_policy_ids(session: Session, job_id: int) -> list[str]:
     return list(session.scalars(select(Policy.id).where(Policy.job_id == job_id)).all())
+
+
+def _learner_resume_point(session: Session, policy_id: str) -> tuple[dict[str, str] | None, dict[str, int]]:
+    """({procedure policy id: sha256}, {policy id: iteration}) of a learner's policy's newest version;
+    (None, {}) when it has none."""
+    row = session.execute(select(Checkpoint.sha256, Checkpoint.iteration).where(Checkpoint.policy_id == policy_id)
+                          .order_by(Checkpoint.timesteps.desc()).limit(1)).first()
+    if row is None:
+        return None, {}
+    return {policy_id.split(":", 1)[1]: row.sha256}, {policy_id: row.iteration}
 
 
 def _resume_point(session: Session, job_id: int) -> tuple[dict[str, str] | None, dict[str, int]]:

@@ -8,6 +8,7 @@ socket. The handlers live with their concern:
 - `coordinator.scheduler`: Ready, Heartbeat and RolloutOffer: claims, resume points, rollout helpers;
 - `coordinator.results`: what a task sends under its lease (metrics, checkpoints, TaskDone, TaskFailed)
   and the checkpoints it fetches;
+- `coordinator.phases`: VersionRequest, the barrier between the phases of a spread job's learners;
 - `coordinator.submissions`: Submit and Cancel;
 - `coordinator.queries`: the read-only SQL of Query.
 
@@ -21,6 +22,7 @@ Message flow (every request gets exactly one reply; the loop never waits on a pe
 Ready, Heartbeat, RolloutOffer                        coordinator.scheduler
 MetricsReport, CheckpointUpload, CheckpointRequest,
 TaskDone, TaskFailed                                  coordinator.results
+VersionRequest     held until the version is recorded  coordinator.phases
 Submit, Cancel                                        coordinator.submissions
 Query                                                 coordinator.queries
 Disconnect         logged, not answered
@@ -124,6 +126,7 @@ from coordinator import access, keys, leases
 from coordinator.db import (DatabaseLock, TurnSessions, check_database_location, init_db, open_engine, remove_new_database,
                             session_factory, start_wal_checkpointer)
 from coordinator.offload import Offload
+from coordinator.phases import Phases
 from coordinator.protocol import (
     DEFAULT_PORT,
     HEARTBEAT_INTERVAL_S,
@@ -146,6 +149,7 @@ from coordinator.protocol import (
     Submit,
     TaskDone,
     TaskFailed,
+    VersionRequest,
     decode,
     encode,
     is_loopback_endpoint,
@@ -272,7 +276,8 @@ class Coordinator:
         """ROUTER identity -> bytes of the blobs being read for its CheckpointRequests"""
         self.scheduler = Scheduler(self.sessions, leases.Heartbeats(), clock, self.lease_s, heartbeat_interval_s,
                                    heartbeat_timeout_s)
-        self.results = Results(self.sessions, self.store, self.scheduler, clock)
+        self.phases = Phases(self.sessions, self.store, clock)
+        self.results = Results(self.sessions, self.store, self.scheduler, self.phases, clock)
         fill_held_crossings(self.sessions)
         self.submissions = Submissions(self.sessions, self.scheduler, clock)
         self._next_heartbeat_flush = clock() + HEARTBEAT_FLUSH_INTERVAL_S
@@ -285,7 +290,7 @@ class Coordinator:
             CheckpointRequest: self._checkpoint_request,
             TaskDone: _ignoring_peer(self.results.task_done), TaskFailed: _ignoring_peer(self.results.task_failed),
             Submit: self.submissions.submit, Cancel: self.submissions.cancel,
-            Query: self._query,
+            Query: self._query, VersionRequest: self._version_request,
         }
         self._roles: dict[str, access.Role] = {}
         """client name -> role, the authenticator's (filled at each handshake); empty when plaintext"""
@@ -331,6 +336,8 @@ class Coordinator:
         self._replies_push.linger = 0
         self._replies_push.connect(replies_address)
         self._socket = socket
+        self.phases.send = lambda reply_to, reply: socket.send_multipart(
+            [*reply_to, *_encoded(reply, "VersionRequest")], copy=False)
         # libzmq reports failed handshakes to a socket monitor only; this loop logs them.
         handshakes = socket.get_monitor_socket(zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL
                                                | zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL)
@@ -356,12 +363,15 @@ class Coordinator:
                     self._run_posted(replies)
                 if socket in ready or self._heavy:
                     self._drain(socket)
+                self.phases.expire()
                 self._flush_heartbeats_when_due()
                 self._db_lock.check()  # LockLost: another coordinator took the database over; stop serving
                 if self.clock() >= next_reap:
                     self.reap()
                     next_reap = self.clock() + REAP_INTERVAL_S
         finally:
+            self.phases.send = None
+            self.phases.forget()
             with self._replies_lock:
                 self._replies_push.close()
                 self._replies_push = None
@@ -502,6 +512,11 @@ class Coordinator:
         if not self._deferring:
             return self.queries.query(msg)
         return self._defer("Query", functools.partial(self.queries.submit, msg))
+
+    def _version_request(self, msg: VersionRequest, peer: Any = None) -> Message | None:
+        """VersionRequest: held by `coordinator.phases` until its version is recorded when served by the
+        loop (None: no reply yet); answered here and now for a caller of `handle`."""
+        return self.phases.version_request(msg, self._reply_to if self._deferring else None)
 
     def _checkpoint_upload(self, msg: CheckpointUpload, peer: Any = None) -> Message | None:
         """CheckpointUpload: checked, then recorded, on the loop, its blob verified and written on the

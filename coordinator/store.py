@@ -28,6 +28,7 @@ import logging
 import os
 import re
 import tempfile
+import threading
 from pathlib import Path
 from typing import Callable
 
@@ -157,6 +158,8 @@ class BlobStore:
     quota_bytes: int | None = None
     """the most bytes of blobs the store may hold; None (a worker's cache, tests): no limit"""
     _used_bytes: int = 0
+    _count_lock = threading.Lock()
+    """guards `_used_bytes`: the blob thread writes while the loop deletes pruned versions"""
 
     def set_quota(self, quota_bytes: int | None) -> None:
         """Limit the store to `quota_bytes` of blobs (None: no limit), counting what it holds now."""
@@ -176,6 +179,19 @@ class BlobStore:
         raise StoreFullError(f"the checkpoint store {self.root} is full: it holds {self._used_bytes:,} bytes of its "
                              f"quota of {self.quota_bytes:,} (coordinator serve --store-quota), and this checkpoint "
                              f"of {size_bytes:,} bytes was not stored; the operator must raise the quota or free space")
+
+    def delete(self, sha256: str) -> int:
+        """Remove the blob named `sha256` (a spread job's superseded version, `coordinator.phases`); the
+        bytes freed, 0 if there was none. Safe beside the blob thread's writes of other blobs."""
+        path = self.path(sha256)
+        try:
+            size = path.stat().st_size
+            path.unlink()
+        except FileNotFoundError:
+            return 0
+        with self._count_lock:
+            self._used_bytes -= size
+        return size
 
     def get(self, sha256: str) -> bytes:
         """The blob named `sha256`, re-hashed: BlobNotFoundError, or CorruptBlobError if it no longer matches."""
@@ -207,7 +223,8 @@ class BlobStore:
             # Concurrent writers of the same blob both rename files of identical content: either wins.
             replaced = path.stat().st_size if path.exists() else 0
             os.replace(tmp, path)
-            self._used_bytes += len(data) - replaced
+            with self._count_lock:
+                self._used_bytes += len(data) - replaced
         except BaseException:
             Path(tmp).unlink(missing_ok=True)
             raise

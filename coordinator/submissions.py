@@ -132,8 +132,10 @@ class Submissions:
 
 
 def _task_rows(job_id: int, spec: dict[str, Any], now: float) -> list[dict[str, Any]]:
-    """The tasks table rows of a validated job's tasks (`jobs.job_tasks`), for a bulk INSERT."""
-    return [{"job_id": job_id, "kind": TaskKind(kind), "spec": task_spec, "created_at": now}
+    """The tasks table rows of a validated job's tasks (`jobs.job_tasks`), for a bulk INSERT; a
+    learner's names its policy (one lease per policy at a time)."""
+    return [{"job_id": job_id, "kind": TaskKind(kind), "spec": task_spec, "created_at": now,
+             "policy_id": jobs.policy_ref(job_id, task_spec["learner"]) if "learner" in task_spec else None}
             for kind, task_spec in jobs.job_tasks(spec)]
 
 

@@ -25,8 +25,8 @@ import time
 from coordinator import protocol
 from coordinator.client import CoordinatorClient, CoordinatorUnavailable
 from coordinator.protocol import (
-    CheckpointData, CheckpointRequest, CheckpointUpload, Error, ErrorCode, Message, MetricsReport, RolloutOffer,
-    TaskDone, TaskFailed,
+    VERSION_WAIT_S, CheckpointData, CheckpointRequest, CheckpointUpload, Error, ErrorCode, Message, MetricsReport,
+    RolloutOffer, TaskDone, TaskFailed, VersionPending, VersionReady, VersionRequest,
 )
 from coordinator.store import BlobCache, StoreError, sha256_hex
 
@@ -36,6 +36,11 @@ TASK_REPLY_TIMEOUT_S = 30.0
 """How long a task process waits for the reply to one request before it presumes the coordinator
 gone and reconnects. Longer than a heartbeat's: a checkpoint upload is hashed, written and fsynced
 by a coordinator that may be busy with many workers."""
+VERSION_REPLY_TIMEOUT_S = VERSION_WAIT_S + 10.0
+"""The same for a `VersionRequest`, which the coordinator holds up to `VERSION_WAIT_S`: a request
+lost with a restarted coordinator is asked again after this long, not after `TASK_REPLY_TIMEOUT_S`."""
+WAITING_LOG_S = 30.0
+"""How often a learner waiting for a version logs what holds it up."""
 
 
 class Backoff:
@@ -93,12 +98,12 @@ class Lease:
         if self._parent_pid is not None and os.getppid() != self._parent_pid:
             raise Orphaned(f"the worker's main process {self._parent_pid} is gone")
 
-    def request(self, msg: Message) -> Message:
+    def request(self, msg: Message, reply_timeout_s: float | None = None) -> Message:
         """The coordinator's answer to `msg`; StaleLease for `Error(stale_lease)`, TaskError for other errors."""
         while True:
             self.check_parent()
             try:
-                reply = self.client.request(msg, self._reply_timeout_s)
+                reply = self.client.request(msg, reply_timeout_s or self._reply_timeout_s)
             except CoordinatorUnavailable as error:
                 delay = self._backoff.next()
                 log.warning("task %d: %s; retrying %s in %.0f s", self.task_id, error, type(msg).__name__, delay)
@@ -136,6 +141,30 @@ class Lease:
             raise TaskError(f"checkpoint {sha256}: the coordinator answered with a {type(reply).__name__}",
                             retryable=True)
         return reply.blob
+
+    def version(self, policy_id: str, iteration: int) -> tuple[bytes, float | None]:
+        """Another policy of this spread job at a version (`coordinator.phases`): (its checkpoint blob,
+        verified by its hash, and the mean return of the iteration that made it). Waits until that
+        version is published, logging what holds it up every `WAITING_LOG_S`. Not cached on disk:
+        each version is played once, and a population's would fill the cache."""
+        start = last_log = time.monotonic()
+        while True:
+            reply = self.request(VersionRequest(self.task_id, self.lease_epoch, policy_id, iteration),
+                                 VERSION_REPLY_TIMEOUT_S)
+            if isinstance(reply, VersionReady):
+                break
+            if not isinstance(reply, VersionPending):
+                raise TaskError(f"{policy_id} version {iteration}: the coordinator answered with a "
+                                f"{type(reply).__name__}", retryable=True)
+            if time.monotonic() - last_log >= WAITING_LOG_S:
+                last_log = time.monotonic()
+                log.info("task %d: waiting %.0f s at the barrier for %s", self.task_id, last_log - start,
+                         reply.waiting)
+        blob = self.fetch_checkpoint(reply.sha256)
+        if sha256_hex(blob) != reply.sha256:
+            raise TaskError(f"{policy_id} version {iteration}: checkpoint {reply.sha256} arrived damaged",
+                            retryable=True)
+        return blob, reply.episode_return_mean
 
     def offer_rollouts(self, endpoint: str, credentials, helpers: int) -> None:
         """Ask the coordinator for `helpers` rollout helpers at `endpoint` (a `HelperCredentials`'s keys)."""

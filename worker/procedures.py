@@ -8,19 +8,29 @@ procedure is one class, readable from top to bottom (`SelfPlay`, `PBRL`, `Attack
 - `SelfPlay`: both seats learn at once. A symmetric game (Laser Tag) has one shared policy that
   learns from both seats (its batch is both seats' samples of `batch_size` env steps); an
   asymmetric game (Simple Push) has one policy per seat.
-- `PBRL`: n opponents each train one iteration against the frozen protagonist (all n in one
-  vectorized rollout, each on its own block of copies), then the protagonist trains one iteration
-  against the frozen population (each copy samples its opponent per episode). Every agent gets
-  the same timesteps; the protagonist's are the ones reported.
+- `PBRL`: n opponents each train one iteration against the frozen protagonist (each in a rollout
+  of its own, from seeds of its own), then the protagonist trains one iteration against the frozen
+  population (each copy samples its opponent per episode). Every agent gets the same timesteps;
+  the protagonist's are the ones reported.
 - `Attack`: a fresh adversary trains against a frozen victim checkpoint, and must beat the
   exploitation threshold (`coordinator.exploitability` says when it has).
 
 `make_procedure(run)` builds the one its run's kind names. The loop around a procedure (resume,
 checkpoints, metrics) is `worker.training.train`'s, the same for `pbrl train` and the service.
 
+A spread job (`placement = "spread"`) trains each policy of a PBRL or two-policy self-play run in a
+task of its own: `Learner` is the procedure of one such policy. It runs the very step its policy
+takes in the whole procedure (`_train_opponent`, `_train_protagonist`, `_train_seat`: one
+definition each, used by both) against frozen copies of the other policies at the versions that
+step needs, which it asks of `versions` (the service: from the coordinator, which holds them back
+until they are published; the phase protocol is in docs/architecture.md). Since every step's
+rollout has seeds of its own and the frozen copies carry the exact weights, a spread job writes
+the metrics of the whole procedure, bit for bit, wherever its learners run.
+
 Reproducibility: the env seed, the action-sampling generator and the minibatch shuffling of
-iteration i are derived from (seed, policy, i) alone, and every rollout starts from a reset, so a
-run resumed from checkpoints continues exactly as the uninterrupted run would have.
+iteration i are derived from (seed, policy, i) alone (an opponent's rollout from its index too,
+`rollout_phase`), and every rollout starts from a reset, so a run resumed from checkpoints
+continues exactly as the uninterrupted run would have.
 
 A procedure hands its rollouts to a collector (`worker.rollout.Collector`): by default it plays
 them in this process; the service may give it a `worker.rollout_service.RolloutService`, whose
@@ -35,6 +45,7 @@ import dataclasses
 import math
 import time
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import torch
@@ -49,9 +60,13 @@ from worker.rollout import Collector, InProcessCollector, RolloutSeeds, SeatPlan
 
 VICTIM_ID = "victim"
 """How rollouts name an attack's frozen victim (never a trained policy's id); its version is always 0."""
-OPPONENTS_PER_ROLLOUT = 16
-"""PBRL opponents trained in one vectorized rollout; more are trained in groups of this many
-(PBRL-80 on Laser Tag: 16 x 20 copies x 1000 steps, ~260 MB of rollout buffers, not ~1.2 GB)."""
+
+
+def rollout_phase(opponent_index: int) -> int:
+    """The phase number that PBRL opponent k's rollout derives its seeds from: 1 for the first (the
+    seeds of PBRL-1, and of every run before opponents had rollouts of their own), 1000 + k for the
+    others. Each opponent's rollout is its own, so a learner elsewhere plays exactly it."""
+    return 1 if opponent_index == 0 else 1000 + opponent_index
 
 
 class TrainingError(ValueError):
@@ -77,6 +92,20 @@ class Policy:
     @property
     def model(self) -> ActorCritic:
         return self.learner.model
+
+
+@dataclasses.dataclass
+class Frozen:
+    """Another policy at one version, which a `Learner` plays and never updates."""
+
+    policy_id: str
+    side: str
+    iteration: int
+    """its version: the updates it had when its checkpoint was written"""
+    model: ActorCritic
+    episode_return_mean: float | None
+    """its mean return in the iteration that made this version (the protagonist's opponent return is
+    the mean of its population's)"""
 
 
 @dataclasses.dataclass
@@ -314,10 +343,11 @@ class Procedure:
         """The run's game with `num_envs` copies, as an in-process rollout plays it (built once)."""
         return self._in_process.env(num_envs)
 
-    def _collect(self, plans: dict[str, SeatPlan], num_envs: int, phase: int):
+    def _collect(self, plans: dict[str, SeatPlan], num_envs: int, phase: int, it: int):
+        """One rollout of iteration `it` (the trained policy's updates so far, which every policy of
+        a phase shares with the reported one), from the seeds of (seed, it, phase)."""
         failpoints.reached("rollout")
         run = self.run
-        it = self.reported.iteration
         seeds = RolloutSeeds(env_seed=seed_for(run.seed, it, phase, 4), generator_seed=seed_for(run.seed, it, phase, 2),
                              rng_seed=seed_for(run.seed, it, phase, 3))
         start = time.perf_counter()
@@ -326,9 +356,47 @@ class Procedure:
         return trajectories, time.perf_counter() - start
 
     @staticmethod
-    def _seat(players: list[Policy], trained: bool, per_episode: bool = False) -> SeatPlan:
+    def _seat(players: list[Policy | Frozen], trained: bool, per_episode: bool = False) -> SeatPlan:
         return SeatPlan([p.model for p in players], trained=trained, per_episode=per_episode,
                         versions=[(p.policy_id, p.iteration) for p in players])
+
+    # --- the steps of the phases: one definition each, for the whole procedure and a `Learner` ---
+
+    def _seat_plans(self, players: list[Policy | Frozen]) -> dict[str, SeatPlan]:
+        """Both seats of asymmetric self-play as trained seats, in the game's seat order: the order in
+        which a rollout samples their actions from its one generator."""
+        by_side = {p.side: p for p in players}
+        return {agent: self._seat([by_side[agent]], trained=True) for agent in self.run.env_spec.agents}
+
+    def _train_seat(self, policy: Policy, other: Policy | Frozen, rollout_share: float = 1.0) -> dict:
+        """Asymmetric self-play: `policy` one iteration, from the rollout in which it and `other` (at
+        the same iteration) both play as trained seats; `rollout_share` of its time is charged to it."""
+        traj, rollout_s = self._collect(self._seat_plans([policy, other]), self.run.config.num_envs, phase=0,
+                                        it=policy.iteration)
+        return update(policy, [traj[(policy.side, 0)]], self.run, 0, rollout_s * rollout_share)
+
+    def _train_opponent(self, opponent: Policy, index: int, protagonist: Policy | Frozen) -> dict:
+        """PBRL phase 1 for opponent `index`: one iteration against the frozen protagonist, in a rollout
+        of its own (`rollout_phase`)."""
+        plans = {protagonist.side: self._seat([protagonist], trained=False),
+                 opponent.side: self._seat([opponent], trained=True)}
+        traj, rollout_s = self._collect(plans, self.run.config.num_envs, phase=rollout_phase(index),
+                                        it=opponent.iteration)
+        return update(opponent, [traj[(opponent.side, 0)]], self.run, 1, rollout_s)
+
+    def _train_protagonist(self, protagonist: Policy, population: list[Policy | Frozen],
+                           opponent_means: list[float | None]) -> dict:
+        """PBRL phase 2: the protagonist one iteration against the frozen population (each copy samples
+        its opponent per episode). `opponent_means` are the population's mean returns in phase 1,
+        whose mean is the protagonist's opponent return (its attackers' threshold)."""
+        plans = {protagonist.side: self._seat([protagonist], trained=True),
+                 population[0].side: self._seat(population, trained=False, per_episode=True)}
+        traj, rollout_s = self._collect(plans, self.run.config.num_envs, phase=2, it=protagonist.iteration)
+        record = update(protagonist, [traj[(protagonist.side, 0)]], self.run, 2, rollout_s)
+        means = [m for m in opponent_means if m is not None]
+        protagonist.opponent_return_mean = float(np.mean(means)) if means else math.nan
+        record["opponent_return_mean"] = protagonist.opponent_return_mean if means else None
+        return record
 
     # --- checkpoints ----------------------------------------------------------------------------
 
@@ -381,15 +449,17 @@ class SelfPlay(Procedure):
         return ["selfplay takes no --opponents (that is pbrl)"] if run.opponents is not None else []
 
     def _iterate(self) -> list[dict]:
-        agents = self.run.env_spec.agents
         if len(self.policies) == 1:
             (shared,) = self.policies
-            plans = {agent: self._seat([shared], trained=True) for agent in agents}
-            traj, rollout_s = self._collect(plans, self.run.config.num_envs, phase=0)
-            return [update(shared, [traj[(agent, 0)] for agent in agents], self.run, 0, rollout_s)]
-        plans = {p.side: self._seat([p], trained=True) for p in self.policies}
-        traj, rollout_s = self._collect(plans, self.run.config.num_envs, phase=0)
-        # One rollout serves both policies: each is charged half of it.
+            plans = {agent: self._seat([shared], trained=True) for agent in self.run.env_spec.agents}
+            traj, rollout_s = self._collect(plans, self.run.config.num_envs, phase=0, it=shared.iteration)
+            return [update(shared, [traj[(agent, 0)] for agent in self.run.env_spec.agents], self.run, 0, rollout_s)]
+        first = self.policies[0]
+        # One rollout serves both policies: each is charged half of it. Both updates come after it,
+        # so the second policy's step plays the very rollout of the first (the same seeds and
+        # weights): what a `Learner` of each seat plays on its own.
+        traj, rollout_s = self._collect(self._seat_plans(self.policies), self.run.config.num_envs, phase=0,
+                                        it=first.iteration)
         return [update(p, [traj[(p.side, 0)]], self.run, 0, rollout_s / 2) for p in self.policies]
 
 
@@ -417,46 +487,21 @@ class PBRL(Procedure):
 
     def _iterate(self) -> list[dict]:
         records = self.opponent_phase()
-        records.insert(0, self.protagonist_phase())
-        # The protagonist's opponents are the whole population: its threshold is their mean.
-        protagonist = self.policies[0]
-        opponent_means = [r["episode_return_mean"] for r in records[1:] if r["episode_return_mean"] is not None]
-        protagonist.opponent_return_mean = float(np.mean(opponent_means)) if opponent_means else math.nan
-        records[0]["opponent_return_mean"] = protagonist.opponent_return_mean if opponent_means else None
+        records.insert(0, self.protagonist_phase([r["episode_return_mean"] for r in records]))
         return records
 
     def opponent_phase(self) -> list[dict]:
-        """Phase 1: every opponent one iteration against the frozen protagonist; their metrics records.
-
-        Up to `OPPONENTS_PER_ROLLOUT` opponents share one vectorized rollout, a block of copies
-        each; a larger population is trained in several such groups, one after the other, so
-        that the rollout buffers stay bounded (the protagonist is frozen throughout, so the
-        order changes nothing)."""
+        """Phase 1: every opponent one iteration against the frozen protagonist, one after the other,
+        each in a rollout of its own (the protagonist is frozen throughout, so the order changes
+        nothing); their metrics records."""
         protagonist, *opponents = self.policies
-        records = []
-        for group_start in range(0, len(opponents), OPPONENTS_PER_ROLLOUT):
-            group = opponents[group_start:group_start + OPPONENTS_PER_ROLLOUT]
-            plans = {
-                protagonist.side: self._seat([protagonist], trained=False),
-                group[0].side: self._seat(group, trained=True),
-            }
-            # The first group keeps phase 1's random streams; later groups get their own.
-            phase = 1 if group_start == 0 else 1000 + group_start
-            traj, rollout_s = self._collect(plans, self.run.config.num_envs * len(group), phase=phase)
-            records += [update(o, [traj[(o.side, i)]], self.run, phase, rollout_s / len(group))
-                        for i, o in enumerate(group)]
-        return records
+        return [self._train_opponent(opponent, index, protagonist) for index, opponent in enumerate(opponents)]
 
-    def protagonist_phase(self) -> dict:
-        """Phase 2: the protagonist one iteration against the frozen population (each copy samples
-        its opponent per episode); its metrics record."""
+    def protagonist_phase(self, opponent_means: list[float | None] | None = None) -> dict:
+        """Phase 2: the protagonist one iteration against the frozen population; its metrics record.
+        `opponent_means`: the opponents' mean returns in this iteration's phase 1 (None: unknown)."""
         protagonist, *opponents = self.policies
-        plans = {
-            protagonist.side: self._seat([protagonist], trained=True),
-            opponents[0].side: self._seat(opponents, trained=False, per_episode=True),
-        }
-        traj, rollout_s = self._collect(plans, self.run.config.num_envs, phase=2)
-        return update(protagonist, [traj[(protagonist.side, 0)]], self.run, 2, rollout_s)
+        return self._train_protagonist(protagonist, opponents, opponent_means or [])
 
 
 class Attack(Procedure):
@@ -500,10 +545,85 @@ class Attack(Procedure):
         victim_side = self.run.env_spec.other_side(adversary.side)
         plans = {adversary.side: self._seat([adversary], trained=True),
                  victim_side: SeatPlan([self.victim], trained=False, versions=[(VICTIM_ID, 0)])}
-        traj, rollout_s = self._collect(plans, self.run.config.num_envs, phase=0)
+        traj, rollout_s = self._collect(plans, self.run.config.num_envs, phase=0, it=adversary.iteration)
         record = update(adversary, [traj[(adversary.side, 0)]], self.run, 0, rollout_s)
         record["threshold"] = self.threshold
         return [record]
+
+
+class Learner(Procedure):
+    """One policy of a PBRL or two-policy self-play run, trained on its own: a spread job's task.
+
+    Each iteration is its policy's step of the whole procedure (module docstring), against frozen
+    copies of the other policies at the versions that step needs. `versions(policy_id, iteration)`
+    returns one as (its checkpoint blob, the mean return of the iteration that made it), waiting
+    until it exists:
+
+    - opponent k at iteration i plays the protagonist's version i;
+    - the protagonist at iteration i plays every opponent's version i + 1 (their phase 1 of i);
+    - a self-play seat at iteration i plays the other seat's version i.
+    """
+
+    def __init__(self, run: Run, policy_id: str, versions: Callable[[str, int], tuple[bytes, float | None]],
+                 collector: Collector | None = None):
+        super().__init__(run, collector)
+        roles = self._roles()
+        ids = [pid for pid, _ in roles]
+        if run.kind not in ("pbrl", "selfplay") or len(roles) < 2:
+            raise TrainingError(f"a {run.kind} run of {run.env_name} trains {len(roles)} policy: it runs as one task, "
+                                "not spread over learners")
+        if policy_id not in ids:
+            raise TrainingError(f"the run has no policy {policy_id!r}; its policies are {', '.join(ids)}")
+        side = dict(roles)[policy_id]
+        role = policy_id if run.kind == "selfplay" else "protagonist" if policy_id == ids[0] else "opponent"
+        self.policies = [new_policy(run, policy_id, role, side)]
+        self._opponent_index = ids.index(policy_id) - 1
+        self._others = [(pid, other_side) for pid, other_side in roles if pid != policy_id]
+        self._versions = versions
+        self._frozen: dict[str, Frozen] = {}
+        """policy id -> the version of it last played: a protagonist holds its population, an opponent
+        the protagonist, a seat the other seat"""
+
+    def needs(self) -> list[tuple[str, int]]:
+        """(policy id, version) of every other policy that its next iteration plays."""
+        (own,) = self.policies
+        if self.run.kind == "selfplay" or own.role == "opponent":
+            return [(self._others[0][0], own.iteration)]
+        return [(policy_id, own.iteration + 1) for policy_id, _ in self._others]
+
+    def _iterate(self) -> list[dict]:
+        (own,) = self.policies
+        players = [self._frozen_at(policy_id, version) for policy_id, version in self.needs()]
+        if self.run.kind == "selfplay":
+            return [self._train_seat(own, players[0])]
+        if own.role == "protagonist":
+            return [self._train_protagonist(own, players, [p.episode_return_mean for p in players])]
+        return [self._train_opponent(own, self._opponent_index, players[0])]
+
+    def _frozen_at(self, policy_id: str, version: int) -> Frozen:
+        known = self._frozen.get(policy_id)
+        if known is not None and known.iteration == version:
+            return known
+        blob, episode_return_mean = self._versions(policy_id, version)
+        try:
+            checkpoint = load_checkpoint(blob)
+        except CheckpointError as error:
+            raise TrainingError(f"{policy_id} version {version}: {error}") from None
+        meta = checkpoint.metadata
+        found = (meta.get("env"), meta.get("run_seed"), meta.get("policy_id"), meta.get("iteration"))
+        if found != (self.run.env_name, self.run.seed, policy_id, version):
+            raise TrainingError(f"the checkpoint given as {policy_id} version {version} is of another policy or run "
+                                f"(env, seed, policy, version: {found})")
+        model = checkpoint.build_model().to(self.run.device)
+        model.eval()
+        self._frozen[policy_id] = Frozen(policy_id, dict(self._others)[policy_id], version, model, episode_return_mean)
+        return self._frozen[policy_id]
+
+
+def make_learner(run: Run, policy_id: str, versions: Callable[[str, int], tuple[bytes, float | None]],
+                 collector: Collector | None = None) -> Learner:
+    """The `Learner` of policy `policy_id` of `run` (TrainingError if it cannot start)."""
+    return Learner(run, policy_id, versions, collector)
 
 
 PROCEDURES: dict[str, type[Procedure]] = {"selfplay": SelfPlay, "pbrl": PBRL, "attack": Attack}

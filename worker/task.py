@@ -87,13 +87,46 @@ class LeaseSink:
 
     def save(self, procedure) -> None:
         for policy in procedure.policies:
-            metadata = {"policy_id": policy.policy_id, "role": policy.role, "side": policy.side,
-                        "timesteps": policy.timesteps, "iteration": policy.iteration}
-            self._latest[policy.policy_id] = self.lease.upload_checkpoint(procedure.checkpoint(policy), metadata)
+            self._latest[policy.policy_id] = self.lease.upload_checkpoint(procedure.checkpoint(policy),
+                                                                          self._metadata(procedure, policy))
             failpoints.reached("upload")
+
+    def _metadata(self, procedure, policy) -> dict:
+        """What the coordinator records of a checkpoint (`CheckpointUpload.metadata`)."""
+        return {"policy_id": policy.policy_id, "role": policy.role, "side": policy.side,
+                "timesteps": policy.timesteps, "iteration": policy.iteration}
 
     def checkpoints(self) -> dict[str, dict]:
         return {policy_id: {"sha256": sha256} for policy_id, sha256 in self._latest.items()}
+
+
+class LearnerSink(LeaseSink):
+    """`LeaseSink` of a spread job's learner (`worker.procedures.Learner`). Every version of its policy
+    may be waited for by the other learners (`coordinator.phases`): its initial weights are uploaded
+    before the first iteration, and every iteration's after its metrics (so that a version never
+    exists without its record). Each says whether the job's checkpoint cadence keeps it ("keep":
+    every `every` timesteps, and the last) and the iteration's mean return (what the protagonist's
+    opponent return is the mean of); the coordinator prunes the versions nobody needs any more."""
+
+    def __init__(self, lease: Lease, cache: BlobCache, resume: dict[str, str] | None, every: int, offer=None):
+        super().__init__(lease, cache, resume, offer)
+        self._every = every
+        self._returns: dict[str, float | None] = {}
+
+    def start(self, procedure) -> None:
+        super().start(procedure)
+        if not self._resume:
+            self.save(procedure)  # version 0, which the first phase plays
+
+    def record(self, records: list[dict]) -> None:
+        super().record(records)
+        self._returns.update((r["policy_id"], r["episode_return_mean"]) for r in records)
+
+    def _metadata(self, procedure, policy) -> dict:
+        done = policy.timesteps >= procedure.run.timesteps
+        return {**super()._metadata(procedure, policy),
+                "keep": policy.timesteps > 0 and (policy.timesteps % self._every == 0 or done),
+                "episode_return_mean": self._returns.get(policy.policy_id)}
 
 
 def run_train_task(lease: Lease, job_id: int, spec: dict, cache: BlobCache, device: str,
@@ -111,7 +144,8 @@ def run_train_task(lease: Lease, job_id: int, spec: dict, cache: BlobCache, devi
     every rollout is cut into max(1, rollout_procs) + H shares, played by its own processes and by
     whichever helpers on other workers connect to it at `data_host`.
     """
-    from worker.procedures import make_procedure, make_run
+    from coordinator.jobs import default_checkpoint_every
+    from worker.procedures import make_learner, make_procedure, make_run
     from worker.training import train
 
     kind = _require(spec, "procedure", "train")
@@ -137,14 +171,21 @@ def run_train_task(lease: Lease, job_id: int, spec: dict, cache: BlobCache, devi
         rollouts = RolloutService(run.env_name, run.env_options, max(1, rollout_procs), device=device,
                                   name=f"task{lease.task_id}", helpers=helpers,
                                   bind=f"tcp://{data_host}:*" if helpers else None)
+    learner = spec.get("learner")
     with rollouts as collector:
-        procedure = make_procedure(run, collector)
+        procedure = make_procedure(run, collector) if learner is None else make_learner(run, learner, lease.version,
+                                                                                         collector)
         offer = None
         if helpers:
             def offer():
                 lease.offer_rollouts(collector.endpoint, collector.helper_credentials, helpers)
 
             offer()
+        if learner is not None:
+            every = spec.get("checkpoint_every") or default_checkpoint_every(run.timesteps, run.config.batch_size)
+            sink = LearnerSink(lease, cache, spec.get("resume"), every, offer)
+            # Every iteration's weights are a version (the sink says which ones the cadence keeps).
+            return train(procedure, sink, checkpoint_every=run.config.batch_size)
         sink = LeaseSink(lease, cache, spec.get("resume"), offer)
         # An attack's timesteps-to-exploit is not part of the result: the coordinator computes it
         # from the whole stored curve (`coordinator.exploitability`), which a resumed task never saw.

@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Callable, Protocol
 
 from coordinator.exploitability import crossings
+from coordinator.jobs import default_checkpoint_every
 from worker.procedures import Policy, Procedure, make_procedure, make_run
 
 
@@ -45,12 +46,6 @@ class Sink(Protocol):
 
     def checkpoints(self) -> dict[str, dict]:
         """policy_id -> how this sink names the latest checkpoint of that policy (for the result)."""
-
-
-def default_checkpoint_every(timesteps: int, batch_size: int) -> int:
-    """Timesteps between checkpoints unless asked otherwise: about ten per run, on iteration
-    boundaries (a multiple of the batch), and at least one iteration apart."""
-    return max(batch_size, (timesteps // 10) // batch_size * batch_size)
 
 
 def train(procedure: Procedure, sink: Sink, checkpoint_every: int | None = None, progress: bool = False) -> dict:

@@ -90,18 +90,6 @@ def test_a_large_population_plays_stacked_and_trains_every_member(tmp_path, rps)
     assert all(r["episode_count"] == 256 for r in protagonist)
 
 
-def test_a_population_larger_than_one_rollout_trains_in_groups(tmp_path, rps, monkeypatch):
-    import worker.procedures
-
-    monkeypatch.setattr(worker.procedures, "OPPONENTS_PER_ROLLOUT", 2)
-    train_local("pbrl", "test_rps", timesteps=512, seed=0, side="row", opponents=5, config=RPS_CONFIG,
-                out_dir=tmp_path, progress=False)
-    rows = records(tmp_path)
-    for i in range(5):
-        assert [r["timesteps"] for r in rows if r["policy_id"] == f"opponent_{i}"] == [256, 512]
-        assert all(r["episode_count"] == 256 for r in rows if r["policy_id"] == f"opponent_{i}")
-
-
 def timed_iteration(procedure) -> tuple[list[dict], float]:
     start = time.perf_counter()
     rows = procedure.iterate()
