@@ -229,6 +229,10 @@ def _add_client_commands(commands) -> None:
     submit.add_argument("--rollout-helpers", type=int, dest="rollout_helpers",
                         help="training: rollout helpers to place on other workers, each playing a share of "
                              "every rollout (default: 0)")
+    submit.add_argument("--placement", choices=jobs.PLACEMENTS,
+                        help="pbrl, two-policy selfplay: 'one' task runs every policy in one worker process; "
+                             "'spread' gives each policy a learner task of its own, on any worker, the coordinator "
+                             f"driving the phases (needs a free process per policy; default: {jobs.DEFAULT_PLACEMENT})")
     submit.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", dest="overrides",
                         help="override a PPO setting of the preset (repeatable)")
     submit.add_argument("--env-option", action="append", default=[], metavar="OPTION=VALUE", dest="env_options",
@@ -484,7 +488,7 @@ def _submit_spec(args: argparse.Namespace) -> dict:
     if spec.setdefault("kind", args.kind) != args.kind:
         raise _Failure(f"kind: {args.file} describes a {spec['kind']!r} job, not {args.kind!r}", 2)
     for field in ("env", "timesteps", "seed", "preset", "name", "opponents", "side", "victim", "a", "b",
-                  "episodes", "checkpoint_every", "rollout_helpers"):
+                  "episodes", "checkpoint_every", "rollout_helpers", "placement"):
         if getattr(args, field) is not None:
             spec[field] = getattr(args, field)
     for field in ("a", "b"):  # one REF given is sent as one (evaluate takes one, crossplay one or a list)

@@ -104,12 +104,12 @@ class Phases:
             if task is None:
                 return stale_lease(msg.task_id, msg.lease_epoch)
             if task.policy_id is None:
-                return Error(ErrorCode.BAD_VERSION, f"task {task.id} runs its job's whole procedure; only the "
+                return Error(ErrorCode.BAD_VERSION_REQUEST, f"task {task.id} runs its job's whole procedure; only the "
                                                     "learners of a spread job ask for versions")
             policy_id = jobs.policy_ref(task.job_id, msg.policy_id)
             if policy_id == task.policy_id or session.scalar(select(Policy.job_id).where(Policy.id == policy_id)) \
                     != task.job_id:
-                return Error(ErrorCode.BAD_VERSION, f"job {task.job_id} has no other policy {msg.policy_id!r} for "
+                return Error(ErrorCode.BAD_VERSION_REQUEST, f"job {task.job_id} has no other policy {msg.policy_id!r} for "
                                                     f"task {task.id} to play")
             found = session.execute(select(Checkpoint.sha256, Checkpoint.meta).where(
                 Checkpoint.policy_id == policy_id, Checkpoint.iteration == msg.iteration)).first()
@@ -117,7 +117,7 @@ class Phases:
                 return _ready(msg.policy_id, msg.iteration, found.sha256, found.meta)
             latest = session.scalar(select(func.max(Checkpoint.iteration)).where(Checkpoint.policy_id == policy_id))
             if latest is not None and latest > msg.iteration:
-                return Error(ErrorCode.BAD_VERSION, f"{policy_id} version {msg.iteration} was pruned: every policy "
+                return Error(ErrorCode.BAD_VERSION_REQUEST, f"{policy_id} version {msg.iteration} was pruned: every policy "
                                                     f"of job {task.job_id} is past it (the newest is {latest})")
             key = (policy_id, msg.iteration)
             since = self._waiting_since.setdefault(key, self.clock())

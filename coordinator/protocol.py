@@ -219,7 +219,7 @@ class ErrorCode(str, enum.Enum):
     """the store's copy of a checkpoint no longer matches its hash"""
     BAD_RESULT = "bad_result"
     """a TaskDone result that cannot be recorded (an attack's threshold, an evaluation's returns)"""
-    BAD_VERSION = "bad_version_request"
+    BAD_VERSION_REQUEST = "bad_version_request"
     """a VersionRequest from a task that is no spread job's learner, for a policy not of its job, or for
     a version pruned"""
     BAD_OFFER = "bad_offer"

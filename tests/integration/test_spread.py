@@ -1,0 +1,146 @@
+"""Spread jobs (`placement = "spread"`) on real processes: a learner task per policy, the coordinator
+driving the phases, the versions travelling over ZeroMQ.
+
+- PBRL-3 and two-policy self-play spread over 1, 2 and 3 workers write the metrics of `pbrl train`,
+  bit for bit (timing fields aside), and keep the checkpoints of the job's cadence only;
+- a worker holding one opponent's learner SIGKILLed mid-phase: that learner alone is leased again
+  and resumes from its newest version, the others wait at the barrier, and the metrics are still
+  `pbrl train`'s;
+- the coordinator SIGKILLed while learners wait at a barrier, and restarted: the job finishes, the
+  same metrics again.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sqlite3
+import subprocess
+from pathlib import Path
+
+import pytest
+
+from harness import BIN, TINY, check_results, free_port, query, service, wait_for
+
+HEARTBEAT_TIMEOUT_S = "3"
+EVERY = 400
+TIMESTEPS = 600
+"""three iterations of 200 steps; kept checkpoints at 400 and 600"""
+PBRL = ["pbrl", "--env", "simple_push_comm10", "--timesteps", str(TIMESTEPS), "--opponents", "3", "--side", "aggressor",
+        "--checkpoint-every", str(EVERY), "--seed", "5"]
+SELFPLAY = ["selfplay", "--env", "simple_push_comm10", "--timesteps", str(TIMESTEPS), "--checkpoint-every", str(EVERY),
+            "--seed", "5"]
+COMPARED = ("iteration", "timesteps", "episode_count", "episode_return_mean", "episode_length_mean",
+            "opponent_return_mean", "pg_loss", "v_loss", "entropy", "approx_kl", "clipfrac", "explained_variance",
+            "kl_coef")
+"""every stored field of a metrics row but the wall times (steps_per_s, rollout_s, learn_s)"""
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory) -> dict[str, dict[tuple[str, int], tuple]]:
+    """`pbrl train`'s records of the two jobs, {kind: {(role, iteration): the compared fields}}, with one
+    torch thread, as each task process of a worker with more processes than cores has."""
+    out = {}
+    for args in (PBRL, SELFPLAY):
+        run_dir = tmp_path_factory.mktemp(args[0])
+        done = subprocess.run([str(BIN / "pbrl"), "train", *args, *TINY, "--out", str(run_dir), "--no-progress"],
+                              capture_output=True, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"}, timeout=300)
+        assert done.returncode == 0, done.stderr
+        rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+        out[args[0]] = {(r["policy_id"], r["iteration"]): tuple(r[k] for k in COMPARED) for r in rows}
+    return out
+
+
+def stored(db: Path, job_id: int) -> dict[tuple[str, int], tuple]:
+    rows = query(db, f"SELECT p.role, {', '.join('m.' + k for k in COMPARED)} FROM metrics m "
+                     "JOIN policies p ON p.id = m.policy_id WHERE p.job_id = ?", job_id)
+    return {(row[0], row[1]): tuple(row[1:]) for row in rows}
+
+
+def learners(db: Path, job_id: int) -> dict[str, tuple[int, str]]:
+    """role -> (lease epoch, worker) of each learner task of a job."""
+    return {policy_id.split(":")[1]: (epoch, owner) for policy_id, epoch, owner in query(
+        db, "SELECT policy_id, lease_epoch, lease_owner FROM tasks WHERE job_id = ?", job_id)}
+
+
+def start(svc) -> str:
+    host = f"127.0.0.1:{free_port()}"
+    svc.coordinator(f"tcp://{host}", extra=["--heartbeat-timeout", HEARTBEAT_TIMEOUT_S])
+    return host
+
+
+def join(svc, db: Path, host: str, name: str, procs: int, env: dict | None = None) -> None:
+    svc.worker(name, host, env=env, extra=["--procs", str(procs), "--name", name])
+
+    def registered():
+        try:
+            return query(db, "SELECT 1 FROM workers WHERE id = ?", name)
+        except sqlite3.OperationalError:  # the coordinator has not created its tables yet
+            return False
+
+    wait_for(registered, 60, f"worker {name} to register")
+
+
+def test_spread_jobs_write_the_metrics_of_pbrl_train_on_one_two_and_three_workers(tmp_path, reference):
+    db = tmp_path / "pbrl.db"
+    with service(tmp_path) as svc:
+        host = start(svc)
+        for workers in (1, 2, 3):
+            # Six learners at once (PBRL-3's four, self-play's two): room for all on however many workers.
+            join(svc, db, host, f"w{workers}", 6)
+            jobs = {kind: svc.submit(host, *args, "--placement", "spread") for kind, args in
+                    (("pbrl", PBRL), ("selfplay", SELFPLAY))}
+            for job_id in jobs.values():
+                svc.wait(host, job_id)
+            for kind, job_id in jobs.items():
+                assert stored(db, job_id) == reference[kind], (workers, kind)
+            check_results(db, jobs, {"pbrl": TIMESTEPS, "selfplay": TIMESTEPS}, EVERY)
+            held = {owner for job_id in jobs.values() for _, owner in learners(db, job_id).values()}
+            assert len(held) == workers, (workers, held)
+            assert len(learners(db, jobs["pbrl"])) == 4 and len(learners(db, jobs["selfplay"])) == 2
+
+
+def test_a_learner_killed_mid_phase_resumes_alone_from_its_newest_version(tmp_path, reference):
+    db = tmp_path / "pbrl.db"
+    hit = tmp_path / "failpoint-hit"
+    with service(tmp_path) as svc:
+        host = start(svc)
+        job = svc.submit(host, *PBRL, "--placement", "spread")
+        # One learner per heartbeat: the protagonist's and opponent_0's go to "steady", opponent_1's
+        # to "doomed", which freezes in its second update (its version 1 published), then the rest.
+        join(svc, db, host, "steady", 2)
+        wait_for(lambda: len(query(db, "SELECT 1 FROM tasks WHERE job_id = ? AND state = 'leased'", job)) == 2, 60,
+                 "two learners leased")
+        join(svc, db, host, "doomed", 1, env={"PBRL_FAILPOINT": "update:2", "PBRL_FAILPOINT_FILE": str(hit)})
+        wait_for(lambda: learners(db, job)["opponent_1"][1] == "doomed", 60, "opponent_1's learner on doomed")
+        join(svc, db, host, "rescuer", 2)
+        wait_for(hit.exists, 120, "opponent_1's learner in its second update")
+        svc.kill("doomed")
+        svc.wait(host, job)
+        held = learners(db, job)
+        rescuer_log = svc.log("rescuer")
+    assert held.pop("opponent_1") == (2, "rescuer"), held
+    assert all(epoch == 1 for epoch, _ in held.values()), held
+    assert "resumed pbrl at 200 timesteps" in rescuer_log, rescuer_log
+    assert stored(db, job) == reference["pbrl"]
+    check_results(db, {"pbrl": job}, {"pbrl": TIMESTEPS}, EVERY)
+
+
+def test_the_coordinator_killed_at_a_barrier_and_restarted_finishes_the_job(tmp_path, reference):
+    db = tmp_path / "pbrl.db"
+    with service(tmp_path) as svc:
+        host = start(svc)
+        join(svc, db, host, "w1", 4)
+        job = svc.submit(host, *PBRL, "--placement", "spread")
+        # Past the first phase: the opponents' learners wait for the protagonist's version 1, or it
+        # for theirs; every moment of a PBRL iteration has some learner at a barrier.
+        wait_for(lambda: query(db, "SELECT COUNT(*) FROM metrics")[0][0] >= 3, 120, "the first phase")
+        svc.kill("coordinator")
+        svc.coordinator(f"tcp://{host}", name="coordinator-restarted",
+                        extra=["--heartbeat-timeout", HEARTBEAT_TIMEOUT_S])
+        svc.wait(host, job)
+        worker_log = svc.log("w1")
+    assert "retrying VersionRequest" in worker_log, worker_log
+    assert all(epoch == 1 for epoch, _ in learners(db, job).values())
+    assert stored(db, job) == reference["pbrl"]
+    check_results(db, {"pbrl": job}, {"pbrl": TIMESTEPS}, EVERY)
