@@ -67,6 +67,8 @@ def test_a_valid_pbrl_spec_is_normalized_with_defaults():
     (dict(kind="selfplay", timesteps=5000, rollout_helpers="2"), "rollout_helpers"),
     (dict(kind="evaluate", a="1:shared", b="2:shared", rollout_helpers=1), "rollout_helpers"),  # trains nothing
     (dict(kind="selfplay", timesteps=5000, overrides=[1]), "overrides"),
+    (dict(kind="selfplay", timesteps=5000, placement="everywhere"), "placement"),
+    (dict(kind="evaluate", a="1:shared", b="2:shared", placement="spread"), "placement"),  # trains nothing
     (dict(kind="selfplay", timesteps=5000, opponents=2), "opponents"),  # not a selfplay field
     (dict(kind="selfplay", timestep=5000), "timestep"),  # a typo is an error, not ignored
     (dict(kind="pbrl", timesteps=5000, opponents=0, side="agent_0"), "opponents"),
@@ -251,6 +253,27 @@ def test_victim_refs_resolve_with_a_dependency_only_while_the_victim_runs():
     by_hash, errors = validate(kind="attack", timesteps=5000, side="adversary_0", victim="a" * 64)
     assert errors == [] and by_hash["refs"]["victim"] == {"policy_id": "1:protagonist", "sha256": "a" * 64,
                                                            "wait_for": None}
+
+
+def test_placement_spread_gives_each_policy_a_learner_task_and_one_policy_one_task():
+    spec, errors = validate(kind="pbrl", timesteps=5000, opponents=2, side="agent_0", placement="spread")
+    assert errors == [] and jobs.is_spread(spec)
+    assert [task_spec["learner"] for _, task_spec in jobs.job_tasks(spec)] == ["protagonist", "opponent_0",
+                                                                               "opponent_1"]
+    one, errors = validate(kind="pbrl", timesteps=5000, opponents=2, side="agent_0")
+    assert one["placement"] == jobs.DEFAULT_PLACEMENT == "one"
+    assert [("learner" in task_spec) for _, task_spec in jobs.job_tasks(one)] == [False]
+    # an attack trains one policy: there is nothing to spread
+    attack = {"kind": "attack", "placement": "spread", "game": PUSH, "side": "adversary_0", "env": "simple_push",
+              "env_options": {}, "timesteps": 5000, "seed": 0, "preset": "paper", "overrides": {}}
+    assert not jobs.is_spread(attack) and len(jobs.job_tasks(attack)) == 1
+
+
+def test_an_experiment_gives_its_victims_its_placement():
+    spec, errors = jobs.validate_spec(experiment(placement="spread"), FakeLookup())
+    assert errors == []
+    children = jobs.expand_experiment(spec)
+    assert {c.spec["placement"] for c in children if c.spec["kind"] != "crossplay"} == {"spread"}
 
 
 def experiment(**fields):

@@ -17,7 +17,8 @@ from coordinator.protocol import (
     ALLOWED_DTYPES, MESSAGE_TYPES, PROTOCOL_VERSION, Ack, Cancel, Cancelled, CheckpointData, CheckpointRequest,
     CheckpointUpload, Disconnect, Error, ErrorCode, Heartbeat, HeartbeatReply, MetricsReport, OfferTaken, ProtocolError,
     Query, QueryResult, Ready, Registered, RolloutAssigned, RolloutOffer, RolloutReady, RolloutRequest, Submit, Submitted,
-    TaskAssigned, TaskDone, TaskFailed, TrajectoryBatch, Weights, WeightsRequest, decode, encode,
+    TaskAssigned, TaskDone, TaskFailed, TrajectoryBatch, VersionPending, VersionReady, VersionRequest, Weights,
+    WeightsRequest, decode, encode,
 )
 
 V = PROTOCOL_VERSION  # the header's "v" in the frames crafted below
@@ -50,6 +51,10 @@ SAMPLES = [
     CheckpointUpload(task_id=3, lease_epoch=1, sha256=SHA, metadata={}, blob=b""),
     CheckpointRequest(sha256=SHA),
     CheckpointData(sha256=SHA, blob=bytes(range(256))),
+    VersionRequest(task_id=7, lease_epoch=2, policy_id="opponent_3", iteration=12),
+    VersionReady(policy_id="opponent_3", iteration=12, sha256=SHA, episode_return_mean=-0.5),
+    VersionReady(policy_id="protagonist", iteration=0, sha256=SHA, episode_return_mean=None),
+    VersionPending(policy_id="opponent_3", iteration=12, waiting="its learner, task 9, is queued"),
     WeightsRequest(policy_id="opponent_3", policy_version=5),
     WeightsRequest(policy_id="opponent_3", policy_version=None),
     Weights(policy_id="protagonist", policy_version=5,
