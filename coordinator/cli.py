@@ -546,15 +546,29 @@ def _duration(seconds: float | None) -> str:
 
 
 def _jobs_table(rows: list[dict]) -> str:
-    table = [["ID", "KIND", "NAME", "STATE", "TIMESTEPS", "STEPS/S", "ETA"]]
+    spread = any(row["learners"] for row in rows)  # the SPREAD column only where a spread job is listed
+    table = [["ID", "KIND", "NAME", "STATE", "TIMESTEPS", "STEPS/S", "ETA"] + ["SPREAD"] * spread]
     for row in rows:
         total = row["timesteps_total"]
         progress = f"{row['timesteps_done']:,}/{total:,} ({row['timesteps_done'] / total:.0%})" if total else "-"
         if row.get("pairs_total"):  # a crossplay: its pairs played, in that column
             progress = f"{row['pairs_done']:,}/{row['pairs_total']:,} pairs"
         table.append([str(row["job_id"]), row["kind"], row["name"] or "", row["state"], progress,
-                      f"{row['steps_per_s']:,.0f}" if row["steps_per_s"] else "-", _duration(row["eta_s"])])
+                      f"{row['steps_per_s']:,.0f}" if row["steps_per_s"] else "-", _duration(row["eta_s"])]
+                     + [_spread_cell(row)] * spread)
     return _format_table(table)
+
+
+def _spread_cell(row: dict) -> str:
+    """A spread job's learners and phase, short ("81 learners, it 12 ph 1, 1 stale"); "-" for others."""
+    if not row["learners"]:
+        return "-"
+    phase, cell = row["phase"], f"{row['learners']} learners"
+    if phase is not None:  # a running job's
+        cell += ", starting" if phase["iteration"] is None else f", it {phase['iteration']}"
+        cell += f" ph {phase['phase']}" if phase["phase"] else ""
+        cell += f", {len(phase['stale'])} stale" if phase["stale"] else ""
+    return cell
 
 
 def _format_table(table: list[list[str]]) -> str:
@@ -610,6 +624,11 @@ def _show(args: argparse.Namespace, request) -> int:
         print(f"  policy {policy['id']}: {policy['side']}, seed {policy['seed']}, {policy['timesteps']:,} timesteps, "
               f"checkpoint {policy['latest_checkpoint'] or '-'}")
     tasks = details["tasks"]
+    if details["learners"]:  # a spread job: a task per policy, in the learners table (those with an error below)
+        print(f"  phase        {details['phase']['text']}")
+        print("  learners")
+        print(_learners_table(details))
+        tasks = [task for task in tasks if task["last_error"]]
     if job["kind"] == "crossplay":  # a task per pair, up to thousands: their count, and those with an error
         states = {state: sum(task["state"] == state for task in tasks) for state in dict.fromkeys(
             task["state"] for task in tasks)}
@@ -633,6 +652,22 @@ def _show(args: argparse.Namespace, request) -> int:
         print(f"  evaluation   A {row['a_ref']} {_mean_return(row, 'a')} vs B {row['b_ref']} {_mean_return(row, 'b')}, "
               f"{row['episodes']:,} episodes")
     return 0
+
+
+def _learners_table(details: dict) -> str:
+    """A spread job's learners, a row each, marking those that the others wait for."""
+    phase = details["phase"]
+    table = [["ROLE", "TASK", "STATE", "EPOCH", "WORKER", "VERSION", "TIMESTEPS", "NOTE"]]
+    for learner in details["learners"]:
+        worker = learner["worker"] or "-"
+        if learner["worker"] and learner["state"] != "leased":
+            worker = f"{worker} (last)"
+        mark = ("stale" if learner["role"] in phase["stale"] else "others wait for it"
+                if learner["role"] in phase["holding"] else "")
+        table.append([learner["role"], str(learner["task_id"]), learner["state"], str(learner["lease_epoch"]), worker,
+                      "-" if learner["version"] is None else str(learner["version"]), f"{learner['timesteps']:,}",
+                      mark])
+    return "\n".join(f"    {line}" for line in _format_table(table).splitlines())
 
 
 def _mean_return(row: dict, side: str) -> str:

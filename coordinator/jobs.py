@@ -74,6 +74,8 @@ which a test keeps so)"""
 PRESETS = tuple(settings.PRESETS)
 """the names of the PPO presets (`policies.settings.PRESETS`)"""
 DEFAULT_PRESET = settings.DEFAULT_PRESET
+PROTAGONIST = "protagonist"
+"""the PBRL protagonist's role (`policy_roles`); every other policy of a PBRL job is an opponent"""
 PLACEMENTS = ("one", "spread")
 """where a training job's policies learn: "one" task runs the whole procedure in one worker process
 (every policy, one after the other); "spread" gives each policy of a PBRL or two-policy self-play job
@@ -613,7 +615,7 @@ def expand_experiment(spec: dict[str, Any]) -> list[ChildJob]:
         for n in spec["pbrl_opponents"]:
             victims.append(({**base, "kind": "pbrl", "seed": seed, "timesteps": spec["victim_timesteps"],
                              "opponents": n, "side": spec["victim_side"], "name": f"{label}/pbrl{n}-s{seed}"},
-                            "protagonist"))
+                            PROTAGONIST))
     attacks = [
         ChildJob({**base, "kind": "attack", "seed": adversary_seed, "timesteps": spec["attack_timesteps"],
                   "side": spec["attack_side"], "name": f"{victim['name']}/attack-a{adversary_seed}"},
@@ -655,7 +657,7 @@ def policy_roles(kind: str, agents: tuple[str, ...] | list[str], symmetric: bool
         if not isinstance(opponents, int) or isinstance(opponents, bool) or opponents < 1:
             raise ValueError(f"pbrl needs opponents >= 1, got {opponents!r}")
         other = agents[1] if side == agents[0] else agents[0]
-        return [("protagonist", side)] + [(f"opponent_{i}", other) for i in range(opponents)]
+        return [(PROTAGONIST, side)] + [(f"opponent_{i}", other) for i in range(opponents)]
     if kind == "attack":
         return [("adversary", side)]
     return []

@@ -2,6 +2,11 @@
 `job_progress` view) and one tqdm bar per job (timesteps done / total, steps/s, ETA), fed with such
 rows. Used by `pbrl jobs`, `pbrl quickstart` and `pbrl dashboard`.
 
+A spread job's learners (`spread_learners`: a row per policy, its task and its newest version) and
+the phase they are in (`spread_phase`, the one derivation, for `pbrl jobs`, `pbrl show` and anyone
+else), read from the tasks and checkpoints tables alone (`coordinator.phases`: a version exists when
+its row does, and pruning always keeps a policy's newest).
+
 The bars are redrawn from polled rows, not from the training loop: a bar starts at whatever the
 job had done when it was first seen (`initial`), so its rate and ETA are what this watcher saw
 happen, not the job's lifetime average distorted by a long wait in the queue.
@@ -13,6 +18,7 @@ from typing import Any, Callable, Iterable, TextIO
 
 from tqdm import tqdm
 
+from coordinator.jobs import PROTAGONIST
 from coordinator.models import TERMINAL_JOB_STATES, JobKind, TaskState
 
 JOBS_SQL = f"""
@@ -22,20 +28,40 @@ SELECT j.job_id, j.kind, j.name, j.state, j.parent_id, j.timesteps_done, j.times
        CASE WHEN j.kind = '{JobKind.CROSSPLAY}' THEN (SELECT COUNT(*) FROM tasks AS t WHERE t.job_id = j.job_id
                                                   AND t.state = '{TaskState.SUCCEEDED}') END AS pairs_done,
        CASE WHEN j.kind = '{JobKind.CROSSPLAY}' THEN (SELECT COUNT(*) FROM tasks AS t WHERE t.job_id = j.job_id) END
-           AS pairs_total
+           AS pairs_total,
+       (SELECT COUNT(*) FROM tasks AS t WHERE t.job_id = j.job_id AND t.policy_id IS NOT NULL) AS learners
 FROM job_progress AS j {{where}} ORDER BY j.job_id
 """
+
+LEARNERS_SQL = """
+SELECT t.job_id, p.role, t.id AS task_id, t.state, t.lease_epoch, t.lease_owner AS worker,
+       (SELECT MAX(c.iteration) FROM checkpoints AS c WHERE c.policy_id = t.policy_id) AS version, p.timesteps
+FROM tasks AS t JOIN policies AS p ON p.id = t.policy_id WHERE t.job_id IN ({job_ids}) ORDER BY t.job_id, t.id
+"""
+
+MAX_NAMED = 8
+"""the most learners a phase's text names (all of them are in `holding`)"""
+STALE_REASON = ("queued: waiting for a worker with a free process; a spread job needs one free process per "
+                "policy at once")
 
 
 def job_rows(rows_of: Callable[[str], list[dict[str, Any]]], job_ids: Iterable[int] = ()) -> list[dict[str, Any]]:
     """The jobs `job_ids` (all when empty) as `pbrl jobs` lists them: the `job_progress` row, the
-    job's error, `steps_per_s` and `eta_s` (None when unknown), and a crossplay job's progress in
-    pairs, `pairs_done` of `pairs_total` (a task each; None for other jobs). `rows_of(sql)` runs one
-    read-only query and returns its rows as dicts (a coordinator's Query, or a local read-only engine)."""
+    job's error, `steps_per_s` and `eta_s` (None when unknown), a crossplay job's progress in
+    pairs, `pairs_done` of `pairs_total` (a task each; None for other jobs), and a spread job's
+    `learners` (how many; 0 for other jobs) and, while it runs, its `phase` (`spread_phase`; None
+    otherwise). `rows_of(sql)` runs one read-only query and returns its rows as dicts (a
+    coordinator's Query, or a local read-only engine)."""
     job_ids = [int(i) for i in job_ids]
     where = f"WHERE j.job_id IN ({', '.join(map(str, job_ids))})" if job_ids else ""
     rows = rows_of(JOBS_SQL.format(where=where))
+    # Only running jobs' learners: a phase is what a job waits for, and it bounds the rows read.
+    learners = spread_learners(rows_of, [row["job_id"] for row in rows
+                                         if row["learners"] and row["state"] not in TERMINAL_JOB_STATES])
     for row in rows:
+        found = learners.get(row["job_id"], [])
+        # A reply cut at the query's row budget leaves a job with fewer learners than it has: no phase.
+        row["phase"] = spread_phase(row["kind"], found) if found and len(found) == row["learners"] else None
         # The rate is the job's own: timesteps done over the time from its start to its latest
         # metrics (a PBRL job's phases and an iteration's parts all count), so ETA is honest.
         elapsed = (row.pop("last_metrics_at") or 0) - (row["started_at"] or 0)
@@ -45,6 +71,85 @@ def job_rows(rows_of: Callable[[str], list[dict[str, Any]]], job_ids: Iterable[i
         row["eta_s"] = ((total - done) / rate if rate and total and row["state"] not in TERMINAL_JOB_STATES
                         else None)
     return rows
+
+
+def spread_learners(rows_of: Callable[[str], list[dict[str, Any]]],
+                    job_ids: Iterable[int]) -> dict[int, list[dict[str, Any]]]:
+    """{job id: its learners, in task order} of the spread jobs among `job_ids` (the others have none):
+    each learner's `role`, `task_id`, task `state`, `lease_epoch`, `worker` (the task's lease owner:
+    the one holding it, or that held it last), `version` (its policy's newest, None before version 0
+    is published) and `timesteps` (its policy's, from its metrics)."""
+    job_ids = [int(i) for i in job_ids]
+    if not job_ids:
+        return {}
+    learners: dict[int, list[dict[str, Any]]] = {}
+    for row in rows_of(LEARNERS_SQL.format(job_ids=", ".join(map(str, job_ids)))):
+        learners.setdefault(row.pop("job_id"), []).append(row)
+    return learners
+
+
+def spread_phase(kind: str, learners: list[dict[str, Any]]) -> dict[str, Any]:
+    """Where a spread job of `kind` (pbrl, selfplay) is, from its learners (`spread_learners`), by
+    the phase protocol (`coordinator.phases`):
+
+    - PBRL, with p the protagonist's newest version: phase 2 of iteration p once every opponent has
+      published version p + 1 (the protagonist plays them), else phase 1 of iteration p, held up by
+      the opponents still below p + 1;
+    - self-play: iteration i, the lower of the two seats' versions; the seat ahead waits for the one
+      at i;
+    - before every learner published its version 0: starting, held up by those that have not.
+
+    Returns `iteration` (None while starting), `phase` (1 or 2 for PBRL, else None), `holding` (the
+    roles that other learners wait for; none while every learner has work, as self-play seats at
+    the same version have), `stale` (those of them whose task is queued while another learner holds
+    a lease: they wait for a worker with a free process), `done` (every learner's task succeeded:
+    nothing is waited for) and `text`, the same for people."""
+    by_role = {learner["role"]: learner for learner in learners}
+    done = all(learner["state"] == TaskState.SUCCEEDED for learner in learners)
+    unpublished = [learner["role"] for learner in learners if learner["version"] is None]
+    iteration = phase = None
+    if done:
+        holding, text = [], f"done: every learner finished ({_versions(learners)})"
+    elif unpublished:
+        holding = unpublished
+        text = f"starting: {len(holding)} of {len(learners)} learners still to publish version 0 ({_named(holding)})"
+    elif kind == JobKind.PBRL:
+        iteration = by_role[PROTAGONIST]["version"]
+        opponents = [learner for learner in learners if learner["role"] != PROTAGONIST]
+        behind = [learner["role"] for learner in opponents if learner["version"] < iteration + 1]
+        if behind:
+            phase, holding = 1, behind
+            text = (f"iteration {iteration}, phase 1: {len(behind)} of {len(opponents)} opponents still to publish "
+                    f"version {iteration + 1} ({_named(behind)})")
+        else:
+            phase, holding = 2, [PROTAGONIST]
+            text = f"iteration {iteration}, phase 2: the protagonist plays the opponents' version {iteration + 1}"
+    else:
+        iteration = min(learner["version"] for learner in learners)
+        holding = [learner["role"] for learner in learners if learner["version"] == iteration]
+        waiting = [learner["role"] for learner in learners if learner["version"] > iteration]
+        text = (f"iteration {iteration}: {_versions(learners)}"
+                + (f" ({', '.join(waiting)} waits for {', '.join(holding)})" if waiting else ""))
+    if len(holding) == len(learners):
+        holding = []
+    someone_runs = any(learner["state"] == TaskState.LEASED for learner in learners)
+    stale = [role for role in holding if someone_runs and by_role[role]["state"] == TaskState.QUEUED]
+    if stale:
+        text += f"; stale: {_named(stale)} ({STALE_REASON})"
+    elif not done and not any(learner["state"] in (TaskState.LEASED, TaskState.QUEUED) for learner in learners):
+        text += "; stopped: every learner's task has ended"
+    return {"iteration": iteration, "phase": phase, "holding": holding, "stale": stale, "done": done, "text": text}
+
+
+def _named(items: list[str]) -> str:
+    """`items` for a sentence, at most `MAX_NAMED` of them by name."""
+    named = ", ".join(items[:MAX_NAMED])
+    return named + (f" and {len(items) - MAX_NAMED} more" if len(items) > MAX_NAMED else "")
+
+
+def _versions(learners: list[dict[str, Any]]) -> str:
+    """Each learner's newest version, for a sentence ("agent_0 at 12, adversary_0 at 13")."""
+    return _named([f"{learner['role']} at {learner['version']}" for learner in learners])
 
 
 class JobBars:

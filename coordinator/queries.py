@@ -48,6 +48,7 @@ from sqlalchemy import Engine, create_engine, event
 from sqlalchemy.exc import SQLAlchemyError
 
 from coordinator.offload import Offload
+from coordinator.progress import spread_learners, spread_phase
 from coordinator.protocol import MAX_HEADER_BYTES, Error, ErrorCode, Message, Query, QueryResult
 
 log = logging.getLogger(__name__)
@@ -156,8 +157,10 @@ class QueryEngine:
 def job_details(rows_of: Callable[[str], list[dict[str, Any]]], job_id: int,
                 lease_history: bool = True) -> dict[str, Any] | None:
     """What `pbrl show` says about one job (None when there is none): its row, policies, tasks,
-    dependencies, children, results, checkpoints and leases. `rows_of(sql)` runs one read-only
-    query and returns its rows as dicts (a coordinator's Query, or a local `QueryEngine`).
+    dependencies, children, results, checkpoints and leases; a spread job's `learners` (a row per
+    policy, `progress.spread_learners`; empty for other jobs) and `phase` (`progress.spread_phase`;
+    None for other jobs). `rows_of(sql)` runs one read-only query and returns its rows as dicts (a
+    coordinator's Query, or a local `QueryEngine`).
 
     `leases`: one entry per (task, lease epoch) granted (`lease_history`: its worker and when it
     was claimed) or that recorded metrics or checkpoints: the iterations and timesteps it
@@ -190,6 +193,8 @@ def job_details(rows_of: Callable[[str], list[dict[str, Any]]], job_id: int,
             if isinstance(row.get(key), str):
                 row[key] = json.loads(row[key])
     details["leases"] = _leases(rows_of, job_id, details["tasks"], lease_history)
+    details["learners"] = spread_learners(rows_of, [job_id]).get(job_id, [])
+    details["phase"] = spread_phase(details["job"]["kind"], details["learners"]) if details["learners"] else None
     return details
 
 

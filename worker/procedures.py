@@ -51,7 +51,7 @@ import numpy as np
 import torch
 
 import envs
-from coordinator.jobs import policy_ref, policy_roles
+from coordinator.jobs import PROTAGONIST, policy_ref, policy_roles
 from policies import ActorCritic, PPOConfig, PPOLearner, compute_gae, load_checkpoint, save_checkpoint
 from policies.checkpoint import CheckpointError
 from policies.settings import preset_config
@@ -473,7 +473,7 @@ class PBRL(Procedure):
     def __init__(self, run: Run, collector: Collector | None = None):
         super().__init__(run, collector)
         (protagonist, protagonist_side), *opponents = self._roles()
-        self.policies = [new_policy(run, protagonist, "protagonist", protagonist_side)] + [
+        self.policies = [new_policy(run, protagonist, PROTAGONIST, protagonist_side)] + [
             new_policy(run, policy_id, "opponent", side) for policy_id, side in opponents]
 
     @staticmethod
@@ -575,7 +575,7 @@ class Learner(Procedure):
         if policy_id not in ids:
             raise TrainingError(f"the run has no policy {policy_id!r}; its policies are {', '.join(ids)}")
         side = dict(roles)[policy_id]
-        role = policy_id if run.kind == "selfplay" else "protagonist" if policy_id == ids[0] else "opponent"
+        role = policy_id if run.kind == "selfplay" else PROTAGONIST if policy_id == ids[0] else "opponent"
         self.policies = [new_policy(run, policy_id, role, side)]
         self._opponent_index = ids.index(policy_id) - 1
         self._others = [(pid, other_side) for pid, other_side in roles if pid != policy_id]
@@ -596,7 +596,7 @@ class Learner(Procedure):
         players = [self._frozen_at(policy_id, version) for policy_id, version in self.needs()]
         if self.run.kind == "selfplay":
             return [self._train_seat(own, players[0])]
-        if own.role == "protagonist":
+        if own.role == PROTAGONIST:
             return [self._train_protagonist(own, players, [p.episode_return_mean for p in players])]
         return [self._train_opponent(own, self._opponent_index, players[0])]
 
