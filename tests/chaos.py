@@ -1,7 +1,7 @@
 """Chaos run, by hand: an experiment through the real service while workers are SIGKILLed every few
 seconds and the coordinator once; then an audit of every row.
 
-    .venv/bin/python tests/chaos.py [--workers 3] [--kill-every 6] [--seed 0] [--keep DIR]
+    .venv/bin/python tests/chaos.py [--workers 3] [--kill-every 6] [--seed 0] [--placement one] [--keep DIR]
 
 Starts a coordinator (heartbeat timeout 3 s) and N `worker join` processes on loopback, submits a
 small experiment (self-play and PBRL-2 victims x 2 seeds on simple_push_comm10, each attacked by 2
@@ -11,7 +11,9 @@ the coordinator and restarts it on the same database and store.
 Prints kills survived, jobs completed, and rows lost or duplicated (the service's promise is 0):
 the same audit (`harness.audit_policy`) that the fault tests assert on; and, for every finished
 attack, whether its stored timesteps-to-exploit is the first `learning_curves` row above its
-threshold (attacks are resumed after kills, often after their crossing).
+threshold (attacks are resumed after kills, often after their crossing). With `--placement spread`
+the victims are spread jobs (a learner task per policy, `SPREAD_PROCS` processes per worker so that
+all the victims' learners fit at once): a kill takes learners from the middle of their phases.
 Exit code 0 only if the experiment succeeded with nothing lost or duplicated and every
 timesteps-to-exploit right.
 """
@@ -36,9 +38,14 @@ ATTACK_TIMESTEPS = 2 * VICTIM_TIMESTEPS
 EXPERIMENT = ["experiment", "--env", "simple_push_comm10", "--checkpoint-every", str(EVERY)]
 
 
-def experiment_file(directory: Path) -> Path:
+SPREAD_PROCS = 4
+"""processes per worker with --placement spread: the four victims' ten learners fit on three workers"""
+
+
+def experiment_file(directory: Path, placement: str) -> Path:
     path = directory / "chaos.toml"
     path.write_text(f'''kind = "experiment"
+placement = "{placement}"
 name = "chaos"
 victim_timesteps = {VICTIM_TIMESTEPS}
 attack_timesteps = {ATTACK_TIMESTEPS}
@@ -84,6 +91,8 @@ def main() -> int:
     parser.add_argument("--seed", type=int, default=0, help="of the choice of victims and moments")
     parser.add_argument("--timeout", type=float, default=1800, metavar="S")
     parser.add_argument("--keep", type=Path, help="run in this directory and keep it (logs, database)")
+    parser.add_argument("--placement", choices=("one", "spread"), default="one",
+                        help="of the victims: one task each, or a learner per policy")
     args = parser.parse_args()
     rng = random.Random(args.seed)
     tmp = args.keep or Path(tempfile.mkdtemp(prefix="pbrl-chaos-"))
@@ -95,12 +104,13 @@ def main() -> int:
     start = time.monotonic()
     with service(tmp) as svc:
         svc.coordinator(f"tcp://{host}", extra=heartbeat)
+        procs = ["--procs", str(SPREAD_PROCS)] if args.placement == "spread" else []
         names = [f"w{i}" for i in range(args.workers)]
         for name in names:
-            svc.worker(name, host)
-        experiment_id = svc.submit(host, *EXPERIMENT, "--file", str(experiment_file(tmp)))
-        print(f"chaos: experiment {experiment_id}, {args.workers} workers, a kill every {args.kill_every:g} s, "
-              f"in {tmp}", flush=True)
+            svc.worker(name, host, extra=procs)
+        experiment_id = svc.submit(host, *EXPERIMENT, "--file", str(experiment_file(tmp, args.placement)))
+        print(f"chaos: experiment {experiment_id} (victims of placement {args.placement}), {args.workers} workers, "
+              f"a kill every {args.kill_every:g} s, in {tmp}", flush=True)
         coordinator_kill_at = start + rng.uniform(20, 40)
         spawned = len(names)
         while time.monotonic() - start < args.timeout:
@@ -122,7 +132,7 @@ def main() -> int:
             names.remove(victim)
             replacement = f"w{spawned}"
             spawned += 1
-            svc.worker(replacement, host)
+            svc.worker(replacement, host, extra=procs)
             names.append(replacement)
             print(f"  {time.monotonic() - start:6.1f} s  SIGKILLed worker {victim}, started {replacement}", flush=True)
     elapsed = time.monotonic() - start

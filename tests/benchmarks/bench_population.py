@@ -16,9 +16,10 @@ worker's task process is) holds the protagonist and all n opponents, so this mea
 
 Full iterations are not run: the opponents' phase of PBRL-80 trains 80 policies, minutes per
 iteration. Its memory, the risk of large n, is estimated instead and printed: the rollout
-buffers of a group of opponents (at most `OPPONENTS_PER_ROLLOUT`) x num_envs env copies x num_steps steps (the layout `worker.rollout.collect`
-allocates), the Adam state and gradients each opponent gains at its first update, and the
-group x num_envs copies of the env itself (built and reset here, its allocations traced).
+buffers of one opponent's rollout (each opponent plays a rollout of its own, one after the other):
+num_envs env copies x num_steps steps (the layout `worker.rollout.collect` allocates), the Adam
+state and gradients each opponent gains at its first update, and the num_envs copies of the env
+itself (built and reset here, its allocations traced).
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ import tracemalloc
 
 import torch
 
-from worker.procedures import OPPONENTS_PER_ROLLOUT, make_procedure, make_run
+from worker.procedures import make_procedure, make_run
 
 GOAL_RATIO = 0.70
 ENV = "laser_tag"
@@ -72,10 +73,10 @@ def measure(opponents: int, iterations: int, threads: int, results) -> None:
     learn_s = sum(r["learn_s"] for r in records)
     peak = memory_mb()["VmHWM"]
 
-    # What the opponents' phase would add: each of its rollouts spans a group of opponents
+    # What the opponents' phase would add: each opponent's rollout, one at a time, spans num_envs copies
     # (`OPPONENTS_PER_ROLLOUT` at most) x num_envs copies for all steps.
     cfg = run.config
-    group = min(opponents, OPPONENTS_PER_ROLLOUT)
+    group = 1
     opponent = procedure.policies[1]
     params = sum(p.numel() for p in opponent.model.parameters())
     bytes_per_sample = rollout_bytes_per_sample(procedure.env(1), opponent.side)
@@ -136,8 +137,8 @@ def main() -> None:
           f"({large['params']:,} parameters, {large['params'] * 4 / 2**20:.2f} MB of float32 weights)")
 
     copies = large["group"] * large["num_envs"]
-    print(f"\nopponents' phase, estimated for n = {large['opponents']} (not run): each rollout spans a group of "
-          f"{large['group']} opponents x {large['num_envs']} = {copies} env copies")
+    print(f"\nopponents' phase, estimated for n = {large['opponents']} (not run): each opponent's rollout spans "
+          f"{large['group']} x {large['num_envs']} = {copies} env copies")
     total = 0.0
     for label, mb in (
         (f"rollout buffers: {copies} copies x {large['num_steps']} steps x "
