@@ -87,6 +87,8 @@ class Phases:
         self._waiting_since: dict[tuple[str, int], float] = {}
         """(policy id, version) -> when a learner first asked for it (clock time), until it is published"""
         self._reported_stale: set[tuple[str, int]] = set()
+        self._next_deadline = float("inf")
+        """the earliest deadline of a held request (monotonic): `expire` looks at none before it"""
         self.send: Callable[[list[bytes], Message], None] | None = None
         """how a held request's reply goes to its envelope: the serving loop's (none, none is held)"""
 
@@ -123,7 +125,9 @@ class Phases:
             since = self._waiting_since.setdefault(key, self.clock())
             if reply_to is None or self.send is None or len(self) >= MAX_PARKED or self._per_peer[reply_to[0]] >= MAX_PARKED_PER_PEER:
                 return VersionPending(msg.policy_id, msg.iteration, self._waiting(session, key, since))
-        self._parked.setdefault(key, []).append(_Parked(reply_to, msg, time.monotonic() + VERSION_WAIT_S))
+        deadline = time.monotonic() + VERSION_WAIT_S
+        self._parked.setdefault(key, []).append(_Parked(reply_to, msg, deadline))
+        self._next_deadline = min(self._next_deadline, deadline)
         self._per_peer[reply_to[0]] += 1
         return None
 
@@ -138,9 +142,11 @@ class Phases:
 
     def expire(self) -> None:
         """Answer VersionPending to the requests held `VERSION_WAIT_S`, reporting stale learners."""
-        if not self._parked:
-            return
         now = time.monotonic()
+        if now < self._next_deadline:  # every turn of the loop comes here: nothing to do, at once
+            return
+        self._next_deadline = min((p.deadline for waiting in self._parked.values() for p in waiting
+                                   if p.deadline > now), default=float("inf"))
         due = {key: [p for p in waiting if p.deadline <= now] for key, waiting in self._parked.items()}
         due = {key: expired for key, expired in due.items() if expired}
         if not due:

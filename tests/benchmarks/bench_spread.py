@@ -88,10 +88,14 @@ def run(placement: str, cores: list[int], args, batch: int) -> dict:
         with sqlite3.connect(tmp / "pbrl.db") as con:
             spread = dict(con.execute("SELECT lease_owner, COUNT(*) FROM tasks WHERE job_id = ? GROUP BY lease_owner",
                                       (job_id,)).fetchall())
+            # The opponents on the busiest worker: phase 1 lasts as long as they take, one after the other.
+            busiest = max(dict(con.execute(
+                "SELECT lease_owner, COUNT(*) FROM tasks WHERE job_id = ? AND COALESCE(policy_id, '') NOT LIKE '%:protagonist' "
+                "GROUP BY lease_owner", (job_id,)).fetchall()).values())
             steps = [r for r in con.execute(
                 "SELECT p.role, m.iteration, m.rollout_s + m.learn_s FROM metrics m JOIN policies p ON "
                 "p.id = m.policy_id WHERE p.job_id = ? AND m.iteration > 1", (job_id,))]
-        return {"gaps": gaps, "learners_per_worker": spread, "steps": steps}
+        return {"gaps": gaps, "learners_per_worker": spread, "steps": steps, "busiest": busiest}
     finally:
         for proc in procs:
             if proc.poll() is None:
@@ -103,7 +107,10 @@ def run(placement: str, cores: list[int], args, batch: int) -> dict:
                 os.killpg(proc.pid, signal.SIGKILL)
         for log in logs:
             log.close()
-        shutil.rmtree(tmp, ignore_errors=True)
+        if args.keep:
+            print(f"  kept {tmp}")
+        else:
+            shutil.rmtree(tmp, ignore_errors=True)
 
 
 def main() -> None:
@@ -112,6 +119,8 @@ def main() -> None:
     parser.add_argument("--opponents", type=int, default=8)
     parser.add_argument("--env", default="simple_push_comm50")
     parser.add_argument("--timeout", type=int, default=1800, help="seconds a run may take")
+    parser.add_argument("--only", choices=("one", "spread1", "spread2"), help="run this case alone")
+    parser.add_argument("--keep", action="store_true", help="keep each run's directory (database, logs); print it")
     args = parser.parse_args()
     if (os.cpu_count() or 1) < 2 or shutil.which("taskset") is None:
         sys.exit("needs two cores and taskset (util-linux)")
@@ -121,21 +130,28 @@ def main() -> None:
     n = args.opponents
     print(f"PBRL-{n} on {args.env}, paper preset ({batch} steps per policy per iteration), {args.iterations} "
           f"iterations measured after one of warm-up; each worker pinned to one core, one torch thread per task")
-    cases = [("one task, 1 worker", "one", [0]), ("spread, 1 worker", "spread", [0]),
-             ("spread, 2 workers", "spread", [0, 1])]
+    cases = {"one": ("one task, 1 worker", "one", [0]), "spread1": ("spread, 1 worker", "spread", [0]),
+             "spread2": ("spread, 2 workers", "spread", [0, 1])}
     results = {}
-    for label, placement, cores in cases:
+    for key, (label, placement, cores) in cases.items():
+        if args.only and key != args.only:
+            continue
         start = time.perf_counter()
         results[label] = run(placement, cores, args, batch)
         gaps = results[label]["gaps"]
         print(f"  {label:<20} iteration {statistics.median(gaps):6.2f} s median (min {min(gaps):.2f}, max "
               f"{max(gaps):.2f}); learners per worker {results[label]['learners_per_worker']}; run "
               f"{time.perf_counter() - start:.0f} s", flush=True)
+    if args.only:
+        return
     one = statistics.median(results["one task, 1 worker"]["gaps"])
     spread1 = statistics.median(results["spread, 1 worker"]["gaps"])
     spread2 = statistics.median(results["spread, 2 workers"]["gaps"])
     ideal = (n + 1) / (n / 2 + 1)
-    print(f"two workers against one task on one: {one / spread2:.2f}x (ideal {ideal:.2f}x with equal learners)")
+    busiest = results["spread, 2 workers"]["busiest"]
+    placed = (n + 1) / (busiest + 1)
+    print(f"two workers against one task on one: {one / spread2:.2f}x (ideal {ideal:.2f}x with the opponents split "
+          f"evenly; {placed:.2f}x for the placement this run got, {busiest} opponents on the busier worker)")
     print(f"two workers against spread on one:   {spread1 / spread2:.2f}x")
     print(f"the barrier's own cost (spread on one worker against one task there): {spread1 - one:+.2f} s per "
           f"iteration, {100 * (spread1 - one) / one:+.1f}%")

@@ -136,3 +136,29 @@ def test_a_lost_learner_resumes_from_its_own_newest_version(coord, clock):
     assert again["opponent_1"].spec["resume"] == {"opponent_1": sha}
     assert again["opponent_0"].spec["resume"] == {"opponent_0": sha256_hex(f"{learners['opponent_0'].task_id}"
                                                                           f"-opponent_0-0-1".encode())}
+
+
+def test_a_held_request_is_answered_when_its_version_is_recorded_or_after_its_wait(coord, monkeypatch):
+    learners = claim_all(coord)
+    sent = []
+    coord.phases.send = lambda reply_to, reply: sent.append((reply_to, reply))
+    opponent, protagonist = learners["opponent_0"], learners["protagonist"]
+    request = VersionRequest(opponent.task_id, opponent.lease_epoch, "protagonist", 0)
+    assert coord.phases.version_request(request, [b"opponent-0"]) is None and len(coord.phases) == 1
+    publish(coord, protagonist, "protagonist", 0)
+    ((reply_to, ready),) = sent
+    assert reply_to == [b"opponent-0"] and isinstance(ready, VersionReady) and len(coord.phases) == 0
+    # held past its wait: VersionPending, saying what holds the version up
+    monkeypatch.setattr("coordinator.phases.VERSION_WAIT_S", 0.0)
+    assert coord.phases.version_request(VersionRequest(opponent.task_id, opponent.lease_epoch, "opponent_1", 1),
+                                        [b"opponent-0"]) is None
+    coord.phases.expire()
+    pending = sent[-1][1]
+    assert isinstance(pending, VersionPending) and "task 3, runs on worker w1" in pending.waiting
+    assert len(coord.phases) == 0
+    # a peer holds at most MAX_PARKED_PER_PEER: beyond, it is answered at once
+    monkeypatch.setattr("coordinator.phases.MAX_PARKED_PER_PEER", 1)
+    assert coord.phases.version_request(VersionRequest(opponent.task_id, opponent.lease_epoch, "protagonist", 1),
+                                        [b"p"]) is None
+    assert isinstance(coord.phases.version_request(
+        VersionRequest(opponent.task_id, opponent.lease_epoch, "protagonist", 1), [b"p"]), VersionPending)

@@ -4,10 +4,9 @@ driving the phases, the versions travelling over ZeroMQ.
 - PBRL-3 and two-policy self-play spread over 1, 2 and 3 workers write the metrics of `pbrl train`,
   bit for bit (timing fields aside), and keep the checkpoints of the job's cadence only;
 - a worker holding one opponent's learner SIGKILLed mid-phase: that learner alone is leased again
-  and resumes from its newest version, the others wait at the barrier, and the metrics are still
-  `pbrl train`'s;
-- the coordinator SIGKILLed while learners wait at a barrier, and restarted: the job finishes, the
-  same metrics again.
+  and resumes from its newest version while the others wait at the barrier; then the coordinator
+  SIGKILLed while learners wait at a barrier, and restarted: the job finishes with the metrics of
+  `pbrl train` still.
 """
 
 from __future__ import annotations
@@ -100,7 +99,9 @@ def test_spread_jobs_write_the_metrics_of_pbrl_train_on_one_two_and_three_worker
             assert len(learners(db, jobs["pbrl"])) == 4 and len(learners(db, jobs["selfplay"])) == 2
 
 
-def test_a_learner_killed_mid_phase_resumes_alone_from_its_newest_version(tmp_path, reference):
+def test_a_killed_learner_resumes_alone_and_a_coordinator_killed_at_a_barrier_restarts(tmp_path, reference):
+    """Two faults in one job (one service start for both, to keep the suite short): first a worker
+    holding one opponent's learner, then the coordinator while learners wait at a barrier."""
     db = tmp_path / "pbrl.db"
     hit = tmp_path / "failpoint-hit"
     with service(tmp_path) as svc:
@@ -116,31 +117,16 @@ def test_a_learner_killed_mid_phase_resumes_alone_from_its_newest_version(tmp_pa
         join(svc, db, host, "rescuer", 2)
         wait_for(hit.exists, 120, "opponent_1's learner in its second update")
         svc.kill("doomed")
+        # The others wait at the barrier for opponent_1's version 2 until its successor publishes it;
+        # the coordinator is killed while they do, and restarted on the same database and store.
+        wait_for(lambda: "resumed pbrl at 200 timesteps" in svc.log("rescuer"), 120, "opponent_1 resumed")
+        svc.kill("coordinator")
+        svc.coordinator(f"tcp://{host}", name="coordinator-restarted", extra=["--heartbeat-timeout", HEARTBEAT_TIMEOUT_S])
         svc.wait(host, job)
         held = learners(db, job)
-        rescuer_log = svc.log("rescuer")
+        worker_logs = svc.log("steady") + svc.log("rescuer")
     assert held.pop("opponent_1") == (2, "rescuer"), held
-    assert all(epoch == 1 for epoch, _ in held.values()), held
-    assert "resumed pbrl at 200 timesteps" in rescuer_log, rescuer_log
-    assert stored(db, job) == reference["pbrl"]
-    check_results(db, {"pbrl": job}, {"pbrl": TIMESTEPS}, EVERY)
-
-
-def test_the_coordinator_killed_at_a_barrier_and_restarted_finishes_the_job(tmp_path, reference):
-    db = tmp_path / "pbrl.db"
-    with service(tmp_path) as svc:
-        host = start(svc)
-        join(svc, db, host, "w1", 4)
-        job = svc.submit(host, *PBRL, "--placement", "spread")
-        # Past the first phase: the opponents' learners wait for the protagonist's version 1, or it
-        # for theirs; every moment of a PBRL iteration has some learner at a barrier.
-        wait_for(lambda: query(db, "SELECT COUNT(*) FROM metrics")[0][0] >= 3, 120, "the first phase")
-        svc.kill("coordinator")
-        svc.coordinator(f"tcp://{host}", name="coordinator-restarted",
-                        extra=["--heartbeat-timeout", HEARTBEAT_TIMEOUT_S])
-        svc.wait(host, job)
-        worker_log = svc.log("w1")
-    assert "retrying VersionRequest" in worker_log, worker_log
-    assert all(epoch == 1 for epoch, _ in learners(db, job).values())
+    assert all(epoch == 1 for epoch, _ in held.values()), held  # only that learner resumed
+    assert "retrying VersionRequest" in worker_logs, worker_logs  # a learner was waiting when it died
     assert stored(db, job) == reference["pbrl"]
     check_results(db, {"pbrl": job}, {"pbrl": TIMESTEPS}, EVERY)
