@@ -113,6 +113,35 @@ def run(placement: str, cores: list[int], args, batch: int) -> dict:
             shutil.rmtree(tmp, ignore_errors=True)
 
 
+IDLE_PROBE = """
+import time, torch
+torch.set_num_threads(1)
+model = torch.nn.Sequential(torch.nn.Linear(100, 256), torch.nn.Tanh(), torch.nn.Linear(256, 256), torch.nn.Tanh(),
+                            torch.nn.Linear(256, 60))
+optimizer, x = torch.optim.Adam(model.parameters()), torch.randn(5000, 100)
+def burst():
+    start = time.perf_counter()
+    for _ in range(10):
+        for i in range(5):
+            loss = model(x[i * 1000:(i + 1) * 1000]).square().mean()
+            optimizer.zero_grad(); loss.backward(); optimizer.step()
+    return time.perf_counter() - start
+warm = min(burst() for _ in range(3))
+time.sleep(10)
+print(warm, burst())
+"""
+"""An update-like burst of work, warm and after 10 s asleep: what a learner pays for waiting at a barrier
+where the kernel pages out idle memory (this machine runs DAMON's pageout scheme), which a process that
+never waits, the one task of placement "one", does not."""
+
+
+def idle_penalty() -> tuple[float, float]:
+    done = subprocess.run(["taskset", "-c", "0", sys.executable, "-c", IDLE_PROBE], capture_output=True, text=True,
+                          timeout=300, check=True)
+    warm, after = map(float, done.stdout.split())
+    return warm, after
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--iterations", type=int, default=4, help="measured iterations, after one of warm-up")
@@ -139,6 +168,11 @@ def main() -> None:
         start = time.perf_counter()
         results[label] = run(placement, cores, args, batch)
         gaps = results[label]["gaps"]
+        opponent_steps = [seconds for role, _, seconds in results[label]["steps"] if role != "protagonist"]
+        protagonist_steps = [seconds for role, _, seconds in results[label]["steps"] if role == "protagonist"]
+        results[label]["opponent_step"] = statistics.median(opponent_steps)
+        print(f"  {label:<20} one step (rollout + update, median): an opponent's {statistics.median(opponent_steps):.2f} "
+              f"s, the protagonist's {statistics.median(protagonist_steps):.2f} s")
         print(f"  {label:<20} iteration {statistics.median(gaps):6.2f} s median (min {min(gaps):.2f}, max "
               f"{max(gaps):.2f}); learners per worker {results[label]['learners_per_worker']}; run "
               f"{time.perf_counter() - start:.0f} s", flush=True)
@@ -153,6 +187,13 @@ def main() -> None:
     print(f"two workers against one task on one: {one / spread2:.2f}x (ideal {ideal:.2f}x with the opponents split "
           f"evenly; {placed:.2f}x for the placement this run got, {busiest} opponents on the busier worker)")
     print(f"two workers against spread on one:   {spread1 / spread2:.2f}x")
+    sharing = results["spread, 2 workers"]["opponent_step"] / (results["one task, 1 worker"]["opponent_step"] * busiest)
+    print(f"opponents sharing a core: each of the {busiest} on the busier worker took {sharing:.2f}x the time it "
+          f"takes alone, one after the other (the cost of time-sharing one core among processes)")
+    warm, after = idle_penalty()
+    print(f"a process that slept 10 s: its next burst of updates took {after / warm:.2f}x its warm time "
+          f"({after:.2f} s against {warm:.2f} s; pages of idle processes are reclaimed here, "
+          f"/sys/kernel/mm/damon), which every learner waiting at a barrier pays and one task does not")
     print(f"the barrier's own cost (spread on one worker against one task there): {spread1 - one:+.2f} s per "
           f"iteration, {100 * (spread1 - one) / one:+.1f}%")
     # Where the time of the spread-2 run went: the longest opponent step and the protagonist's, per iteration.
