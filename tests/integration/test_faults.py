@@ -59,10 +59,11 @@ def assert_superseded(before: dict, after: dict, resumed_from_iteration: int) ->
 
 
 # (failpoint, hit): each lands in iteration 4, after the checkpoint set of iteration 2 (400 steps)
-# and with iteration 3's metrics already written. A PBRL-2 iteration is 2 rollouts (opponents,
-# protagonist), 3 updates and, at a checkpoint, 3 uploads; "upload:5" freezes with the protagonist's
-# and opponent_0's checkpoints at 800 stored but not opponent_1's, so the set at 800 is incomplete.
-PHASES = {"rollout": ("rollout:7", 2), "update": ("update:12", 2), "upload": ("upload:5", 2)}
+# and with iteration 3's metrics already written. A PBRL-2 iteration is 3 rollouts (each opponent's,
+# then the protagonist's), 3 updates and, at a checkpoint, 3 uploads; "upload:5" freezes with the
+# protagonist's and opponent_0's checkpoints at 800 stored but not opponent_1's, so the set at 800 is
+# incomplete.
+PHASES = {"rollout": ("rollout:10", 2), "update": ("update:12", 2), "upload": ("upload:5", 2)}
 
 
 @pytest.mark.parametrize("phase", PHASES)
