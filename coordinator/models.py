@@ -20,8 +20,8 @@ jobs                what the user submitted: kind, name, state, the validated sp
 job_dependencies    (job_id, depends_on_job_id): a job's tasks are claimable only once every job it
                     depends on succeeded (an attack waits for its victim).
 tasks               the leased unit of work. A training job is one "train" task that runs all the
-                    job's policies for as long as the job runs (policy_id NULL); a task that trains
-                    a single policy names it in policy_id. Lease columns: lease_owner
+                    job's policies for as long as the job runs (policy_id NULL); a spread job's
+                    learner, which trains a single policy, names it in policy_id. Lease columns: lease_owner
                     (worker id), lease_epoch (fencing token, +1 at every claim), lease_expires_at.
                     At most one leased task per policy (a partial unique index).
 workers             one row per `worker join`: resources, last_heartbeat, alive|lost, key_name (the
