@@ -19,9 +19,9 @@ def test_a_helper_on_another_worker_plays_shares_and_changes_nothing_learned(tmp
     port = free_port()
     host = f"127.0.0.1:{port}"
     db = tmp_path / "pbrl.db"
-    # Long enough (40 iterations, ~10 s alone) for the helper to start (spawn, torch: ~4 s, more when
+    # Long enough (30 iterations, ~7 s alone) for the helper to start (spawn, torch: ~4 s, more when
     # the suite's other tests load the machine) and play many of them.
-    job = ("selfplay", "--env", "simple_push_comm10", "--timesteps", "8000", "--rollout-helpers", "1")
+    job = ("selfplay", "--env", "simple_push_comm10", "--timesteps", "6000", "--rollout-helpers", "1")
     with service(tmp_path) as svc:
         svc.coordinator(f"tcp://{host}")
         svc.worker("worker1", host)
