@@ -36,7 +36,7 @@ TASK_REPLY_TIMEOUT_S = 30.0
 """How long a task process waits for the reply to one request before it presumes the coordinator
 gone and reconnects. Longer than a heartbeat's: a checkpoint upload is hashed, written and fsynced
 by a coordinator that may be busy with many workers."""
-VERSION_REPLY_TIMEOUT_S = VERSION_WAIT_S + 10.0
+VERSION_REPLY_TIMEOUT_S = VERSION_WAIT_S + 5.0
 """The same for a `VersionRequest`, which the coordinator holds up to `VERSION_WAIT_S`: a request
 lost with a restarted coordinator is asked again after this long, not after `TASK_REPLY_TIMEOUT_S`."""
 WAITING_LOG_S = 30.0

@@ -12,14 +12,12 @@ driving the phases, the versions travelling over ZeroMQ.
 from __future__ import annotations
 
 import json
-import os
 import sqlite3
-import subprocess
 from pathlib import Path
 
 import pytest
 
-from harness import BIN, TINY, check_results, free_port, query, service, wait_for
+from harness import TINY, check_results, free_port, query, service, wait_for
 
 HEARTBEAT_TIMEOUT_S = "3"
 EVERY = 400
@@ -38,18 +36,23 @@ COMPARED = ("iteration", "timesteps", "episode_count", "episode_return_mean", "e
 @pytest.fixture(scope="module")
 def reference(tmp_path_factory) -> dict[str, dict[tuple[str, int], tuple]]:
     """`pbrl train`'s records of the two jobs, {kind: {(role, iteration): the compared fields}}, with one
-    torch thread, as each task process of a worker with more processes than cores has. Both runs in one
-    process (`pbrl train`'s own entry point, called twice), which imports torch once."""
-    runs = {args[0]: tmp_path_factory.mktemp(args[0]) for args in (PBRL, SELFPLAY)}
-    calls = [["train", *args, *TINY, "--out", str(runs[args[0]]), "--no-progress"] for args in (PBRL, SELFPLAY)]
-    script = f"from coordinator.cli import pbrl_main\nfor argv in {calls!r}:\n    assert pbrl_main(argv) == 0\n"
-    done = subprocess.run([str(BIN / "python"), "-c", script], capture_output=True, text=True,
-                          env={**os.environ, "OMP_NUM_THREADS": "1"}, timeout=300)
-    assert done.returncode == 0, done.stderr
+    torch thread, as each task process of a worker with more processes than cores has. Run here, by
+    `pbrl train`'s own entry point: this process has torch imported already."""
+    import torch
+
+    from coordinator.cli import pbrl_main
+
     out = {}
-    for kind, run_dir in runs.items():
-        rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
-        out[kind] = {(r["policy_id"], r["iteration"]): tuple(r[k] for k in COMPARED) for r in rows}
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        for args in (PBRL, SELFPLAY):
+            run_dir = tmp_path_factory.mktemp(args[0])
+            assert pbrl_main(["train", *args, *TINY, "--out", str(run_dir), "--no-progress"]) == 0
+            rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+            out[args[0]] = {(r["policy_id"], r["iteration"]): tuple(r[k] for k in COMPARED) for r in rows}
+    finally:
+        torch.set_num_threads(threads)
     return out
 
 
