@@ -470,12 +470,12 @@ def claim_task(session: Session, worker_id: str, now: float, lease_s: float,
     evaluations only); `learners=False` to tasks of no policy (not a spread job's learners). Raises
     `UnknownWorker` for a worker that has not registered.
     """
+    if kinds is not None and not learners:
+        raise ValueError("a claim restricted to kinds takes learners too (no statement is built for both)")
     params: dict[str, Any] = {"worker_id": worker_id, "expires_at": now + lease_s}
     if kinds is not None:
         params["kinds"] = list(kinds)
-    statement = _CLAIM if kinds is None and learners else _CLAIM_NO_LEARNERS if kinds is None else _CLAIM_OF_KINDS
-    if kinds is not None and not learners:
-        raise ValueError("a claim restricted to kinds takes learners too")
+    statement = _CLAIM_OF_KINDS if kinds is not None else _CLAIM if learners else _CLAIM_NO_LEARNERS
     with transaction(session):
         conn = session.connection()
         row = conn.execute(statement, params).one_or_none()
