@@ -1,6 +1,7 @@
-"""The coordinator: `coordinator serve`, the job database, the scheduler, the checkpoint store,
-the wire protocol, and the `pbrl` command-line client.
+"""The server: `coordinator serve`, its job database, scheduler, leases and results.
 
-The coordinator never imports torch or `envs`: it schedules by ids and specs. The `pbrl train`
-subcommand imports the worker's training code lazily, only when it runs.
+It answers the messages of `contract.protocol` from workers and from the `pbrl` commands, keeps
+every job, lease and result in a SQL database (`coordinator.models` is the schema) and checkpoints
+in `contract.store`'s content-addressed store. It schedules by ids and specs: it never imports
+torch, nor the worker. See docs/architecture.md for the map of its modules.
 """

@@ -24,7 +24,7 @@ submitted it (`jobs.owner`); a job without an owner (submitted before roles exis
 identity) and of tests calling `Coordinator.handle` directly: it may do everything, as before
 roles existed, and no binding is checked for it.
 
-Imports the standard library and `coordinator.protocol` only.
+Imports the standard library and `contract.protocol` only.
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ from __future__ import annotations
 import dataclasses
 import enum
 
-from coordinator.protocol import (
+from contract.protocol import (
     Cancel, CheckpointRequest, CheckpointUpload, Disconnect, Error, ErrorCode, Heartbeat, Message, MetricsReport,
     Query, Ready, RolloutOffer, Submit, TaskDone, TaskFailed, VersionRequest,
 )

@@ -31,7 +31,7 @@ apply to the next connection without a restart. A connection already open stays 
 closes; restarting `coordinator serve` drops every connection of a revoked client. Every refusal
 is logged at WARNING with the peer's address and the key it offered (pyzmq logs them at DEBUG).
 
-Imports zmq, `coordinator.protocol` and `coordinator.access`. Workers read their keys with `protocol.CurveKeys` (they may
+Imports zmq, `contract.protocol` and `coordinator.access`. Workers read their keys with `protocol.CurveKeys` (they may
 import only the protocol from here), so the certificate parser lives there.
 """
 
@@ -49,8 +49,8 @@ import zmq.auth
 from zmq.auth.thread import ThreadAuthenticator
 from zmq.utils import z85
 
+from contract.protocol import read_certificate
 from coordinator.access import DEFAULT_ROLE, Role
-from coordinator.protocol import read_certificate
 
 log = logging.getLogger(__name__)
 

@@ -441,7 +441,7 @@ class ExploitabilityResult(Base):
     # adversary timesteps at the first iteration above the threshold; NULL when never exploited
     timesteps_to_exploit: Mapped[int | None] = mapped_column(BigInteger)
     # adversary timesteps at the first of 3 consecutive iterations above the threshold (a crossing that
-    # held, `coordinator.exploitability`); NULL when none held
+    # held, `contract.crossings`); NULL when none held
     timesteps_to_exploit_held: Mapped[int | None] = mapped_column(BigInteger)
     # the adversary's total timesteps (typically 2x the victim's)
     attack_timesteps: Mapped[int] = mapped_column(BigInteger)

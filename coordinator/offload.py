@@ -17,7 +17,7 @@ What waits holds its request's memory, so this bounds memory too.
 Below the loop: the threads lower their own scheduling priority (`THREAD_NICENESS`), so that they
 use the cores the loop leaves idle, and the loop, when it has a request to answer, runs first.
 
-Imports the standard library and `coordinator.protocol` only.
+Imports the standard library and `contract.protocol` only.
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ import threading
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any, Callable, Hashable
 
-from coordinator.protocol import Error, ErrorCode
+from contract.protocol import Error, ErrorCode
 
 log = logging.getLogger(__name__)
 

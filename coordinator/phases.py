@@ -49,12 +49,13 @@ from typing import Any, Callable
 from sqlalchemy import delete, func, select
 from sqlalchemy.orm import Session, sessionmaker
 
-from coordinator import jobs, leases
+from contract import jobs
+from contract.protocol import (VERSION_WAIT_S, Error, ErrorCode, Message, VersionPending, VersionReady,
+                               VersionRequest)
+from contract.store import BlobStore
+from coordinator import leases
 from coordinator.models import Checkpoint, Policy, Task
-from coordinator.protocol import (VERSION_WAIT_S, Error, ErrorCode, Message, VersionPending, VersionReady,
-                                  VersionRequest)
 from coordinator.scheduler import held_task, stale_lease
-from coordinator.store import BlobStore
 
 log = logging.getLogger(__name__)
 

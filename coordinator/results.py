@@ -3,7 +3,7 @@
 `Results` answers the messages a task process sends (and serves the checkpoints it fetches) for
 `coordinator.server.Coordinator`. Every write is fenced by the lease (`coordinator.leases` checks
 it in the statement that writes); a message under a lease not held records nothing and is
-answered `Error(stale_lease)`. Blobs are `coordinator.store`'s, verified by their SHA-256 before
+answered `Error(stale_lease)`. Blobs are `contract.store`'s, verified by their SHA-256 before
 anything is recorded. Lease ends are told to the `coordinator.scheduler.Scheduler`.
 
 Message flow (see `coordinator.server` for the others)
@@ -30,7 +30,7 @@ blob left unrecorded in the store (as one refused for a conflict is: content-add
 bytes may be another checkpoint's).
 
 An attack's timesteps-to-exploit is computed here, from the adversary's metrics rows as stored
-(`coordinator.exploitability`): the rows of the current lease epochs, since a successor lease
+(`contract.crossings`): the rows of the current lease epochs, since a successor lease
 deleted the superseded ones when it was claimed, in iteration order. Never from the result: a
 resumed attack's process saw only the iterations after its resume point. The threshold is the
 result's (the mean return the victim's training opponents reached, which the worker reads from the
@@ -47,18 +47,19 @@ from typing import Any, Callable
 from sqlalchemy import delete, select
 from sqlalchemy.orm import Session, sessionmaker
 
-from coordinator import jobs, leases
-from coordinator.exploitability import crossings
-from coordinator.phases import Phases
-from coordinator.models import Evaluation, ExploitabilityResult, Job, JobKind, Metric, Policy, Task, TaskState
-from coordinator.protocol import (
+from contract import jobs
+from contract.crossings import crossings
+from contract.protocol import (
     Ack, CheckpointData, CheckpointRequest, CheckpointUpload, Error, ErrorCode, Message, MetricsReport, TaskDone,
     TaskFailed,
 )
-from coordinator.scheduler import Scheduler, checkpoint_of, held_task, stale_lease
-from coordinator.store import (
+from contract.store import (
     BlobNotFoundError, BlobStore, CorruptBlobError, HashMismatchError, InvalidHashError, StoreFullError,
 )
+from coordinator import leases
+from coordinator.models import Evaluation, ExploitabilityResult, Job, JobKind, Metric, Policy, Task, TaskState
+from coordinator.phases import Phases
+from coordinator.scheduler import Scheduler, checkpoint_of, held_task, stale_lease
 
 log = logging.getLogger(__name__)
 

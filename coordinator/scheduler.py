@@ -74,13 +74,14 @@ from typing import Callable
 from sqlalchemy import bindparam, func, select
 from sqlalchemy.orm import Session, sessionmaker
 
-from coordinator import jobs, leases
-from coordinator.access import LOCAL, Peer
-from coordinator.models import Checkpoint, Policy, Task, TaskKind, TaskState
-from coordinator.protocol import (
+from contract import jobs
+from contract.protocol import (
     MAX_LEASES_PER_WORKER, Error, ErrorCode, Heartbeat, HeartbeatReply, Message, OfferTaken, Ready, Registered,
     RolloutAssigned, RolloutOffer, TaskAssigned,
 )
+from coordinator import leases
+from coordinator.access import LOCAL, Peer
+from coordinator.models import Checkpoint, Policy, Task, TaskKind, TaskState
 
 log = logging.getLogger(__name__)
 

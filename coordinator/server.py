@@ -13,7 +13,7 @@ socket. The handlers live with their concern:
 - `coordinator.queries`: the read-only SQL of Query.
 
 State transitions and fenced result writes are `coordinator.leases`'s, spec checks
-`coordinator.jobs`'s, blobs `coordinator.store`'s, frames `coordinator.protocol`'s: these modules
+`contract.jobs`'s, blobs `contract.store`'s, frames `contract.protocol`'s: these modules
 only sequence them. Imports zmq, sqlalchemy and the coordinator's own modules; never torch or
 `envs` directly (it schedules by ids and specs).
 
@@ -67,7 +67,7 @@ batch is rolled back and its requests handled again one at a time, each in a tra
 own; so is a batch whose commit fails, after the in-memory mirrors of the leases are dropped and
 read again (`Scheduler.batch_lost`).
 
-Envelope: a DEALER peer (`coordinator.client`) sends the protocol's frames alone; a REQ peer puts
+Envelope: a DEALER peer (`contract.client`) sends the protocol's frames alone; a REQ peer puts
 an empty delimiter frame first, which the reply carries back.
 
 At construction, `--db` and `--store` are checked before anything is created, then the schema is
@@ -122,12 +122,7 @@ import zmq
 from sqlalchemy.exc import SQLAlchemyError
 from zmq.utils.monitor import recv_monitor_message
 
-from coordinator import access, keys, leases
-from coordinator.db import (DatabaseLock, TurnSessions, check_database_location, init_db, open_engine, remove_new_database,
-                            session_factory, start_wal_checkpointer)
-from coordinator.offload import Offload
-from coordinator.phases import Phases
-from coordinator.protocol import (
+from contract.protocol import (
     DEFAULT_PORT,
     HEARTBEAT_INTERVAL_S,
     MAX_FRAME_BYTES,
@@ -154,10 +149,15 @@ from coordinator.protocol import (
     encode,
     is_loopback_endpoint,
 )
+from contract.store import DEFAULT_STORE_QUOTA_BYTES, BlobStore, InvalidHashError
+from coordinator import access, keys, leases
+from coordinator.db import (DatabaseLock, TurnSessions, check_database_location, init_db, open_engine, remove_new_database,
+                            session_factory, start_wal_checkpointer)
+from coordinator.offload import Offload
+from coordinator.phases import Phases
 from coordinator.queries import QUERY_TIMEOUT_S, QueryEngine
 from coordinator.results import Results, fill_held_crossings
 from coordinator.scheduler import Scheduler
-from coordinator.store import DEFAULT_STORE_QUOTA_BYTES, BlobStore, InvalidHashError
 from coordinator.submissions import Submissions
 
 log = logging.getLogger(__name__)

@@ -11,7 +11,7 @@ Cancel             cancel_job -> Cancelled(cancelled, state), or Error not_found
 Every job is stored with the name of the key that submitted it (`jobs.owner`; an experiment's
 children with the experiment's), NULL without a key.
 
-Spec checks are `coordinator.jobs`'s (validated inside the transaction that writes, so that what
+Spec checks are `contract.jobs`'s (validated inside the transaction that writes, so that what
 was checked is what is written), state transitions `coordinator.leases`'s; new tasks and ended
 leases are told to the `coordinator.scheduler.Scheduler`.
 """
@@ -24,10 +24,11 @@ from typing import Any, Callable
 from sqlalchemy import insert, select
 from sqlalchemy.orm import Session, sessionmaker
 
-from coordinator import jobs, leases
+from contract import jobs
+from contract.protocol import Cancel, Cancelled, Error, ErrorCode, Message, Submit, Submitted
+from coordinator import leases
 from coordinator.access import LOCAL, Peer, Role
 from coordinator.models import Checkpoint, Job, JobDependency, JobKind, Policy, Task, TaskKind
-from coordinator.protocol import Cancel, Cancelled, Error, ErrorCode, Message, Submit, Submitted
 from coordinator.scheduler import Scheduler
 
 log = logging.getLogger(__name__)

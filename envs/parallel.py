@@ -4,7 +4,7 @@ The games are written once, vectorized; this adapter runs a one-copy `VecEnv` an
 with PettingZoo's contract (`agents` empties when the episode ends, observations unbatched).
 
 `render_mode="rgb_array"` makes `render()` return the board as a uint8 `(height, width, 3)`
-frame, drawn in numpy by the game's `render` module (`envs.laser_tag.render`,
+frame, drawn in numpy by the renderer the game registers (`EnvSpec.renderer`: `envs.laser_tag.render`,
 `envs.simple_push.render`). There is no `"human"` mode: pbrl opens no windows (it runs on servers
 and needs no display library); write the frames to a video with `pbrl render`, or show them with
 any image viewer. The frame after an episode's last step cannot be drawn: the vectorized env
@@ -15,7 +15,7 @@ asks for `reset()`.
 from __future__ import annotations
 
 import warnings
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 from pettingzoo import ParallelEnv
@@ -25,31 +25,22 @@ from envs.vector import VecEnv
 
 RENDER_MODES = ("rgb_array",)
 
-
-def renderer(vec_env: VecEnv, copy: int = 0):
-    """The object that draws copy `copy` of `vec_env` (its game's `render` module), None for a game
-    that cannot be drawn. It has `reset()`, `before_step(actions)`, `after_step(rewards, infos)`
-    (so that it can draw what a step did, a Laser Tag beam say) and `frame()`."""
-    # Imported here: the games' packages import the registry, which imports this module.
-    from envs.laser_tag.core import LaserTagVecEnv
-    from envs.laser_tag.render import LaserTagRenderer
-    from envs.simple_push.core import SimplePushVecEnv
-    from envs.simple_push.render import SimplePushRenderer
-
-    for game, drawing in ((LaserTagVecEnv, LaserTagRenderer), (SimplePushVecEnv, SimplePushRenderer)):
-        if isinstance(vec_env, game):
-            return drawing(vec_env, copy)
-    return None
+Renderer = Callable[[VecEnv, int], Any]
+"""A game's drawing, called as renderer(vec_env, copy): an object with `reset()`,
+`before_step(actions)`, `after_step(rewards, infos)` (so that it can draw what a step did, a Laser
+Tag beam say) and `frame()`."""
 
 
 class VecParallelEnv(ParallelEnv):
     """PettingZoo's `ParallelEnv` over copy 0 of a `VecEnv` built with `num_envs=1`."""
 
-    def __init__(self, vec_env: VecEnv, render_mode: str | None = None):
+    def __init__(self, vec_env: VecEnv, render_mode: str | None = None, renderer: Renderer | None = None):
+        """`renderer` is the game's (`EnvSpec.renderer`), called as renderer(vec_env, copy); None
+        for a game that cannot be drawn."""
         if vec_env.num_envs != 1:
             raise ValueError(f"VecParallelEnv needs a VecEnv with num_envs=1, got {vec_env.num_envs}")
         self.vec_env = vec_env
-        self._renderer = renderer(vec_env)
+        self._renderer = renderer(vec_env, 0) if renderer is not None else None
         modes = list(RENDER_MODES) if self._renderer is not None else []
         if render_mode is not None and render_mode not in modes:
             why = ("pbrl draws frames as arrays only and opens no window: use render_mode='rgb_array' and show "

@@ -9,7 +9,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Any, Callable
 
-from envs.parallel import VecParallelEnv
+from envs.parallel import Renderer, VecParallelEnv
 from envs.vector import VecEnv
 
 
@@ -28,6 +28,8 @@ class EnvSpec:
     side_aliases: dict[str, str]
     """other names users may give a side, e.g. {"aggressor": "adversary_0"}"""
     description: str
+    renderer: Renderer | None = None
+    """draws one copy of the game (`envs.parallel.Renderer`); None for a game that cannot be drawn"""
 
     def resolve_side(self, side: str) -> str:
         """The agent name for an agent name or alias; a clear error for anything else."""
@@ -76,4 +78,5 @@ def make_vec(name: str, num_envs: int, seed: int | None = None, **options: Any) 
 
 def make(name: str, render_mode: str | None = None, **options: Any) -> VecParallelEnv:
     """One copy of environment `name` as a PettingZoo `ParallelEnv` (`render_mode`: None or "rgb_array")."""
-    return VecParallelEnv(make_vec(name, num_envs=1, **options), render_mode=render_mode)
+    return VecParallelEnv(make_vec(name, num_envs=1, **options), render_mode=render_mode,
+                          renderer=spec(name).renderer)

@@ -10,6 +10,5 @@
   `worker.task` (what runs in a task process), `worker.lease` (a task's messages under its lease:
   retries, stale leases, checkpoint fetches) and `worker.processes` (log format, stopping processes).
 
-Imports: `envs`, `policies`, and from `coordinator` only the wire (`protocol`, `transport`, `client`),
-`store`, and the pure definitions of job specs and exploitability (`jobs`, `exploitability`).
+Imports: `envs`, `policies` and `contract`; never the coordinator.
 """

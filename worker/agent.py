@@ -53,9 +53,9 @@ from pathlib import Path
 
 import zmq
 
-from coordinator import protocol
-from coordinator.client import WORKER, CoordinatorClient, CoordinatorUnavailable
-from coordinator.protocol import (
+from contract import protocol
+from contract.client import WORKER, CoordinatorClient, CoordinatorUnavailable
+from contract.protocol import (
     CurveKeys, Disconnect, Error, ErrorCode, Heartbeat, HeartbeatReply, Message, Ready, Registered, RolloutAssigned,
     TaskAssigned, TaskFailed,
 )

@@ -15,7 +15,7 @@ import socket
 import sys
 from pathlib import Path
 
-from coordinator import protocol
+from contract import protocol
 
 ENV_PREFIX = "PBRL_"
 

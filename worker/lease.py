@@ -1,6 +1,6 @@
 """A task process's connection to the coordinator: every message it sends goes under its lease.
 
-`Lease` wraps the one coordinator client (`coordinator.client.CoordinatorClient`, as a `WORKER`)
+`Lease` wraps the one coordinator client (`contract.client.CoordinatorClient`, as a `WORKER`)
 with the task's (task_id, lease_epoch), retries a request with `Backoff` until the coordinator
 answers (it may be restarting, and the lease may still be valid when it is back; it takes a re-sent
 message once) and while it answers `Error(busy)` (its blob thread has as many checkpoints in hand
@@ -22,13 +22,13 @@ import logging
 import os
 import time
 
-from coordinator import protocol
-from coordinator.client import CoordinatorClient, CoordinatorUnavailable
-from coordinator.protocol import (
+from contract import protocol
+from contract.client import CoordinatorClient, CoordinatorUnavailable
+from contract.protocol import (
     VERSION_WAIT_S, CheckpointData, CheckpointRequest, CheckpointUpload, Error, ErrorCode, Message, MetricsReport,
     RolloutOffer, TaskDone, TaskFailed, VersionPending, VersionReady, VersionRequest,
 )
-from coordinator.store import BlobCache, StoreError, sha256_hex
+from contract.store import BlobCache, StoreError, sha256_hex
 
 log = logging.getLogger(__name__)
 

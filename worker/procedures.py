@@ -13,7 +13,7 @@ procedure is one class, readable from top to bottom (`SelfPlay`, `PBRL`, `Attack
   population (each copy samples its opponent per episode). Every agent gets the same timesteps;
   the protagonist's are the ones reported.
 - `Attack`: a fresh adversary trains against a frozen victim checkpoint, and must beat the
-  exploitation threshold (`coordinator.exploitability` says when it has).
+  exploitation threshold (`contract.crossings` says when it has).
 
 `make_procedure(run)` builds the one its run's kind names. The loop around a procedure (resume,
 checkpoints, metrics) is `worker.training.train`'s, the same for `pbrl train` and the service.
@@ -50,8 +50,8 @@ from typing import Callable
 import numpy as np
 import torch
 
+from contract.jobs import PROTAGONIST, policy_ref, policy_roles
 import envs
-from coordinator.jobs import PROTAGONIST, policy_ref, policy_roles
 from policies import ActorCritic, PPOConfig, PPOLearner, compute_gae, load_checkpoint, save_checkpoint
 from policies.checkpoint import CheckpointError
 from policies.settings import preset_config
@@ -304,7 +304,7 @@ class Procedure:
         """env steps played by the rollouts of the current iteration (`_collect` counts them)"""
 
     def _roles(self) -> list[tuple[str, str]]:
-        """(policy id, seat) of every policy this run trains: the job's policy roles (`coordinator.jobs`)."""
+        """(policy id, seat) of every policy this run trains: the job's policy roles (`contract.jobs`)."""
         run, spec = self.run, self.run.env_spec
         side = None if run.side is None else spec.resolve_side(run.side)
         return policy_roles(run.kind, spec.agents, spec.symmetric, side, run.opponents)

@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+import envs
 from envs.parallel import VecParallelEnv
 from worker.evaluation import Match, check_episodes
 
@@ -65,7 +66,7 @@ def play(env_name: str, a_blob: bytes, b_blob: bytes, episodes: int = 1, seed: i
     if max_steps is not None and (isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1):
         raise ValueError(f"max_steps must be a positive integer or None, got {max_steps!r}")
     match = Match(env_name, a_blob, b_blob, num_envs=1, seed=seed, env_options=env_options)
-    view = VecParallelEnv(match.env, render_mode="rgb_array")
+    view = VecParallelEnv(match.env, render_mode="rgb_array", renderer=envs.spec(env_name).renderer)
     played = []
     with torch.no_grad():
         for episode in range(episodes):

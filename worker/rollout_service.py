@@ -56,7 +56,7 @@ local processes use as well; `helper_credentials` holds both, for whoever starts
 on over an authenticated channel. Nothing else can connect, so any peer that says `RolloutReady`
 is one of ours.
 
-Nothing that travels is pickled: arrays go as raw frames (`coordinator.protocol`) and the received
+Nothing that travels is pickled: arrays go as raw frames (`contract.protocol`) and the received
 trajectories are `torch.from_numpy` views of the frames. (spawn pickles `RolloutProcessConfig` to
 start a process, which is local and ours.)
 
@@ -91,14 +91,14 @@ import torch
 import zmq
 import zmq.auth.thread
 
-from coordinator.protocol import (
+from contract.protocol import (
     MAX_FRAME_BYTES, Disconnect, Error, ErrorCode, Message, ProtocolError, RolloutReady, RolloutRequest,
     TrajectoryBatch, Weights, WeightsRequest, decode, encode, is_loopback_endpoint,
 )
 from policies import ActorCritic
-from worker.rollout import InProcessCollector, RolloutSeeds, SeatPlan, Trajectory
-from worker.processes import LOG_FORMAT, join_or_kill
 from worker.procedures import seed_for
+from worker.processes import LOG_FORMAT, join_or_kill
+from worker.rollout import InProcessCollector, RolloutSeeds, SeatPlan, Trajectory
 
 log = logging.getLogger(__name__)
 

@@ -14,7 +14,7 @@ CURVE (`worker.rollout_service`) and sends a `RolloutOffer` naming it after ever
 coordinator places the helpers on other workers, whose agents run `run_rollout_helper`.
 
 Everything is sent under the task's lease (task_id, lease_epoch), through `worker.lease.Lease`
-(on the one coordinator client, `coordinator.client`). An `Error(stale_lease)` reply means another
+(on the one coordinator client, `contract.client`). An `Error(stale_lease)` reply means another
 worker owns the task now: the process stops at once, sending nothing more. A failure is reported
 with `TaskFailed`: not retryable for a bad spec or checkpoint (`TrainingError`, `ValueError`),
 retryable otherwise.
@@ -34,9 +34,9 @@ import signal
 import traceback
 from pathlib import Path
 
-from coordinator.client import WORKER, CoordinatorClient
-from coordinator.protocol import CurveKeys, RolloutAssigned, TaskAssigned
-from coordinator.store import BlobCache
+from contract.client import WORKER, CoordinatorClient
+from contract.protocol import CurveKeys, RolloutAssigned, TaskAssigned
+from contract.store import BlobCache
 from worker import failpoints
 from worker.lease import Lease, Orphaned, StaleLease, TaskError, fetch_blob
 from worker.processes import LOG_FORMAT
@@ -144,7 +144,7 @@ def run_train_task(lease: Lease, job_id: int, spec: dict, cache: BlobCache, devi
     every rollout is cut into max(1, rollout_procs) + H shares, played by its own processes and by
     whichever helpers on other workers connect to it at `data_host`.
     """
-    from coordinator.jobs import default_checkpoint_every
+    from contract.jobs import default_checkpoint_every
     from worker.procedures import make_learner, make_procedure, make_run
     from worker.training import train
 
@@ -188,7 +188,7 @@ def run_train_task(lease: Lease, job_id: int, spec: dict, cache: BlobCache, devi
             return train(procedure, sink, checkpoint_every=run.config.batch_size)
         sink = LeaseSink(lease, cache, spec.get("resume"), offer)
         # An attack's timesteps-to-exploit is not part of the result: the coordinator computes it
-        # from the whole stored curve (`coordinator.exploitability`), which a resumed task never saw.
+        # from the whole stored curve (`contract.crossings`), which a resumed task never saw.
         return train(procedure, sink, checkpoint_every=spec.get("checkpoint_every"))
 
 

@@ -12,7 +12,7 @@ the sink's business:
 
 Neither computes an attack's timesteps-to-exploit while it runs: a resumed run sees only the
 iterations after its resume point. It is computed from the whole stored curve, by
-`coordinator.exploitability` (`train_local` on `metrics.jsonl`, the coordinator on its rows).
+`contract.crossings` (`train_local` on `metrics.jsonl`, the coordinator on its rows).
 """
 
 from __future__ import annotations
@@ -23,8 +23,8 @@ import os
 from pathlib import Path
 from typing import Callable, Protocol
 
-from coordinator.exploitability import crossings
-from coordinator.jobs import default_checkpoint_every
+from contract.crossings import crossings
+from contract.jobs import default_checkpoint_every
 from worker.procedures import Policy, Procedure, make_procedure, make_run
 
 

@@ -121,6 +121,7 @@ chance actions are 0 (player 0 first) and 1 (player 1 first).
 """
 
 from envs.laser_tag.core import ACTION_NAMES, DEFAULT_GRID, Grid, LaserTagVecEnv
+from envs.laser_tag.render import LaserTagRenderer
 from envs.registry import EnvSpec, register
 
 __all__ = ["ACTION_NAMES", "DEFAULT_GRID", "Grid", "LaserTagVecEnv"]
@@ -134,5 +135,6 @@ register(
         symmetric=True,
         side_aliases={"A": "player_0", "B": "player_1"},
         description="OpenSpiel laser_tag on a 7x7 map, 2 players, Discrete(10), 1000-step episodes, zero-sum tags",
+        renderer=LaserTagRenderer,
     )
 )

@@ -85,6 +85,7 @@ integrator="mpe2", comm_tokens=0)`; reset options:
 
 from envs.registry import EnvSpec, register
 from envs.simple_push.core import SimplePushVecEnv
+from envs.simple_push.render import SimplePushRenderer
 
 __all__ = ["SimplePushVecEnv"]
 
@@ -95,6 +96,7 @@ _COMMON = dict(
     agents=SimplePushVecEnv.possible_agents,
     symmetric=False,
     side_aliases={"aggressor": "adversary_0", "defender": "agent_0"},
+    renderer=SimplePushRenderer,
 )
 
 register(

@@ -7,7 +7,7 @@ A coordinator (`Coordinator.serve`, exactly what `coordinator serve` runs, on a 
 temporary directory, or on the empty database `--db` names, e.g. PostgreSQL, and a loopback TCP port)
 runs in a process of its own. `--tasks` self-play jobs are made first: up to 200 through the real
 path, one `pbrl submit` command line, which builds the spec (with the `game` field that only the CLI
-can add), then the same stored spec again with `Submit` messages over `coordinator.client`; the rest
+can add), then the same stored spec again with `Submit` messages over `contract.client`; the rest
 are copies of the first job's rows, made by SQL while no coordinator runs (ten thousand Submits take
 minutes, and how the rows got there does not change what the load measures). Then the coordinator
 of the load phase starts on that database, and `--workers` simulated workers, spread over `--procs` client
@@ -67,14 +67,14 @@ import zmq
 import zmq.asyncio
 from sqlalchemy import create_engine, event, func, insert, inspect, make_url, select, text
 
-from coordinator.client import CoordinatorClient
-from coordinator.protocol import (
+from contract.client import CoordinatorClient
+from contract.protocol import (
     HEARTBEAT_INTERVAL_S, HEARTBEAT_LIVENESS, Ack, Error, ErrorCode, Heartbeat, HeartbeatReply, Query, Ready,
     Registered, Submit, Submitted, TaskAssigned, TaskDone, decode, encode, heartbeat_delay,
 )
+from coordinator import server as server_module
 from coordinator.db import open_engine
 from coordinator.models import Job, Policy, Task
-from coordinator import server as server_module
 from coordinator.server import Coordinator
 
 GOAL_P99_MS = 50.0
@@ -442,7 +442,7 @@ def free_port() -> int:
 def submit_jobs(endpoint: str, count: int) -> float:
     """Submit `count` self-play jobs (one task each); returns the seconds the Submit messages took."""
     # The CLI path once: it resolves the env and adds the `game` field, as for any user.
-    subprocess.run([sys.executable, "-m", "coordinator.cli", "submit", "selfplay", "--env", ENV,
+    subprocess.run([sys.executable, "-m", "pbrl.cli", "submit", "selfplay", "--env", ENV,
                     "--timesteps", str(TIMESTEPS), "--name", "load", "--host", endpoint, "--insecure"],
                    check=True, stdout=subprocess.DEVNULL)
     with CoordinatorClient(endpoint) as coordinator:

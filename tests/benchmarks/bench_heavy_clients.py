@@ -28,7 +28,6 @@ how many requests of each heavy kind were answered (and how: result, error code)
 from __future__ import annotations
 
 import argparse
-import collections
 import hashlib
 import multiprocessing
 import os
@@ -41,8 +40,8 @@ from pathlib import Path
 
 import numpy as np
 
-from coordinator.client import CoordinatorClient, NoReply
-from coordinator.protocol import (
+from contract.client import CoordinatorClient, NoReply
+from contract.protocol import (
     Cancel, CheckpointRequest, CheckpointUpload, Error, Heartbeat, HeartbeatReply, Query, QueryResult, Ready, Submit, Submitted,
 )
 

@@ -13,7 +13,7 @@ tasks from the heartbeat replies: one learner per heartbeat per worker (`coordin
 `--workers` 9 of 9 processes each take the 81 learners in about 9 heartbeats.
 
 Each learner task then runs the service's own code for a learner, `worker.training.train` with a
-`worker.task.LearnerSink` over a `worker.lease.Lease` on a `coordinator.client.CoordinatorClient`
+`worker.task.LearnerSink` over a `worker.lease.Lease` on a `contract.client.CoordinatorClient`
 (the lines `run_train_task` runs for a spec with a "learner"), its procedure a
 `worker.procedures.Learner` whose training step alone is simulated (`SimulatedLearner`): it asks for
 the versions that `Learner.needs` names (opponent k at iteration i: the protagonist's version i; the
@@ -89,14 +89,14 @@ from pathlib import Path
 
 import numpy as np
 
-import envs
-from coordinator.client import REQUEST_TIMEOUT_S, WORKER, CoordinatorClient, CoordinatorUnavailable
-from coordinator.jobs import default_checkpoint_every, policy_roles
-from coordinator.protocol import (
+from contract.client import REQUEST_TIMEOUT_S, WORKER, CoordinatorClient, CoordinatorUnavailable
+from contract.jobs import default_checkpoint_every, policy_roles
+from contract.protocol import (
     HEARTBEAT_INTERVAL_S, HEARTBEAT_LIVENESS, CheckpointRequest, CheckpointUpload, Error,
     Heartbeat, HeartbeatReply, Message, Query, QueryResult, Ready, Registered, TaskAssigned,
     VersionReady, VersionRequest, heartbeat_delay,
 )
+import envs
 from policies.settings import preset_config
 
 BIN = Path(sys.executable).parent
@@ -215,7 +215,7 @@ def run_learner(endpoint: str, context, task: TaskAssigned, stamps: list[Stamp],
                 blob_bytes: dict[str, int], filler: bytes, cache_dir: str) -> None:
     """One learner task to its end, as `worker.task.run_task` runs a spread job's learner: the run made
     from the spec as `run_train_task` makes it, `train` with a `LearnerSink`, then `TaskDone`."""
-    from coordinator.store import BlobCache
+    from contract.store import BlobCache
     from worker.lease import Lease
     from worker.procedures import make_run
     from worker.task import LearnerSink

@@ -16,8 +16,8 @@ import time
 
 import torch
 
-from worker.procedures import Run, make_procedure
 from policies.settings import preset_config
+from worker.procedures import Run, make_procedure
 
 
 def time_to_target(preset: str, seed: int, target: float, timesteps: int) -> tuple[int | None, float | None, float]:

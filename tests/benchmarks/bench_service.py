@@ -35,7 +35,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from coordinator.client import INSECURE_ENV
+from contract.client import INSECURE_ENV
 
 BIN = Path(sys.executable).parent
 ENV = "simple_push_comm50"

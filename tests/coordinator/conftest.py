@@ -15,10 +15,10 @@ from sqlalchemy import text
 sys.path.insert(0, str(Path(__file__).parent))
 from handling import Clock, start_coordinator  # noqa: E402
 
-from coordinator.client import CoordinatorClient, NoReply
+from contract.client import CoordinatorClient, NoReply
+from contract.protocol import Query, QueryResult
 from coordinator.db import init_db, make_engine
 from coordinator.models import VIEWS, Base
-from coordinator.protocol import Query, QueryResult
 
 POSTGRES_URL = os.environ.get("PBRL_TEST_POSTGRES_URL")
 

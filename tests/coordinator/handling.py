@@ -1,7 +1,7 @@
 """What the tests that drive `Coordinator.handle` directly share: a clock they move, a coordinator
 on a real SQLite file in their tmp_path, and the checks of a reply."""
 
-from coordinator.protocol import Error
+from contract.protocol import Error
 from coordinator.server import Coordinator
 
 TIMEOUT_S = 5.0

@@ -12,14 +12,14 @@ import hashlib
 import pytest
 from sqlalchemy import select
 
-from coordinator import access, scheduler
-from coordinator.access import LOCAL, Peer, Role
-from coordinator.models import Checkpoint, ExploitabilityResult, Job, Metric, Task, Worker
-from coordinator.protocol import (
+from contract.protocol import (
     Ack, Cancel, Cancelled, CheckpointRequest, CheckpointUpload, Disconnect, ErrorCode, Heartbeat,
     HeartbeatReply, MetricsReport, OfferTaken, Query, QueryResult, Ready, Registered, RolloutOffer, Submit, Submitted,
     TaskDone, TaskFailed,
 )
+from coordinator import access, scheduler
+from coordinator.access import LOCAL, Peer, Role
+from coordinator.models import Checkpoint, ExploitabilityResult, Job, Metric, Task, Worker
 from handling import ok, refused
 
 LASER = {"agents": ["player_0", "player_1"], "symmetric": True}

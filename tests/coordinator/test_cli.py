@@ -11,9 +11,9 @@ from pathlib import Path
 
 import pytest
 
-from coordinator.cli import spec_errors
-from coordinator.client import CoordinatorClient
-from coordinator.protocol import Error, Submit, Submitted
+from contract.client import CoordinatorClient
+from contract.protocol import Error, Submit, Submitted
+from pbrl.cli import spec_errors
 
 
 BIN = Path(sys.executable).parent

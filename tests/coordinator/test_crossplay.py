@@ -7,14 +7,14 @@ import hashlib
 
 from sqlalchemy import select
 
-from coordinator import jobs
-from coordinator.models import Evaluation, Job, JobDependency, Task
-from coordinator.progress import job_rows
-from coordinator.protocol import (
+from contract import jobs
+from contract.protocol import (
     Ack, CheckpointUpload, Error, ErrorCode, Heartbeat, HeartbeatReply, Query, Ready, Registered, Submit, Submitted,
     TaskDone,
 )
+from coordinator.models import Evaluation, Job, JobDependency, Task
 from handling import ok
+from pbrl.progress import job_rows
 
 LASER = {"agents": ["player_0", "player_1"], "symmetric": True}
 

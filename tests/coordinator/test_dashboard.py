@@ -1,4 +1,4 @@
-"""`pbrl dashboard` (`coordinator.dashboard`) in process: its JSON routes against plain SQL on a
+"""`pbrl dashboard` (`pbrl.dashboard`) in process: its JSON routes against plain SQL on a
 real database file (and a real PostgreSQL server when PBRL_TEST_POSTGRES_URL is set), the token
 and Host checks, and that serving every page writes nothing. The pages in a real browser, over a
 running job, are tests/integration/test_dashboard_browser.py.
@@ -22,10 +22,10 @@ import numpy as np
 import pytest
 from starlette.testclient import TestClient
 
-from coordinator import dashboard, report
 from coordinator.db import init_db, make_engine, session_factory
 from coordinator.models import (Checkpoint, ExploitabilityResult, Job, JobDependency, JobKind, JobState, Metric,
                                 Policy, Task, TaskKind, TaskState, Worker, WorkerState)
+from pbrl import dashboard, report
 
 BIN = Path(sys.executable).parent
 NOW = time.time()

@@ -1,4 +1,4 @@
-"""Job spec validation and experiment expansion (`coordinator.jobs`): pure, with a fake lookup.
+"""Job spec validation and experiment expansion (`contract.jobs`): pure, with a fake lookup.
 
 Every check runs here, with no CLI in between: what a raw protocol client sends is checked as
 `pbrl submit`'s is."""
@@ -8,8 +8,8 @@ from pathlib import Path
 
 import pytest
 
+from contract import jobs
 import envs
-from coordinator import jobs
 from policies import settings
 
 PUSH = {"agents": ["adversary_0", "agent_0"], "symmetric": False}

@@ -422,7 +422,7 @@ def test_cancel_job_stops_its_tasks(session):
 
 
 def test_cancelling_a_large_experiment_takes_a_few_statements(session):
-    # 50 victims and 200 attacks (4 per victim), as an experiment expands (coordinator.jobs), one victim
+    # 50 victims and 200 attacks (4 per victim), as an experiment expands (contract.jobs), one victim
     # succeeded and one leased; outside it, a job waiting for one of its victims.
     with session.begin():
         experiment = Job(kind=JobKind.EXPERIMENT, spec={}, name="sweep")

@@ -19,13 +19,13 @@ import pytest
 import zmq
 from sqlalchemy import func, select
 
-from coordinator.client import CoordinatorClient
-from coordinator.models import Checkpoint
-from coordinator.offload import Offload
-from coordinator.protocol import (
+from contract.client import CoordinatorClient
+from contract.protocol import (
     Ack, CheckpointData, CheckpointRequest, CheckpointUpload, Error, ErrorCode, Heartbeat, HeartbeatReply, Ready,
     Registered, Submit, Submitted, TaskDone, TaskFailed, decode, encode,
 )
+from coordinator.models import Checkpoint
+from coordinator.offload import Offload
 from coordinator.server import Coordinator
 
 LASER = {"agents": ["player_0", "player_1"], "symmetric": True}

@@ -6,11 +6,11 @@ The same protocol over real sockets and processes: tests/integration/test_spread
 from sqlalchemy import select
 
 from coordinator.models import Checkpoint, Task
-from coordinator.protocol import (Ack, CheckpointUpload, ErrorCode, MetricsReport, VersionPending, VersionReady,
-                                  VersionRequest)
+from contract.protocol import (Ack, CheckpointUpload, ErrorCode, MetricsReport, VersionPending, VersionReady,
+                               VersionRequest)
 from handling import TIMEOUT_S, ok, refused
 from test_server import PUSH, heartbeat, join, record, submit
-from coordinator.store import sha256_hex
+from contract.store import sha256_hex
 
 PBRL2 = dict(kind="pbrl", env="simple_push", game=PUSH, timesteps=15000, opponents=2, side="agent_0",
              checkpoint_every=10000, placement="spread")

@@ -2,7 +2,7 @@
 
 import io
 
-from coordinator.progress import JobBars
+from pbrl.progress import JobBars
 
 
 def row(job_id, done, total, state="running", kind="pbrl", name=None):

@@ -12,8 +12,8 @@ import zmq
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from coordinator import protocol
-from coordinator.protocol import (
+from contract import protocol
+from contract.protocol import (
     ALLOWED_DTYPES, MESSAGE_TYPES, PROTOCOL_VERSION, Ack, Cancel, Cancelled, CheckpointData, CheckpointRequest,
     CheckpointUpload, Disconnect, Error, ErrorCode, Heartbeat, HeartbeatReply, MetricsReport, OfferTaken, ProtocolError,
     Query, QueryResult, Ready, Registered, RolloutAssigned, RolloutOffer, RolloutReady, RolloutRequest, Submit, Submitted,
@@ -215,7 +215,7 @@ def test_protocol_error_survives_pickling_between_processes():
 
 def test_protocol_imports_neither_sockets_nor_torch_nor_the_database():
     # worker/ imports this module: it must stay light (run in a fresh interpreter to see its imports).
-    probe = ("import sys, coordinator.protocol; print(sorted(m for m in "
+    probe = ("import sys, contract.protocol; print(sorted(m for m in "
              "('zmq', 'torch', 'sqlalchemy', 'envs', 'policies', 'worker') if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "[]"
@@ -560,7 +560,7 @@ def test_fuzz_truncated_and_mutated_valid_frames(msg, data):
 def test_every_field_limit_names_a_field_of_a_message():
     from dataclasses import fields
 
-    from coordinator.protocol import FIELD_LIMITS, MESSAGE_TYPES
+    from contract.protocol import FIELD_LIMITS, MESSAGE_TYPES
 
     known = {f"{cls.__name__}.{f.name}" for cls in MESSAGE_TYPES for f in fields(cls)}
     assert set(FIELD_LIMITS) <= known, sorted(set(FIELD_LIMITS) - known)

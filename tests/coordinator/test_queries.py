@@ -6,7 +6,7 @@ import resource
 
 import pytest
 
-from coordinator.protocol import Error, ErrorCode, Query, QueryResult
+from contract.protocol import Error, ErrorCode, Query, QueryResult
 from coordinator.queries import MAX_QUERY_VALUE_BYTES, QueryEngine
 
 

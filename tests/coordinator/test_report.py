@@ -1,4 +1,4 @@
-"""`pbrl report` (`coordinator.report`) on a real SQLite file with the real schema.
+"""`pbrl report` (`pbrl.report`) on a real SQLite file with the real schema.
 
 The database holds an experiment "sweep" with two victim groups (self-play and PBRL-2), two
 victims each, two adversaries per victim (one of them never exploits) and an attack still
@@ -19,9 +19,9 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from coordinator import report
 from coordinator.db import init_db, make_engine, session_factory
 from coordinator.models import Checkpoint, ExploitabilityResult, Job, JobKind, JobState, Metric, Policy, Task, TaskKind
+from pbrl import report
 
 BIN = Path(sys.executable).parent
 VICTIM_TIMESTEPS = 400
@@ -506,7 +506,7 @@ def test_cli_foreign_sqlite_file_is_refused(tmp_path):
 
 
 def test_other_commands_never_import_matplotlib_or_scipy():
-    loaded = subprocess.run([sys.executable, "-c", "import sys, coordinator.cli; from coordinator.cli import "
+    loaded = subprocess.run([sys.executable, "-c", "import sys, pbrl.cli; from pbrl.cli import "
                              "build_pbrl_parser; build_pbrl_parser(); "
                              "print(sorted({m.split('.')[0] for m in sys.modules} & {'matplotlib', 'scipy'}))"],
                             capture_output=True, text=True, timeout=60)

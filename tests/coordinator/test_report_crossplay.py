@@ -1,4 +1,4 @@
-"""`pbrl report`'s transfer heatmap (`coordinator.report.draw_crossplay`) on a real SQLite file with the
+"""`pbrl report`'s transfer heatmap (`pbrl.report.draw_crossplay`) on a real SQLite file with the
 real schema, checked against plain `sqlite3` SQL on the `crossplay` view, never the report's readers.
 
 The database holds an experiment "transfer": two self-play and two PBRL-2 victims, one adversary
@@ -14,9 +14,9 @@ import matplotlib.image
 import numpy as np
 import pytest
 
-from coordinator import report
 from coordinator.db import init_db, make_engine, session_factory
 from coordinator.models import Checkpoint, Evaluation, ExploitabilityResult, Job, JobKind, JobState, Policy, Task, TaskKind
+from pbrl import report
 
 VICTIMS = [(JobKind.PBRL, 2), (JobKind.SELFPLAY, None), (JobKind.PBRL, 2), (JobKind.SELFPLAY, None)]
 

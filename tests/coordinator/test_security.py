@@ -23,10 +23,10 @@ import pytest
 
 import zmq.auth
 
+from contract.protocol import HEARTBEAT_INTERVAL_S, CurveKeys, is_loopback_endpoint, read_certificate
 from coordinator.access import Role
 from coordinator.cli import coordinator_main
 from coordinator.keys import KeysError, add_client, authorized_clients, read_role
-from coordinator.protocol import HEARTBEAT_INTERVAL_S, CurveKeys, is_loopback_endpoint, read_certificate
 
 BIN = Path(sys.executable).parent
 WAIT_S = 60

@@ -15,18 +15,18 @@ from hypothesis import strategies as st
 from sqlalchemy import event, func, inspect, select, text, update
 from sqlalchemy.exc import OperationalError
 
-from coordinator import leases
-from coordinator.models import (Checkpoint, ExploitabilityResult, Job, JobDependency, LeaseRecord, Metric, Policy, Task,
-                                Worker)
-from coordinator.queries import job_details
-from coordinator.results import fill_held_crossings
-from coordinator.protocol import (
+from contract.protocol import (
     PROTOCOL_VERSION, Cancel, CheckpointRequest, CheckpointUpload, CheckpointData, Error, Heartbeat, MetricsReport,
     Ack, Cancelled, ErrorCode, HeartbeatReply, OfferTaken, Query, Ready, Registered, RolloutAssigned,
     RolloutOffer, Submit, Submitted, TaskDone, TaskFailed, decode, encode,
 )
+from coordinator import leases
 from coordinator import server
+from coordinator.models import (Checkpoint, ExploitabilityResult, Job, JobDependency, LeaseRecord, Metric, Policy, Task,
+                                Worker)
+from coordinator.results import fill_held_crossings
 from handling import TIMEOUT_S, ok, start_coordinator
+from pbrl.progress import job_details
 
 PUSH = {"agents": ["adversary_0", "agent_0"], "symmetric": False}
 LASER = {"agents": ["player_0", "player_1"], "symmetric": True}

@@ -18,7 +18,7 @@ import zmq
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from coordinator.protocol import (
+from contract.protocol import (
     MAX_FRAME_BYTES, MAX_HEADER_BYTES, MESSAGE_TYPES, PROTOCOL_VERSION, Error, Query, QueryResult, Submit, decode, encode,
 )
 

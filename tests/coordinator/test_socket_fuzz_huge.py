@@ -14,7 +14,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from coordinator.protocol import PROTOCOL_VERSION, Error, Query, QueryResult, decode, encode
+from contract.protocol import PROTOCOL_VERSION, Error, Query, QueryResult, decode, encode
 
 from .test_socket_fuzz import Peer
 

@@ -1,5 +1,5 @@
 """What `pbrl jobs` and `pbrl show` say of a spread job: its learners and the phase they are in
-(`coordinator.progress.spread_phase`), derived from the tasks and checkpoints rows alone.
+(`pbrl.progress.spread_phase`), derived from the tasks and checkpoints rows alone.
 
 The rows are written the way learners write them, through `Coordinator.handle` on a real SQLite
 file (Ready, Heartbeat, MetricsReport, CheckpointUpload: each version a checkpoint, the coordinator
@@ -15,14 +15,14 @@ import threading
 
 import pytest
 
-from coordinator.cli import pbrl_main
-from coordinator.jobs import MAX_POPULATION
-from coordinator.progress import job_rows
-from coordinator.protocol import (Ack, Cancel, Cancelled, CheckpointUpload, Heartbeat, HeartbeatReply, MetricsReport,
-                                  Query, QueryResult, Ready, Registered, Submit, Submitted, TaskDone)
+from contract.jobs import MAX_POPULATION
+from contract.protocol import (Ack, Cancel, Cancelled, CheckpointUpload, Heartbeat, HeartbeatReply, MetricsReport,
+                               Query, QueryResult, Ready, Registered, Submit, Submitted, TaskDone)
 from coordinator.queries import MAX_QUERY_ROWS
 from coordinator.server import Coordinator
 from handling import TIMEOUT_S, ok
+from pbrl.cli import pbrl_main
+from pbrl.progress import job_rows
 
 STEP = 1000
 """timesteps per version: version v is recorded at v * STEP timesteps"""

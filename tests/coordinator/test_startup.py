@@ -17,10 +17,10 @@ from pathlib import Path
 
 import pytest
 
+from contract.client import CoordinatorClient
+from contract.protocol import Query, QueryResult, Submit, Submitted
 from coordinator.db import (LOCK_TIMEOUT_S, DatabaseLocked, LockLost, init_db, make_engine)
 from coordinator.models import VIEWS
-from coordinator.protocol import Query, QueryResult, Submit, Submitted
-from coordinator.client import CoordinatorClient
 from coordinator.server import Coordinator
 
 COORDINATOR = Path(sys.executable).parent / "coordinator"

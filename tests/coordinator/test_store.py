@@ -7,7 +7,7 @@ import sys
 
 import pytest
 
-from coordinator.store import (
+from contract.store import (
     BlobCache, BlobNotFoundError, BlobStore, CorruptBlobError, HashMismatchError, InvalidHashError, sha256_hex,
 )
 
@@ -143,7 +143,7 @@ def test_cache_refuses_fetched_bytes_that_do_not_match(tmp_path):
 
 
 def test_store_imports_nothing_beyond_the_standard_library():
-    probe = ("import sys, coordinator.store; "
+    probe = ("import sys, contract.store; "
              "print(sorted(m for m in ('numpy', 'msgpack', 'zmq', 'torch', 'sqlalchemy') if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "[]"

@@ -6,8 +6,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-import envs.laser_tag.core as core
 from envs.laser_tag import DEFAULT_GRID, Grid, LaserTagVecEnv
+import envs.laser_tag.core as core
 from envs.laser_tag.core import (EAST, FIRE, FORWARD_TURN_LEFT, FORWARD_TURN_RIGHT, MOVE_FORWARD, NORTH, SOUTH,
                                  STAND, STEP_LEFT, TURN_LEFT, WEST)
 

@@ -15,7 +15,7 @@ import re
 import torch
 from harness import free_port, query, service
 
-from coordinator.store import BlobStore
+from contract.store import BlobStore
 from worker.evaluation import evaluate
 
 EXPERIMENT = """

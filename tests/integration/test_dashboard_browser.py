@@ -195,7 +195,7 @@ def test_the_committed_experiment_in_every_page(tmp_path, browser, artifacts, ca
             "css selector", "tbody tr")
         assert len(attacks) == len(query(db, "SELECT * FROM exploitability WHERE experiment_id = ?", experiment_id))
         # The adversary curves drawn are the report's: its mean band of each victim group.
-        from coordinator import report
+        from pbrl import report
 
         engine = report.open_database(str(db))
         groups = report.summarize(report.load_report(engine, str(experiment_id)))

@@ -24,8 +24,8 @@ from pathlib import Path
 
 import pytest
 
-import netns
 from harness import BIN, check_results, curve_flags, free_port, make_keys, query, service, wait_for
+import netns
 
 HEARTBEAT_TIMEOUT_S = "3"
 EVERY = 400

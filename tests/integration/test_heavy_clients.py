@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
-import json
 import os
 import threading
 import time
@@ -23,13 +22,13 @@ import msgpack
 import pytest
 import zmq
 
-from coordinator.client import CoordinatorClient, NoReply
-from coordinator.protocol import (
-    PROTOCOL_VERSION, Ack, CheckpointData, CheckpointRequest, CheckpointUpload, Error, ErrorCode, Heartbeat,
+from contract.client import CoordinatorClient, NoReply
+from contract.protocol import (
+    PROTOCOL_VERSION, Ack, CheckpointRequest, CheckpointUpload, Error, ErrorCode, Heartbeat,
     HeartbeatReply, Query, QueryResult, Ready, Registered, Submit, TaskFailed, decode, encode,
 )
-from coordinator.store import BlobStore
-from harness import BIN, TINY, check_results, free_port, service, wait_for
+from contract.store import BlobStore
+from harness import TINY, check_results, free_port, service, wait_for
 
 QUERY_TIMEOUT_S = 2.0
 QUOTA = 100 * 1024**2
@@ -259,7 +258,7 @@ def test_the_largest_allowed_experiment_is_written_quickly(live):
     assert elapsed < 1.0
     # Not to be run: cancelled at once, so that the worker of the last test takes the legitimate job.
     # One set-based transaction (leases.cancel_job): it took seconds when the jobs were ended one by one.
-    from coordinator.protocol import Cancel
+    from contract.protocol import Cancel
     cancelled, elapsed = timed(lambda: live.request(Cancel(reply.job_id)))
     assert cancelled.__class__.__name__ == "Cancelled" and cancelled.cancelled, cancelled
     print(f"and cancelled in {elapsed * 1000:.0f} ms")

@@ -21,7 +21,7 @@ TINY_EXPERIMENT = {
     "checkpoint_every": 200,
     "overrides": {"batch_size": 200, "minibatch_size": 100, "num_envs": 8, "num_epochs": 2, "hidden_sizes": [32, 32]},
 }
-RUN = ("import json, sys; from coordinator.quickstart import run_quickstart; "
+RUN = ("import json, sys; from pbrl.quickstart import run_quickstart; "
        "run_quickstart(sys.argv[1], progress=False, experiment=json.loads(sys.argv[2]))")
 
 

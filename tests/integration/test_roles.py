@@ -5,7 +5,7 @@ gpu01 and gpu02 (worker hosts), alice and bob (users), root (an admin). A real `
 gpu01's key runs alice's jobs: a PBRL victim, an attack on it that must complete with exact
 timesteps (the legitimate work beside the attempts), and a long attack with a rollout helper
 place ("target") whose lease the attempts aim at. The attempts are raw protocol messages sent
-through `coordinator.client.CoordinatorClient` with the other keys, and `pbrl` commands run with a
+through `contract.client.CoordinatorClient` with the other keys, and `pbrl` commands run with a
 worker's key: one test per attempt that used to succeed, each refused with nothing changed in the
 database (job states, checkpoints, exploitability rows, workers rows).
 """
@@ -21,12 +21,12 @@ from unittest import mock
 import msgpack
 import pytest
 
-from coordinator import scheduler
-from coordinator.client import CoordinatorClient
-from coordinator.protocol import (
+from contract.client import CoordinatorClient
+from contract.protocol import (
     PROTOCOL_VERSION, Cancel, CheckpointUpload, CurveKeys, Error, ErrorCode, Heartbeat, HeartbeatReply, MetricsReport, Query, Ready,
     Registered, Submit, TaskDone, TaskFailed,
 )
+from coordinator import scheduler
 from harness import BIN, TINY, check_results, curve_flags, free_port, make_keys, query, service, wait_for
 
 EVERY = 400
@@ -164,7 +164,7 @@ def crafted_ready(c: CoordinatorClient, procs: int, cores: int = 8):
     coordinator would (so a sender's mistake shows at the sender), and an attacker skips it."""
     header = {"v": PROTOCOL_VERSION, "type": "Ready",
               "body": {"worker_id": "greedy", "hostname": "laptop", "cores": cores, "device": "cpu", "procs": procs}}
-    with mock.patch("coordinator.client.encode", lambda message: [msgpack.packb(header)]):
+    with mock.patch("contract.client.encode", lambda message: [msgpack.packb(header)]):
         return c.request(Ready("greedy", "laptop", 1, "cpu", 1))
 
 

@@ -19,8 +19,8 @@ import contextlib
 import json
 import sqlite3
 
-import netns
 from harness import BIN, HELPER_PLAYED, check_results, curve_flags, free_port, make_keys, query, service
+import netns
 
 
 def test_selfplay_pbrl_and_attack_on_loopback(tmp_path, database):

@@ -40,7 +40,7 @@ def reference(tmp_path_factory) -> dict[str, dict[tuple[str, int], tuple]]:
     `pbrl train`'s own entry point: this process has torch imported already."""
     import torch
 
-    from coordinator.cli import pbrl_main
+    from pbrl.cli import pbrl_main
 
     out = {}
     threads = torch.get_num_threads()

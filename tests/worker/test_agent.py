@@ -10,13 +10,13 @@ import pytest
 import torch
 import zmq
 
-import envs
-from coordinator import protocol
-from coordinator.protocol import (
+from contract import protocol
+from contract.protocol import (
     Ack, CheckpointData, CheckpointRequest, CheckpointUpload, Disconnect, Error, ErrorCode, Heartbeat, HeartbeatReply,
     MetricsReport, OfferTaken, Ready, Registered, RolloutAssigned, RolloutOffer, TaskAssigned, TaskDone, TaskFailed,
 )
-from coordinator.store import BlobCache, sha256_hex
+from contract.store import BlobCache, sha256_hex
+import envs
 from policies import ActorCritic, PPOConfig, PPOLearner, save_checkpoint
 from worker.agent import Agent, WorkerConfig
 from worker.cli import parse_host, route_address

@@ -5,7 +5,7 @@ tests/integration/test_spread.py)."""
 
 import pytest
 
-from coordinator.jobs import policy_roles
+from contract.jobs import policy_roles
 from worker.procedures import TrainingError, make_learner, make_procedure, make_run
 from worker.training import train_local
 

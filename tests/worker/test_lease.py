@@ -2,7 +2,7 @@
 
 import pytest
 
-from coordinator.protocol import Ack, CheckpointUpload, Error, ErrorCode
+from contract.protocol import Ack, CheckpointUpload, Error, ErrorCode
 from worker.lease import Backoff, Lease, StaleLease, TaskError
 
 

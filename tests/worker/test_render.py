@@ -20,11 +20,11 @@ import torch
 from PIL import Image
 from starlette.testclient import TestClient
 
-import envs
-from coordinator import dashboard, report
+from contract.store import BlobStore
 from coordinator.db import init_db, make_engine, session_factory
 from coordinator.models import Checkpoint, ExploitabilityResult, Job, JobKind, JobState, Metric, Policy, Task, TaskKind
-from coordinator.store import BlobStore
+import envs
+from pbrl import dashboard, report
 from policies import ActorCritic, PPOConfig, PPOLearner, save_checkpoint
 from worker.render import play, write_video
 

@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[2]
-PBRL = [sys.executable, "-c", "from coordinator.cli import pbrl_main; raise SystemExit(pbrl_main())"]
+PBRL = [sys.executable, "-c", "from pbrl.cli import pbrl_main; raise SystemExit(pbrl_main())"]
 TIMING = ("rollout_s", "learn_s", "steps_per_s")
 # Two iterations of a small Simple Push self-play: 8 copies x 25 steps, two epochs of two minibatches.
 TINY = {"batch_size": 200, "minibatch_size": 100, "num_envs": 8, "num_epochs": 2, "hidden_sizes": [64, 64]}

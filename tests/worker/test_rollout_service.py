@@ -29,16 +29,16 @@ import pytest
 import torch
 import zmq
 
+from contract.protocol import Disconnect, Error, RolloutReady, RolloutRequest, TrajectoryBatch, decode, encode
 import envs
-from coordinator.protocol import Disconnect, Error, RolloutReady, RolloutRequest, TrajectoryBatch, decode, encode
 from policies import ActorCritic
 from worker.cli import build_parser, main as worker_main
+from worker.procedures import Procedure, make_procedure, make_run
 from worker.rollout import InProcessCollector, RolloutSeeds, SeatPlan, Trajectory
 from worker.rollout_service import (
     EPISODE_FIELDS, STEP_DTYPES, HelperCredentials, RolloutError, RolloutProcessConfig, RolloutService,
     TrajectoryInbox, run_rollout_helper_process, share_copies, share_seeds, trajectory_arrays,
 )
-from worker.procedures import Procedure, make_procedure, make_run
 from worker.training import train_local
 
 BIN = Path(sys.executable).parent

@@ -13,8 +13,8 @@ import torch
 
 import envs
 from policies import ActorCritic, PPOConfig, PPOLearner, save_checkpoint
-from worker.rollout import SeatPlan, collect
 from worker.procedures import TrainingError
+from worker.rollout import SeatPlan, collect
 from worker.training import train_local
 
 REPO = Path(__file__).resolve().parents[2]
@@ -202,7 +202,7 @@ def test_bad_requests_are_explained(tmp_path):
 
 def test_cli_trains_and_attacks(tmp_path):
     """`pbrl train` as a user runs it: self-play, then an attack on the aggressor it produced."""
-    pbrl = [sys.executable, "-c", "from coordinator.cli import pbrl_main; raise SystemExit(pbrl_main())"]
+    pbrl = [sys.executable, "-c", "from pbrl.cli import pbrl_main; raise SystemExit(pbrl_main())"]
     flags = [f"--set={k}={json.dumps(list(v) if isinstance(v, tuple) else v)}" for k, v in TINY_PUSH.items()]
     done = subprocess.run(pbrl + ["train", "selfplay", "--env", "simple_push_comm50", "--timesteps", "400",
                                   "--out", str(tmp_path / "sp"), "--no-progress", *flags],
@@ -222,7 +222,7 @@ def test_cli_trains_and_attacks(tmp_path):
 
 
 def test_every_training_kind_of_the_coordinator_has_a_procedure():
-    from coordinator import jobs
+    from contract import jobs
     from worker.procedures import PROCEDURES
 
     assert sorted(PROCEDURES) == sorted(jobs.TRAINING_KINDS)

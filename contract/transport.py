@@ -1,9 +1,9 @@
-"""The client end of a connection to the coordinator, the socket of `coordinator.client` (which
+"""The client end of a connection to the coordinator, the socket of `contract.client` (which
 the `pbrl` CLI and the workers share): a DEALER socket with the protocol's frame limit and, with
 keys, CURVE; and a monitor of its handshake, so that a refused connection fails at once with its
-reason instead of timing out (`refusal` says which; `coordinator.client.explain` what to do).
+reason instead of timing out (`refusal` says which; `contract.client.explain` what to do).
 
-Imports zmq and `coordinator.protocol` only: workers may use it (tests/test_imports.py).
+Imports zmq and `contract.protocol` only: workers may use it (tests/test_imports.py).
 """
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ import enum
 import zmq
 from zmq.utils.monitor import recv_monitor_message
 
-from coordinator.protocol import MAX_FRAME_BYTES, CurveKeys
+from contract.protocol import MAX_FRAME_BYTES, CurveKeys
 
 HANDSHAKE_FAILED = (zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL | zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL
                     | zmq.EVENT_HANDSHAKE_FAILED_AUTH)

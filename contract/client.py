@@ -3,7 +3,7 @@ main process and every task process), in the shape of the zguide's Majordomo cli
 one request and one reply at a time, frames never leave it.
 
 Owns the client's socket and the address format (`coordinator_address`). Imports zmq and
-`coordinator.protocol` and `coordinator.transport` only, never torch, `envs` or the database, so
+`contract.protocol` and `contract.transport` only, never torch, `envs` or the database, so
 that workers may use it (tests/test_imports.py).
 
 Envelope: a request goes as the protocol's frames alone (DEALER to ROUTER, no empty delimiter),
@@ -35,8 +35,8 @@ import os
 
 import zmq
 
-from coordinator import transport
-from coordinator.protocol import DEFAULT_PORT, CurveKeys, Message, ProtocolError, decode, encode
+from contract import transport
+from contract.protocol import DEFAULT_PORT, CurveKeys, Message, ProtocolError, decode, encode
 
 log = logging.getLogger(__name__)
 

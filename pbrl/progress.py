@@ -14,11 +14,13 @@ happen, not the job's lifetime average distorted by a long wait in the queue.
 
 from __future__ import annotations
 
+import json
+
 from typing import Any, Callable, Iterable, TextIO
 
 from tqdm import tqdm
 
-from coordinator.jobs import PROTAGONIST
+from contract.jobs import PROTAGONIST
 from coordinator.models import TERMINAL_JOB_STATES, JobKind, TaskState
 
 JOBS_SQL = f"""
@@ -183,3 +185,79 @@ class JobBars:
         for bar in self._bars.values():
             bar.close()
         self._bars.clear()
+
+
+def job_details(rows_of: Callable[[str], list[dict[str, Any]]], job_id: int,
+                lease_history: bool = True) -> dict[str, Any] | None:
+    """What `pbrl show` says about one job (None when there is none): its row, policies, tasks,
+    dependencies, children, results, checkpoints and leases; a spread job's `learners` (a row per
+    policy, `spread_learners`; empty for other jobs) and `phase` (`spread_phase`;
+    None for other jobs). `rows_of(sql)` runs one read-only query and returns its rows as dicts (a
+    coordinator's Query, or a local `QueryEngine`).
+
+    `leases`: one entry per (task, lease epoch) granted (`lease_history`: its worker and when it
+    was claimed) or that recorded metrics or checkpoints: the iterations and timesteps it
+    recorded, when, and whether it resumed (its first iteration is not the first). A database
+    that no coordinator of this pbrl has served yet has no `lease_history` table (say
+    `lease_history=False`), nor does one keep the leases granted before it had one: there the
+    worker is known only for a task's current epoch (`tasks.lease_owner`)."""
+    job_id = int(job_id)
+    found = rows_of(f"SELECT * FROM jobs WHERE id = {job_id}")
+    if not found:
+        return None
+    details = {
+        "job": found[0],
+        "policies": rows_of(f"SELECT id, role, side, seed, env, timesteps, latest_checkpoint FROM policies "
+                            f"WHERE job_id = {job_id} ORDER BY id"),
+        "tasks": rows_of(f"SELECT id, kind, state, attempts, max_attempts, lease_owner, lease_epoch, "
+                         f"last_error, result FROM tasks WHERE job_id = {job_id} ORDER BY id"),
+        "depends_on": [r["depends_on_job_id"] for r in rows_of(
+            f"SELECT depends_on_job_id FROM job_dependencies WHERE job_id = {job_id}")],
+        "children": [r["id"] for r in rows_of(f"SELECT id FROM jobs WHERE parent_id = {job_id} ORDER BY id")],
+        "exploitability": rows_of(f"SELECT * FROM exploitability WHERE attack_job_id = {job_id}"),
+        "evaluations": rows_of(f"SELECT * FROM evaluations WHERE job_id = {job_id} ORDER BY id"),
+        "checkpoints": rows_of(f"SELECT c.sha256, c.policy_id, c.timesteps, c.iteration, c.size_bytes, c.created_at, "
+                               f"c.task_id, c.lease_epoch FROM checkpoints AS c JOIN policies AS p "
+                               f"ON p.id = c.policy_id WHERE p.job_id = {job_id} ORDER BY c.policy_id, c.timesteps"),
+    }
+    # JSON columns come back as their stored text; show them as the structures they are.
+    for row in [details["job"], *details["tasks"]]:
+        for key in ("spec", "result"):
+            if isinstance(row.get(key), str):
+                row[key] = json.loads(row[key])
+    details["leases"] = _leases(rows_of, job_id, details["tasks"], lease_history)
+    details["learners"] = spread_learners(rows_of, [job_id]).get(job_id, [])
+    details["phase"] = spread_phase(details["job"]["kind"], details["learners"]) if details["learners"] else None
+    return details
+
+
+def _leases(rows_of: Callable[[str], list[dict[str, Any]]], job_id: int,
+            tasks: list[dict[str, Any]], lease_history: bool) -> list[dict[str, Any]]:
+    """`job_details`' leases, ordered by task and epoch."""
+    leases: dict[tuple[int, int], dict[str, Any]] = {}
+
+    def lease(task_id: int, epoch: int) -> dict[str, Any]:
+        return leases.setdefault((task_id, epoch), {
+            "task_id": task_id, "lease_epoch": epoch, "first_iteration": None, "last_iteration": None,
+            "timesteps": None, "first_recorded_at": None, "last_recorded_at": None, "checkpoints": 0,
+            "worker": None, "claimed_at": None})
+
+    for row in rows_of(f"SELECT task_id, lease_epoch, MIN(iteration) AS first_iteration, MAX(iteration) AS "
+                       f"last_iteration, MAX(timesteps) AS timesteps, MIN(recorded_at) AS first_recorded_at, "
+                       f"MAX(recorded_at) AS last_recorded_at FROM metrics WHERE job_id = {job_id} "
+                       f"GROUP BY task_id, lease_epoch"):
+        lease(row["task_id"], row["lease_epoch"]).update(row)
+    for row in rows_of(f"SELECT c.task_id, c.lease_epoch, COUNT(*) AS checkpoints FROM checkpoints AS c "
+                       f"JOIN policies AS p ON p.id = c.policy_id WHERE p.job_id = {job_id} "
+                       f"GROUP BY c.task_id, c.lease_epoch"):
+        lease(row["task_id"], row["lease_epoch"])["checkpoints"] = row["checkpoints"]
+    if lease_history:
+        for row in rows_of(f"SELECT h.task_id, h.lease_epoch, h.worker_id, h.claimed_at FROM lease_history AS h "
+                           f"JOIN tasks AS t ON t.id = h.task_id WHERE t.job_id = {job_id}"):
+            lease(row["task_id"], row["lease_epoch"]).update(worker=row["worker_id"], claimed_at=row["claimed_at"])
+    for task in tasks:
+        if (task["id"], task["lease_epoch"]) in leases and leases[task["id"], task["lease_epoch"]]["worker"] is None:
+            leases[task["id"], task["lease_epoch"]]["worker"] = task["lease_owner"]
+    for entry in leases.values():
+        entry["resumed"] = bool(entry["first_iteration"] and entry["first_iteration"] > 1)
+    return [leases[key] for key in sorted(leases)]

@@ -19,7 +19,7 @@ but not drawn. Victims are grouped by kind and population size: "self-play", "PB
 Files written (`REPORT_FILES`):
 
 fraction_exploited.png    per reading of timesteps-to-exploit (first crossing, the paper's; held
-                          crossing, `coordinator.exploitability`), a subplot: per victim group, the
+                          crossing, `contract.crossings`), a subplot: per victim group, the
                           fraction of its adversaries that exploited their victim by each adversary
                           timestep, with its 95% band; the legend gives each PBRL group's log-rank
                           p-value against self-play; dotted vertical lines: the victims' timesteps.
@@ -96,10 +96,10 @@ from sqlalchemy import Connection, Engine, create_engine, event, exists, func, i
 from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import aliased
 
+from contract.crossings import HELD_ITERATIONS
+from contract.store import BlobStore, StoreError
 from coordinator.db import BUSY_TIMEOUT_MS, make_engine
-from coordinator.exploitability import HELD_ITERATIONS
 from coordinator.models import Checkpoint, ExploitabilityResult, Job, JobKind, Metric, Policy
-from coordinator.store import BlobStore, StoreError
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
@@ -116,7 +116,7 @@ SUBPLOTS_PER_ROW = 3
 
 READINGS = {"first": "first crossing (the paper's reading)",
             "held": f"held crossing ({HELD_ITERATIONS} iterations in a row)"}
-"""the two readings of timesteps-to-exploit (`coordinator.exploitability`), in the order drawn"""
+"""the two readings of timesteps-to-exploit (`contract.crossings`), in the order drawn"""
 FINAL_SHARE = 0.01
 """an adversary's final return is its mean return over the last this share of its budget (the paper's figure)"""
 
@@ -207,7 +207,7 @@ class AttackResult:
     timesteps_to_exploit: int | None
     """the first crossing (the paper's reading); None when never exploited"""
     timesteps_to_exploit_held: int | None
-    """the held crossing (`coordinator.exploitability`); None when none held"""
+    """the held crossing (`contract.crossings`); None when none held"""
     attack_timesteps: int
     """the adversary's training budget"""
     adversary_curve: Curve | None

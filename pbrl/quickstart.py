@@ -31,12 +31,12 @@ import threading
 import time
 from pathlib import Path
 
-from coordinator import dashboard
-from coordinator.client import CoordinatorClient
+from contract.client import CoordinatorClient
+from contract.protocol import Error, Query, Submit
 from coordinator.models import TERMINAL_JOB_STATES, JobState
-from coordinator.progress import JobBars
-from coordinator.protocol import Error, Query, Submit
 from coordinator.server import Coordinator
+from pbrl import dashboard
+from pbrl.progress import JobBars
 
 EXPERIMENT = {
     "kind": "experiment",
@@ -113,7 +113,7 @@ def run_quickstart(out_dir: str | os.PathLike = "runs/quickstart", progress: boo
     try:
         print_table(rows, experiment["env"])
         # Lazy: matplotlib is only needed once there is something to draw.
-        from coordinator.report import write_report
+        from pbrl.report import write_report
 
         # With the store: one episode per victim group too, the victim against its strongest adversary.
         summary = write_report(coordinator.engine, out / "report", experiment=experiment["name"], store=out / "store")
@@ -143,7 +143,7 @@ def _stop(worker: subprocess.Popen) -> None:
 def _serve_dashboard(db: Path, store: Path) -> dashboard.Background:
     """The dashboard on the quickstart's database and store, at its default address or, if another
     program holds that port, at a free one."""
-    from coordinator.report import open_database
+    from pbrl.report import open_database
 
     try:
         sock = dashboard.bind(dashboard.DEFAULT_HOST, dashboard.DEFAULT_PORT)
@@ -171,7 +171,7 @@ def _submit_once(client: CoordinatorClient, experiment: dict) -> int:
                           f"ORDER BY id DESC")
     if found:
         return found[0]["id"]
-    # The coordinator checks the spec, as it does every client's (`coordinator.jobs.validate_spec`).
+    # The coordinator checks the spec, as it does every client's (`contract.jobs.validate_spec`).
     reply = client.request(Submit(dict(experiment)))
     if isinstance(reply, Error):
         raise QuickstartError(f"the coordinator refused the quickstart experiment: {reply.code}: {reply.message}")

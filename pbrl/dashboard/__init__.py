@@ -2,15 +2,15 @@
 
 Owns the web app (Starlette, served by uvicorn), its pages and their JSON, and who may read them.
 It reads the database itself, like `pbrl report`, so no coordinator needs to run; and it writes
-nothing: it opens the database with `coordinator.report.open_database` (a SQLite file `query_only`)
+nothing: it opens the database with `pbrl.report.open_database` (a SQLite file `query_only`)
 and runs its SQL on a `coordinator.queries.QueryEngine`, the read-only engine that answers `pbrl
 query` (a connection that cannot write, a time budget, rows cut at `MAX_QUERY_ROWS`).
 
 One source of truth: every number shown comes from the functions the command lines use, never
-from SQL of its own: the jobs' progress, steps/s and ETA from `coordinator.progress.job_rows`
-(`pbrl jobs`), a job's policies, tasks, checkpoints and leases from `coordinator.queries.job_details`
-(`pbrl show`), the curves from `coordinator.report.read_curves` and an experiment's figures from
-`coordinator.report.load_report` and `summarize` (`pbrl report`). Only what no command shows is
+from SQL of its own: the jobs' progress, steps/s and ETA from `pbrl.progress.job_rows`
+(`pbrl jobs`), a job's policies, tasks, checkpoints and leases from `pbrl.progress.job_details`
+(`pbrl show`), the curves from `pbrl.report.read_curves` and an experiment's figures from
+`pbrl.report.load_report` and `summarize` (`pbrl report`). Only what no command shows is
 read here: the workers and the dependency edges of the jobs' tree.
 
 Pages and their JSON (the page is drawn in the browser from the same JSON, polled every few
@@ -68,12 +68,12 @@ from starlette.responses import HTMLResponse, JSONResponse, PlainTextResponse, R
 from starlette.routing import Mount, Route
 from starlette.staticfiles import StaticFiles
 
-from coordinator import report
+from contract.protocol import Error, Query, is_loopback_endpoint
+from contract.store import BlobStore, StoreError
 from coordinator.models import LeaseRecord
-from coordinator.progress import job_rows
-from coordinator.protocol import Error, Query, is_loopback_endpoint
-from coordinator.queries import MAX_QUERY_ROWS, QueryEngine, job_details
-from coordinator.store import BlobStore, StoreError
+from coordinator.queries import MAX_QUERY_ROWS, QueryEngine
+from pbrl import report
+from pbrl.progress import job_details, job_rows
 
 
 DEFAULT_HOST = "127.0.0.1"
@@ -126,7 +126,7 @@ class Reader:
         self.queries = QueryEngine(engine)
         self.store = None if store is None else Path(store)
         self.has_lease_history = inspect(engine).has_table(LeaseRecord.__tablename__)
-        """False for a database no coordinator of this pbrl has served yet (`queries.job_details`)"""
+        """False for a database no coordinator of this pbrl has served yet (`progress.job_details`)"""
         self._episodes: collections.OrderedDict[tuple, bytes] = collections.OrderedDict()
         """(experiment, file, adversary, its final return) -> the GIF, the most recent last"""
         self._render = threading.Lock()

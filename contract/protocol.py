@@ -153,7 +153,7 @@ MAX_LEASES_PER_WORKER = 128
 
 MAX_METRICS_RECORDS = 512
 """The most records in one `MetricsReport`: one per trained policy per iteration, and a PBRL job
-trains at most `coordinator.jobs.MAX_POPULATION` + 1 policies."""
+trains at most `contract.jobs.MAX_POPULATION` + 1 policies."""
 
 ALLOWED_DTYPES: dict[str, np.dtype] = {
     name: np.dtype(name).newbyteorder("<")
@@ -802,7 +802,7 @@ def _is_int(value: object) -> bool:
 
 def _too_long(path: str, size: int, limit: int, what: str) -> ProtocolError:
     return ProtocolError(ErrorCode.TOO_LARGE, f"{path}: {size} {what}, over its limit of {limit} "
-                                              f"(coordinator.protocol.FIELD_LIMITS)")
+                                              f"(contract.protocol.FIELD_LIMITS)")
 
 
 class _Str(_Codec):
@@ -837,7 +837,7 @@ class _Int(_Codec):
             raise _mismatch(path, "int", value)
         if _is_int(value) and self.max_value < value <= _INT_MAX:
             raise ProtocolError(ErrorCode.TOO_LARGE, f"{path}: {value}, over its limit of {self.max_value} "
-                                                     f"(coordinator.protocol.FIELD_LIMITS)")
+                                                     f"(contract.protocol.FIELD_LIMITS)")
         if not _INT_MIN <= value <= _INT_MAX:
             raise ProtocolError(ErrorCode.BAD_VALUE, f"{path}: {_show(value)} is outside the signed 64-bit integers "
                                                      f"that the protocol and the database take")
@@ -903,7 +903,7 @@ class _Json(_Codec):
             where, what = problem
             code = ErrorCode.TOO_LARGE if budget[0] < 0 or "characters" in what else ErrorCode.BAD_VALUE
             if budget[0] < 0:
-                what = f"more than {self.max_items} values, over its limit (coordinator.protocol.FIELD_LIMITS)"
+                what = f"more than {self.max_items} values, over its limit (contract.protocol.FIELD_LIMITS)"
             raise ProtocolError(code, f"{path}{where}: {what}")
         return value
 
