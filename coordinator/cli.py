@@ -19,7 +19,7 @@ import sys
 import zmq
 
 from coordinator import keys
-from coordinator.access import DEFAULT_ROLE, Role
+from coordinator.access import DEFAULT_PERMISSION, Permission
 from coordinator.leases import HEARTBEAT_TIMEOUT_S
 from coordinator.server import DEFAULT_BIND
 
@@ -82,23 +82,23 @@ def build_coordinator_parser() -> argparse.ArgumentParser:
     init.add_argument("--force", action="store_true", help="replace an existing server key (every client then "
                                                            "needs the new server.key)")
     init.set_defaults(func=_keys_init)
-    roles = [str(role) for role in Role]
+    permissions = [str(permission) for permission in Permission]
     add = actions.add_parser("add-client", parents=[where], help="issue a client a keypair and authorize it")
     add.add_argument("name", help="the client's name: a worker host or a person (letters, digits, . _ -)")
-    add.add_argument("--role", choices=roles, default=str(DEFAULT_ROLE),
+    add.add_argument("--permission", choices=permissions, default=str(DEFAULT_PERMISSION),
                      help=f"what the key may do: worker (`worker join`: register, heartbeat, report its own "
                           f"leases), user (`pbrl`: submit, query, cancel its own jobs) or admin (everything) "
-                          f"(default: {DEFAULT_ROLE})")
+                          f"(default: {DEFAULT_PERMISSION})")
     add.add_argument("--force", action="store_true", help="issue an existing client a new keypair (its old one is "
                                                           "then refused)")
     add.set_defaults(func=_keys_add_client)
-    set_role = actions.add_parser("set-role", parents=[where],
-                                  help="change an authorized client's role, keeping its key (from its next "
+    set_permission = actions.add_parser("set-permission", parents=[where],
+                                  help="change an authorized client's permission, keeping its key (from its next "
                                        "connection)")
-    set_role.add_argument("name")
-    set_role.add_argument("role", choices=roles)
-    set_role.set_defaults(func=_keys_set_role)
-    listing = actions.add_parser("list", parents=[where], help="list the clients and their roles, authorized or "
+    set_permission.add_argument("name")
+    set_permission.add_argument("permission", choices=permissions)
+    set_permission.set_defaults(func=_keys_set_permission)
+    listing = actions.add_parser("list", parents=[where], help="list the clients and their permissions, authorized or "
                                                                "revoked")
     listing.set_defaults(func=_keys_list)
     revoke = actions.add_parser("revoke", parents=[where], help="stop admitting a client (its new connections)")
@@ -115,7 +115,7 @@ def _keys_command(func):
             func(args)
         except keys.KeysError as error:
             print(f"coordinator keys {args.action}: {error}", file=sys.stderr)
-            return 2 if isinstance(error, (keys.BadClientName, keys.BadRole)) else 1
+            return 2 if isinstance(error, (keys.BadClientName, keys.BadPermission)) else 1
         return 0
 
     return run
@@ -132,20 +132,20 @@ def _keys_init(args: argparse.Namespace) -> None:
 
 @_keys_command
 def _keys_add_client(args: argparse.Namespace) -> None:
-    secret = keys.add_client(args.dir, args.name, force=args.force, role=args.role)
+    secret = keys.add_client(args.dir, args.name, force=args.force, permission=args.permission)
     server_key = os.path.join(args.dir, keys.SERVER_KEY)
     example = (f"worker join --host HOST --server-key server.key --client-key {args.name}.key_secret"
-               if args.role != Role.USER else
+               if args.permission != Permission.USER else
                f"pbrl jobs --host HOST --server-key server.key --client-key {args.name}.key_secret")
-    print(f"client {args.name} is authorized with the role {args.role}. Give it, over a private channel, {secret} "
+    print(f"client {args.name} is authorized with the permission {args.permission}. Give it, over a private channel, {secret} "
           f"(its --client-key, secret) and {server_key} (its --server-key), e.g.\n  {example}")
 
 
 @_keys_command
-def _keys_set_role(args: argparse.Namespace) -> None:
-    before = keys.set_role(args.dir, args.name, args.role)
+def _keys_set_permission(args: argparse.Namespace) -> None:
+    before = keys.set_permission(args.dir, args.name, args.permission)
     was = f" (was {before})" if before is not None else ""
-    print(f"client {args.name} now has the role {args.role}{was}, from its next connection: restart its "
+    print(f"client {args.name} now has the permission {args.permission}{was}, from its next connection: restart its "
           "`worker join` or `pbrl` command (or the coordinator) for a connection already open to count it")
 
 
@@ -156,7 +156,7 @@ def _keys_list(args: argparse.Namespace) -> None:
         print(f"no clients yet: `coordinator keys add-client NAME --dir {args.dir}`")
         return
     print(format_table([["NAME", "STATUS", "ROLE", "PUBLIC KEY"]] + [
-        [client.name, "authorized" if client.authorized else "revoked", client.role, client.public_key]
+        [client.name, "authorized" if client.authorized else "revoked", client.permission, client.public_key]
         for client in clients]))
 
 

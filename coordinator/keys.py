@@ -1,4 +1,4 @@
-"""CURVE keys: the key directory of `coordinator keys init|add-client|set-role|list|revoke`, and the
+"""CURVE keys: the key directory of `coordinator keys init|add-client|set-permission|list|revoke`, and the
 authenticator through which `coordinator serve --keys DIR` lets in exactly its authorized clients.
 
 A key directory (default `keys/`) holds, in `zmq.auth`'s certificate format:
@@ -9,18 +9,18 @@ A key directory (default `keys/`) holds, in `zmq.auth`'s certificate format:
                              `pbrl`): handed to that client alone (--client-key)
     clients/NAME.key         its public half
     authorized/NAME.key      the public keys the coordinator lets in; `revoke NAME` removes one.
-                             Its `metadata` section holds the key's role (`role = "worker"`,
+                             Its `metadata` section holds the key's permission (`permission = "worker"`,
                              "user" or "admin", `coordinator.access`); a file without one (every
-                             key issued before roles existed) is a "user" key
+                             key issued before permissions existed) is a "user" key
 
-Roles: `add-client NAME --role worker|user|admin` (default user) writes the role into
-authorized/NAME.key; `set-role NAME ROLE` rewrites that file in place (same key, new role: how an
-operator migrates a worker key issued before roles existed), `list` shows each client's role. The
-authenticator reads a client's role at each of its handshakes and keeps it by name
-(`Authenticator.roles`); the ZMQ "User-Id" of every message on a connection is the client's NAME
-(`Authenticator.curve_user_id`), so that the coordinator knows the name and the role of every
-message's sender without reading a file. A changed role counts from the client's next connection
-(and then for all its connections). A role that is not one of the three refuses the key, logged.
+Permissions: `add-client NAME --permission worker|user|admin` (default user) writes the permission into
+authorized/NAME.key; `set-permission NAME ROLE` rewrites that file in place (same key, new permission: how an
+operator migrates a worker key issued before permissions existed), `list` shows each client's permission. The
+authenticator reads a client's permission at each of its handshakes and keeps it by name
+(`Authenticator.permissions`); the ZMQ "User-Id" of every message on a connection is the client's NAME
+(`Authenticator.curve_user_id`), so that the coordinator knows the name and the permission of every
+message's sender without reading a file. A changed permission counts from the client's next connection
+(and then for all its connections). A permission that is not one of the three refuses the key, logged.
 
 Secret files are written 0600, into directories created 0700; a keypair is written in a private
 temporary directory and renamed into place, so that no secret is ever readable by others and an
@@ -50,7 +50,7 @@ from zmq.auth.thread import ThreadAuthenticator
 from zmq.utils import z85
 
 from contract.protocol import read_certificate
-from coordinator.access import DEFAULT_ROLE, Role
+from coordinator.access import DEFAULT_PERMISSION, Permission
 
 log = logging.getLogger(__name__)
 
@@ -71,8 +71,8 @@ class BadClientName(KeysError):
     """A client name that cannot be a file name of the key directory."""
 
 
-class BadRole(KeysError):
-    """A role that is not one of `coordinator.access.Role`."""
+class BadPermission(KeysError):
+    """A permission that is not one of `coordinator.access.Permission`."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -84,8 +84,8 @@ class ClientKey:
     """whether authorized/NAME.key exists: False for a revoked client"""
     public_key: str
     """Z85 text; what the coordinator's log names when it refuses or admits the client"""
-    role: str = "-"
-    """its role (authorized/NAME.key's), "-" for a revoked client, or why it cannot be read"""
+    permission: str = "-"
+    """its permission (authorized/NAME.key's), "-" for a revoked client, or why it cannot be read"""
 
 
 def init_keys(keys_dir: str | os.PathLike, force: bool = False) -> Path:
@@ -106,45 +106,45 @@ def init_keys(keys_dir: str | os.PathLike, force: bool = False) -> Path:
 
 
 def add_client(keys_dir: str | os.PathLike, name: str, force: bool = False,
-               role: Role | str = DEFAULT_ROLE) -> Path:
-    """Issue client NAME a keypair and authorize it with `role`; returns the secret file to hand to
+               permission: Permission | str = DEFAULT_PERMISSION) -> Path:
+    """Issue client NAME a keypair and authorize it with `permission`; returns the secret file to hand to
     the client.
 
     An existing NAME gets a new keypair only with `force` (its old key is then refused).
     """
     root = _initialized(keys_dir)
     _check_name(name)
-    role = _check_role(role)
+    permission = _check_permission(permission)
     secret = root / CLIENTS / f"{name}.key_secret"
     authorized = root / AUTHORIZED / f"{name}.key"
     if (secret.exists() or authorized.exists()) and not force:
         raise KeysError(f"a client named {name!r} exists in {root}: choose another name, or give --force to issue "
                         "it a new keypair (its old one is then refused)")
     public, secret = _create_keypair(root / CLIENTS, name)
-    _write_authorized(authorized, read_certificate(public)[0], role)
+    _write_authorized(authorized, read_certificate(public)[0], permission)
     return secret
 
 
-def set_role(keys_dir: str | os.PathLike, name: str, role: Role | str) -> Role:
-    """Give authorized client NAME `role`, keeping its key (it counts from the client's next
-    connection); returns its previous role."""
+def set_permission(keys_dir: str | os.PathLike, name: str, permission: Permission | str) -> Permission:
+    """Give authorized client NAME `permission`, keeping its key (it counts from the client's next
+    connection); returns its previous permission."""
     root = _initialized(keys_dir)
     _check_name(name)
-    role = _check_role(role)
+    permission = _check_permission(permission)
     authorized = root / AUTHORIZED / f"{name}.key"
     public, _ = _read_key_file(authorized, f"no authorized client named {name!r} in {root / AUTHORIZED} "
                                            f"(`coordinator keys list --dir {root}` shows the clients)")
     try:
-        before = read_role(authorized)
+        before = read_permission(authorized)
     except ValueError:
         before = None
-    _write_authorized(authorized, public, role)
+    _write_authorized(authorized, public, permission)
     return before
 
 
-def read_role(path: str | os.PathLike) -> Role:
-    """The role in a certificate's `metadata` section (`role = "worker"`); `DEFAULT_ROLE` when it
-    has none. Raises OSError for an unreadable file, ValueError for a role that is not one."""
+def read_permission(path: str | os.PathLike) -> Permission:
+    """The permission in a certificate's `metadata` section (`permission = "worker"`); `DEFAULT_PERMISSION` when it
+    has none. Raises OSError for an unreadable file, ValueError for a permission that is not one."""
     section = None
     with open(path, "rb") as f:
         for line in f:
@@ -155,14 +155,15 @@ def read_role(path: str | os.PathLike) -> Role:
                 section = text.strip()
                 continue
             key, sep, value = text.partition("=")
-            if section == "metadata" and sep and key.strip() == "role":
+            # "role" is how key directories made before the permission had its name spell it
+            if section == "metadata" and sep and key.strip() in ("permission", "role"):
                 value = value.strip().strip("\"'")
                 try:
-                    return Role(value)
+                    return Permission(value)
                 except ValueError:
-                    raise ValueError(f"{os.fspath(path)}: role {value!r} is not one of "
-                                     f"{', '.join(map(str, Role))}") from None
-    return DEFAULT_ROLE
+                    raise ValueError(f"{os.fspath(path)}: permission {value!r} is not one of "
+                                     f"{', '.join(map(str, Permission))}") from None
+    return DEFAULT_PERMISSION
 
 
 def revoke_client(keys_dir: str | os.PathLike, name: str) -> None:
@@ -187,13 +188,13 @@ def list_clients(keys_dir: str | os.PathLike) -> list[ClientKey]:
             public_key = read_certificate(authorized.get(name) or issued[name])[0].decode()
         except (OSError, ValueError) as error:
             public_key = f"unreadable: {error}"
-        role = "-"
+        permission = "-"
         if name in authorized:
             try:
-                role = str(read_role(authorized[name]))
+                permission = str(read_permission(authorized[name]))
             except (OSError, ValueError) as error:
-                role = f"unreadable: {error}"
-        clients.append(ClientKey(name, name in authorized, public_key, role))
+                permission = f"unreadable: {error}"
+        clients.append(ClientKey(name, name in authorized, public_key, permission))
     return clients
 
 
@@ -219,18 +220,18 @@ def authorized_keys(keys_dir: str | os.PathLike) -> dict[bytes, str]:
     return {public: name for public, (name, _) in authorized_clients(keys_dir).items()}
 
 
-def authorized_clients(keys_dir: str | os.PathLike) -> dict[bytes, tuple[str, Role]]:
-    """Z85 public key -> (client name, role), for every certificate in DIR/authorized/; unreadable
-    ones, and ones with a role that is not one, are logged and skipped (they authorize nobody)."""
+def authorized_clients(keys_dir: str | os.PathLike) -> dict[bytes, tuple[str, Permission]]:
+    """Z85 public key -> (client name, permission), for every certificate in DIR/authorized/; unreadable
+    ones, and ones with a permission that is not one, are logged and skipped (they authorize nobody)."""
     keys = {}
     for path in sorted((Path(keys_dir) / AUTHORIZED).glob("*.key")):
         try:
             public, _ = read_certificate(path)
-            role = read_role(path)
+            permission = read_permission(path)
         except (OSError, ValueError) as error:
             log.error("ignoring %s: %s", path, error)
             continue
-        keys[public] = (path.name.removesuffix(".key"), role)
+        keys[public] = (path.name.removesuffix(".key"), permission)
     return keys
 
 
@@ -245,8 +246,8 @@ class Authenticator(ThreadAuthenticator):
         super().__init__(context)
         self.keys_dir = Path(keys_dir)
         self._peer_address = "an unknown address"
-        self.roles: dict[str, Role] = {}
-        """client name -> its role as read at its latest handshake (the coordinator reads it per message)"""
+        self.permissions: dict[str, Permission] = {}
+        """client name -> its permission as read at its latest handshake (the coordinator reads it per message)"""
         self._admitted: tuple[bytes, str] | None = None
         """(Z85 key, name) of the client the callback just admitted, for `curve_user_id`"""
         # pyzmq asks a credentials provider `callback(domain, key)`; this object is its own.
@@ -263,7 +264,7 @@ class Authenticator(ThreadAuthenticator):
         """Whether the client with this Z85 public key may connect; refusals are logged."""
         self._admitted = None
         try:
-            name, role = authorized_clients(self.keys_dir).get(client_key, (None, None))
+            name, permission = authorized_clients(self.keys_dir).get(client_key, (None, None))
         except Exception:
             # An exception would end the authenticator's thread, and every later handshake would
             # wait forever for its answer: refuse this one and keep serving.
@@ -275,9 +276,9 @@ class Authenticator(ThreadAuthenticator):
                         "add-client NAME` issues and authorizes a key)", self._peer_address, client_key.decode(),
                         self.keys_dir / AUTHORIZED)
             return False
-        self.roles[name] = role
+        self.permissions[name] = permission
         self._admitted = (client_key, name)
-        log.info("client %s (role %s) connected from %s", name, role, self._peer_address)
+        log.info("client %s (permission %s) connected from %s", name, permission, self._peer_address)
         return True
 
     def curve_user_id(self, client_public_key: bytes) -> str:
@@ -285,8 +286,8 @@ class Authenticator(ThreadAuthenticator):
         after `callback` admitted the key, in the same thread)."""
         admitted = self._admitted
         if admitted is None or z85.decode(admitted[0]) != client_public_key:
-            # Not the key just admitted: never expected; its messages then have no known role.
-            log.error("the User-Id of an admitted key was asked out of turn; it gets no role")
+            # Not the key just admitted: never expected; its messages then have no known permission.
+            log.error("the User-Id of an admitted key was asked out of turn; it gets no permission")
             return "?" + z85.encode(client_public_key).decode()
         return admitted[1]
 
@@ -310,23 +311,23 @@ def _initialized(keys_dir: str | os.PathLike) -> Path:
     return root
 
 
-def _check_role(role: Role | str) -> Role:
+def _check_permission(permission: Permission | str) -> Permission:
     try:
-        return Role(role)
+        return Permission(permission)
     except ValueError:
-        raise BadRole(f"bad role {role!r}: one of {', '.join(map(str, Role))}") from None
+        raise BadPermission(f"bad permission {permission!r}: one of {', '.join(map(str, Permission))}") from None
 
 
-def _write_authorized(path: Path, public: bytes, role: Role) -> None:
-    """authorized/NAME.key: the public key and its role, in zmq's certificate format. Written under a
+def _write_authorized(path: Path, public: bytes, permission: Permission) -> None:
+    """authorized/NAME.key: the public key and its permission, in zmq's certificate format. Written under a
     name the authenticator ignores, then renamed: it never reads half a file."""
     partial = path.with_name(f".{path.name}.partial")
     partial.write_text(
         "#   ZeroMQ CURVE Public Certificate, authorized by `coordinator keys`\n"
-        "#   role: what this client may do (worker, user or admin); `coordinator keys set-role` changes it\n"
+        "#   permission: what this client may do (worker, user or admin); `coordinator keys set-permission` changes it\n"
         "\n"
         "metadata\n"
-        f'    role = "{role}"\n'
+        f'    permission = "{permission}"\n'
         "curve\n"
         f'    public-key = "{public.decode()}"\n')
     os.replace(partial, path)

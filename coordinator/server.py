@@ -94,7 +94,7 @@ libzmq does not tell a monitor the peer's address, so those lines name the local
 Plaintext needs `insecure` (`--insecure`) and a loopback `bind`; anything else is refused at
 construction, before the database is touched.
 
-Roles: the authenticator makes each connection's ZMQ User-Id its client key's NAME, and keeps each
+Permissions: the authenticator makes each connection's ZMQ User-Id its client key's NAME, and keeps each
 name's role as read at its handshake; `_serve_one` reads the User-Id of every message and passes
 `access.Peer(name, role)` down to `handle`, which refuses a message the role may not send
 (`access.forbidden`: Error forbidden) and a result under another key's lease
@@ -292,7 +292,7 @@ class Coordinator:
             Submit: self.submissions.submit, Cancel: self.submissions.cancel,
             Query: self._query, VersionRequest: self._version_request,
         }
-        self._roles: dict[str, access.Role] = {}
+        self._permissions: dict[str, access.Permission] = {}
         """client name -> role, the authenticator's (filled at each handshake); empty when plaintext"""
 
     @property
@@ -583,7 +583,7 @@ class Coordinator:
             return None
         # Started before the socket binds: without a ZAP handler, libzmq admits every CURVE client.
         authenticator = keys.Authenticator(context, self.keys_dir)
-        self._roles = authenticator.roles
+        self._permissions = authenticator.permissions
         authenticator.start()
         socket.curve_publickey, socket.curve_secretkey = self._server_keypair
         socket.curve_server = True
@@ -675,7 +675,7 @@ class Coordinator:
             name = None
         if not name:
             return access.Peer("?", None)
-        return access.Peer(name, self._roles.get(name))
+        return access.Peer(name, self._permissions.get(name))
 
     def handle_frames(self, frames: list, peer: access.Peer = access.LOCAL, connection: str = "-") -> list | None:
         """Decode, handle and encode one message from `peer` (`connection`: the ROUTER's identity of

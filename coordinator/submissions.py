@@ -27,7 +27,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from contract import jobs
 from contract.protocol import Cancel, Cancelled, Error, ErrorCode, Message, Submit, Submitted
 from coordinator import leases
-from coordinator.access import LOCAL, Peer, Role
+from coordinator.access import LOCAL, Peer, Permission
 from coordinator.models import Checkpoint, Job, JobDependency, JobKind, Policy, Task, TaskKind
 from coordinator.scheduler import Scheduler
 
@@ -115,7 +115,7 @@ class Submissions:
                 exists, owner = job is not None, None if job is None else job.owner
             if not exists:
                 return Error(ErrorCode.NOT_FOUND, f"job {msg.job_id} does not exist")
-            if peer.role != Role.ADMIN and owner != peer.name:
+            if peer.permission != Permission.ADMIN and owner != peer.name:
                 log.warning("refused to cancel job %d for %s: it was submitted %s", msg.job_id, peer,
                             "without a key" if owner is None else f"by key {owner!r}")
                 whose = ("it was submitted without a client key (before keys had roles, or over --insecure): only "

@@ -30,9 +30,9 @@ services:
       - -ec
       - |
         test -f /etc/pbrl/keys/server.key || coordinator keys init --dir /etc/pbrl/keys
-        test -f /etc/pbrl/keys/clients/worker.key_secret || coordinator keys add-client worker --role worker --dir /etc/pbrl/keys
-        coordinator keys set-role worker worker --dir /etc/pbrl/keys
-        test -f /etc/pbrl/keys/clients/operator.key_secret || coordinator keys add-client operator --role user --dir /etc/pbrl/keys
+        test -f /etc/pbrl/keys/clients/worker.key_secret || coordinator keys add-client worker --permission worker --dir /etc/pbrl/keys
+        coordinator keys set-permission worker worker --dir /etc/pbrl/keys
+        test -f /etc/pbrl/keys/clients/operator.key_secret || coordinator keys add-client operator --permission user --dir /etc/pbrl/keys
         cp /etc/pbrl/keys/server.key /etc/pbrl/keys/clients/worker.key_secret /etc/pbrl/worker-keys/
     volumes:
       - keys:/etc/pbrl/keys

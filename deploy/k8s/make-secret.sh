@@ -48,10 +48,10 @@ if [[ ! -f $keys/server.key ]]; then
     coordinator keys init --dir "$keys" >/dev/null
 fi
 if [[ ! -f $keys/clients/$CLIENT.key_secret ]]; then
-    coordinator keys add-client "$CLIENT" --role worker --dir "$keys" >/dev/null
+    coordinator keys add-client "$CLIENT" --permission worker --dir "$keys" >/dev/null
 fi
 # A worker key made before keys had roles is a user key: made a worker key in place (idempotent).
-coordinator keys set-role "$CLIENT" worker --dir "$keys" >/dev/null
+coordinator keys set-permission "$CLIENT" worker --dir "$keys" >/dev/null
 
 # `create --dry-run | apply` creates the Secret or replaces its keys, whichever is needed.
 kubectl create secret generic pbrl-keys "${namespace[@]}" \

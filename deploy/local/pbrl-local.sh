@@ -139,10 +139,10 @@ else
     # Two clients: `local` for the pbrl commands (role user), `local-worker` for the workers
     # (role worker): a key may only do what its role allows.
     if [[ ! -f $keys/clients/local.key_secret ]]; then
-        (umask 077 && coordinator keys add-client local --role user --dir "$keys")
+        (umask 077 && coordinator keys add-client local --permission user --dir "$keys")
     fi
     if [[ ! -f $keys/clients/local-worker.key_secret ]]; then
-        (umask 077 && coordinator keys add-client local-worker --role worker --dir "$keys")
+        (umask 077 && coordinator keys add-client local-worker --permission worker --dir "$keys")
     fi
     unset PBRL_INSECURE
     export PBRL_SERVER_KEY=$keys/server.key PBRL_CLIENT_KEY=$keys/clients/local.key_secret

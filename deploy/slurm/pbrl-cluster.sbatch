@@ -97,10 +97,10 @@ fi
 # Two clients: the workers' key (role worker: it may only work) and this script's own for the
 # `pbrl` commands (role user: it may only submit, wait and read).
 if [[ ! -f $keys/clients/slurm.key_secret ]]; then
-    coordinator keys add-client slurm --role user --dir "$keys" >/dev/null
+    coordinator keys add-client slurm --permission user --dir "$keys" >/dev/null
 fi
 if [[ ! -f $keys/clients/slurm-worker.key_secret ]]; then
-    coordinator keys add-client slurm-worker --role worker --dir "$keys" >/dev/null
+    coordinator keys add-client slurm-worker --permission worker --dir "$keys" >/dev/null
 fi
 # `worker join` and `pbrl` read these; srun passes them on to every node.
 mapfile -t nodes < <(scontrol show hostnames "$SLURM_JOB_NODELIST")

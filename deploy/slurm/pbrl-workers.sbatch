@@ -29,7 +29,7 @@ for variable in PBRL_HOST PBRL_SERVER_KEY PBRL_CLIENT_KEY; do
 done
 if (( ${#missing[@]} > 0 )); then
     echo "$PROG: set ${missing[*]} before sbatch: the coordinator's HOST:PORT, its server.key and" \
-        "this client's NAME.key_secret (from \`coordinator keys add-client NAME --role worker\`)" >&2
+        "this client's NAME.key_secret (from \`coordinator keys add-client NAME --permission worker\`)" >&2
     exit 2
 fi
 command -v worker >/dev/null || {

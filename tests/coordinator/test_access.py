@@ -1,8 +1,8 @@
 """Who may send what (`coordinator.access`), through `Coordinator.handle(message, peer)` on a real
-SQLite file: the role matrix, job ownership, worker ids and leases bound to the key that holds
+SQLite file: the permission matrix, job ownership, worker ids and leases bound to the key that holds
 them, and the bounds of Ready and Heartbeat. Each refusal changes nothing in the database.
 
-The real server, real keys and real processes: tests/integration/test_roles.py.
+The real server, real keys and real processes: tests/integration/test_permissions.py.
 """
 
 from __future__ import annotations
@@ -18,18 +18,18 @@ from contract.protocol import (
     TaskDone, TaskFailed,
 )
 from coordinator import access, scheduler
-from coordinator.access import LOCAL, Peer, Role
+from coordinator.access import LOCAL, Peer, Permission
 from coordinator.models import Checkpoint, ExploitabilityResult, Job, Metric, Task, Worker
 from handling import ok, refused
 
 LASER = {"agents": ["player_0", "player_1"], "symmetric": True}
 SPEC = {"kind": "selfplay", "env": "laser_tag", "game": LASER, "timesteps": 20000}
 
-GPU01 = Peer("gpu01", Role.WORKER)
-GPU02 = Peer("gpu02", Role.WORKER)
-ALICE = Peer("alice", Role.USER)
-BOB = Peer("bob", Role.USER)
-ROOT = Peer("root", Role.ADMIN)
+GPU01 = Peer("gpu01", Permission.WORKER)
+GPU02 = Peer("gpu02", Permission.WORKER)
+ALICE = Peer("alice", Permission.USER)
+BOB = Peer("bob", Permission.USER)
+ROOT = Peer("root", Permission.ADMIN)
 NOBODY = Peer("ghost", None)
 
 
@@ -70,7 +70,7 @@ def results_under(task):
     ]
 
 
-# --- the role matrix ----------------------------------------------------------------------------------
+# --- the permission matrix ----------------------------------------------------------------------------------
 
 
 WORKER_MESSAGES = [Ready("wx", "host", 2, "cpu", 1), Heartbeat("wx", []),
@@ -83,7 +83,7 @@ USER_MESSAGES = [Submit(dict(SPEC)), Query("SELECT 1"), Cancel(1)]
 def test_a_user_key_never_acts_as_a_worker(coord, message):
     before = snapshot(coord)
     reply = refused(coord.handle(message, ALICE), ErrorCode.FORBIDDEN)
-    assert "role user" in reply.message and "a worker key or an admin key" in reply.message
+    assert "permission user" in reply.message and "a worker key or an admin key" in reply.message
     assert snapshot(coord) == before
 
 
@@ -92,11 +92,11 @@ def test_a_worker_key_cannot_submit_query_or_cancel(coord, message):
     ok(coord.handle(Submit(dict(SPEC)), ALICE), Submitted)
     before = snapshot(coord)
     reply = refused(coord.handle(message, GPU01), ErrorCode.FORBIDDEN)
-    assert "role worker" in reply.message and "a user key or an admin key" in reply.message
+    assert "permission worker" in reply.message and "a user key or an admin key" in reply.message
     assert snapshot(coord) == before
 
 
-def test_every_role_may_fetch_a_checkpoint(coord):
+def test_every_permission_may_fetch_a_checkpoint(coord):
     # A user renders and evaluates checkpoints of its results; a worker plays against them.
     sha = "0" * 64
     for peer in (ALICE, GPU01):
@@ -106,7 +106,7 @@ def test_every_role_may_fetch_a_checkpoint(coord):
 
 @pytest.mark.parametrize("message", [*WORKER_MESSAGES, CheckpointRequest("0" * 64), *USER_MESSAGES],
                          ids=lambda m: type(m).__name__)
-def test_a_key_of_unknown_role_may_do_nothing(coord, message):
+def test_a_key_of_unknown_permission_may_do_nothing(coord, message):
     before = snapshot(coord)
     reply = refused(coord.handle(message, NOBODY), ErrorCode.FORBIDDEN)
     assert "unknown" in reply.message
@@ -183,7 +183,7 @@ def test_ready_and_heartbeat_for_another_key_s_worker_id_are_refused(coord):
 
 
 def test_a_worker_without_a_key_is_bound_by_the_first_key_that_registers_it(coord):
-    ok(coord.handle(Ready("old", "host", 2, "cpu", 1)), Registered)  # before roles, or --insecure
+    ok(coord.handle(Ready("old", "host", 2, "cpu", 1)), Registered)  # before permissions, or --insecure
     # Its heartbeat from a key makes it register again, which binds it.
     refused(coord.handle(Heartbeat("old", []), GPU01), ErrorCode.UNKNOWN_WORKER)
     ok(coord.handle(Ready("old", "host", 2, "cpu", 1), GPU01), Registered)

@@ -24,9 +24,9 @@ import pytest
 import zmq.auth
 
 from contract.protocol import HEARTBEAT_INTERVAL_S, CurveKeys, is_loopback_endpoint, read_certificate
-from coordinator.access import Role
+from coordinator.access import Permission
 from coordinator.cli import coordinator_main
-from coordinator.keys import KeysError, add_client, authorized_clients, read_role
+from coordinator.keys import KeysError, add_client, authorized_clients, read_permission
 
 BIN = Path(sys.executable).parent
 WAIT_S = 60
@@ -133,43 +133,43 @@ def test_add_client_issues_an_authorized_keypair_and_revoke_takes_it_back(tmp_pa
     assert keys_command(capsys, "revoke", "alice", "--dir", keys)[0] == 1
 
 
-def test_keys_have_roles_that_list_shows_and_set_role_changes(tmp_path, capsys):
+def test_keys_have_permissions_that_list_shows_and_set_permission_changes(tmp_path, capsys):
     keys = tmp_path / "keys"
     assert keys_command(capsys, "init", "--dir", keys)[0] == 0
-    code, out, _ = keys_command(capsys, "add-client", "gpu01", "--role", "worker", "--dir", keys)
-    assert code == 0 and "role worker" in out and "worker join" in out
+    code, out, _ = keys_command(capsys, "add-client", "gpu01", "--permission", "worker", "--dir", keys)
+    assert code == 0 and "permission worker" in out and "worker join" in out
     assert keys_command(capsys, "add-client", "alice", "--dir", keys)[0] == 0  # user, by default
-    assert keys_command(capsys, "add-client", "root", "--role", "admin", "--dir", keys)[0] == 0
-    assert read_role(keys / "authorized" / "gpu01.key") == Role.WORKER
-    assert read_role(keys / "authorized" / "alice.key") == Role.USER
+    assert keys_command(capsys, "add-client", "root", "--permission", "admin", "--dir", keys)[0] == 0
+    assert read_permission(keys / "authorized" / "gpu01.key") == Permission.WORKER
+    assert read_permission(keys / "authorized" / "alice.key") == Permission.USER
     # Still a certificate that zmq reads, with the key that was issued.
     public = read_certificate(keys / "clients" / "gpu01.key")[0]
     assert zmq.auth.load_certificate(keys / "authorized" / "gpu01.key") == (public, None)
-    assert authorized_clients(keys)[public] == ("gpu01", Role.WORKER)
+    assert authorized_clients(keys)[public] == ("gpu01", Permission.WORKER)
 
     code, out, _ = keys_command(capsys, "list", "--dir", keys)
     lines = {line.split()[0]: line.split()[1:3] for line in out.splitlines()[1:]}
     assert lines == {"alice": ["authorized", "user"], "gpu01": ["authorized", "worker"],
                      "root": ["authorized", "admin"]}, out
 
-    # A key issued before roles existed (no metadata) is a user key; set-role migrates it in place.
+    # A key issued before permissions existed (no metadata) is a user key; set-permission migrates it in place.
     legacy = keys / "authorized" / "old.key"
     legacy.write_text(f'curve\n    public-key = "{public.decode()}"\n')
-    assert read_role(legacy) == Role.USER
-    code, out, _ = keys_command(capsys, "set-role", "old", "worker", "--dir", keys)
-    assert code == 0 and "now has the role worker (was user)" in out
-    assert read_role(legacy) == Role.WORKER and read_certificate(legacy) == (public, None)
+    assert read_permission(legacy) == Permission.USER
+    code, out, _ = keys_command(capsys, "set-permission", "old", "worker", "--dir", keys)
+    assert code == 0 and "now has the permission worker (was user)" in out
+    assert read_permission(legacy) == Permission.WORKER and read_certificate(legacy) == (public, None)
 
-    code, _, err = keys_command(capsys, "set-role", "nobody", "worker", "--dir", keys)
+    code, _, err = keys_command(capsys, "set-permission", "nobody", "worker", "--dir", keys)
     assert code == 1 and "no authorized client named 'nobody'" in err
-    with pytest.raises(SystemExit) as exit:  # argparse: not a role
-        keys_command(capsys, "set-role", "gpu01", "root", "--dir", keys)
+    with pytest.raises(SystemExit) as exit:  # argparse: not a permission
+        keys_command(capsys, "set-permission", "gpu01", "root", "--dir", keys)
     assert exit.value.code == 2
-    with pytest.raises(KeysError, match="bad role"):
-        add_client(keys, "eve", role="superuser")
-    # A role that is not one authorizes nobody.
+    with pytest.raises(KeysError, match="bad permission"):
+        add_client(keys, "eve", permission="superuser")
+    # A permission that is not one authorizes nobody.
     (keys / "authorized" / "alice.key").write_text(
-        (keys / "authorized" / "alice.key").read_text().replace('role = "user"', 'role = "root"'))
+        (keys / "authorized" / "alice.key").read_text().replace('permission = "user"', 'permission = "root"'))
     assert "alice" not in {name for name, _ in authorized_clients(keys).values()}
     code, out, _ = keys_command(capsys, "list", "--dir", keys)
     assert "unreadable" in out
@@ -203,12 +203,12 @@ def test_serve_refuses_plaintext_except_insecure_on_loopback(tmp_path, bind, fla
 @pytest.fixture(scope="module")
 def curve(tmp_path_factory, answering):
     """A `coordinator serve --keys` on a loopback port; clients alice (a user), gpu01 (a worker host:
-    `--role worker`) and mallory (issued, then revoked), and another coordinator's key directory."""
+    `--permission worker`) and mallory (issued, then revoked), and another coordinator's key directory."""
     tmp = tmp_path_factory.mktemp("curve")
     keys, other = tmp / "keys", tmp / "other"
     for args in (["init", "--dir", keys], ["add-client", "alice", "--dir", keys],
-                 ["add-client", "gpu01", "--role", "worker", "--dir", keys],
-                 ["add-client", "mallory", "--role", "worker", "--dir", keys], ["revoke", "mallory", "--dir", keys],
+                 ["add-client", "gpu01", "--permission", "worker", "--dir", keys],
+                 ["add-client", "mallory", "--permission", "worker", "--dir", keys], ["revoke", "mallory", "--dir", keys],
                  ["init", "--dir", other]):
         assert coordinator_main(["keys", *map(str, args)]) == 0
     address = f"tcp://127.0.0.1:{free_port()}"
@@ -250,7 +250,7 @@ def test_an_authorized_client_submits_over_curve(curve):
     assert job_count(curve) == before + 1
     with sqlite3.connect(curve.db) as con:
         assert con.execute("SELECT kind FROM jobs WHERE id = ?", (job_id,)).fetchone() == ("selfplay",)
-    assert "client alice (role user) connected from 127.0.0.1" in curve.log.read_text()
+    assert "client alice (permission user) connected from 127.0.0.1" in curve.log.read_text()
     # Cancelled, so that no worker of a later test trains it.
     cancelled = run("pbrl", "cancel", job_id, "--host", curve.address, env=env)
     assert cancelled.returncode == 0, cancelled.stderr

@@ -115,8 +115,8 @@ def outside_coordinator(tmp_path):
     keys = tmp_path / "keys"
     coordinator = str(BIN / "coordinator")
     for argv in (["keys", "init", "--dir", str(keys)],
-                 ["keys", "add-client", "me", "--role", "user", "--dir", str(keys)],
-                 ["keys", "add-client", "slurm-worker", "--role", "worker", "--dir", str(keys)]):
+                 ["keys", "add-client", "me", "--permission", "user", "--dir", str(keys)],
+                 ["keys", "add-client", "slurm-worker", "--permission", "worker", "--dir", str(keys)]):
         subprocess.run([coordinator, *argv], check=True, capture_output=True)
     host = f"127.0.0.1:{free_port()}"
     db = tmp_path / "pbrl.db"

@@ -118,9 +118,9 @@ class Service:
 
 def make_keys(tmp: Path, clients: dict[str, str]) -> Path:
     """A key directory with these clients authorized, {name: role}, made with `coordinator keys` as an
-    operator would (worker hosts get `--role worker`, people `--role user`)."""
+    operator would (worker hosts get `--permission worker`, people `--permission user`)."""
     keys = tmp / "keys"
-    for args in (["init"], *(["add-client", name, "--role", role] for name, role in clients.items())):
+    for args in (["init"], *(["add-client", name, "--permission", role] for name, role in clients.items())):
         subprocess.run([str(BIN / "coordinator"), "keys", *args, "--dir", str(keys)], check=True, capture_output=True)
     return keys
 

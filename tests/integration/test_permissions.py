@@ -1,6 +1,6 @@
-"""Nobody acts beyond their role, with real processes and real CURVE keys.
+"""Nobody acts beyond their permission, with real processes and real CURVE keys.
 
-A real `coordinator serve --keys` on loopback; keys made with `coordinator keys add-client --role`:
+A real `coordinator serve --keys` on loopback; keys made with `coordinator keys add-client --permission`:
 gpu01 and gpu02 (worker hosts), alice and bob (users), root (an admin). A real `worker join` with
 gpu01's key runs alice's jobs: a PBRL victim, an attack on it that must complete with exact
 timesteps (the legitimate work beside the attempts), and a long attack with a rollout helper
@@ -37,7 +37,7 @@ FORGED_SHA = hashlib.sha256(FORGED_BLOB).hexdigest()
 
 @pytest.fixture(scope="module")
 def svc(tmp_path_factory):
-    tmp = tmp_path_factory.mktemp("roles")
+    tmp = tmp_path_factory.mktemp("permissions")
     keys = make_keys(tmp, ROLES)
     port = free_port()
     host = f"127.0.0.1:{port}"
@@ -122,7 +122,7 @@ def test_a_user_key_cannot_report_under_a_worker_s_lease(svc):
     with client(svc, "alice") as alice:
         for message in forged_results(*lease):
             reply = refused(alice.request(message), ErrorCode.FORBIDDEN)
-            assert "role user" in reply.message and "worker key" in reply.message
+            assert "permission user" in reply.message and "worker key" in reply.message
     assert database(svc) == before and before["target"] == ("running", None)
     assert not list(svc.tmp.joinpath("store").rglob(FORGED_SHA[2:]))
     log = svc.svc.log("coordinator")
@@ -171,7 +171,7 @@ def crafted_ready(c: CoordinatorClient, procs: int, cores: int = 8):
 def test_ready_with_a_million_procs_claims_nothing(svc):
     before = database(svc)
     with client(svc, "alice") as alice:
-        refused(crafted_ready(alice, procs=10**6), ErrorCode.TOO_LARGE)  # refused on decode, before any role
+        refused(crafted_ready(alice, procs=10**6), ErrorCode.TOO_LARGE)  # refused on decode, before any permission
         refused(alice.request(Ready("greedy", "laptop", 8, "cpu", 2)), ErrorCode.FORBIDDEN)
         refused(alice.request(Heartbeat("greedy", [])), ErrorCode.FORBIDDEN)
     with client(svc, "gpu02") as gpu02:
@@ -224,7 +224,7 @@ def test_a_worker_key_cannot_submit_cancel_or_query(svc):
     queried = pbrl(svc, "gpu01", "query", "SELECT * FROM jobs")
     for done in (submitted, cancelled, queried):
         assert done.returncode == 1, done
-        assert "role worker" in done.stderr and "a user key or an admin key" in done.stderr, done.stderr
+        assert "permission worker" in done.stderr and "a user key or an admin key" in done.stderr, done.stderr
     assert database(svc) == before
     # Nor a user another user's job.
     done = pbrl(svc, "bob", "cancel", str(svc.target))
