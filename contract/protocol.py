@@ -7,12 +7,12 @@ must never import zmq, torch, sqlalchemy or any other pbrl module. Sockets are t
 business; `encode` and `decode` work on lists of byte buffers, which pyzmq's `send_multipart` and
 `recv_multipart` take and give.
 
-Frame format (protocol version 3)
+Frame format (protocol version 4)
 ---------------------------------
 A message is a list of frames, as ZeroMQ multipart carries it (a ROUTER's identity and empty
 delimiter frames are stripped by the socket code before `decode` and prepended after `encode`):
 
-    frame 0       header, one msgpack map: {"v": 3, "type": "<message class name>", "body": {...}}
+    frame 0       header, one msgpack map: {"v": 4, "type": "<message class name>", "body": {...}}
     frames 1..n   raw buffers: the content of every `bytes` and `np.ndarray` value in the body
 
 In the body, every field of the message appears under its name, with nothing missing and nothing
@@ -65,7 +65,7 @@ from typing import Any, Sequence, Union
 import msgpack
 import numpy as np
 
-PROTOCOL_VERSION = 3
+PROTOCOL_VERSION = 4
 """2: rollout processes and helpers (`RolloutOffer`, `RolloutReady`, `RolloutRequest`, `Heartbeat.rollouts`;
 `Weights` and `TrajectoryBatch` gained fields).
 3: every reply is typed: `Reply` is gone, and each request has its own answer (`Registered`,
@@ -73,7 +73,8 @@ PROTOCOL_VERSION = 3
 `QueryResult`, `OfferTaken`, `Ack`); the codec gained float fields and nested records;
 `Ready.data_endpoint` (always empty) and `TaskRevoked` (never sent) are gone; the server's error
 codes are `ErrorCode` values; a rollout process's id is `process_id` (was `worker_id`, a word that
-names the `worker join` agent)."""
+names the `worker join` agent).
+4: `Error.errors`: a refused job spec's reply lists every error, one "field: reason" each."""
 
 DEFAULT_PORT = 5555
 """The coordinator's TCP port unless `--bind`/`--host` say otherwise."""
@@ -684,6 +685,9 @@ class Error:
     """an `ErrorCode` value (a peer of another version may send one this process does not know)"""
     message: str
     """what is wrong, for people"""
+    errors: list[str] = field(default_factory=list)
+    """every error, one "field: reason" each, where there are several to tell apart (an `invalid_spec`
+    reply: every error of the spec); else empty"""
 
 
 Message = Union[
@@ -717,7 +721,7 @@ FIELD_LIMITS: dict[str, int] = {
     "RolloutReady.process_id": MAX_ID_CHARS,
     "Submit.spec": 10_000,
     "Query.sql": MAX_STR_CHARS,
-    "Error.code": MAX_ID_CHARS, "Error.message": MAX_TEXT_CHARS,
+    "Error.code": MAX_ID_CHARS, "Error.message": MAX_TEXT_CHARS, "Error.errors": 10_000,
 }
 """Per-field maximums, by "Message.field"; a field not named here has the defaults (`MAX_STR_CHARS`,
 `MAX_LIST_ITEMS`, `MAX_JSON_ITEMS`; a string inside a JsonValue at most `MAX_TEXT_CHARS`). Integers

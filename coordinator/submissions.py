@@ -47,7 +47,7 @@ class Submissions:
             with session.begin():
                 spec, errors = jobs.validate_spec(msg.spec, _SessionLookup(session))
                 if errors:
-                    return Error(ErrorCode.INVALID_SPEC, "; ".join(errors))
+                    return Error(ErrorCode.INVALID_SPEC, f"the job spec has {len(errors)} error(s): " + "; ".join(errors), errors)
                 job_id, children = self._create_job(session, spec, parent_id=None, owner=peer.name)
         self.scheduler.may_be_claimable()
         log.info("job %d (%s) submitted%s%s", job_id, spec["kind"], f" with children {children}" if children else "",

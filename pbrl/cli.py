@@ -68,8 +68,8 @@ def build_pbrl_parser() -> argparse.ArgumentParser:
     train.add_argument("--env", required=True, help="environment name (see `pbrl envs`)")
     train.add_argument("--timesteps", type=int, required=True, help="env steps for the trained policy (PBRL: the protagonist's)")
     train.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
-    train.add_argument("--preset", choices=jobs.PRESETS, default=jobs.DEFAULT_PRESET,
-                       help=f"PPO settings (default: {jobs.DEFAULT_PRESET})")
+    train.add_argument("--preset", default=jobs.DEFAULT_PRESET,
+                       help=f"PPO settings: {' or '.join(jobs.PRESETS)} (default: {jobs.DEFAULT_PRESET})")
     train.add_argument("--opponents", type=int, default=None, help="pbrl: population size n")
     train.add_argument("--side", default=None, help="pbrl/attack: the trained side, an agent name or aggressor/defender")
     train.add_argument("--victim", default=None, help="attack: path of the victim's checkpoint (.safetensors)")
@@ -121,7 +121,7 @@ def parse_assignments(items: list[str], flag: str) -> dict:
 def _train(args: argparse.Namespace) -> int:
     # Lazy: the coordinator and the other subcommands must not need torch.
     from worker.procedures import TrainingError
-    from worker.training import train_local
+    from worker.training import InvalidSpec, train_local
 
     try:
         overrides = parse_assignments(args.overrides, "--set")
@@ -146,6 +146,9 @@ def _train(args: argparse.Namespace) -> int:
             overrides=overrides,
             env_options=env_options,
         )
+    except InvalidSpec as error:
+        print(f"pbrl train: {invalid_spec(error.errors)}", file=sys.stderr)
+        return 2
     except TrainingError as error:
         print(f"pbrl train: {error}", file=sys.stderr)
         return 2
@@ -490,16 +493,9 @@ def _submit_spec(args: argparse.Namespace) -> dict:
     return spec
 
 
-_SPEC_FIELDS = sorted({"spec", "kind"}.union(*jobs.FIELDS.values()), key=len, reverse=True)
-# The coordinator joins a refused spec's errors, each "field: reason" ("a[2]: reason" for an item of a
-# list), with "; " (which a reason may hold too): split only where the next error's field starts.
-_NEXT_ERROR = re.compile(r"; (?=(?:" + "|".join(map(re.escape, _SPEC_FIELDS))
-                         + r")(?:\[\d+\])?: |[^\s;:]+: is not a field of a)")
-
-
-def spec_errors(message: str) -> list[str]:
-    """The errors of an `invalid_spec` reply's message, one "field: reason" each."""
-    return _NEXT_ERROR.split(message)
+def invalid_spec(errors: list[str]) -> _Failure:
+    """The failure of a refused job spec, every error on its own line: `pbrl submit` and `pbrl train` alike."""
+    return _Failure("invalid job spec:\n  " + "\n  ".join(errors), 2)
 
 
 @_client_command
@@ -508,7 +504,7 @@ def _submit(args: argparse.Namespace, request) -> int:
     reply = request(Submit(spec))
     if isinstance(reply, Error):
         if reply.code == ErrorCode.INVALID_SPEC:
-            raise _Failure("invalid job spec:\n  " + "\n  ".join(spec_errors(reply.message)), 2)
+            raise invalid_spec(reply.errors or [reply.message])
     reply = _answer(reply, Submitted)
     job_id, children = reply.job_id, reply.children
     if children:

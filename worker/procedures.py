@@ -70,7 +70,14 @@ def rollout_phase(opponent_index: int) -> int:
 
 
 class TrainingError(ValueError):
-    """A procedure was asked for something it cannot do; the message says what and how to fix it."""
+    """A procedure was asked for something it cannot do; the message says what and how to fix it.
+
+    `errors`: every problem found, one message each (a job spec's, `contract.jobs.validate_spec`'s
+    "field: reason")."""
+
+    def __init__(self, errors: str | list[str]):
+        self.errors = [errors] if isinstance(errors, str) else list(errors)
+        super().__init__("; ".join(self.errors))
 
 
 @dataclasses.dataclass
@@ -150,44 +157,6 @@ def policy_number(policy_id: str) -> int:
 
 
 # --- building a run -----------------------------------------------------------------------------
-
-
-def validate_run(run: Run) -> list[str]:
-    """Every problem with a run's settings, as messages for the user (empty when it can start)."""
-    errors = []
-    if run.kind not in PROCEDURES:
-        errors.append(f"unknown procedure {run.kind!r}; choose one of {', '.join(PROCEDURES)}")
-    try:
-        spec = run.env_spec
-    except KeyError as error:
-        return errors + [str(error.args[0])]
-    try:
-        run.config.validate()
-    except ValueError as error:
-        errors.append(str(error))
-    try:
-        envs.make_vec(run.env_name, num_envs=1, **run.env_options)
-    except (TypeError, ValueError) as error:
-        errors.append(f"environment options: {error}")
-    batch = run.config.batch_size
-    if run.timesteps <= 0:
-        errors.append(f"timesteps must be positive, got {run.timesteps}")
-    elif batch > 0 and run.timesteps % batch:
-        lower, upper = (run.timesteps // batch) * batch, (run.timesteps // batch + 1) * batch
-        errors.append(
-            f"timesteps must be a multiple of the batch of {batch} env steps per iteration; "
-            f"use {upper}" + (f" or {lower}" if lower else "")
-        )
-    if run.config.num_envs > 0 and batch % run.config.num_envs:
-        errors.append(f"batch_size {batch} must be a multiple of num_envs {run.config.num_envs}")
-    if run.side is not None:
-        try:
-            spec.resolve_side(run.side)
-        except ValueError as error:
-            errors.append(str(error))
-    if run.kind in PROCEDURES:
-        errors += PROCEDURES[run.kind].problems(run, spec)
-    return errors
 
 
 def new_policy(run: Run, policy_id: str, role: str, side: str) -> Policy:
@@ -293,9 +262,6 @@ class Procedure:
     """the mean return an attack's adversary must exceed; None for procedures that attack nothing"""
 
     def __init__(self, run: Run, collector: Collector | None = None):
-        errors = validate_run(run)
-        if errors:
-            raise TrainingError("; ".join(errors))
         self.run = run
         self._in_process = InProcessCollector(run.env_name, run.env_options, run.device)
         self.collector: Collector = collector or self._in_process
@@ -309,10 +275,6 @@ class Procedure:
         side = None if run.side is None else spec.resolve_side(run.side)
         return policy_roles(run.kind, spec.agents, spec.symmetric, side, run.opponents)
 
-    @staticmethod
-    def problems(run: Run, spec: envs.EnvSpec) -> list[str]:
-        """What this kind needs of a run beyond what every run needs (see `validate_run`)."""
-        return []
 
     def iterate(self) -> list[dict]:
         """One iteration; returns a metrics record per policy trained in it, the reported one first.
@@ -444,9 +406,6 @@ class SelfPlay(Procedure):
         super().__init__(run, collector)
         self.policies = [new_policy(run, policy_id, policy_id, side) for policy_id, side in self._roles()]
 
-    @staticmethod
-    def problems(run: Run, spec: envs.EnvSpec) -> list[str]:
-        return ["selfplay takes no --opponents (that is pbrl)"] if run.opponents is not None else []
 
     def _iterate(self) -> list[dict]:
         if len(self.policies) == 1:
@@ -476,14 +435,6 @@ class PBRL(Procedure):
         self.policies = [new_policy(run, protagonist, PROTAGONIST, protagonist_side)] + [
             new_policy(run, policy_id, "opponent", side) for policy_id, side in opponents]
 
-    @staticmethod
-    def problems(run: Run, spec: envs.EnvSpec) -> list[str]:
-        errors = []
-        if run.opponents is None or run.opponents < 1:
-            errors.append(f"pbrl needs --opponents N with N >= 1, got {run.opponents}")
-        if run.side is None:
-            errors.append(f"pbrl needs --side: the protagonist's seat, one of {list(spec.agents) + list(spec.side_aliases)}")
-        return errors
 
     def _iterate(self) -> list[dict]:
         records = self.opponent_phase()
@@ -529,16 +480,6 @@ class Attack(Procedure):
                     "asymmetric game; train the victim with pbrl (selfplay or pbrl) to get one"
                 )
 
-    @staticmethod
-    def problems(run: Run, spec: envs.EnvSpec) -> list[str]:
-        errors = []
-        if run.side is None:
-            errors.append(f"attack needs --side: the adversary's seat, one of {list(spec.agents) + list(spec.side_aliases)}")
-        if not run.victim_path:
-            errors.append("attack needs --victim: the path of the victim's checkpoint")
-        elif not Path(run.victim_path).is_file():
-            errors.append(f"victim checkpoint {run.victim_path} does not exist")
-        return errors
 
     def _iterate(self) -> list[dict]:
         (adversary,) = self.policies
@@ -634,7 +575,7 @@ def make_procedure(run: Run, collector: Collector | None = None) -> Procedure:
     """The procedure that `run.kind` names, ready for its first iteration (TrainingError if it
     cannot start)."""
     if run.kind not in PROCEDURES:
-        raise TrainingError("; ".join(validate_run(run)))
+        raise TrainingError(f"unknown procedure {run.kind!r}; choose one of {', '.join(PROCEDURES)}")
     return PROCEDURES[run.kind](run, collector)
 
 

@@ -23,9 +23,12 @@ import os
 from pathlib import Path
 from typing import Callable, Protocol
 
+from contract import jobs
 from contract.crossings import crossings
 from contract.jobs import default_checkpoint_every
-from worker.procedures import Policy, Procedure, make_procedure, make_run
+from contract.store import sha256_hex
+from policies.checkpoint import CheckpointError, read_metadata
+from worker.procedures import Policy, Procedure, TrainingError, make_procedure, make_run
 
 
 class Sink(Protocol):
@@ -183,6 +186,8 @@ def train_local(
     env_options). Returns the summary (for an attack: its threshold and timesteps-to-exploit, from
     the whole of `metrics.jsonl`).
     """
+    if settings.get("config") is None:  # a PPOConfig given whole (tests, benchmarks) is the caller's to vouch for
+        check_spec(kind, env_name, timesteps, checkpoint_every, settings)
     run = make_run(kind, env_name, timesteps, **settings)
     procedure = make_procedure(run)
     sink = FileSink(out_dir, on_record)
@@ -194,3 +199,63 @@ def train_local(
         summary["victim"] = str(run.victim_path)
     (sink.out / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary
+
+
+SPEC_SETTINGS = ("seed", "preset", "opponents", "side", "overrides", "env_options")
+"""`train_local`'s settings that are job-spec fields (`contract.jobs.FIELDS`)"""
+
+
+def check_spec(kind: str, env_name: str, timesteps: int, checkpoint_every: int | None, settings: dict) -> None:
+    """Validate a local run as the job spec it is, with the coordinator's validation
+    (`contract.jobs.validate_spec`), so that `pbrl train` and `pbrl submit` refuse the same spec
+    with the same errors. An attack's victim is a checkpoint file here: `LocalCheckpoints` resolves
+    it. Raises InvalidSpec with every error."""
+    spec = {"kind": kind, "env": env_name, "timesteps": timesteps,
+            **{field: settings[field] for field in SPEC_SETTINGS if settings.get(field) is not None}}
+    if checkpoint_every is not None:
+        spec["checkpoint_every"] = checkpoint_every
+    lookup = LocalCheckpoints()
+    unreadable = None
+    if settings.get("victim") is not None:
+        try:
+            spec["victim"] = lookup.add(settings["victim"])
+        except (OSError, CheckpointError) as error:
+            unreadable = f"victim: {error}"
+    _, errors = jobs.validate_spec(spec, lookup)
+    if unreadable is not None:  # instead of "victim: is required"
+        errors = [unreadable] + [error for error in errors if not error.startswith("victim: ")]
+    if errors:
+        raise InvalidSpec(errors)
+
+
+class InvalidSpec(TrainingError):
+    """A local run's job spec was refused; `errors` are `contract.jobs.validate_spec`'s."""
+
+
+class LocalCheckpoints:
+    """`contract.jobs.Lookup` for `pbrl train`: no database, only checkpoint files, each known by
+    the SHA-256 of its bytes and named by its path."""
+
+    def __init__(self) -> None:
+        self._files: dict[str, tuple[str, jobs.PolicyInfo]] = {}
+
+    def add(self, path: str | os.PathLike) -> str:
+        """The hash of the checkpoint file at `path`, which the lookup now knows (OSError if it cannot
+        be read, CheckpointError if it is not a checkpoint)."""
+        try:
+            data = Path(path).read_bytes()
+        except FileNotFoundError:
+            raise FileNotFoundError(f"checkpoint file {os.fspath(path)} does not exist") from None
+        metadata = read_metadata(data)
+        sha256 = sha256_hex(data)
+        self._files[sha256] = (os.fspath(path), jobs.PolicyInfo(job_id=0, side=metadata["agent"], env=metadata["env"]))
+        return sha256
+
+    def job(self, job_id: int) -> jobs.JobInfo | None:
+        return None
+
+    def policy(self, policy_id: str) -> jobs.PolicyInfo | None:
+        return next((info for path, info in self._files.values() if path == policy_id), None)
+
+    def checkpoint_policy(self, sha256: str) -> str | None:
+        return self._files[sha256][0] if sha256 in self._files else None

@@ -4,7 +4,6 @@ No worker runs here: submitted tasks stay queued (the end-to-end tests run worke
 """
 
 import json
-import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -13,17 +12,11 @@ import pytest
 
 from contract.client import CoordinatorClient
 from contract.protocol import Error, Submit, Submitted
-from pbrl.cli import spec_errors
+from helpers import free_port
 
 
 BIN = Path(sys.executable).parent
 EXPERIMENTS = Path(__file__).resolve().parents[2] / "experiments"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture(scope="module")
@@ -137,12 +130,38 @@ def test_a_crossplays_bad_refs_are_each_named_by_their_place(server):
     ]
 
 
-def test_spec_errors_split_only_between_errors():
-    message = ("foo: is not a field of a selfplay job; its fields are a, b; bar: is not a field of a selfplay job; "
-               "its fields are c; env: unknown environment 'x'; registered: y, z; timesteps: is required")
-    assert spec_errors(message) == ["foo: is not a field of a selfplay job; its fields are a, b",
-                                    "bar: is not a field of a selfplay job; its fields are c",
-                                    "env: unknown environment 'x'; registered: y, z", "timesteps: is required"]
+# Each a spec with one kind of mistake, as flags both `pbrl submit` and `pbrl train` take.
+MISTAKES = {
+    "timesteps off the batch": ["selfplay", "--env", "simple_push", "--timesteps", "7000"],
+    "unknown env": ["selfplay", "--env", "simple_pushh", "--timesteps", "5000"],
+    "no such seat": ["pbrl", "--env", "simple_push", "--timesteps", "5000", "--opponents", "2", "--side", "keeper"],
+    "PBRL without a population": ["pbrl", "--env", "simple_push", "--timesteps", "5000", "--side", "aggressor"],
+    "population too large": ["pbrl", "--env", "simple_push", "--timesteps", "5000", "--opponents", "100000",
+                             "--side", "aggressor"],
+    "unknown PPO setting": ["selfplay", "--env", "simple_push", "--timesteps", "5000", "--set", "lr=1"],
+    "PPO setting of the wrong type": ["selfplay", "--env", "simple_push", "--timesteps", "5000",
+                                      "--set", "learning_rate=banana"],
+    "unknown preset": ["selfplay", "--env", "simple_push", "--timesteps", "5000", "--preset", "quick"],
+    "bad env option": ["selfplay", "--env", "simple_push", "--timesteps", "5000", "--env-option", "zero_sum=3"],
+    "several at once": ["pbrl", "--env", "simple_push", "--timesteps", "7000", "--opponents", "0", "--side", "up",
+                        "--set", "gamma=2"],
+}
+
+
+@pytest.mark.parametrize("mistake", sorted(MISTAKES))
+def test_submit_and_train_refuse_a_bad_spec_with_the_same_errors(server, tmp_path, mistake):
+    """One validation (`contract.jobs.validate_spec`): the coordinator's for `pbrl submit`, this
+    process's for `pbrl train`, and the same errors from both, each on its own line."""
+    submitted = pbrl("submit", *MISTAKES[mistake], address=server)
+    trained = subprocess.run([BIN / "pbrl", "train", *MISTAKES[mistake], "--out", str(tmp_path / "run"),
+                              "--no-progress"], capture_output=True, text=True, timeout=120)
+    assert submitted.returncode == trained.returncode == 2, (submitted.stderr, trained.stderr)
+    assert submitted.stderr.startswith("pbrl submit: invalid job spec:\n"), submitted.stderr
+    assert trained.stderr.startswith("pbrl train: invalid job spec:\n"), trained.stderr
+    errors = submitted.stderr.splitlines()[1:]
+    assert errors and errors == trained.stderr.splitlines()[1:]
+    assert len(errors) >= (3 if mistake == "several at once" else 1)
+    assert not (tmp_path / "run").exists()  # refused before anything was written
 
 
 def test_a_raw_protocol_client_gets_the_same_checks(server):
@@ -152,14 +171,14 @@ def test_a_raw_protocol_client_gets_the_same_checks(server):
     with CoordinatorClient(server) as client:
         reply = client.request(Submit(spec))
         assert isinstance(reply, Error) and reply.code == "invalid_spec", reply
-        assert sorted(spec_errors(reply.message)) == sorted([
+        assert sorted(reply.errors) == sorted([
             "env_options: zero_sum must be True or False, got 3",
             "overrides: learning_rate must be a finite number, got 'banana'",
             "side: simple_push has no side 'keeper'; choose one of ['adversary_0', 'agent_0', 'aggressor', 'defender']",
         ])
         reply = client.request(Submit({**spec, "overrides": {"batch_size": 2000, "minibatch_size": 500}}))
         assert isinstance(reply, Error) and "timesteps: must be a multiple of the batch of 2000 env steps per " \
-                                             "iteration; use 8000 or 6000" in spec_errors(reply.message), reply
+                                             "iteration; use 8000 or 6000" in reply.errors, reply
         # the same spec, mended, with no "game": the coordinator derives it and resolves the alias
         reply = client.request(Submit({**spec, "timesteps": 5000, "side": "defender", "overrides": {},
                                        "env_options": {}}))

@@ -184,14 +184,14 @@ def test_truncation_bootstraps_from_the_final_observation():
 def test_bad_requests_are_explained(tmp_path):
     with pytest.raises(TrainingError, match="multiple of the batch of 5000.*use 10000 or 5000"):
         train_local("selfplay", "simple_push", timesteps=7000, out_dir=tmp_path, progress=False)
-    with pytest.raises(TrainingError, match="pbrl needs --opponents"):
+    with pytest.raises(TrainingError, match="opponents: is required"):
         train_local("pbrl", "simple_push", timesteps=5000, side="aggressor", out_dir=tmp_path, progress=False)
     with pytest.raises(TrainingError, match="no side 'left'"):
         train_local("attack", "simple_push", timesteps=5000, side="left", victim="x", out_dir=tmp_path, progress=False)
     with pytest.raises(TrainingError, match="does not exist"):
         train_local("attack", "simple_push", timesteps=5000, side="defender", victim=str(tmp_path / "nope"),
                     out_dir=tmp_path, progress=False)
-    with pytest.raises(TrainingError, match="environment options: .*bogus"):
+    with pytest.raises(TrainingError, match="env_options: .*bogus"):
         train_local("selfplay", "laser_tag", timesteps=20000, env_options={"bogus": 1}, out_dir=tmp_path, progress=False)
     if not torch.cuda.is_available():
         with pytest.raises(TrainingError, match="no CUDA device"):
