@@ -1,6 +1,17 @@
-"""Suite-wide settings."""
+"""Suite-wide settings, and where the tests' helper modules are found."""
 
 import os
+import sys
+from pathlib import Path
+
+# pytest's importlib mode puts no test directory on sys.path, so the helper modules are found from
+# here, for every directory at once: support/ holds `helpers` (what tests of several directories
+# share); the others hold the helpers of their own tests (`handling`, `harness`, `netns`,
+# `deploy_helpers`, `slurm_cluster`, `worker_helpers`). Not tests/ itself: its coordinator/, worker/,
+# envs/ and policies/ would shadow the packages of the same names.
+TESTS = Path(__file__).resolve().parent
+for folder in ("support", "coordinator", "deploy", "integration", "worker"):
+    sys.path.insert(0, str(TESTS / folder))
 
 # Before torch loads its OpenMP runtime, for this process and every one a test starts (they inherit
 # the environment): the integration tests run coordinators, workers, task, rollout and helper
