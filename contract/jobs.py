@@ -36,7 +36,7 @@ selfplay       timesteps (int > 0, a multiple of the preset's batch), preset (a 
                each playing a share of every rollout; the shares, and so the run, are fixed by
                this number, whether or not the helpers come)
 pbrl           as selfplay, plus opponents (int >= 1) and side (the protagonist's seat)
-attack         as selfplay, plus side (the adversary's seat) and victim: a REF "JOB:ROLE" naming a
+attack         as selfplay, plus side (the adversary's seat) and victim: a REF "JOB:SLOT" naming a
                policy (e.g. "12:protagonist", "12:agent_0") or a 64-hex checkpoint hash
 evaluate       a, b (REF or hash), episodes (int > 0, default 100)
 crossplay      a, b (each a list of distinct REFs or hashes, or a single one; at most
@@ -53,17 +53,17 @@ experiment     the paper's sweep; see `EXPERIMENT_FIELDS` and experiments/experi
                transfer_episodes (its episodes per pair, default 100).
 
 Policy ids: the Procedure's ids (`worker.procedures`) are the roles, and the database id of a policy
-is "<job_id>:<role>" (`policy_ref`).
+is "<job_id>:<slot>" (`contract.refs.PolicyRef`).
 """
 
 from __future__ import annotations
 
 import collections
 import dataclasses
-import re
 from typing import Any, Protocol
 
 import envs
+from contract import refs
 from policies import settings
 
 TRAINING_KINDS = ("selfplay", "pbrl", "attack")
@@ -89,9 +89,9 @@ MAX_ROLLOUT_HELPERS = 64
 """the most rollout helpers one learner may ask for: a share each, and one socket each at the learner"""
 MAX_EXPERIMENT_JOBS = 250
 """the most child jobs one experiment expands into (victims and attacks), counted before anything is
-written. A Submit is written on the coordinator's only thread, which meanwhile answers no heartbeat:
-250 jobs with `MAX_EXPERIMENT_POLICIES` policies are written in ~24 ms in process (SQLite, 2 cores;
-1,000 took ~65 ms). The paper's largest sweep (Laser Tag: self-play and PBRL-20/40/60/80, 5 victim
+written. A Submit is written on the coordinator's only thread, which meanwhile answers no heartbeat,
+so this bounds how long one Submit may hold it (docs/benchmarks.md has the time of the largest). The
+paper's largest sweep (Laser Tag: self-play and PBRL-20/40/60/80, 5 victim
 seeds, 3 adversaries each) is 100 jobs; a larger study is submitted as several experiments."""
 MAX_EXPERIMENT_POLICIES = 1_250
 """the most policies one experiment's children train together (a PBRL-n victim trains n + 1), a bound
@@ -112,9 +112,9 @@ MAX_EPISODES = 10**7
 """the most episodes an evaluate job, or a crossplay job per pair, may play"""
 MAX_CROSSPLAY_PAIRS = 2_500
 """the most pairs one crossplay job plays (A's x B's), a task each, written in the Submit's transaction on
-the coordinator's only thread, as `MAX_EXPERIMENT_JOBS` are: a crossplay of 50 x 50 REFs is checked and
-written in ~110 ms in process (SQLite, 2 cores; half of it looking up the 100 REFs). The paper's largest
-sweep with `transfer` plays 75 adversaries x 25 victims = 1,875 pairs, its Submit ~55 ms."""
+the coordinator's only thread, as `MAX_EXPERIMENT_JOBS` are, each REF looked up before anything is
+written (docs/benchmarks.md has the times). The paper's largest sweep with `transfer` plays 75
+adversaries x 25 victims = 1,875 pairs."""
 ENDED_BADLY = ("failed", "cancelled")
 """job states that make a job useless as a victim or as the source of an evaluated checkpoint"""
 
@@ -135,8 +135,6 @@ FIELDS: dict[str, set[str]] = {
 _ENV_FROM = {"attack": "victim", "evaluate": "a", "crossplay": "a"}
 """the field whose policy's env a job of the kind plays when its spec names none (a crossplay: its first A's)"""
 
-_SHA256 = re.compile(r"[0-9a-f]{64}")
-_REF = re.compile(r"(\d+):([A-Za-z0-9_]+)")
 
 
 # --- what validation needs to know of the database ------------------------------------------------
@@ -183,11 +181,6 @@ def _show(value: Any) -> str:
     """A submitted value for an error message: its repr (control characters escaped), cut short."""
     text = repr(value)
     return text if len(text) <= 80 else text[:80] + "..."
-
-
-def policy_ref(job_id: int, role: str) -> str:
-    """The database id of the policy `role` (the Procedure's policy id) of job `job_id`."""
-    return f"{job_id}:{role}"
 
 
 # --- validation -----------------------------------------------------------------------------------
@@ -390,17 +383,18 @@ def _check_ppo(c: _Checker, env: envs.EnvSpec | None, steps: tuple[str, ...]) ->
 
 def _resolve(c: _Checker, field: str, ref: str, lookup: Lookup) -> Reference | None:
     """The policy and checkpoint that a REF or hash names, or None after recording why not."""
-    if _SHA256.fullmatch(ref):
+    try:
+        parsed = refs.parse_ref(ref)
+    except ValueError as error:
+        c.error(field, str(error))
+        return None
+    if isinstance(parsed, str):
         policy_id = lookup.checkpoint_policy(ref)
         if policy_id is None:
             c.error(field, f"no checkpoint {ref} is recorded")
             return None
         return Reference(policy_id, ref, None)
-    match = _REF.fullmatch(ref)
-    if match is None:
-        c.error(field, f'must be a policy REF "JOB:ROLE" (e.g. "12:protagonist") or a 64-hex checkpoint hash, got {ref!r}')
-        return None
-    job_id, role = int(match[1]), match[2]
+    job_id, role = parsed.job_id, parsed.slot
     job = lookup.job(job_id)
     if job is None:
         c.error(field, f"job {job_id} does not exist")
@@ -412,18 +406,18 @@ def _resolve(c: _Checker, field: str, ref: str, lookup: Lookup) -> Reference | N
         roles = ", ".join(job.policies) or "none (it trains no policy)"
         c.error(field, f"job {job_id} ({job.kind}) has no policy {role!r}; its policies are {roles}")
         return None
-    return Reference(policy_ref(job_id, role), None, None if job.state == "succeeded" else job_id)
+    return Reference(parsed.format(), None, None if job.state == "succeeded" else job_id)
 
 
 def _ref_env(ref: Any, lookup: Lookup) -> str | None:
     """The env of the policy a REF or hash names; None if it names none (`_resolve` says why)."""
     if not isinstance(ref, str):
         return None
-    if _SHA256.fullmatch(ref):
-        policy_id = lookup.checkpoint_policy(ref)
-    else:
-        match = _REF.fullmatch(ref)
-        policy_id = policy_ref(int(match[1]), match[2]) if match else None
+    try:
+        parsed = refs.parse_ref(ref)
+    except ValueError:
+        return None
+    policy_id = lookup.checkpoint_policy(ref) if isinstance(parsed, str) else parsed.format()
     info = lookup.policy(policy_id) if policy_id is not None else None
     return info.env if info is not None else None
 
@@ -462,7 +456,7 @@ def _check_players(c: _Checker, env: envs.EnvSpec | None, lookup: Lookup) -> Non
             c.spec[field] = [c.spec[field]]
         refs = c.take(field, list, check=lambda v: 0 < len(v) <= MAX_CROSSPLAY_PAIRS and all(
             isinstance(ref, str) for ref in v), reason=f'must be a REF or a non-empty list of at most '
-                                                        f'{MAX_CROSSPLAY_PAIRS:,} REFs ("JOB:ROLE" or 64-hex hashes)')
+                                                        f'{MAX_CROSSPLAY_PAIRS:,} REFs ("JOB:SLOT" or 64-hex hashes)')
         if refs is None:
             continue
         repeated = sorted(ref for ref, count in collections.Counter(refs).items() if count > 1)
@@ -579,7 +573,7 @@ class ChildJob:
         """Its spec with the policies of its siblings named by `ids` (the stored ids, by index), and
         their references resolved ("refs"), each waiting for its sibling's job."""
         def ref(index: int, role: str) -> dict[str, Any]:
-            return dataclasses.asdict(Reference(policy_ref(ids[index], role), None, ids[index]))
+            return dataclasses.asdict(Reference(refs.policy_id(ids[index], role), None, ids[index]))
 
         spec = dict(self.spec)
         if self.victim_of is not None:
@@ -588,8 +582,8 @@ class ChildJob:
         if self.plays is not None:
             spec["refs"] = {field: [ref(index, role) for index, role in side]
                             for field, side in zip(("a", "b"), self.plays)}
-            for field, refs in spec["refs"].items():
-                spec[field] = [reference["policy_id"] for reference in refs]
+            for field, resolved in spec["refs"].items():
+                spec[field] = [reference["policy_id"] for reference in resolved]
         return spec
 
 

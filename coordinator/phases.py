@@ -49,7 +49,7 @@ from typing import Any, Callable
 from sqlalchemy import delete, func, select
 from sqlalchemy.orm import Session, sessionmaker
 
-from contract import jobs
+from contract import refs
 from contract.protocol import (VERSION_WAIT_S, Error, ErrorCode, Message, VersionPending, VersionReady,
                                VersionRequest)
 from contract.store import BlobStore
@@ -109,7 +109,7 @@ class Phases:
             if task.policy_id is None:
                 return Error(ErrorCode.BAD_VERSION_REQUEST, f"task {task.id} runs its job's whole procedure; only the "
                                                     "learners of a spread job ask for versions")
-            policy_id = jobs.policy_ref(task.job_id, msg.policy_id)
+            policy_id = refs.policy_id(task.job_id, msg.policy_id)
             if policy_id == task.policy_id or session.scalar(select(Policy.job_id).where(Policy.id == policy_id)) \
                     != task.job_id:
                 return Error(ErrorCode.BAD_VERSION_REQUEST, f"job {task.job_id} has no other policy {msg.policy_id!r} for "

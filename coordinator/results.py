@@ -47,7 +47,7 @@ from typing import Any, Callable
 from sqlalchemy import delete, select
 from sqlalchemy.orm import Session, sessionmaker
 
-from contract import jobs
+from contract import jobs, refs
 from contract.crossings import crossings
 from contract.protocol import (
     Ack, CheckpointData, CheckpointRequest, CheckpointUpload, Error, ErrorCode, Message, MetricsReport, TaskDone,
@@ -99,7 +99,7 @@ class Results:
             for record in msg.records:
                 if not isinstance(record.get("policy_id"), str):
                     return Error(ErrorCode.BAD_RECORD, f"metrics record without a str policy_id: {str(record)[:200]}")
-                records.append({**record, "policy_id": jobs.policy_ref(task.job_id, record["policy_id"])})
+                records.append({**record, "policy_id": refs.policy_id(task.job_id, record["policy_id"])})
             try:
                 leases.record_metrics(session, msg.task_id, msg.lease_epoch, records, self.clock())
             except ValueError as error:
@@ -135,7 +135,7 @@ class Results:
             task = held_task(session, msg.task_id, msg.lease_epoch)
             if task is None:
                 return stale_lease(msg.task_id, msg.lease_epoch)
-            policy_id = jobs.policy_ref(task.job_id, meta["policy_id"])
+            policy_id = refs.policy_id(task.job_id, meta["policy_id"])
             try:
                 with leases.transaction(session):
                     leases.check_policy(session, task, policy_id)
@@ -246,7 +246,7 @@ def _write_exploitability(session: Session, job: Job, result: dict[str, Any], no
     """The attack's exploitability_results row (replacing one written before for the same job), its
     timesteps-to-exploit computed from the adversary's stored curve (module docstring)."""
     threshold = _number(result, "threshold")
-    adversary = jobs.policy_ref(job.id, "adversary")
+    adversary = refs.policy_id(job.id, "adversary")
     ref = job.spec["refs"]["victim"]
     victim = session.get(Policy, ref["policy_id"])
     victim_job = session.get(Job, victim.job_id)

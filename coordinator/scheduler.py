@@ -74,7 +74,7 @@ from typing import Callable
 from sqlalchemy import bindparam, func, select
 from sqlalchemy.orm import Session, sessionmaker
 
-from contract import jobs
+from contract import jobs, refs
 from contract.protocol import (
     MAX_LEASES_PER_WORKER, Error, ErrorCode, Heartbeat, HeartbeatReply, Message, OfferTaken, Ready, Registered,
     RolloutAssigned, RolloutOffer, TaskAssigned,
@@ -479,7 +479,7 @@ def _learner_resume_point(session: Session, policy_id: str) -> tuple[dict[str, s
                           .order_by(Checkpoint.timesteps.desc()).limit(1)).first()
     if row is None:
         return None, {}
-    return {policy_id.split(":", 1)[1]: row.sha256}, {policy_id: row.iteration}
+    return {refs.slot_of(policy_id): row.sha256}, {policy_id: row.iteration}
 
 
 def _resume_point(session: Session, job_id: int) -> tuple[dict[str, str] | None, dict[str, int]]:
@@ -490,5 +490,5 @@ def _resume_point(session: Session, job_id: int) -> tuple[dict[str, str] | None,
     if timesteps is None:
         return None, {}
     rows = conn.execute(_RESUME_CHECKPOINTS, {"job_id": job_id, "timesteps": timesteps}).all()
-    return ({policy_id.split(":", 1)[1]: sha256 for policy_id, sha256, _ in rows},
+    return ({refs.slot_of(policy_id): sha256 for policy_id, sha256, _ in rows},
             {policy_id: iteration for policy_id, _, iteration in rows})

@@ -24,7 +24,7 @@ from typing import Any, Callable
 from sqlalchemy import insert, select
 from sqlalchemy.orm import Session, sessionmaker
 
-from contract import jobs
+from contract import jobs, refs
 from contract.protocol import Cancel, Cancelled, Error, ErrorCode, Message, Submit, Submitted
 from coordinator import leases
 from coordinator.access import LOCAL, Peer, Permission
@@ -61,7 +61,7 @@ class Submissions:
                   timesteps_total=spec.get("timesteps"), created_at=self.clock(), owner=owner)
         session.add(job)
         session.flush()
-        session.add_all(Policy(id=jobs.policy_ref(job.id, role), job_id=job.id, role=role, side=side,
+        session.add_all(Policy(id=refs.policy_id(job.id, role), job_id=job.id, role=role, side=side,
                                seed=spec["seed"], env=spec["env"]) for role, side in jobs.job_policies(spec))
         session.add_all(JobDependency(job_id=job.id, depends_on_job_id=other) for other in jobs.waits_for(spec))
         session.flush()
@@ -97,7 +97,7 @@ class Submissions:
                      "timesteps_total": s.get("timesteps"), "created_at": now, "owner": owner} for s in batch_specs]
             ids.extend(_insert_jobs(session, rows))
             specs.extend(batch_specs)
-        policies = [{"id": jobs.policy_ref(job_id, role), "job_id": job_id, "role": role, "side": side,
+        policies = [{"id": refs.policy_id(job_id, role), "job_id": job_id, "role": role, "side": side,
                      "seed": s["seed"], "env": s["env"]}
                     for job_id, s in zip(ids, specs) for role, side in jobs.job_policies(s)]
         dependencies = [{"job_id": job_id, "depends_on_job_id": other}
@@ -136,7 +136,7 @@ def _task_rows(job_id: int, spec: dict[str, Any], now: float) -> list[dict[str, 
     """The tasks table rows of a validated job's tasks (`jobs.job_tasks`), for a bulk INSERT; a
     learner's names its policy (one lease per policy at a time)."""
     return [{"job_id": job_id, "kind": TaskKind(kind), "spec": task_spec, "created_at": now,
-             "policy_id": jobs.policy_ref(job_id, task_spec["learner"]) if "learner" in task_spec else None}
+             "policy_id": refs.policy_id(job_id, task_spec["learner"]) if "learner" in task_spec else None}
             for kind, task_spec in jobs.job_tasks(spec)]
 
 

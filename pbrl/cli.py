@@ -24,12 +24,13 @@ import argparse
 import csv
 import json
 import os
-import re
 import sys
 import time
 
 
 from contract import jobs
+from contract.refs import FORMS as REF_FORMS
+from contract.refs import parse_ref
 from contract.client import (
     CLIENT_KEY_ENV,
     DEFAULT_HOST,
@@ -213,9 +214,9 @@ def _add_client_commands(commands) -> None:
     submit.add_argument("--name", help="a label for people")
     submit.add_argument("--opponents", type=int, help="pbrl: population size n")
     submit.add_argument("--side", help="pbrl: the protagonist's seat; attack: the adversary's seat")
-    submit.add_argument("--victim", help="attack: JOB:ROLE (e.g. 12:protagonist) or a checkpoint sha256")
+    submit.add_argument("--victim", help="attack: JOB:SLOT (e.g. 12:protagonist) or a checkpoint sha256")
     submit.add_argument("--a", nargs="+", action="extend", metavar="REF",
-                        help="evaluate: checkpoint A, JOB:ROLE or sha256; crossplay: the A's, one or more")
+                        help="evaluate: checkpoint A, JOB:SLOT or sha256; crossplay: the A's, one or more")
     submit.add_argument("--b", nargs="+", action="extend", metavar="REF",
                         help="evaluate: checkpoint B; crossplay: the B's, each played by every A")
     submit.add_argument("--episodes", type=int,
@@ -270,12 +271,12 @@ def _add_client_commands(commands) -> None:
         "render", parents=[host], help="play checkpoint A against B and write the episodes as a video",
         description="Play A (on the seat it was trained on) against B (the other seat), sampling as in "
                     "training, and write every step as a .gif or .mp4. A REF is a checkpoint file, "
-                    "JOB:ROLE (the policy's latest checkpoint) or a checkpoint's SHA-256; the last two are "
+                    "JOB:SLOT (the policy's latest checkpoint) or a checkpoint's SHA-256; the last two are "
                     "fetched from the coordinator (--host; a key whose role may fetch checkpoints: admin, "
                     "or --insecure on loopback).")
     render.add_argument("--env", required=True, help="environment name (see `pbrl envs`)")
-    render.add_argument("--a", required=True, metavar="REF", help="checkpoint A: a file, JOB:ROLE or sha256")
-    render.add_argument("--b", required=True, metavar="REF", help="checkpoint B: a file, JOB:ROLE or sha256")
+    render.add_argument("--a", required=True, metavar="REF", help="checkpoint A: a file, JOB:SLOT or sha256")
+    render.add_argument("--b", required=True, metavar="REF", help="checkpoint B: a file, JOB:SLOT or sha256")
     render.add_argument("--episodes", type=int, default=1, help="episodes to play (default: 1)")
     render.add_argument("--seed", type=int, default=0, help="random seed of the actions and the env (default: 0)")
     render.add_argument("--max-steps", type=int, default=None, dest="max_steps",
@@ -744,8 +745,8 @@ def _render(args: argparse.Namespace) -> int:
 
 
 def _checkpoint_blobs(args: argparse.Namespace, refs: dict[str, str]) -> dict[str, bytes]:
-    """The checkpoint each REF names: a file read here; JOB:ROLE or a hash fetched from the coordinator."""
-    from contract.store import InvalidHashError, check_sha256, sha256_hex
+    """The checkpoint each REF names: a file read here; JOB:SLOT or a hash fetched from the coordinator."""
+    from contract.store import sha256_hex
 
     blobs, remote = {}, {}
     for flag, ref in refs.items():
@@ -753,15 +754,11 @@ def _checkpoint_blobs(args: argparse.Namespace, refs: dict[str, str]) -> dict[st
             with open(ref, "rb") as f:
                 blobs[flag] = f.read()
             continue
-        job, colon, role = ref.partition(":")
-        if colon and job.isdigit() and role.isidentifier():  # safe inside the quotes of the query below
-            remote[flag] = jobs.policy_ref(int(job), role)
-            continue
-        try:
-            remote[flag] = check_sha256(ref)
-        except InvalidHashError:
-            raise _Failure(f"--{flag} {ref!r} is neither a checkpoint file nor JOB:ROLE (e.g. 12:protagonist) "
-                           "nor a checkpoint's SHA-256", 2) from None
+        try:  # a parsed reference is safe inside the quotes of the query below
+            remote[flag] = str(parse_ref(ref))
+        except ValueError:
+            raise _Failure(f"--{flag} {ref!r} is neither a checkpoint file nor a policy reference {REF_FORMS}", 2) \
+                from None
     if not remote:
         return blobs
     address = coordinator_address(args.host)

@@ -50,7 +50,8 @@ from typing import Callable
 import numpy as np
 import torch
 
-from contract.jobs import PROTAGONIST, policy_ref, policy_roles
+from contract.jobs import PROTAGONIST, policy_roles
+from contract.refs import PolicyRef
 import envs
 from policies import ActorCritic, PPOConfig, PPOLearner, compute_gae, load_checkpoint, save_checkpoint
 from policies.checkpoint import CheckpointError
@@ -132,9 +133,9 @@ class Run:
     victim_ref: str | None = None
     """how the adversary's checkpoints name the victim in `parents` (default: `victim_path`); the
     service gives the victim's SHA-256, since its path is only a worker's cache file"""
-    label: str | None = None
-    """what the service calls this run (its job id): checkpoints record their policy as
-    "<label>:<policy_id>" (`policy_ref`), so two jobs that train byte-identical policies (the same
+    job_id: int | None = None
+    """the service's job of this run: checkpoints record their policy as "JOB:SLOT"
+    (`contract.refs.PolicyRef`), so two jobs that train byte-identical policies (the same
     spec submitted twice) still write distinct, content-addressed checkpoints"""
 
     @property
@@ -369,7 +370,7 @@ class Procedure:
             "env_options": run.env_options,
             "agent": policy.side,
             "policy_id": policy.policy_id,
-            "policy_ref": policy.policy_id if run.label is None else policy_ref(run.label, policy.policy_id),
+            "policy_ref": policy.policy_id if run.job_id is None else PolicyRef(run.job_id, policy.policy_id).format(),
             "role": policy.role,
             "procedure": run.kind,
             "run_seed": run.seed,
@@ -596,7 +597,7 @@ def make_run(
     config: PPOConfig | None = None,
     env_options: dict | None = None,
     victim_ref: str | None = None,
-    label: str | None = None,
+    job_id: int | None = None,
 ) -> Run:
     """The `Run` of a procedure, with its PPO config resolved from `preset` (or `config`) and
     `overrides`; TrainingError for an unknown env, preset or setting, or a missing CUDA device."""
@@ -612,4 +613,4 @@ def make_run(
         raise TrainingError("--device cuda was asked for, but torch sees no CUDA device; use --device cpu")
     return Run(kind=kind, env_name=env_name, seed=seed, config=config, timesteps=timesteps,
                env_options=dict(env_options or {}), device=device, side=side, opponents=opponents,
-               victim_path=victim, victim_ref=victim_ref, label=label)
+               victim_path=victim, victim_ref=victim_ref, job_id=job_id)

@@ -144,7 +144,7 @@ def run_train_task(lease: Lease, job_id: int, spec: dict, cache: BlobCache, devi
     every rollout is cut into max(1, rollout_procs) + H shares, played by its own processes and by
     whichever helpers on other workers connect to it at `data_host`.
     """
-    from contract.jobs import default_checkpoint_every
+    from contract.jobs import DEFAULT_PRESET, default_checkpoint_every
     from worker.procedures import make_learner, make_procedure, make_run
     from worker.training import train
 
@@ -159,9 +159,10 @@ def run_train_task(lease: Lease, job_id: int, spec: dict, cache: BlobCache, devi
     # JSON has no tuples; PPOConfig's sizes are tuples.
     overrides = {k: tuple(v) if isinstance(v, list) else v for k, v in (spec.get("overrides") or {}).items()}
     run = make_run(kind, _require(spec, "env", "train"), _require(spec, "timesteps", "train"),
-                   seed=spec.get("seed") or 0, preset=spec.get("preset") or "paper", opponents=spec.get("opponents"),
+                   seed=spec.get("seed") or 0, preset=spec.get("preset") or DEFAULT_PRESET,
+                   opponents=spec.get("opponents"),
                    side=spec.get("side"), victim=victim_path, device=device, overrides=overrides,
-                   env_options=spec.get("env_options"), victim_ref=victim_sha256, label=str(job_id))
+                   env_options=spec.get("env_options"), victim_ref=victim_sha256, job_id=job_id)
     helpers = spec.get("rollout_helpers") or 0
     rollouts = contextlib.nullcontext()
     if rollout_procs or helpers:
@@ -234,7 +235,7 @@ def run_task(task: TaskAssigned, options: TaskOptions) -> None:
     import torch
 
     torch.set_num_threads(options.torch_threads)
-    # What a run's bits depend on besides its spec (README, Reproducibility): two workers whose
+    # What a run's bits depend on besides its spec (docs/reproducibility.md): two workers whose
     # lines differ may train the same job differently.
     log.info("task %d: torch %s, CPU kernels %s, torch threads %d, MKL_CBWR %s", task.task_id, torch.__version__,
              torch.backends.cpu.get_cpu_capability(), torch.get_num_threads(), os.environ.get("MKL_CBWR", "unset"))

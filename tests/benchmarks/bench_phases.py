@@ -99,6 +99,9 @@ from contract.protocol import (
 import envs
 from policies.settings import preset_config
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "support"))  # `helpers`, as tests/conftest.py finds it
+from helpers import free_address  # noqa: E402
+
 BIN = Path(sys.executable).parent
 ENV = "simple_push_comm50"
 SIDE = "aggressor"
@@ -204,7 +207,7 @@ def simulated_learner_class():
                      "rollout_s": 0.0, "learn_s": time.perf_counter() - start}]
 
         def checkpoint(self, policy) -> bytes:
-            header = f"bench_phases: not a safetensors file; {self.run.label}:{policy.policy_id} version " \
+            header = f"bench_phases: not a safetensors file; {self.run.job_id}:{policy.policy_id} version " \
                      f"{policy.iteration}\n".encode()
             return header + self.filler[:max(0, self.blob_bytes - len(header))]
 
@@ -229,7 +232,7 @@ def run_learner(endpoint: str, context, task: TaskAssigned, stamps: list[Stamp],
         overrides = {k: tuple(v) if isinstance(v, list) else v for k, v in (spec.get("overrides") or {}).items()}
         run = make_run(spec["procedure"], spec["env"], spec["timesteps"], seed=spec.get("seed") or 0,
                        preset=spec.get("preset") or PRESET, opponents=spec.get("opponents"), side=spec.get("side"),
-                       overrides=overrides, env_options=spec.get("env_options"), label=str(task.job_id))
+                       overrides=overrides, env_options=spec.get("env_options"), job_id=task.job_id)
         size = blob_bytes["protagonist" if policy_id == "protagonist" else "opponent"]
         procedure = simulated_learner_class()(run, policy_id, lease.version, learn_s, size, filler)
         every = spec.get("checkpoint_every") or default_checkpoint_every(run.timesteps, run.config.batch_size)
@@ -341,12 +344,6 @@ def client_process(index: int, workers: list[tuple[str, int]], endpoint: str, le
 
 
 # --- the coordinator, and what it holds -------------------------------------------------------------
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def start_coordinator(tmp: Path, endpoint: str, profile: Path | None) -> subprocess.Popen:
@@ -592,7 +589,7 @@ def main() -> None:
 
     with tempfile.TemporaryDirectory(prefix="bench-phases-") as tmp_name:
         tmp = Path(tmp_name)
-        endpoint = f"tcp://127.0.0.1:{free_port()}"
+        endpoint = free_address()
         profile = tmp / "coordinator.prof" if args.profile else None
         coordinator = start_coordinator(tmp, endpoint, profile)
         try:

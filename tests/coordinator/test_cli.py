@@ -125,7 +125,7 @@ def test_a_crossplays_bad_refs_are_each_named_by_their_place(server):
     assert result.returncode == 2
     assert sorted(line.strip() for line in result.stderr.splitlines()[1:]) == [
         "a[0]: job 4242 does not exist",
-        'a[1]: must be a policy REF "JOB:ROLE" (e.g. "12:protagonist") or a 64-hex checkpoint hash, got \'x\'',
+        'a[1]: must be a policy reference "JOB:SLOT" (e.g. "12:protagonist") or a 64-hex checkpoint hash, got \'x\'',
         "b[0]: job 4243 does not exist",
     ]
 

@@ -9,6 +9,7 @@ from pathlib import Path
 import pytest
 
 from contract import jobs
+from contract.refs import PolicyRef
 import envs
 from policies import settings
 
@@ -446,7 +447,7 @@ def test_an_evaluate_job_is_its_one_pair():
      "b[0]: job 3 is failed: it will never have a checkpoint to use"),
     (dict(a=["4:adversary"], b=["b" * 64]), f"b[0]: no checkpoint {'b' * 64} is recorded"),
     (dict(a=["4:adversary", "protagonist"], b=["1:protagonist"]),
-     "a[1]: must be a policy REF \"JOB:ROLE\" (e.g. \"12:protagonist\") or a 64-hex checkpoint hash, got 'protagonist'"),
+     "a[1]: must be a policy reference \"JOB:SLOT\" (e.g. \"12:protagonist\") or a 64-hex checkpoint hash, got 'protagonist'"),
     (dict(a=["4:adversary", "4:adversary"], b=["1:protagonist"]),
      "a: names '4:adversary' more than once: list each policy or checkpoint once"),
     (dict(a=[], b=["1:protagonist"]), "a: must be a REF or a non-empty list of at most 2,500 REFs"),
@@ -512,7 +513,7 @@ def test_an_experiment_with_transfer_adds_a_crossplay_of_every_adversary_against
     ids = list(range(100, 100 + len(children) - 1))
     named = cross.with_siblings(ids)
     assert named["a"] == [f"{ids[i]}:adversary" for i in attacks]
-    assert named["b"] == [jobs.policy_ref(ids[i], role) for i, role in attacked]
+    assert named["b"] == [PolicyRef(ids[i], role).format() for i, role in attacked]
     assert jobs.waits_for(named) == sorted(ids)
     assert len(jobs.job_tasks(named)) == len(attacks) * len(victims)
     without, _ = jobs.validate_spec(experiment(), FakeLookup())

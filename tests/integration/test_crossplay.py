@@ -13,7 +13,8 @@ from __future__ import annotations
 import re
 
 import torch
-from harness import free_port, query, service
+from harness import service
+from helpers import free_port, query
 
 from contract.store import BlobStore
 from worker.evaluation import evaluate
@@ -48,7 +49,7 @@ def test_a_transfer_experiments_crossplay_equals_evaluate_in_process(tmp_path):
                                                                    "kind = 'crossplay'", experiment)]
         listed = svc.pbrl("jobs", str(cross), "--host", host)
         shown = svc.pbrl("show", str(cross), "--host", host)
-        # pbrl render fetches its checkpoints from the coordinator: a victim by JOB:ROLE, an adversary by SHA-256.
+        # pbrl render fetches its checkpoints from the coordinator: a victim by JOB:SLOT, an adversary by SHA-256.
         (victim, adversary_sha), = query(tmp_path / "pbrl.db", "SELECT e.victim_policy_id, p.latest_checkpoint FROM "
                                          "exploitability_results AS e JOIN policies AS p ON p.id = e.adversary_policy_id "
                                          "ORDER BY e.attack_job_id LIMIT 1")
