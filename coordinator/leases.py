@@ -85,6 +85,7 @@ from typing import Any, ContextManager, Iterable, Sequence
 from sqlalchemy import Connection, Row, bindparam, delete, exists, func, insert, or_, select, update
 from sqlalchemy.orm import Session, SessionTransactionOrigin, aliased
 
+from contract import metrics
 from coordinator.models import (
     TERMINAL_JOB_STATES,
     Checkpoint,
@@ -106,10 +107,6 @@ from coordinator.models import (
 HEARTBEAT_TIMEOUT_S = 30.0
 """a worker with no heartbeat for this long is lost and its leases are taken back (seconds)"""
 
-_METRIC_FLOATS = ("episode_return_mean", "episode_length_mean", "opponent_return_mean", "pg_loss", "v_loss",
-                  "entropy", "approx_kl", "clipfrac", "explained_variance", "kl_coef", "steps_per_s",
-                  "rollout_s", "learn_s")
-"""the optional float fields of a metrics record (`worker.procedures.update`) that are stored; other keys are ignored"""
 
 
 _LEASED = state_literal(TaskState.LEASED)
@@ -218,7 +215,7 @@ def _claim_statement(of_kinds: bool, learners: bool = True):
     policy_busy = exists().where(other.policy_id == candidate.policy_id, other.state == _LEASED)
     # A task of no policy (NULL: every task today) never waits for one; saying so first spares
     # PostgreSQL the search, which with statistics older than the last burst of claims scans every
-    # leased task for each candidate (0.6 ms at 1000 leases, against 0.06).
+    # leased task for each candidate, a cost that grows with the number of leases.
     policy_free = candidate.policy_id.is_(None) | ~policy_busy
     top = (
         select(candidate.id)
@@ -721,7 +718,7 @@ def _metric_values(record: dict[str, Any]) -> dict[str, Any]:
         values: dict[str, Any] = {"policy_id": str(record["policy_id"]), "iteration": int(record["iteration"]),
                                   "timesteps": int(record["timesteps"]),
                                   "episode_count": int(record.get("episode_count", 0))}
-        for key in _METRIC_FLOATS:
+        for key in metrics.FLOATS:
             value = record.get(key)
             values[key] = float(value) if value is not None and math.isfinite(float(value)) else None
     except KeyError as error:

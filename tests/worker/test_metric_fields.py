@@ -1,0 +1,28 @@
+"""Every key of a learner's metrics record reaches the database, or is left out on purpose
+(`contract.metrics.NOT_STORED`, each with its reason): checked on the records real procedures make."""
+
+import pytest
+
+from contract import metrics
+from coordinator.models import Metric
+from worker.procedures import make_procedure, make_run
+
+TINY = {"num_envs": 4, "batch_size": 200, "minibatch_size": 100, "num_epochs": 1, "hidden_sizes": (8,)}
+
+
+@pytest.mark.parametrize("kind, settings", [("selfplay", {}), ("pbrl", {"opponents": 2, "side": "aggressor"})])
+def test_every_key_of_a_record_is_stored_or_left_out_on_purpose(kind, settings):
+    records = make_procedure(make_run(kind, "simple_push", 400, overrides=TINY, **settings)).iterate()
+    known = set(metrics.KEYS) | set(metrics.FLOATS) | set(metrics.NOT_STORED)
+    for record in records:
+        assert set(record) <= known, f"{sorted(set(record) - known)}: neither stored nor left out on purpose"
+        assert set(metrics.KEYS) <= set(record)
+    produced = set().union(*records)
+    assert set(metrics.FLOATS) <= produced, f"{sorted(set(metrics.FLOATS) - produced)} are stored but never made"
+
+
+def test_the_three_sets_do_not_overlap_and_every_stored_key_has_its_column():
+    stored = set(metrics.KEYS) | set(metrics.FLOATS)
+    assert len(stored) == len(metrics.KEYS) + len(metrics.FLOATS) and not stored & set(metrics.NOT_STORED)
+    assert stored <= set(Metric.__table__.columns.keys())
+    assert all(reason for reason in metrics.NOT_STORED.values())
