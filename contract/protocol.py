@@ -126,8 +126,8 @@ MAX_DEPTH = 32
 
 MAX_REQUEST_HEADER_BYTES = 1024**2
 """The largest header the coordinator takes in a request (`decode(..., max_header_bytes=)`): every
-request's fields fit in a few kB, and unpacking a header full of tiny objects costs about 40 ms per
-MiB of event-loop time. Replies (query results) may use all of `MAX_HEADER_BYTES`."""
+request's fields fit in a few kB, and unpacking a header full of tiny objects holds the event loop
+for a time that grows with its size. Replies (query results) may use all of `MAX_HEADER_BYTES`."""
 
 MAX_CONTAINER_ITEMS = 200_000
 """The most items of any one msgpack array or map in a header, checked by the unpacker itself."""
@@ -1219,7 +1219,8 @@ def decode(frames: Sequence[bytes | memoryview], max_header_bytes: int = MAX_HEA
     deserializer of the project: raises ProtocolError, and nothing else, for any malformed input.
     `max_header_bytes`: a smaller header limit, for a receiver of requests (`MAX_REQUEST_HEADER_BYTES`).
     `blob_views_for`: message types whose `bytes` fields come as read-only memoryviews of their frames
-    instead of copies (the coordinator's CheckpointUpload: copying a 256 MiB blob took 0.2 s)."""
+    instead of copies (the coordinator's CheckpointUpload, so that a blob of up to the frame limit is
+    never copied on the event loop)."""
     buffers = _as_buffers(frames, min(max_header_bytes, MAX_HEADER_BYTES))
     try:
         header = msgpack.unpackb(

@@ -263,8 +263,8 @@ class WalCheckpointer:
 
     By default SQLite checkpoints in the commit that takes the WAL past 1000 pages: that commit
     copies the pages into the database file and syncs both files (the only syncs under
-    synchronous=NORMAL), so now and then one request waits for the disk, and on average a commit
-    cost about three times what it does without. Created before the engine's first connection,
+    synchronous=NORMAL), so now and then one request waits for the disk, and every commit pays for
+    those on average. Created before the engine's first connection,
     this turns that off for the engine's connections (wal_autocheckpoint = 0) and runs PASSIVE
     checkpoints instead: they copy what no reader still needs and never block a writer, and
     Python's sqlite3 lets go of the GIL while SQLite works. Commits since the last checkpoint are

@@ -78,8 +78,8 @@ class Submissions:
                          owner: str | None) -> list[int]:
         """An experiment's children (victims, attacks each depending on its victim, a crossplay on them
         all; each with its policies and tasks), written as a few bulk INSERTs (Core, RETURNING the ids
-        in order): the largest experiment allowed (`jobs.MAX_EXPERIMENT_JOBS`) takes tens of
-        milliseconds, where one ORM flush per job took over a second of the event loop. A child is
+        in order), so that the largest experiment allowed (`jobs.MAX_EXPERIMENT_JOBS`) costs a few
+        statements rather than one ORM flush per job on the event loop. A child is
         inserted in a batch after those of the siblings it refers to, whose ids its spec names."""
         now = self.clock()
         batches: list[list[jobs.ChildJob]] = []

@@ -88,7 +88,7 @@ def build_pbrl_parser() -> argparse.ArgumentParser:
     envs_cmd.set_defaults(func=_list_envs)
 
     quickstart = commands.add_parser(
-        "quickstart", help="the paper's experiment in miniature, through a local coordinator and worker (~5 min on 2 cores)",
+        "quickstart", help="the paper's experiment in miniature, through a local coordinator and worker",
         description="Start a coordinator and a worker on this machine, train self-play and PBRL-2 victims on "
                     "simple_push_comm50 (2 seeds each), attack each with 2 adversary seeds, print the "
                     "exploitability table and write the report. Re-running resumes.")

@@ -83,10 +83,10 @@ DISCONNECT_LINGER_S = 0.5
 DEFAULT_ROLLOUT_PROCS = 0
 """Rollout processes per training task unless `--rollout-procs` says otherwise: none, rollouts are
 played in the task process. Chosen by measurement (`tests/benchmarks/bench_service.py`, figures in
-the README): the learner waits while its rollouts are played, so one rollout process only adds
-the transfer of weights and trajectories (on 2 cores, PBRL-2: +0.06 s of rollout per 2.2 s
-iteration, 4 % slower than 0). K > 0 is for hosts with many cores, where K processes step K shares
-of the env copies at once while a single process would keep the learner waiting."""
+docs/benchmarks.md): the learner waits while its rollouts are played, so one rollout process only
+adds the transfer of weights and trajectories, and on few cores it is slower than none. K > 0 is
+for hosts with many cores, where K processes step K shares of the env copies at once while a
+single process would keep the learner waiting."""
 
 
 @dataclasses.dataclass(frozen=True)

@@ -61,7 +61,7 @@ trajectories are `torch.from_numpy` views of the frames. (spawn pickles `Rollout
 start a process, which is local and ours.)
 
 When more executors pay off: the learner waits while its rollouts are played, so with few cores a
-rollout process only adds the transfer (on 2 cores `worker join` keeps rollouts in the task
+rollout process only adds the transfer (so by default `worker join` keeps rollouts in the task
 process, see `DEFAULT_ROLLOUT_PROCS` in `worker.agent`); on a host with many cores, K processes
 step K shares at once where a single process would step every copy alone, and helpers add the
 cores of other hosts.
@@ -105,8 +105,8 @@ log = logging.getLogger(__name__)
 SHARE_TIMEOUT_S = 600.0
 """How long a rollout process may say nothing (no weights request, no batch) while it owes a share,
 or while it starts, before it is presumed hung and killed (seconds). Far above any one share's
-playing time: the largest, a PBRL-80 Laser Tag group of 16 x 20 copies x 1000 steps in one
-process, plays in about 20 s at the rollout rate of README's training figures."""
+playing time, the largest being a PBRL-80 Laser Tag group of 16 x 20 copies x 1000 steps in one
+process (docs/benchmarks.md has its time at the measured rollout rate)."""
 
 MAX_RESTARTS = 3
 """Restarts of one rollout process within one rollout before the rollout fails: a process that
@@ -122,8 +122,8 @@ HELPER_TIMEOUT_S = 60.0
 """How long a rollout helper may say nothing while it owes a share before it is dropped and its
 share played by another executor (seconds). A helper is not our child: a lost host or network
 shows only as this silence, which the rollout waits out, so it is far below `SHARE_TIMEOUT_S`.
-Still three times the largest share's playing time (the 20 s of `SHARE_TIMEOUT_S`, for a whole
-group in one process), for a slower host; a helper dropped wrongly costs only the replay of its
+Still well above the largest share's playing time (see `SHARE_TIMEOUT_S`, for a whole group in
+one process), for a slower host; a helper dropped wrongly costs only the replay of its
 share elsewhere, with the same result."""
 
 ERROR_CHARS = 4000
