@@ -21,7 +21,6 @@ from contract.protocol import (
     RolloutOffer, Submit, Submitted, TaskDone, TaskFailed, decode, encode,
 )
 from coordinator import leases
-from coordinator import server
 from coordinator.models import (Checkpoint, ExploitabilityResult, Job, JobDependency, LeaseRecord, Metric, Policy, Task,
                                 Worker)
 from coordinator.results import fill_held_crossings
@@ -476,7 +475,7 @@ def test_a_drain_answers_submit_and_cancel_after_the_rest(coord):
     # goes as soon as it is answered; the Cancel waits its turn, since other requests keep coming.
     assert socket.sent == [(b"b", "QueryResult"), (b"d", "QueryResult"), (b"a", "Submitted"),
                            (b"a", "QueryResult"), (b"e", "QueryResult")]
-    coord._heavy_not_before = 0.0  # the loop's time has come for it
+    coord.fairness.not_before = 0.0  # the loop's time has come for it
     coord._drain(socket)
     assert socket.sent[5:] == [(b"c", "Error")]
 
@@ -500,9 +499,9 @@ def commits(coord, fail_first=False):
 
 
 @pytest.fixture
-def unhurried_batches(monkeypatch):
+def unhurried_batches(coord):
     """Batches that end only when nothing more waits, however slow this machine is today."""
-    monkeypatch.setattr(server, "MAX_BATCH_S", 60.0)
+    coord.batches.max_s = 60.0
 
 
 def selfplay_jobs(coord, count):
