@@ -29,8 +29,10 @@ import tempfile
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).parent / "integration"))
-from harness import audit_policy, free_port, service  # noqa: E402
+# The helper modules, found as tests/conftest.py has pytest find them: `helpers`, `harness`.
+sys.path[:0] = [str(Path(__file__).parent / folder) for folder in ("support", "integration")]
+from harness import audit_policy, service  # noqa: E402
+from helpers import free_port  # noqa: E402
 
 EVERY = 200  # every iteration: a lease that lives long enough to train one makes progress
 VICTIM_TIMESTEPS = 2000

@@ -23,8 +23,10 @@ import sys
 import tempfile
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).parent / "integration"))
-from harness import BIN, TINY, free_port, service  # noqa: E402
+# The helper modules, found as tests/conftest.py has pytest find them: `helpers`, `harness`.
+sys.path[:0] = [str(Path(__file__).parent / folder) for folder in ("support", "integration")]
+from harness import BIN, TINY, service  # noqa: E402
+from helpers import free_address  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 TIMING_FIELDS = {"rollout_s", "learn_s", "steps_per_s"}
@@ -62,7 +64,7 @@ def through_service(tree: Path, out: Path) -> dict[str, list[dict]]:
     out.mkdir(parents=True, exist_ok=True)
     env = {"PYTHONPATH": str(tree)}
     prefix = ["env", f"PYTHONPATH={tree}"]
-    host = f"tcp://127.0.0.1:{free_port()}"
+    host = free_address()
     jobs = {}
     with service(out) as svc:
         svc.start("coordinator", [str(BIN / "coordinator"), "serve", "--db", str(out / "pbrl.db"), "--store",

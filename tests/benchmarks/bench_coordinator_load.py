@@ -56,11 +56,11 @@ import os
 import pstats
 import queue
 import random
-import socket
 import subprocess
 import sys
 import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 import zmq
@@ -76,6 +76,9 @@ from coordinator import server as server_module
 from coordinator.db import open_engine
 from coordinator.models import Job, Policy, Task
 from coordinator.server import Coordinator
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "support"))  # `helpers`, as tests/conftest.py finds it
+from helpers import free_address  # noqa: E402
 
 GOAL_P99_MS = 50.0
 JOIN_SLACK_S = 2.0
@@ -433,12 +436,6 @@ def clone_jobs(db_url: str, count: int) -> float:
     return time.perf_counter() - start
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def submit_jobs(endpoint: str, count: int) -> float:
     """Submit `count` self-play jobs (one task each); returns the seconds the Submit messages took."""
     # The CLI path once: it resolves the env and adds the `game` field, as for any user.
@@ -532,7 +529,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory(prefix="bench-coordinator-") as tmp:
         db_url = args.db or f"sqlite:///{tmp}/pbrl.db"
         check_empty(db_url)
-        endpoint = f"tcp://127.0.0.1:{free_port()}"
+        endpoint = free_address()
         # The jobs: SUBMITTED through the real path, the rest copies of their rows (`clone_jobs`),
         # made while no coordinator runs; then the coordinator of the load phase starts on them.
         server, stop, server_results = start_coordinator(mp, db_url, tmp, endpoint, profile=False)

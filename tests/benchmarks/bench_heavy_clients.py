@@ -45,6 +45,9 @@ from contract.protocol import (
     Cancel, CheckpointRequest, CheckpointUpload, Error, Heartbeat, HeartbeatReply, Query, QueryResult, Ready, Submit, Submitted,
 )
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "support"))  # `helpers`, as tests/conftest.py finds it
+from helpers import free_address  # noqa: E402
+
 GOAL_P99_MS = 50.0
 RECURSIVE = "WITH RECURSIVE c(x) AS (SELECT 1 UNION ALL SELECT x + 1 FROM c) SELECT count(*) FROM c"
 BIG = ("WITH RECURSIVE c(x) AS (SELECT 1 UNION ALL SELECT x + 1 FROM c LIMIT 20000) "
@@ -124,11 +127,7 @@ def main() -> None:
     parser.add_argument("--upload-mib", type=int, default=64, help="size of the upload client's checkpoints (MiB)")
     args = parser.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix="bench-heavy-"))
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        address = f"tcp://127.0.0.1:{s.getsockname()[1]}"
+    address = free_address()
     log = open(tmp / "coordinator.log", "w")
     server = subprocess.Popen([str(Path(sys.executable).parent / "coordinator"), "serve", "--db",
                                f"sqlite:///{tmp}/pbrl.db", "--store", str(tmp / "store"), "--bind", address,

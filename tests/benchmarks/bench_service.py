@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import socket
 import sqlite3
 import subprocess
 import sys
@@ -37,14 +36,11 @@ from pathlib import Path
 
 from contract.client import INSECURE_ENV
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "support"))  # `helpers`, as tests/conftest.py finds it
+from helpers import free_port  # noqa: E402
+
 BIN = Path(sys.executable).parent
 ENV = "simple_push_comm50"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def library(timesteps: int, opponents: int, out: Path) -> float:

@@ -3,7 +3,6 @@ too when PBRL_TEST_POSTGRES_URL is set), and a real `coordinator serve` process.
 
 import dataclasses
 import os
-import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -11,14 +10,12 @@ from pathlib import Path
 import pytest
 from sqlalchemy import text
 
-# pytest's importlib mode does not put test directories on sys.path: this one's `handling` module.
-sys.path.insert(0, str(Path(__file__).parent))
-from handling import Clock, start_coordinator  # noqa: E402
-
 from contract.client import CoordinatorClient, NoReply
 from contract.protocol import Query, QueryResult
 from coordinator.db import init_db, make_engine
 from coordinator.models import VIEWS, Base
+from handling import Clock, start_coordinator
+from helpers import free_address
 
 POSTGRES_URL = os.environ.get("PBRL_TEST_POSTGRES_URL")
 
@@ -88,9 +85,7 @@ def served(tmp_path_factory):
     """`coordinator serve --insecure` on a free loopback port, once it answers; it must exit
     cleanly when terminated at the end of the module."""
     tmp = tmp_path_factory.mktemp("coordinator")
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        address = f"tcp://127.0.0.1:{s.getsockname()[1]}"
+    address = free_address()
     # A file, not a pipe: a coordinator logging every rejected frame would fill an unread pipe and block.
     log = tmp / "coordinator.log"
     with open(log, "w") as out:

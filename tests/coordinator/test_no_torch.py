@@ -7,12 +7,13 @@ and PPO settings, no torch), and `pbrl submit`, `jobs`, `query` and `report` wor
 
 import json
 import os
-import socket
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+
+from helpers import free_address
 
 BIN = Path(sys.executable).parent
 ROOT = Path(__file__).resolve().parents[2]
@@ -44,9 +45,7 @@ def test_torch_is_hidden(torchless_env):
 
 
 def test_serve_submit_jobs_query_and_report_without_torch(torchless_env, tmp_path, answering):
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        address = f"tcp://127.0.0.1:{s.getsockname()[1]}"
+    address = free_address()
     log = tmp_path / "coordinator.log"
     with open(log, "w") as out:
         coordinator = subprocess.Popen([BIN / "coordinator", "serve", "--insecure", "--bind", address, "--db",

@@ -11,7 +11,6 @@ as it is then. (tests/integration/test_heavy_clients.py measures a 64 MiB upload
 from __future__ import annotations
 
 import hashlib
-import socket
 import threading
 import time
 
@@ -27,6 +26,7 @@ from contract.protocol import (
 from coordinator.models import Checkpoint
 from coordinator.offload import Offload
 from coordinator.server import Coordinator
+from helpers import free_address
 
 LASER = {"agents": ["player_0", "player_1"], "symmetric": True}
 
@@ -85,12 +85,6 @@ def test_work_that_raises_is_answered_internal_and_frees_its_place():
 
 
 # --- the served loop ------------------------------------------------------------------------------------
-
-
-def free_address() -> str:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return f"tcp://127.0.0.1:{s.getsockname()[1]}"
 
 
 class Served:

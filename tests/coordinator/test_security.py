@@ -10,12 +10,10 @@ which, logged by the coordinator, and write nothing.
 from __future__ import annotations
 
 import os
-import socket
 import sqlite3
 import stat
 import subprocess
 import sys
-import time
 import types
 from pathlib import Path
 
@@ -27,31 +25,16 @@ from contract.protocol import HEARTBEAT_INTERVAL_S, CurveKeys, is_loopback_endpo
 from coordinator.access import Permission
 from coordinator.cli import coordinator_main
 from coordinator.keys import KeysError, add_client, authorized_clients, read_permission
+from helpers import free_address, free_port, wait_for
 
 BIN = Path(sys.executable).parent
 WAIT_S = 60
 """how long a test waits for a process to get somewhere before it fails (nothing takes close)"""
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def run(command: str, *args, env: dict[str, str] | None = None) -> subprocess.CompletedProcess:
     return subprocess.run([str(BIN / command), *map(str, args)], capture_output=True, text=True, timeout=WAIT_S,
                           env={**os.environ, **(env or {})})
-
-
-def wait_for(predicate, what: str):
-    deadline = time.monotonic() + WAIT_S
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(0.1)
-    raise AssertionError(f"waited {WAIT_S} s for {what}")
 
 
 def keys_command(capsys, *args) -> tuple[int, str, str]:
@@ -211,7 +194,7 @@ def curve(tmp_path_factory, answering):
                  ["add-client", "mallory", "--permission", "worker", "--dir", keys], ["revoke", "mallory", "--dir", keys],
                  ["init", "--dir", other]):
         assert coordinator_main(["keys", *map(str, args)]) == 0
-    address = f"tcp://127.0.0.1:{free_port()}"
+    address = free_address()
     log_path = tmp / "coordinator.log"
     with open(log_path, "w") as log:
         process = subprocess.Popen([str(BIN / "coordinator"), "serve", "--db", str(tmp / "pbrl.db"), "--store",
@@ -264,7 +247,7 @@ def test_an_unauthorized_client_key_is_refused_and_logged(curve):
     assert "refused this client's key" in done.stderr and mallory in done.stderr
     assert "coordinator keys add-client" in done.stderr
     refusal = f"WARNING coordinator.keys: refused a connection from 127.0.0.1: its client key {mallory}"
-    wait_for(lambda: refusal in curve.log.read_text(), "the coordinator to log the refusal")
+    wait_for(lambda: refusal in curve.log.read_text(), WAIT_S, "the coordinator to log the refusal", poll_s=0.1)
     assert job_count(curve) == before
 
 
@@ -273,8 +256,8 @@ def test_a_wrong_server_key_is_refused_and_logged(curve):
     done = submit(curve, *key_flags(curve.other / "server.key", curve.keys / "clients" / "alice.key_secret"))
     assert done.returncode == 1
     assert f"the server key does not match the coordinator at {curve.address}" in done.stderr
-    wait_for(lambda: "its --server-key is not this coordinator's server.key" in curve.log.read_text(),
-             "the coordinator to log the failed handshake")
+    wait_for(lambda: "its --server-key is not this coordinator's server.key" in curve.log.read_text(), WAIT_S,
+             "the coordinator to log the failed handshake", poll_s=0.1)
     assert job_count(curve) == before
 
 
@@ -301,10 +284,10 @@ def test_a_worker_with_an_unauthorized_key_never_registers(curve):
                 seen = row.fetchone()
             return seen is not None and seen[0] >= 3 * HEARTBEAT_INTERVAL_S
 
-        wait_for(heartbeats_seen, "the authorized worker to heartbeat for 3 intervals")
+        wait_for(heartbeats_seen, WAIT_S, "the authorized worker to heartbeat for 3 intervals", poll_s=0.1)
         # The refused worker keeps trying, with its backoff, in case its key is authorized later.
-        wait_for(lambda: logs["mallory"].read_text().count("refused this worker's key") >= 2,
-                 "the refused worker to try twice")
+        wait_for(lambda: logs["mallory"].read_text().count("refused this worker's key") >= 2, WAIT_S,
+                 "the refused worker to try twice", poll_s=0.1)
         with sqlite3.connect(curve.db) as con:
             registered = {row[0] for row in con.execute("SELECT id FROM workers")}
         assert "worker-gpu01" in registered and "worker-mallory" not in registered

@@ -10,7 +10,6 @@ blobs are opaque bytes here: the coordinator never reads them."""
 import contextlib
 import hashlib
 import json
-import socket
 import threading
 
 import pytest
@@ -21,6 +20,7 @@ from contract.protocol import (Ack, Cancel, Cancelled, CheckpointUpload, Heartbe
 from coordinator.queries import MAX_QUERY_ROWS
 from coordinator.server import Coordinator
 from handling import TIMEOUT_S, ok
+from helpers import free_address
 from pbrl.cli import pbrl_main
 from pbrl.progress import job_rows
 
@@ -28,12 +28,6 @@ STEP = 1000
 """timesteps per version: version v is recorded at v * STEP timesteps"""
 STALE = ("stale: opponent_1 (queued: waiting for a worker with a free process; a spread job needs one free "
          "process per policy at once)")
-
-
-def free_address() -> str:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return f"tcp://127.0.0.1:{s.getsockname()[1]}"
 
 
 @pytest.fixture

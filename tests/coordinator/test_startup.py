@@ -22,14 +22,9 @@ from contract.protocol import Query, QueryResult, Submit, Submitted
 from coordinator.db import (LOCK_TIMEOUT_S, DatabaseLocked, LockLost, init_db, make_engine)
 from coordinator.models import VIEWS
 from coordinator.server import Coordinator
+from helpers import free_address, free_port
 
 COORDINATOR = Path(sys.executable).parent / "coordinator"
-
-
-def free_address() -> str:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return f"tcp://127.0.0.1:{s.getsockname()[1]}"
 
 
 def serve_args(db, store, address=None) -> list[str]:
@@ -142,9 +137,7 @@ def test_a_directory_given_as_the_database_is_refused(tmp_path):
 
 
 def test_a_database_server_that_does_not_answer_is_one_line(tmp_path):
-    with socket.socket() as s:  # a port nobody listens on
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    port = free_port()  # a port nobody listens on
     message = refused(f"postgresql+psycopg://pbrl:secret@127.0.0.1:{port}/pbrl", tmp_path / "store", tmp_path)
     assert message.startswith(f"cannot open the database postgresql+psycopg://pbrl:***@127.0.0.1:{port}/pbrl: ")
     assert "secret" not in message and "Connection refused" in message

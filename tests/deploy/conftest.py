@@ -1,14 +1,9 @@
-"""tests/deploy: puts this directory on sys.path (pytest's importlib mode does not) for its helper
-modules, and the real one-node Slurm cluster its Slurm tests share (`slurm_cluster`)."""
-
-import sys
-from pathlib import Path
+"""tests/deploy: the real one-node Slurm cluster its Slurm tests share (`slurm`). Its helper modules
+(`deploy_helpers`, `slurm_cluster`) are found on the sys.path that tests/conftest.py sets."""
 
 import pytest
 
-sys.path.insert(0, str(Path(__file__).parent))
-
-from slurm_cluster import SlurmCluster, SlurmUnavailable  # noqa: E402
+from slurm_cluster import SlurmCluster, SlurmUnavailable
 
 
 @pytest.fixture(scope="session")

@@ -1,9 +1,9 @@
-"""What the tests of deploy/ share: paths, the tiny job they run, and the environment they run it in."""
+"""What the tests of deploy/ share: paths, the tiny job they run, and the environment they run it in
+(a free port is `helpers.free_port`)."""
 
 from __future__ import annotations
 
 import os
-import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -19,12 +19,6 @@ TINY_SELFPLAY = ["selfplay", "--env", "simple_push_comm10", "--timesteps", "400"
 # Bounds for processes that hang, never for speed.
 START_S = 120
 JOB_S = 240
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def clean_env(base: dict[str, str] | None = None, **extra: str) -> dict[str, str]:

@@ -15,11 +15,12 @@ from __future__ import annotations
 import os
 import shutil
 import signal
-import socket
 import subprocess
 import tempfile
 import time
 from pathlib import Path
+
+from helpers import free_port
 
 DAEMONS = ("munged", "slurmctld", "slurmd")
 PROGRAMS = (*DAEMONS, "mungekey", "sbatch", "squeue", "scancel", "scontrol", "sinfo", "srun")
@@ -33,12 +34,6 @@ KILL_WAIT_S = 3
 
 class SlurmUnavailable(RuntimeError):
     """The cluster cannot run on this machine; the message says why."""
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 SLURM_CONF = """\
@@ -104,7 +99,7 @@ class SlurmCluster:
         self._must("mungekey", "--create", "--keyfile", str(key))
         key.chmod(0o400)
         (self.dir / "slurm.conf").write_text(SLURM_CONF.format(
-            node=NODE, ctld_port=_free_port(), slurmd_port=_free_port(), dir=self.dir, cpus=self.cpus,
+            node=NODE, ctld_port=free_port(), slurmd_port=free_port(), dir=self.dir, cpus=self.cpus,
             kill_wait=KILL_WAIT_S))
         self._daemon("munged", "munged", f"--socket={munge}/munge.socket", f"--key-file={key}",
                      f"--log-file={munge}/munged.log", f"--pid-file={munge}/munged.pid",

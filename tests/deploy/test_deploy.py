@@ -33,7 +33,8 @@ from pathlib import Path
 
 import pytest
 import yaml
-from deploy_helpers import BIN, DEPLOY, JOB_S, REPO, START_S, TINY_SELFPLAY, clean_env, free_port, pbrl, submit
+from deploy_helpers import BIN, DEPLOY, JOB_S, REPO, START_S, TINY_SELFPLAY, clean_env, pbrl, submit
+from helpers import free_port
 
 try:
     import tomllib

@@ -17,13 +17,13 @@ $PBRL_TEST_ARTIFACTS/slurm/ (CI prints it), and into the failure message of a te
 from __future__ import annotations
 
 import os
-import sqlite3
 import subprocess
 import time
 from pathlib import Path
 
 import pytest
-from deploy_helpers import BIN, DEPLOY, JOB_S, REPO, START_S, clean_env, free_port, pbrl, submit
+from deploy_helpers import BIN, DEPLOY, JOB_S, REPO, START_S, clean_env, pbrl, submit
+from helpers import free_port, query
 
 CLUSTER = DEPLOY / "slurm" / "pbrl-cluster.sbatch"
 WORKERS = DEPLOY / "slurm" / "pbrl-workers.sbatch"
@@ -61,11 +61,6 @@ def printed(outputs: list[Path]) -> str:
             (ARTIFACTS / found.name).write_text(text)
             parts.append(f"--- {found.name}\n{text}")
     return "\n".join(parts)
-
-
-def query(db: Path, sql: str) -> list[tuple]:
-    with sqlite3.connect(f"file:{db}?mode=ro", uri=True) as con:
-        return con.execute(sql).fetchall()
 
 
 def leftovers(slurm, tmp_path: Path) -> list[str]:

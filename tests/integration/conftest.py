@@ -1,13 +1,9 @@
-"""The integration tests' fixtures. They import their shared helpers (`harness`, `netns`) as
-top-level modules: pytest's importlib mode does not put test directories on sys.path, so this does."""
+"""The integration tests' fixtures. Their shared helpers are the modules `harness` and `netns` here
+(tests/conftest.py puts this directory on sys.path)."""
 
 import os
-import sys
-from pathlib import Path
 
 import pytest
-
-sys.path.insert(0, str(Path(__file__).parent))
 
 POSTGRES_URL = os.environ.get("PBRL_TEST_POSTGRES_URL")
 
