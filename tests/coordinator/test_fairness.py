@@ -7,7 +7,6 @@ import zmq
 
 from contract.protocol import Cancel, Heartbeat, Query, Submit, decode, encode
 from coordinator.fairness import IDLE_POLL_MS, HeavyLast, is_heavy
-from handling import Clock
 
 SPEC = {"kind": "selfplay", "env": "laser_tag", "timesteps": 20000}
 
@@ -46,11 +45,6 @@ class Loop:
 
     def drain(self, fairness):
         fairness.drain(self.receive, self.answer, self.settle)
-
-
-@pytest.fixture
-def clock():
-    return Clock()
 
 
 def test_cheap_requests_go_first_and_each_peer_keeps_its_order(clock):
