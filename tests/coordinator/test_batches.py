@@ -13,7 +13,6 @@ from contract.protocol import Ack, Error, ErrorCode, Heartbeat, Query, Ready, Su
 from coordinator import access, leases
 from coordinator.batches import Batches
 from coordinator.db import TurnSessions, make_engine, session_factory
-from handling import Clock
 
 
 @pytest.fixture
@@ -107,8 +106,7 @@ def test_a_batch_commits_once_then_sends_its_replies_in_order(service, engine):
     assert len(service.sent) == 3 and len(commits) == 1
 
 
-def test_a_batch_ends_once_full_or_old():
-    clock = Clock()
+def test_a_batch_ends_once_full_or_old(clock):
     # `add` says when; it needs no database for that.
     batches = Batches(TurnSessions(None), lambda message, peer: None, lambda: None, max_messages=3, max_s=0.5,
                       clock=clock)
