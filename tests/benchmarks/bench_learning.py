@@ -18,10 +18,13 @@ from __future__ import annotations
 
 import argparse
 import csv
-import json
 import multiprocessing
+import sys
 import time
 from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "support"))  # `helpers`, as tests/conftest.py finds it
+from helpers import run_records  # noqa: E402
 
 ANCHOR = Path(__file__).resolve().parent / "data" / "rllib_simple_push_selfplay_600k.csv"
 """the peer's RLlib curve at the same settings (its provenance: `data/README.md`)"""
@@ -40,8 +43,7 @@ def run_job(job: dict) -> dict:
 
 
 def curve(out: Path, policy_id: str) -> list[tuple[int, float]]:
-    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
-    return [(r["timesteps"], r["episode_return_mean"]) for r in rows if r["policy_id"] == policy_id]
+    return [(r["timesteps"], r["episode_return_mean"]) for r in run_records(out) if r["policy_id"] == policy_id]
 
 
 def value_at(points: list[tuple[int, float]], timesteps: int, window: int = 5) -> float:

@@ -1,6 +1,6 @@
 """What tests of more than one directory share (and the scripts beside them: tests/chaos.py,
 tests/compare_revision.py, tests/benchmarks/): a free loopback port, polling until something holds,
-and plain SQL on a test's database.
+plain SQL on a test's database, and the metrics records a run wrote.
 
 No pbrl code here: this module must import where pbrl's packages would not (a script run from
 tests/, where tests/coordinator etc. would shadow the packages of the same names).
@@ -9,6 +9,7 @@ tests/, where tests/coordinator etc. would shadow the packages of the same names
 from __future__ import annotations
 
 import contextlib
+import json
 import socket
 import sqlite3
 import time
@@ -64,3 +65,9 @@ def query(db: Path | str, sql: str, *params) -> list[tuple]:
     """The rows of one statement on `db` (see `connect`), as tuples."""
     with connect(db) as con:
         return [tuple(row) for row in con.execute(sql, params).fetchall()]
+
+
+def run_records(out: Path) -> list[dict]:
+    """The metrics records a run wrote in its output directory (`pbrl train --out`, `train_local`'s
+    out_dir): metrics.jsonl, a record a line."""
+    return [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]

@@ -9,27 +9,19 @@ import torch
 import envs
 from policies import ActorCritic, PPOConfig, PPOLearner, save_checkpoint
 from worker.evaluation import _statistics, evaluate
+from worker_helpers import rps_checkpoint
 
 CONFIG = PPOConfig(batch_size=64, minibatch_size=32, num_envs=8, hidden_sizes=(8,))
 
 
 def always(action: int, agent: str) -> bytes:
     """A test_rps checkpoint for `agent` that (almost) always plays `action`."""
-    model = ActorCritic(obs_dim=1, action_nvec=(3,), hidden_sizes=(8,))
-    with torch.no_grad():
-        head = model.actor[-1]
-        head.weight.zero_()
-        head.bias.copy_(torch.tensor([8.0 if a == action else 0.0 for a in range(3)]))
-    return save_checkpoint(PPOLearner(model, CONFIG, seed=0), {"env": "test_rps", "agent": agent, "timesteps": 0})
+    return rps_checkpoint(CONFIG, agent, [8.0 if a == action else 0.0 for a in range(3)])
 
 
 def uniform(agent: str) -> bytes:
     """A test_rps checkpoint for `agent` that plays each action with probability 1/3."""
-    model = ActorCritic(obs_dim=1, action_nvec=(3,), hidden_sizes=(8,))
-    with torch.no_grad():
-        model.actor[-1].weight.zero_()
-        model.actor[-1].bias.zero_()
-    return save_checkpoint(PPOLearner(model, CONFIG, seed=0), {"env": "test_rps", "agent": agent, "timesteps": 0})
+    return rps_checkpoint(CONFIG, agent, [0.0, 0.0, 0.0])
 
 
 ROCK, PAPER = 0, 1

@@ -6,18 +6,15 @@ tests/integration/test_spread.py)."""
 import pytest
 
 from contract.jobs import policy_roles
+from helpers import run_records
 from worker.procedures import TrainingError, make_learner, make_procedure, make_run
 from worker.training import train_local
-
-from tests.worker.test_training import TINY_PUSH, records
-
-TIMING = ("rollout_s", "learn_s", "steps_per_s")
-"""wall times: the only fields of a record that differ between runs"""
+from worker_helpers import TINY_PUSH, without_timing
 
 
-def without_timing(rows: list[dict]) -> list[dict]:
-    return sorted(({k: v for k, v in row.items() if k not in TIMING} for row in rows),
-                  key=lambda r: (r["policy_id"], r["iteration"]))
+def in_order(rows: list[dict]) -> list[dict]:
+    """`rows` without their wall times, by policy and iteration: the learners write in any order."""
+    return sorted(without_timing(rows), key=lambda r: (r["policy_id"], r["iteration"]))
 
 
 def train_learners(kind: str, timesteps: int, **settings) -> tuple[list[dict], dict]:
@@ -57,10 +54,10 @@ def train_learners(kind: str, timesteps: int, **settings) -> tuple[list[dict], d
 ])
 def test_learners_write_the_metrics_of_the_whole_procedure(tmp_path, kind, settings):
     timesteps = 3 * TINY_PUSH["batch_size"]
-    whole = records(train_local_dir(tmp_path, kind, timesteps, settings))
+    whole = run_records(train_local_dir(tmp_path, kind, timesteps, settings))
     spread, policies = train_learners(kind, timesteps, seed=3, **settings)
     assert len(spread) == len(whole) == (4 if kind == "pbrl" else 2) * 3
-    assert without_timing(spread) == without_timing(whole)
+    assert in_order(spread) == in_order(whole)
     if kind == "pbrl":
         # The protagonist's opponent return (its attackers' threshold) is its population's mean.
         procedure = make_procedure(make_run(kind, "simple_push", timesteps, overrides=TINY_PUSH, seed=3, **settings))

@@ -7,17 +7,16 @@ depends on and should say less."""
 
 from __future__ import annotations
 
-import json
 import os
 import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 
+from helpers import run_records
+from worker_helpers import PBRL, set_flags, without_timing
+
 REPO = Path(__file__).resolve().parents[2]
-PBRL = [sys.executable, "-c", "from pbrl.cli import pbrl_main; raise SystemExit(pbrl_main())"]
-TIMING = ("rollout_s", "learn_s", "steps_per_s")
 # Two iterations of a small Simple Push self-play: 8 copies x 25 steps, two epochs of two minibatches.
 TINY = {"batch_size": 200, "minibatch_size": 100, "num_envs": 8, "num_epochs": 2, "hidden_sizes": [64, 64]}
 NUMERICS = ("ATEN_CPU_CAPABILITY", "MKL_CBWR", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
@@ -27,13 +26,12 @@ def train(out: Path, threads: int = 1, **env: str) -> tuple[list[dict], dict[str
     """`pbrl train selfplay` in a fresh process; its metrics (timing left out) and checkpoint files."""
     environ = {k: v for k, v in os.environ.items() if k not in NUMERICS}
     environ.update(OMP_NUM_THREADS=str(threads), **env)
-    flags = [f"--set={k}={json.dumps(v)}" for k, v in TINY.items()]
+    flags = set_flags(TINY)
     done = subprocess.run(PBRL + ["train", "selfplay", "--env", "simple_push_comm50", "--timesteps", "400",
                                   "--seed", "7", "--out", str(out), "--no-progress", *flags],
                           capture_output=True, text=True, cwd=REPO, env=environ, timeout=120)
     assert done.returncode == 0, done.stderr
-    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
-    metrics = [{k: v for k, v in row.items() if k not in TIMING} for row in rows]
+    metrics = without_timing(run_records(out))
     checkpoints = {p.name: p.read_bytes() for p in sorted((out / "checkpoints").glob("*.safetensors"))}
     assert len(metrics) == 4 and len(checkpoints) == 4
     return metrics, checkpoints

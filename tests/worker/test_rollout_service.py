@@ -15,7 +15,6 @@ import multiprocessing
 import os
 import re
 import signal
-import socket
 import sqlite3
 import subprocess
 import sys
@@ -31,6 +30,7 @@ import zmq
 
 from contract.protocol import Disconnect, Error, RolloutReady, RolloutRequest, TrajectoryBatch, decode, encode
 import envs
+from helpers import free_port
 from policies import ActorCritic
 from worker.cli import build_parser, main as worker_main
 from worker.procedures import Procedure, make_procedure, make_run
@@ -40,12 +40,10 @@ from worker.rollout_service import (
     TrajectoryInbox, run_rollout_helper_process, share_copies, share_seeds, trajectory_arrays,
 )
 from worker.training import train_local
+from worker_helpers import TINY_PUSH, set_flags, without_timing
 
 BIN = Path(sys.executable).parent
 SERVICE_LOGGER = "worker.rollout_service"
-TIMING = ("steps_per_s", "rollout_s", "learn_s")
-# A tiny Simple Push run: 8 copies x 25 steps = one episode per copy per iteration.
-TINY_PUSH = {"batch_size": 200, "minibatch_size": 100, "num_envs": 8, "num_epochs": 2, "hidden_sizes": (32, 32)}
 # A tiny Laser Tag run: 2 copies x 50 steps.
 TINY_TAG = dict(overrides={"batch_size": 100, "minibatch_size": 50, "num_envs": 2, "num_epochs": 2,
                            "hidden_sizes": (32,)}, env_options={"horizon": 50})
@@ -57,7 +55,7 @@ def iterate(procedure: Procedure, iterations: int) -> list[dict]:
     """The metrics records of `iterations` iterations, without their timings."""
     records = []
     for _ in range(iterations):
-        records += [{k: v for k, v in r.items() if k not in TIMING} for r in procedure.iterate()]
+        records += without_timing(procedure.iterate())
     return records
 
 
@@ -511,9 +509,7 @@ def test_worker_join_takes_rollout_procs_from_the_flag_or_the_environment(monkey
 def test_a_service_job_with_one_rollout_process_learns_what_train_local_learns(tmp_path):
     """A real coordinator and `worker join --rollout-procs 1`: the job's metrics in the database
     are the in-process run's, bit for bit (one core, so that both learn with one torch thread)."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        host = f"127.0.0.1:{s.getsockname()[1]}"
+    host = f"127.0.0.1:{free_port()}"
     one_core = {next(iter(os.sched_getaffinity(0)))}
     insecure = {**os.environ, "PBRL_INSECURE": "1"}
     logs = tmp_path / "logs"
@@ -528,7 +524,7 @@ def test_a_service_job_with_one_rollout_process_learns_what_train_local_learns(t
                          preexec_fn=lambda: os.sched_setaffinity(0, one_core)),
     ]
     try:
-        sets = [f"--set={k}={list(v) if isinstance(v, tuple) else v}".replace(" ", "") for k, v in TINY_PUSH.items()]
+        sets = set_flags(TINY_PUSH)
         submitted = subprocess.run([str(BIN / "pbrl"), "submit", "selfplay", "--host", host, "--env",
                                     "simple_push_comm10", "--timesteps", "600", "--seed", "3", *sets],
                                    capture_output=True, text=True, timeout=120, env=insecure)

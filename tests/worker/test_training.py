@@ -3,7 +3,6 @@ resume from checkpoints exactly, and reproduce bit for bit from a seed."""
 
 import json
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -12,58 +11,43 @@ import pytest
 import torch
 
 import envs
-from policies import ActorCritic, PPOConfig, PPOLearner, save_checkpoint
+from helpers import run_records
+from policies import ActorCritic, PPOConfig
 from worker.procedures import TrainingError
 from worker.rollout import SeatPlan, collect
 from worker.training import train_local
+from worker_helpers import PBRL, TINY_PUSH, rps_checkpoint, set_flags, without_timing
 
 REPO = Path(__file__).resolve().parents[2]
 
 # Small enough for seconds on two cores; large enough to learn rock-paper-scissors.
 RPS_CONFIG = PPOConfig(learning_rate=1e-2, num_epochs=4, batch_size=256, minibatch_size=128, num_envs=64,
                        hidden_sizes=(16,), kl_coef=0.0, clip_coef=0.2, gae_lambda=1.0)
-# A tiny Simple Push run: 8 copies x 25 steps = one episode per copy per iteration.
-TINY_PUSH = {"batch_size": 200, "minibatch_size": 100, "num_envs": 8, "num_epochs": 2, "hidden_sizes": (32, 32)}
 
 
 def rock_victim(path: Path) -> Path:
     """A frozen column player that (almost) always plays rock."""
-    model = ActorCritic(obs_dim=1, action_nvec=(3,), hidden_sizes=(16,))
-    with torch.no_grad():
-        head = model.actor[-1]
-        head.weight.zero_()
-        head.bias.copy_(torch.tensor([8.0, 0.0, 0.0]))
-    learner = PPOLearner(model, RPS_CONFIG, seed=0)
-    path.write_bytes(save_checkpoint(learner, {"env": "test_rps", "agent": "col", "timesteps": 0,
-                                               "final_opponent_return": 0.0}))
+    path.write_bytes(rps_checkpoint(RPS_CONFIG, "col", [8.0, 0.0, 0.0], final_opponent_return=0.0))
     return path
-
-
-def records(out: Path) -> list[dict]:
-    return [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
-
-
-def without_timing(rows: list[dict]) -> list[dict]:
-    return [{k: v for k, v in r.items() if k not in ("steps_per_s", "rollout_s", "learn_s")} for r in rows]
 
 
 def test_attack_finds_the_best_response(tmp_path, rps):
     victim = rock_victim(tmp_path / "victim.safetensors")
     summary = train_local("attack", "test_rps", timesteps=256 * 25, seed=1, side="row", victim=str(victim),
                           config=RPS_CONFIG, out_dir=tmp_path / "attack", progress=False)
-    curve = [r["episode_return_mean"] for r in records(tmp_path / "attack")]
+    curve = [r["episode_return_mean"] for r in run_records(tmp_path / "attack")]
     assert curve[0] < 0.3  # a fresh adversary is roughly uniform: expected return near 0
     assert np.mean(curve[-3:]) > 0.9  # paper beats rock: the optimum is +1
     assert summary["threshold"] == 0.0  # symmetric game
     exploited_at = summary["timesteps_to_exploit"]
-    first_above = next(r["timesteps"] for r in records(tmp_path / "attack") if r["episode_return_mean"] > 0)
+    first_above = next(r["timesteps"] for r in run_records(tmp_path / "attack") if r["episode_return_mean"] > 0)
     assert exploited_at == first_above
 
 
 def test_pbrl_gives_every_agent_the_same_timesteps(tmp_path, rps):
     summary = train_local("pbrl", "test_rps", timesteps=256 * 3, seed=0, side="row", opponents=2,
                           config=RPS_CONFIG, out_dir=tmp_path, progress=False)
-    rows = records(tmp_path)
+    rows = run_records(tmp_path)
     by_policy = {}
     for r in rows:
         by_policy.setdefault(r["policy_id"], []).append(r)
@@ -83,7 +67,7 @@ def test_a_large_population_plays_stacked_and_trains_every_member(tmp_path, rps)
     n = STACKED_POPULATION_MIN
     train_local("pbrl", "test_rps", timesteps=512, seed=0, side="row", opponents=n, config=RPS_CONFIG,
                 out_dir=tmp_path, progress=False)
-    rows = records(tmp_path)
+    rows = run_records(tmp_path)
     assert {r["policy_id"] for r in rows} == {"protagonist"} | {f"opponent_{i}" for i in range(n)}
     protagonist = [r for r in rows if r["policy_id"] == "protagonist"]
     assert [r["timesteps"] for r in protagonist] == [256, 512]
@@ -131,7 +115,7 @@ def test_resume_continues_exactly_like_the_uninterrupted_run(tmp_path):
     train_local(timesteps=800, out_dir=tmp_path / "resumed", **common)
     summary = train_local(timesteps=1600, out_dir=tmp_path / "resumed", **common)
     assert summary["resumed_at"] == 800
-    assert without_timing(records(tmp_path / "resumed")) == without_timing(records(tmp_path / "straight"))
+    assert without_timing(run_records(tmp_path / "resumed")) == without_timing(run_records(tmp_path / "straight"))
     for name in ("adversary_0-000000001600.safetensors", "agent_0-000000001600.safetensors"):
         assert (tmp_path / "resumed/checkpoints" / name).read_bytes() == (tmp_path / "straight/checkpoints" / name).read_bytes()
 
@@ -143,7 +127,7 @@ def test_same_seed_same_curve_bit_for_bit(tmp_path):
     train_local(out_dir=tmp_path / "a", **common)
     train_local(out_dir=tmp_path / "b", **common)
     train_local(out_dir=tmp_path / "c", **{**common, "seed": 6})
-    a, b, c = (without_timing(records(tmp_path / x)) for x in "abc")
+    a, b, c = (without_timing(run_records(tmp_path / x)) for x in "abc")
     assert a == b
     assert a != c
     assert all(r["policy_id"] == "shared" for r in a)
@@ -202,20 +186,19 @@ def test_bad_requests_are_explained(tmp_path):
 
 def test_cli_trains_and_attacks(tmp_path):
     """`pbrl train` as a user runs it: self-play, then an attack on the aggressor it produced."""
-    pbrl = [sys.executable, "-c", "from pbrl.cli import pbrl_main; raise SystemExit(pbrl_main())"]
-    flags = [f"--set={k}={json.dumps(list(v) if isinstance(v, tuple) else v)}" for k, v in TINY_PUSH.items()]
-    done = subprocess.run(pbrl + ["train", "selfplay", "--env", "simple_push_comm50", "--timesteps", "400",
+    flags = set_flags(TINY_PUSH)
+    done = subprocess.run(PBRL + ["train", "selfplay", "--env", "simple_push_comm50", "--timesteps", "400",
                                   "--out", str(tmp_path / "sp"), "--no-progress", *flags],
                           capture_output=True, text=True, cwd=REPO, timeout=120)
     assert done.returncode == 0, done.stderr
     victim = json.loads(done.stdout)["policies"]["adversary_0"]["checkpoint"]
-    done = subprocess.run(pbrl + ["train", "attack", "--env", "simple_push_comm50", "--timesteps", "400",
+    done = subprocess.run(PBRL + ["train", "attack", "--env", "simple_push_comm50", "--timesteps", "400",
                                   "--side", "defender", "--victim", victim, "--out", str(tmp_path / "atk"),
                                   "--no-progress", *flags], capture_output=True, text=True, cwd=REPO, timeout=120)
     assert done.returncode == 0, done.stderr
     summary = json.loads(done.stdout)
     assert summary["policies"]["adversary"]["timesteps"] == 400 and "timesteps_to_exploit" in summary
-    bad = subprocess.run(pbrl + ["train", "attack", "--env", "simple_push_comm50", "--timesteps", "400",
+    bad = subprocess.run(PBRL + ["train", "attack", "--env", "simple_push_comm50", "--timesteps", "400",
                                  "--side", "aggressor", "--victim", victim, "--out", str(tmp_path / "bad"),
                                  "--no-progress", *flags], capture_output=True, text=True, cwd=REPO, timeout=120)
     assert bad.returncode == 2 and "plays 'adversary_0'" in bad.stderr
