@@ -19,14 +19,15 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from coordinator.db import init_db, make_engine, session_factory
-from coordinator.models import Checkpoint, ExploitabilityResult, Job, JobKind, JobState, Metric, Policy, Task, TaskKind
+from coordinator.db import init_db, make_engine
+from coordinator.models import ExploitabilityResult, JobKind, JobState
+from helpers import query
 from pbrl import report
+from report_database import Rows, artist, report_fixtures
 
 BIN = Path(sys.executable).parent
 VICTIM_TIMESTEPS = 400
 ATTACK_TIMESTEPS = 800
-ITERATION_TIMESTEPS = 100
 # (kind, population size, victim seed, threshold, timesteps to exploit (first, held) of the adversaries
 # with seeds 10 and 11)
 SWEEP = [
@@ -38,83 +39,36 @@ SWEEP = [
 OTHER = [(JobKind.SELFPLAY, None, 5, 0.0, ((100, 100),))]
 
 
-class _Rows:
-    """Adds jobs and the rows their training leaves (policies, tasks, metrics, checkpoints)."""
-
-    def __init__(self, session):
-        self.session = session
-        self.rng = np.random.default_rng(0)
-
-    def job(self, kind, parent_id=None, state=JobState.SUCCEEDED, **spec):
-        job = Job(kind=kind, name=spec.pop("name", None), spec=spec, parent_id=parent_id, state=state)
-        self.session.add(job)
-        self.session.flush()
-        return job
-
-    def policy(self, job, role, seed, timesteps, metrics=True):
-        policy = Policy(id=f"{job.id}:{role}", job_id=job.id, role=role, side="agent_0", seed=seed, env="laser_tag")
-        task = Task(job_id=job.id, kind=TaskKind.TRAIN, spec={})
-        self.session.add_all([policy, task])
-        self.session.flush()
-        if metrics:
-            for iteration in range(1, timesteps // ITERATION_TIMESTEPS + 1):
-                # No episode ends in the first iteration: its return is NULL, as a short rollout's is.
-                ret = None if iteration == 1 else float(self.rng.normal(iteration / 4, 1.0))
-                self.session.add(Metric(policy_id=policy.id, iteration=iteration, job_id=job.id,
-                                        timesteps=iteration * ITERATION_TIMESTEPS, episode_return_mean=ret,
-                                        episode_count=0 if ret is None else 4, task_id=task.id, lease_epoch=1))
-        checkpoint = Checkpoint(sha256=f"{job.id:064x}", policy_id=policy.id, timesteps=timesteps,
-                                iteration=timesteps // ITERATION_TIMESTEPS, size_bytes=1, meta={},
-                                task_id=task.id, lease_epoch=1)
-        self.session.add(checkpoint)
-        self.session.flush()
-        return policy, checkpoint
-
-    def experiment(self, name, victims):
-        experiment = self.job(JobKind.EXPERIMENT, name=name)
-        for kind, population_size, seed, threshold, exploits in victims:
-            spec = {"opponents": population_size} if kind == JobKind.PBRL else {}
-            victim_job = self.job(kind, experiment.id, seed=seed, **spec)
-            victim, checkpoint = self.policy(victim_job, "shared" if kind == JobKind.SELFPLAY else "protagonist",
-                                             seed, VICTIM_TIMESTEPS)
-            for adversary_seed, (first, held) in zip((10, 11), exploits):
-                attack_job = self.job(JobKind.ATTACK, experiment.id, seed=adversary_seed)
-                adversary, _ = self.policy(attack_job, "adversary", adversary_seed, ATTACK_TIMESTEPS)
-                self.session.add(ExploitabilityResult(
-                    attack_job_id=attack_job.id, victim_job_id=victim_job.id, victim_policy_id=victim.id,
-                    victim_checkpoint=checkpoint.sha256, victim_kind=kind, population_size=population_size,
-                    side="agent_1", adversary_policy_id=adversary.id, adversary_seed=adversary_seed,
-                    threshold=threshold, timesteps_to_exploit=first, timesteps_to_exploit_held=held,
-                    attack_timesteps=ATTACK_TIMESTEPS))
-        return experiment
+def add_experiment(rows: Rows, name, victims):
+    """An experiment of `victims` (as SWEEP), two attacks on each."""
+    experiment = rows.job(JobKind.EXPERIMENT, name=name)
+    for kind, population_size, seed, threshold, exploits in victims:
+        spec = {"opponents": population_size} if kind == JobKind.PBRL else {}
+        victim_job = rows.job(kind, experiment.id, seed=seed, **spec)
+        victim, checkpoint = rows.policy(victim_job, "shared" if kind == JobKind.SELFPLAY else "protagonist",
+                                         seed, VICTIM_TIMESTEPS)
+        for adversary_seed, (first, held) in zip((10, 11), exploits):
+            attack_job = rows.job(JobKind.ATTACK, experiment.id, seed=adversary_seed)
+            adversary, _ = rows.policy(attack_job, "adversary", adversary_seed, ATTACK_TIMESTEPS)
+            rows.session.add(ExploitabilityResult(
+                attack_job_id=attack_job.id, victim_job_id=victim_job.id, victim_policy_id=victim.id,
+                victim_checkpoint=checkpoint.sha256, victim_kind=kind, population_size=population_size,
+                side="agent_1", adversary_policy_id=adversary.id, adversary_seed=adversary_seed,
+                threshold=threshold, timesteps_to_exploit=first, timesteps_to_exploit_held=held,
+                attack_timesteps=ATTACK_TIMESTEPS))
+    return experiment
 
 
-def build_database(path: Path) -> None:
-    engine = make_engine(str(path))
-    init_db(engine)
-    with session_factory(engine)() as session, session.begin():
-        rows = _Rows(session)
-        sweep = rows.experiment("sweep", SWEEP)
-        running = rows.job(JobKind.ATTACK, sweep.id, state=JobState.RUNNING, seed=12)
-        rows.policy(running, "adversary", 12, ATTACK_TIMESTEPS // 2)
-        rows.experiment("other", OTHER)
-        for _ in range(2):
-            rows.job(JobKind.EXPERIMENT, name="twin")
-    engine.dispose()
+def fill(rows: Rows) -> None:
+    sweep = add_experiment(rows, "sweep", SWEEP)
+    running = rows.job(JobKind.ATTACK, sweep.id, state=JobState.RUNNING, seed=12)
+    rows.policy(running, "adversary", 12, ATTACK_TIMESTEPS // 2)
+    add_experiment(rows, "other", OTHER)
+    for _ in range(2):
+        rows.job(JobKind.EXPERIMENT, name="twin")
 
 
-@pytest.fixture(scope="module")
-def database(tmp_path_factory) -> Path:
-    path = tmp_path_factory.mktemp("report") / "pbrl.db"
-    build_database(path)
-    return path
-
-
-@pytest.fixture(scope="module")
-def engine(database):
-    engine = make_engine(str(database))
-    yield engine
-    engine.dispose()
+database, engine = report_fixtures(fill)
 
 
 @pytest.fixture(scope="module")
@@ -127,11 +81,6 @@ def written(engine, tmp_path_factory) -> Path:
     return report.write_report(engine, tmp_path_factory.mktemp("out") / "sweep", "sweep")
 
 
-def sql(database: Path, query: str, *params):
-    with sqlite3.connect(database) as conn:
-        return conn.execute(query, params).fetchall()
-
-
 SWEEP_ATTACKS = """
     FROM exploitability_results AS e JOIN jobs AS a ON a.id = e.attack_job_id
     JOIN jobs AS x ON x.id = a.parent_id AND x.name = 'sweep'
@@ -142,11 +91,6 @@ GROUPS = [("self-play", "selfplay", None), ("PBRL-2", "pbrl", 2)]
 
 def axes_by_title(figure):
     return {ax.get_title(): ax for ax in figure.axes}
-
-
-def artist(ax, gid):
-    (found,) = [a for a in ax.get_children() if a.get_gid() == gid]
-    return found
 
 
 # --- the files ------------------------------------------------------------------------------------
@@ -182,18 +126,18 @@ def section(text: str, heading: str) -> list[str]:
 def test_summary_table_matches_the_sql(written, database):
     text = "\n".join(section(written.read_text(), "## Timesteps to exploit of the exploited (first crossing)"))
     for label, kind, population_size in GROUPS:
-        attacks, exploited, mean = sql(database, f"SELECT COUNT(*), COUNT(e.timesteps_to_exploit), "
-                                                 f"AVG(e.timesteps_to_exploit) {SWEEP_ATTACKS}",
-                                       kind, population_size)[0]
-        steps = [s for (s,) in sql(database, f"SELECT e.timesteps_to_exploit {SWEEP_ATTACKS} "
-                                             "AND e.timesteps_to_exploit IS NOT NULL", kind, population_size)]
+        attacks, exploited, mean = query(database, f"SELECT COUNT(*), COUNT(e.timesteps_to_exploit), "
+                                                   f"AVG(e.timesteps_to_exploit) {SWEEP_ATTACKS}",
+                                         kind, population_size)[0]
+        steps = [s for (s,) in query(database, f"SELECT e.timesteps_to_exploit {SWEEP_ATTACKS} "
+                                               "AND e.timesteps_to_exploit IS NOT NULL", kind, population_size)]
         low, high = stats.t.interval(0.95, len(steps) - 1, loc=np.mean(steps), scale=stats.sem(steps))
         (row,) = [line for line in text.splitlines() if line.startswith(f"| {label} | ")]
         assert row == (f"| {label} | {attacks} | {exploited} | {mean:,.0f} [{low:,.0f}, {high:,.0f}] | "
                        f"{VICTIM_TIMESTEPS:,} |")
     text = written.read_text()
     assert "attack jobs without a result: 1 running" in text
-    never = sql(database, "SELECT attack_job_id FROM exploitability_results WHERE timesteps_to_exploit IS NULL")
+    never = query(database, "SELECT attack_job_id FROM exploitability_results WHERE timesteps_to_exploit IS NULL")
     (row,) = [line for line in text.splitlines() if line.startswith(f"| {never[0][0]} | ")]
     assert "| never |" in row
 
@@ -205,13 +149,13 @@ def test_adversary_curves_plot_the_mean_and_student_t_band_of_the_sql(sweep_grou
     axes = axes_by_title(report.draw_adversary_curves(sweep_groups))
     for label, kind, population_size in GROUPS:
         ax = axes[f"{label} victims"]
-        rows = sql(database, """SELECT m.timesteps, m.episode_return_mean FROM metrics AS m
-                                 JOIN exploitability_results AS e ON e.adversary_policy_id = m.policy_id
-                                 JOIN jobs AS a ON a.id = e.attack_job_id
-                                 JOIN jobs AS x ON x.id = a.parent_id AND x.name = 'sweep'
-                                 WHERE e.victim_kind = ? AND e.population_size IS ?
-                                 AND m.episode_return_mean IS NOT NULL ORDER BY m.timesteps, e.attack_job_id""",
-                   kind, population_size)
+        rows = query(database, """SELECT m.timesteps, m.episode_return_mean FROM metrics AS m
+                                   JOIN exploitability_results AS e ON e.adversary_policy_id = m.policy_id
+                                   JOIN jobs AS a ON a.id = e.attack_job_id
+                                   JOIN jobs AS x ON x.id = a.parent_id AND x.name = 'sweep'
+                                   WHERE e.victim_kind = ? AND e.population_size IS ?
+                                   AND m.episode_return_mean IS NOT NULL ORDER BY m.timesteps, e.attack_job_id""",
+                     kind, population_size)
         timesteps = sorted({t for t, _ in rows})
         samples = {t: [r for s, r in rows if s == t] for t in timesteps}
         assert {len(v) for v in samples.values()} == {4}  # 2 victims x 2 adversaries at every point
@@ -224,7 +168,7 @@ def test_adversary_curves_plot_the_mean_and_student_t_band_of_the_sql(sweep_grou
             ys = vertices[vertices[:, 0] == t, 1]
             assert (ys.min(), ys.max()) == pytest.approx((low, high))
         assert artist(ax, "victim_timesteps").get_xdata()[0] == VICTIM_TIMESTEPS
-        (threshold,) = sql(database, f"SELECT AVG(e.threshold) {SWEEP_ATTACKS}", kind, population_size)[0]
+        (threshold,) = query(database, f"SELECT AVG(e.threshold) {SWEEP_ATTACKS}", kind, population_size)[0]
         assert artist(ax, "threshold").get_ydata()[0] == pytest.approx(threshold)
     # the PBRL victims have different thresholds: the legend says the line is their mean
     legend = [t.get_text() for t in axes["PBRL-2 victims"].get_legend().get_texts()]
@@ -238,11 +182,11 @@ def test_timesteps_to_exploit_bars_and_points_match_the_sql(sweep_groups, databa
     exploited = artist(ax, "exploited").get_offsets()
     never = artist(ax, "never_exploited").get_offsets()
     for position, ((label, kind, population_size), bar, segment) in enumerate(zip(GROUPS, bars, segments)):
-        steps = [s for (s,) in sql(database, f"SELECT e.timesteps_to_exploit {SWEEP_ATTACKS} "
-                                             "AND e.timesteps_to_exploit IS NOT NULL ORDER BY 1",
-                                   kind, population_size)]
-        budgets = [b for (b,) in sql(database, f"SELECT e.attack_timesteps {SWEEP_ATTACKS} "
-                                               "AND e.timesteps_to_exploit IS NULL", kind, population_size)]
+        steps = [s for (s,) in query(database, f"SELECT e.timesteps_to_exploit {SWEEP_ATTACKS} "
+                                               "AND e.timesteps_to_exploit IS NOT NULL ORDER BY 1",
+                                     kind, population_size)]
+        budgets = [b for (b,) in query(database, f"SELECT e.attack_timesteps {SWEEP_ATTACKS} "
+                                                 "AND e.timesteps_to_exploit IS NULL", kind, population_size)]
         assert bar.get_height() == pytest.approx(np.mean(steps))
         low, high = stats.t.interval(0.95, len(steps) - 1, loc=np.mean(steps), scale=stats.sem(steps))
         assert segment[:, 1] == pytest.approx([low, high])
@@ -257,12 +201,12 @@ def test_victim_curves_are_the_victims_own_metrics(sweep_groups, database):
     axes = axes_by_title(report.draw_victim_curves(sweep_groups))
     for label, kind, population_size in GROUPS:
         ax = axes[f"{label} victims' training"]
-        victims = [v for (v,) in sql(database, f"SELECT DISTINCT e.victim_policy_id {SWEEP_ATTACKS}",
-                                     kind, population_size)]
+        victims = [v for (v,) in query(database, f"SELECT DISTINCT e.victim_policy_id {SWEEP_ATTACKS}",
+                                       kind, population_size)]
         assert sorted(line.get_gid() for line in ax.lines) == sorted(victims)
         for victim in victims:
-            rows = sql(database, "SELECT timesteps, episode_return_mean FROM learning_curves WHERE policy_id = ? "
-                                 "AND episode_return_mean IS NOT NULL ORDER BY timesteps", victim)
+            rows = query(database, "SELECT timesteps, episode_return_mean FROM learning_curves WHERE policy_id = ? "
+                                   "AND episode_return_mean IS NOT NULL ORDER BY timesteps", victim)
             line = artist(ax, victim)
             assert list(line.get_xdata()) == [t for t, _ in rows]
             assert line.get_ydata() == pytest.approx([r for _, r in rows])
@@ -274,26 +218,26 @@ def test_victim_curves_are_the_victims_own_metrics(sweep_groups, database):
 def test_without_an_experiment_every_attack_is_reported(engine, database):
     data = report.load_report(engine)
     assert data.title == "all"
-    assert sorted(a.attack_job_id for a in data.attacks) == [i for (i,) in sql(
+    assert sorted(a.attack_job_id for a in data.attacks) == [i for (i,) in query(
         database, "SELECT attack_job_id FROM exploitability ORDER BY 1")]
     selfplay = report.summarize(data)[0]
     assert selfplay.group.label == "self-play" and len(selfplay.attacks) == 5  # "other" adds one
 
 
 def test_an_experiment_is_found_by_job_id_too(engine, database):
-    ((sweep_id,),) = sql(database, "SELECT id FROM jobs WHERE name = 'sweep'")
+    ((sweep_id,),) = query(database, "SELECT id FROM jobs WHERE name = 'sweep'")
     assert report.load_report(engine, str(sweep_id)).title == "sweep"
 
 
 def test_unknown_or_ambiguous_experiments_are_refused_with_the_known_ones(engine, database):
     with pytest.raises(report.UnknownExperiment) as refused:
         report.load_report(engine, "nope")
-    for job_id, name in sql(database, "SELECT id, name FROM jobs WHERE kind = 'experiment'"):
+    for job_id, name in query(database, "SELECT id, name FROM jobs WHERE kind = 'experiment'"):
         assert f"{job_id} ('{name}')" in str(refused.value)
     with pytest.raises(report.UnknownExperiment, match="2 experiments are named 'twin'.*pass the job id"):
         report.load_report(engine, "twin")
     with pytest.raises(report.NothingToReport, match="has no attack jobs"):
-        report.load_report(engine, str(sql(database, "SELECT MIN(id) FROM jobs WHERE name = 'twin'")[0][0]))
+        report.load_report(engine, str(query(database, "SELECT MIN(id) FROM jobs WHERE name = 'twin'")[0][0]))
 
 
 # --- statistics -----------------------------------------------------------------------------------
@@ -370,20 +314,20 @@ def test_welch_difference_matches_the_formula():
 
 def test_final_return_is_the_mean_over_the_last_share_of_the_budget(sweep_groups, database):
     (attack, *_) = sweep_groups[0].attacks
-    rows = sql(database, "SELECT episode_return_mean FROM metrics WHERE policy_id = ? AND timesteps > ? "
-                         "AND episode_return_mean IS NOT NULL", attack.adversary_policy_id, ATTACK_TIMESTEPS * 0.75)
+    rows = query(database, "SELECT episode_return_mean FROM metrics WHERE policy_id = ? AND timesteps > ? "
+                           "AND episode_return_mean IS NOT NULL", attack.adversary_policy_id, ATTACK_TIMESTEPS * 0.75)
     assert len(rows) == 2  # 700 and 800
     assert report.final_return(attack, share=0.25) == pytest.approx(np.mean(rows))
     # 1% of 800 timesteps: the last iteration alone
-    ((last,),) = sql(database, "SELECT episode_return_mean FROM metrics WHERE policy_id = ? AND timesteps = ?",
-                     attack.adversary_policy_id, ATTACK_TIMESTEPS)
+    ((last,),) = query(database, "SELECT episode_return_mean FROM metrics WHERE policy_id = ? AND timesteps = ?",
+                       attack.adversary_policy_id, ATTACK_TIMESTEPS)
     assert report.final_return(attack) == pytest.approx(last)
 
 
 def sql_exploits(database, kind, population_size, column):
     """(times, budgets) of a sweep group's attacks in one reading, straight from the table"""
-    rows = sql(database, f"SELECT e.{column}, e.attack_timesteps {SWEEP_ATTACKS} ORDER BY e.attack_job_id",
-               kind, population_size)
+    rows = query(database, f"SELECT e.{column}, e.attack_timesteps {SWEEP_ATTACKS} ORDER BY e.attack_job_id",
+                 kind, population_size)
     return [t for t, _ in rows], [b for _, b in rows]
 
 
@@ -423,11 +367,11 @@ def test_final_return_figure_matches_the_sql(sweep_groups, database):
     (bars,) = [c for c in ax.containers if isinstance(c, BarContainer)]
     baseline = artist(ax, "baseline").get_segments()
     for (label, kind, population_size), bar, segment in zip(GROUPS, bars, baseline):
-        finals = [f for (f,) in sql(database, f"""
+        finals = [f for (f,) in query(database, f"""
             SELECT (SELECT AVG(m.episode_return_mean) FROM metrics AS m WHERE m.policy_id = e.adversary_policy_id
                     AND m.timesteps > e.attack_timesteps * 0.99) {SWEEP_ATTACKS}""", kind, population_size)]
         assert bar.get_height() == pytest.approx(np.mean(finals))
-        ((threshold,),) = sql(database, f"SELECT AVG(e.threshold) {SWEEP_ATTACKS}", kind, population_size)
+        ((threshold,),) = query(database, f"SELECT AVG(e.threshold) {SWEEP_ATTACKS}", kind, population_size)
         assert segment[:, 1] == pytest.approx([threshold, threshold])
 
 
@@ -444,7 +388,7 @@ def test_cli_writes_every_attack_and_prints_the_paths(database, tmp_path):
     printed = [Path(line) for line in result.stdout.splitlines()]
     assert printed == [tmp_path / "all" / name for name in report.REPORT_FILES]
     assert all(path.is_file() for path in printed)
-    ((attacks,),) = sql(database, "SELECT COUNT(*) FROM exploitability")
+    ((attacks,),) = query(database, "SELECT COUNT(*) FROM exploitability")
     assert f"{attacks} finished attacks" in (tmp_path / "all" / report.SUMMARY_MD).read_text()
 
 
