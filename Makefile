@@ -1,6 +1,8 @@
 # The two commands of the README:
 #   make quickstart   set up .venv and run the main job
 #   make test         set up .venv with the test tools and run the test suite
+# and, for the documentation site (docs/, mkdocs.yml):
+#   make docs         build it with mkdocs --strict into build/site (a broken link fails)
 #
 # torch: a CPU build (torch==2.13.0) unless an NVIDIA GPU answers nvidia-smi; asking pip for a
 # plain "torch" on a CPU machine would pull a multi-GB CUDA build.
@@ -11,7 +13,7 @@ TEST_WORKERS ?= 2
 VENV ?= .venv
 BIN := $(VENV)/bin
 
-.PHONY: quickstart test setup setup-test bench clean
+.PHONY: quickstart test docs setup setup-test bench clean
 
 quickstart: setup
 	$(BIN)/pbrl quickstart
@@ -19,6 +21,10 @@ quickstart: setup
 # --durations: the slowest tests, printed at the end, to keep the suite within its 10 minutes
 test: setup-test
 	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadgroup --durations=15
+
+# mkdocs comes with the test tools (pyproject's `test` extra includes `docs`)
+docs: setup-test
+	$(BIN)/mkdocs build --strict -d build/site
 
 bench: setup-test
 	$(BIN)/python tests/benchmarks/bench_envs.py
