@@ -1,8 +1,8 @@
 """The turn of each request in the socket loop: cheap ones first, heavy ones rationed (`HeavyLast`).
 
 Each turn of the loop (`coordinator.server`) answers what is waiting, Submit and Cancel last: they
-hold the loop longest (an experiment of `jobs.MAX_EXPERIMENT_JOBS` is written in tens of
-milliseconds), so a heartbeat waits behind at most the one in hand. A heavy request (`is_heavy`,
+hold the loop longest (an experiment of `jobs.MAX_EXPERIMENT_JOBS` is written in one transaction
+of many rows), so a heartbeat waits behind at most the one in hand. A heavy request (`is_heavy`,
 read from the first bytes of its header, not decoded) is put aside and answered once no other
 message waits, one at a time, the socket drained again after each; and while other requests keep
 coming, no more often than `HEAVY_SHARE` of the loop's time allows. A peer with a request put aside
@@ -30,8 +30,8 @@ HEAVY_SHARE = 0.01
 """the most of the loop's time that Submits and Cancels (`is_heavy`) take while other requests
 keep coming: after a heavy request of t seconds, the next one waits (1 / HEAVY_SHARE - 1) * t
 (at most `HEAVY_WAIT_MAX_S`) unless nothing else arrived meanwhile. A heartbeat then meets a heavy
-request in hand about one time in a hundred, so that heavy requests of tens of milliseconds stay
-out of the heartbeats' p99; with nothing else coming in (a script submitting a batch of jobs
+request in hand about one time in a hundred, so that heavy requests stay out of the heartbeats'
+p99 (docs/benchmarks.md has the figures); with nothing else coming in (a script submitting a batch of jobs
 before any worker joined), heavy requests run back to back."""
 HEAVY_WAIT_MAX_S = 5.0
 """the longest a heavy request waits for its turn after the one before it: well within a `pbrl`
