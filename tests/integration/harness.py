@@ -1,5 +1,6 @@
 """What the integration tests share: a service of real processes (coordinator, workers, `pbrl`
-CLI calls), and the checks that the database holds exactly what the finished jobs promise.
+CLI calls), and the checks that the database holds exactly what the finished jobs promise (read
+with `helpers.connect`; free ports, waiting and plain queries are `helpers`' too).
 
 Every process gets its own session (process group), so that a test can kill a worker *with* its
 task processes, as a dead machine would, or freeze it (SIGSTOP), as a cut network would.
@@ -11,12 +12,11 @@ import contextlib
 import os
 import re
 import signal
-import socket
-import sqlite3
 import subprocess
 import sys
-import time
 from pathlib import Path
+
+from helpers import connect, free_port, query, wait_for  # noqa: F401 (query, wait_for: until test_heavy_clients and test_permissions take them from helpers)
 
 BIN = Path(sys.executable).parent
 # A tiny Simple Push comm10 run: 8 copies x 25 steps = 200 env steps per iteration.
@@ -25,23 +25,9 @@ TINY = ["--set", "batch_size=200", "--set", "minibatch_size=100", "--set", "num_
 WAIT_S = 240
 HELPER_PLAYED = re.compile(r"helpers played [1-9]\d* of \d+ shares")
 """a learner's log line after a rollout in which rollout helpers played shares"""
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_for(predicate, timeout_s: float, what: str, poll_s: float = 0.2):
-    """Poll `predicate` until it returns something truthy; fail the test after `timeout_s`."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(poll_s)
-    raise AssertionError(f"timed out after {timeout_s:.0f} s waiting for {what}")
+HEARTBEAT_TIMEOUT_S = "3"
+"""`--heartbeat-timeout` of the fault tests' coordinators (`short_heartbeat_coordinator`): a worker
+killed or cut off is lost in seconds"""
 
 
 class Service:
@@ -129,6 +115,14 @@ def curve_flags(keys: Path, client: str) -> list[str]:
     return ["--server-key", str(keys / "server.key"), "--client-key", str(keys / "clients" / f"{client}.key_secret")]
 
 
+def short_heartbeat_coordinator(svc: Service, host: str | None = None, name: str = "coordinator") -> str:
+    """`coordinator serve` with HEARTBEAT_TIMEOUT_S, on `host` (default: a free loopback port; the
+    same host again: a restart), plaintext; its host."""
+    host = host or f"127.0.0.1:{free_port()}"
+    svc.coordinator(f"tcp://{host}", name=name, extra=["--heartbeat-timeout", HEARTBEAT_TIMEOUT_S])
+    return host
+
+
 @contextlib.contextmanager
 def service(tmp: Path):
     svc = Service(tmp)
@@ -136,28 +130,6 @@ def service(tmp: Path):
         yield svc
     finally:
         svc.stop()
-
-
-@contextlib.contextmanager
-def connect(db: Path | str):
-    """A DB-API connection to a test's database (no pbrl code: what any user or pandas can do),
-    with sqlite3's `?` placeholders on both: `db` is a SQLite file, or a PostgreSQL SQLAlchemy URL."""
-    if isinstance(db, Path):
-        with contextlib.closing(sqlite3.connect(db)) as con:
-            yield con
-        return
-    import psycopg
-
-    with psycopg.connect(db.replace("postgresql+psycopg://", "postgresql://")) as con:
-        yield _QmarkConnection(con)
-
-
-class _QmarkConnection:
-    def __init__(self, con):
-        self._con = con
-
-    def execute(self, sql: str, params=()):
-        return self._con.execute(sql.replace("?", "%s"), params)
 
 
 def audit_policy(con, policy_id: str, target: int, checkpoint_every: int) -> dict[str, list]:
@@ -197,8 +169,3 @@ def check_results(db: Path | str, jobs: dict[str, int], targets: dict[str, int],
                 assert not any(problems.values()), (policy_id, problems)
         state = dict(con.execute("SELECT job_id, state FROM job_progress"))
         assert all(state[j] == "succeeded" for j in jobs.values()), state
-
-
-def query(db: Path | str, sql: str, *params) -> list[tuple]:
-    with connect(db) as con:
-        return [tuple(row) for row in con.execute(sql, params).fetchall()]

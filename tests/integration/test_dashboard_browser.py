@@ -23,7 +23,8 @@ from pathlib import Path
 
 import pytest
 
-from harness import BIN, free_port, query, service, wait_for
+from harness import BIN, service
+from helpers import free_address, free_port, query, wait_for
 
 CHROMIUM = shutil.which("chromium")
 CHROMEDRIVER = shutil.which("chromedriver")
@@ -127,7 +128,7 @@ def plotted_curves(driver) -> dict[str, list[tuple[int, float]]]:
 
 def test_a_running_jobs_page_follows_it_and_plots_its_rows(tmp_path, browser, artifacts, capsys):
     with browsed_service(tmp_path, browser) as svc:
-        host = f"tcp://127.0.0.1:{free_port()}"
+        host = free_address()
         svc.coordinator(host)
         svc.worker("w1", host)
         job_id = svc.submit(host, "selfplay", "--env", "simple_push_comm10", "--timesteps", str(JOB_TIMESTEPS),

@@ -24,20 +24,14 @@ from pathlib import Path
 
 import pytest
 
-from harness import BIN, check_results, curve_flags, free_port, make_keys, query, service, wait_for
+from harness import BIN, HEARTBEAT_TIMEOUT_S, check_results, curve_flags, make_keys, service, short_heartbeat_coordinator
+from helpers import free_port, query, wait_for
 import netns
 
-HEARTBEAT_TIMEOUT_S = "3"
 EVERY = 400
 PBRL = ["pbrl", "--env", "simple_push_comm10", "--timesteps", "1200", "--opponents", "2", "--side", "aggressor",
         "--checkpoint-every", str(EVERY)]
 """Six iterations of 200 steps; checkpoint sets at 400, 800 and 1200."""
-
-
-def start(svc, tmp_path: Path) -> str:
-    host = f"127.0.0.1:{free_port()}"
-    svc.coordinator(f"tcp://{host}", extra=["--heartbeat-timeout", HEARTBEAT_TIMEOUT_S])
-    return host
 
 
 def epochs_by_iteration(db: Path, job_id: int) -> dict[tuple[str, int], int]:
@@ -72,7 +66,7 @@ def test_a_worker_killed_in_each_phase_is_replaced_and_nothing_is_counted_twice(
     db = tmp_path / "pbrl.db"
     hit = tmp_path / "failpoint-hit"
     with service(tmp_path) as svc:
-        host = start(svc, tmp_path)
+        host = short_heartbeat_coordinator(svc)
         svc.worker("doomed", host, env={"PBRL_FAILPOINT": failpoint, "PBRL_FAILPOINT_FILE": str(hit)})
         job = svc.submit(host, *PBRL)
         wait_for(hit.exists, 120, f"the worker to reach failpoint {failpoint}")
@@ -90,7 +84,7 @@ def test_a_worker_killed_in_each_phase_is_replaced_and_nothing_is_counted_twice(
 def test_the_coordinator_killed_mid_job_and_restarted_resumes_it(tmp_path):
     db = tmp_path / "pbrl.db"
     with service(tmp_path) as svc:
-        host = start(svc, tmp_path)
+        host = short_heartbeat_coordinator(svc)
         for name in ("w1", "w2"):
             svc.worker(name, host)
         jobs = {"pbrl": svc.submit(host, *PBRL),
@@ -98,7 +92,7 @@ def test_the_coordinator_killed_mid_job_and_restarted_resumes_it(tmp_path):
                                        "--checkpoint-every", str(EVERY))}
         wait_for(lambda: query(db, "SELECT COUNT(*) FROM metrics")[0][0] >= 4, 120, "some iterations")
         svc.kill("coordinator")
-        svc.coordinator(f"tcp://{host}", name="coordinator-restarted", extra=["--heartbeat-timeout", HEARTBEAT_TIMEOUT_S])
+        short_heartbeat_coordinator(svc, host, name="coordinator-restarted")
         for job_id in jobs.values():
             svc.wait(host, job_id)
         restarted_log = svc.log("coordinator-restarted")
@@ -134,7 +128,7 @@ def test_a_worker_cut_off_past_its_lease_has_its_late_results_refused(tmp_path, 
             cut, heal = (lambda: workers["cut"].set_link(False)), (lambda: workers["cut"].set_link(True))
             how = f"link of netns {workers['cut'].namespace} down"
         else:
-            host, prefix = start(svc, tmp_path), []
+            host, prefix = short_heartbeat_coordinator(svc), []
 
             def join(name):
                 svc.worker(name, host)
@@ -174,7 +168,7 @@ def test_damaged_checkpoints_are_fetched_again_or_fail_the_task_by_name(tmp_path
     db = tmp_path / "pbrl.db"
     selfplay = ["selfplay", "--env", "simple_push_comm10", "--timesteps", "400", "--checkpoint-every", "400"]
     with service(tmp_path) as svc:
-        host = start(svc, tmp_path)
+        host = short_heartbeat_coordinator(svc)
         svc.worker("w", host)
         victim = svc.submit(host, *selfplay)
         svc.wait(host, victim)
@@ -205,7 +199,7 @@ def test_a_deterministic_failure_is_retried_then_fails_its_job_alone(tmp_path):
     db = tmp_path / "pbrl.db"
     selfplay = ["selfplay", "--env", "simple_push_comm10", "--timesteps", "600", "--checkpoint-every", "200"]
     with service(tmp_path) as svc:
-        host = start(svc, tmp_path)
+        host = short_heartbeat_coordinator(svc)
         svc.worker("w1", host)
         svc.worker("w2", host)
         # A value-loss weight of 1e300 (inf in float32) makes the first update's loss infinite, every time.

@@ -12,7 +12,7 @@ import sqlite3
 import subprocess
 import sys
 
-from harness import query, wait_for
+from helpers import query, wait_for
 
 TINY_EXPERIMENT = {
     "kind": "experiment", "name": "tiny-quickstart", "env": "simple_push_comm10", "preset": "fast",

@@ -11,7 +11,8 @@ from __future__ import annotations
 
 import json
 
-from harness import free_port, query, service, wait_for
+from harness import service
+from helpers import free_port, query, wait_for
 
 ENV = "simple_push_comm10"
 ATTACK_TIMESTEPS = 4000  # 20 iterations of 200 env steps

@@ -5,7 +5,8 @@ both runs learn exactly the same, since the shares are fixed by the spec, not by
 
 from __future__ import annotations
 
-from harness import HELPER_PLAYED, free_port, query, service, wait_for
+from harness import HELPER_PLAYED, service
+from helpers import free_port, query, wait_for
 
 METRICS = ("iteration", "timesteps", "episode_return_mean", "pg_loss", "v_loss", "entropy")
 

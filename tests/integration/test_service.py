@@ -19,7 +19,8 @@ import contextlib
 import json
 import sqlite3
 
-from harness import BIN, HELPER_PLAYED, check_results, curve_flags, free_port, make_keys, query, service
+from harness import BIN, HELPER_PLAYED, check_results, curve_flags, make_keys, service
+from helpers import free_port, query
 import netns
 
 

@@ -11,15 +11,14 @@ driving the phases, the versions travelling over ZeroMQ.
 
 from __future__ import annotations
 
-import json
 import sqlite3
 from pathlib import Path
 
 import pytest
 
-from harness import TINY, check_results, free_port, query, service, wait_for
+from harness import TINY, check_results, service, short_heartbeat_coordinator
+from helpers import query, run_records, wait_for
 
-HEARTBEAT_TIMEOUT_S = "3"
 EVERY = 400
 TIMESTEPS = 600
 """three iterations of 200 steps; kept checkpoints at 400 and 600"""
@@ -49,8 +48,8 @@ def reference(tmp_path_factory) -> dict[str, dict[tuple[str, int], tuple]]:
         for args in (PBRL, SELFPLAY):
             run_dir = tmp_path_factory.mktemp(args[0])
             assert pbrl_main(["train", *args, *TINY, "--out", str(run_dir), "--no-progress"]) == 0
-            rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
-            out[args[0]] = {(r["policy_id"], r["iteration"]): tuple(r[k] for k in COMPARED) for r in rows}
+            out[args[0]] = {(r["policy_id"], r["iteration"]): tuple(r[k] for k in COMPARED)
+                            for r in run_records(run_dir)}
     finally:
         torch.set_num_threads(threads)
     return out
@@ -68,12 +67,6 @@ def learners(db: Path, job_id: int) -> dict[str, tuple[int, str]]:
         db, "SELECT policy_id, lease_epoch, lease_owner FROM tasks WHERE job_id = ?", job_id)}
 
 
-def start(svc) -> str:
-    host = f"127.0.0.1:{free_port()}"
-    svc.coordinator(f"tcp://{host}", extra=["--heartbeat-timeout", HEARTBEAT_TIMEOUT_S])
-    return host
-
-
 def join(svc, db: Path, host: str, name: str, procs: int, env: dict | None = None) -> None:
     svc.worker(name, host, env=env, extra=["--procs", str(procs), "--name", name])
 
@@ -89,7 +82,7 @@ def join(svc, db: Path, host: str, name: str, procs: int, env: dict | None = Non
 def test_spread_jobs_write_the_metrics_of_pbrl_train_on_one_two_and_three_workers(tmp_path, reference):
     db = tmp_path / "pbrl.db"
     with service(tmp_path) as svc:
-        host = start(svc)
+        host = short_heartbeat_coordinator(svc)
         for workers in (1, 2, 3):
             # Six learners at once (PBRL-3's four, self-play's two): room for all on however many workers.
             join(svc, db, host, f"w{workers}", 6)
@@ -111,7 +104,7 @@ def test_a_killed_learner_resumes_alone_and_a_coordinator_killed_at_a_barrier_re
     db = tmp_path / "pbrl.db"
     hit = tmp_path / "failpoint-hit"
     with service(tmp_path) as svc:
-        host = start(svc)
+        host = short_heartbeat_coordinator(svc)
         job = svc.submit(host, *PBRL, "--placement", "spread")
         # One learner per heartbeat: the protagonist's and opponent_0's go to "steady", opponent_1's
         # to "doomed", which freezes in its second update (its version 1 published), then the rest.
@@ -127,7 +120,7 @@ def test_a_killed_learner_resumes_alone_and_a_coordinator_killed_at_a_barrier_re
         # the coordinator is killed while they do, and restarted on the same database and store.
         wait_for(lambda: "resumed pbrl at 200 timesteps" in svc.log("rescuer"), 120, "opponent_1 resumed")
         svc.kill("coordinator")
-        svc.coordinator(f"tcp://{host}", name="coordinator-restarted", extra=["--heartbeat-timeout", HEARTBEAT_TIMEOUT_S])
+        short_heartbeat_coordinator(svc, host, name="coordinator-restarted")
         svc.wait(host, job)
         held = learners(db, job)
         worker_logs = svc.log("steady") + svc.log("rescuer")
