@@ -62,8 +62,9 @@ import collections
 import dataclasses
 from typing import Any, Protocol
 
-import envs
 from contract import refs
+from contract.protocol import TASK_SPECS, EvaluateTask, TrainTask
+import envs
 from policies import settings
 
 TRAINING_KINDS = ("selfplay", "pbrl", "attack")
@@ -675,41 +676,38 @@ def is_spread(spec: dict[str, Any]) -> bool:
     return spec.get("placement") == "spread" and len(job_policies(spec)) > 1
 
 
-def train_task_spec(spec: dict[str, Any], learner: str | None = None) -> dict[str, Any]:
-    """The spec of a training job's train task: the whole procedure, or with `learner` (a role) the
-    learner of that one policy. "resume" and "victim_sha256" are filled at claim time."""
-    task = {
-        "procedure": spec["kind"],
-        "env": spec["env"],
-        "env_options": spec["env_options"],
-        "timesteps": spec["timesteps"],
-        "seed": spec["seed"],
-        "preset": spec["preset"],
-        "overrides": spec["overrides"],
-        "opponents": spec.get("opponents"),
-        "side": spec.get("side"),
-        "victim_sha256": None,
-        "checkpoint_every": spec.get("checkpoint_every"),
-        "rollout_helpers": spec.get("rollout_helpers", 0),  # absent from specs stored before it existed
-        "resume": None,
-    }
-    if learner is not None:
-        task["learner"] = learner
-    return task
+def train_task_spec(spec: dict[str, Any], learner: str | None = None) -> TrainTask:
+    """The spec of a training job's train task: the whole procedure, or with `learner` (a slot) the
+    learner of that one policy. `victim_sha256` and `resume` are filled at claim time."""
+    return TrainTask(procedure=spec["kind"], env=spec["env"], env_options=spec["env_options"],
+                     timesteps=spec["timesteps"], seed=spec["seed"], preset=spec["preset"],
+                     overrides=spec["overrides"], opponents=spec.get("opponents"), side=spec.get("side"),
+                     checkpoint_every=spec.get("checkpoint_every"),
+                     rollout_helpers=spec.get("rollout_helpers", 0), learner=learner)
 
 
-def evaluate_task_spec(spec: dict[str, Any], pair: tuple[int, int] | None = None) -> dict[str, Any]:
+def evaluate_task_spec(spec: dict[str, Any], pair: tuple[int, int] | None = None) -> EvaluateTask:
     """The spec of an evaluate job's task, or of the task of a crossplay job that plays `pair` (the
     indexes of its A and B in the job's lists, which only the coordinator reads: `evaluated_pair`);
     the checkpoint hashes are filled at claim time."""
-    task = {"env": spec["env"], "env_options": spec["env_options"], "a_sha256": None, "b_sha256": None,
-            "episodes": spec["episodes"], "seed": spec["seed"]}
-    if pair is not None:
-        task["pair"] = list(pair)
-    return task
+    return EvaluateTask(env=spec["env"], env_options=spec["env_options"], episodes=spec["episodes"],
+                        seed=spec["seed"], pair=pair)
 
 
-def job_tasks(spec: dict[str, Any]) -> list[tuple[str, dict[str, Any]]]:
+def stored_task_spec(task: TrainTask | EvaluateTask) -> dict[str, Any]:
+    """A task spec as the tasks table stores it (JSON)."""
+    return dataclasses.asdict(task)
+
+
+def task_spec(kind: str, stored: dict[str, Any]) -> TrainTask | EvaluateTask:
+    """The spec record of a stored task of `kind` ("train" or "evaluate"). A spec stored before a
+    field existed takes the field's default (`rollout_helpers`, `learner`)."""
+    if kind == "evaluate" and stored.get("pair") is not None:
+        stored = {**stored, "pair": tuple(stored["pair"])}
+    return TASK_SPECS[kind](**stored)
+
+
+def job_tasks(spec: dict[str, Any]) -> list[tuple[str, TrainTask | EvaluateTask]]:
     """(task kind, task spec) of every task a validated job runs, the one definition for a job
     submitted alone and an experiment's child: a training job one "train" task (spread: one per
     policy, in the Procedure's order, each naming its policy's role as "learner"), an evaluate job one
@@ -729,13 +727,13 @@ def job_tasks(spec: dict[str, Any]) -> list[tuple[str, dict[str, Any]]]:
     return []
 
 
-def evaluated_pair(job_spec: dict[str, Any], task_spec: dict[str, Any]) -> tuple[tuple[str, dict], tuple[str, dict]]:
+def evaluated_pair(job_spec: dict[str, Any], task: EvaluateTask) -> tuple[tuple[str, dict], tuple[str, dict]]:
     """((REF as submitted, its reference as a dict) of A, the same of B) that an evaluate task plays:
     its evaluate job's, or the pair of its crossplay job that the task's "pair" indexes."""
     refs = job_spec["refs"]
-    if "pair" not in task_spec:
+    if task.pair is None:
         return (job_spec["a"], refs["a"]), (job_spec["b"], refs["b"])
-    i, j = task_spec["pair"]
+    i, j = task.pair
     return (job_spec["a"][i], refs["a"][i]), (job_spec["b"][j], refs["b"][j])
 
 

@@ -349,6 +349,53 @@ class Disconnect:
 
 
 @dataclass(frozen=True, slots=True)
+class TrainTask:
+    """What a train task runs (`TaskAssigned.spec`): a self-play, PBRL or attack procedure, whole or
+    one learner of it. Made from its job's spec by `contract.jobs.train_task_spec` and stored with
+    the task; claim time fills `victim_sha256` and `resume`."""
+
+    procedure: str
+    """"selfplay", "pbrl" or "attack" """
+    env: str
+    env_options: dict[str, JsonValue]
+    timesteps: int
+    seed: int
+    preset: str
+    overrides: dict[str, JsonValue]
+    """PPO settings over the preset's"""
+    opponents: int | None
+    side: str | None
+    """the trained seat (PBRL: the protagonist's; attack: the adversary's), an agent name"""
+    checkpoint_every: int | None
+    rollout_helpers: int = 0
+    learner: str | None = None
+    """a spread job's learner: the slot of the one policy it trains (None: the whole procedure)"""
+    victim_sha256: str | None = None
+    """an attack's victim checkpoint"""
+    resume: dict[str, str] | None = None
+    """slot -> SHA-256 of the checkpoints to resume from; None for a fresh start"""
+
+
+@dataclass(frozen=True, slots=True)
+class EvaluateTask:
+    """What an evaluate task plays (`TaskAssigned.spec`): checkpoint A against checkpoint B. Made by
+    `contract.jobs.evaluate_task_spec`; claim time fills the two hashes."""
+
+    env: str
+    env_options: dict[str, JsonValue]
+    episodes: int
+    seed: int
+    pair: tuple[int, int] | None = None
+    """a crossplay job's task: the indexes of its A and B in the job's lists (only the coordinator reads it)"""
+    a_sha256: str | None = None
+    b_sha256: str | None = None
+
+
+TASK_SPECS = {"train": TrainTask, "evaluate": EvaluateTask}
+"""the spec record of each task kind"""
+
+
+@dataclass(frozen=True, slots=True)
 class TaskAssigned:
     """A record of `HeartbeatReply.tasks`: run this task under this lease. Picklable: the worker
     hands it to the task process as it is."""
@@ -359,8 +406,8 @@ class TaskAssigned:
     job_id: int
     kind: str
     """what to run: "train" (a selfplay, pbrl or attack job) or "evaluate" """
-    spec: dict[str, JsonValue]
-    """everything the task needs: env, PPO settings, policy ids, checkpoint hashes, endpoints"""
+    spec: TrainTask | EvaluateTask
+    """everything the task needs (`TASK_SPECS[kind]`)"""
 
 
 @dataclass(frozen=True, slots=True)
@@ -392,12 +439,99 @@ class HeartbeatReply:
 
 
 @dataclass(frozen=True, slots=True)
+class PolicyResult:
+    """A record of `TrainResult.policies`: one trained policy at the end of its task."""
+
+    side: str
+    timesteps: int
+    sha256: str
+    """its latest checkpoint"""
+
+
+@dataclass(frozen=True, slots=True)
+class TrainResult:
+    """What a train task reports when it ends (`TaskDone.result`), stored with the task."""
+
+    timesteps: int
+    """the reported policy's (PBRL: the protagonist's; a learner: its own policy's)"""
+    resumed_at: int | None
+    """the timesteps it resumed from; None for a fresh start"""
+    policies: dict[str, PolicyResult]
+    """slot -> the policy"""
+    threshold: float | None = None
+    """an attack's: the mean return its adversary must exceed (`contract.crossings`)"""
+
+
+@dataclass(frozen=True, slots=True)
+class EvaluationResult:
+    """What an evaluate task reports (`TaskDone.result`): each side's mean return over the episodes,
+    with its standard deviation and 95% interval (`worker.evaluation`; None for one episode)."""
+
+    episodes: int
+    a_side: str
+    b_side: str
+    a_return_mean: float
+    a_return_std: float | None
+    a_return_ci_low: float | None
+    a_return_ci_high: float | None
+    b_return_mean: float
+    b_return_std: float | None
+    b_return_ci_low: float | None
+    b_return_ci_high: float | None
+
+
+@dataclass(frozen=True, slots=True)
+class MetricsRecord:
+    """A record of `MetricsReport.records`: one policy's metrics after one PPO update, a row of the
+    `metrics` table (`contract.metrics` says which keys of a learner's record it carries and why the
+    others stay home). Floats are None where not measured or not finite."""
+
+    policy_id: str
+    """the policy's slot"""
+    iteration: int
+    timesteps: int
+    episode_count: int
+    episode_return_mean: float | None = None
+    episode_length_mean: float | None = None
+    opponent_return_mean: float | None = None
+    pg_loss: float | None = None
+    v_loss: float | None = None
+    entropy: float | None = None
+    approx_kl: float | None = None
+    clipfrac: float | None = None
+    explained_variance: float | None = None
+    kl_coef: float | None = None
+    steps_per_s: float | None = None
+    rollout_s: float | None = None
+    learn_s: float | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class CheckpointMetadata:
+    """What the coordinator records of an uploaded checkpoint (`CheckpointUpload.metadata`), stored
+    with it (`checkpoints.metadata`)."""
+
+    policy_id: str
+    """the policy's slot"""
+    role: str
+    """its part in its procedure ("protagonist", "opponent", "adversary", a self-play seat's slot)"""
+    side: str
+    timesteps: int
+    iteration: int
+    keep: bool | None = None
+    """a spread job's version: whether the job's checkpoint cadence keeps it (None: not a version)"""
+    episode_return_mean: float | None = None
+    """a spread job's version: the mean return of the iteration that made it"""
+
+
+@dataclass(frozen=True, slots=True)
 class TaskDone:
     """worker -> coordinator: the task finished under this lease. Answered by `Ack`."""
 
     task_id: int
     lease_epoch: int
-    result: dict[str, JsonValue]
+    result: TrainResult | EvaluationResult
+    """a train task's `TrainResult`, an evaluate task's `EvaluationResult`"""
 
 
 @dataclass(frozen=True, slots=True)
@@ -420,8 +554,7 @@ class MetricsReport:
 
     task_id: int
     lease_epoch: int
-    records: list[dict[str, JsonValue]]
-    """one map per iteration: policy_id, iteration, timesteps, episode_return_mean, losses, ..."""
+    records: list[MetricsRecord]
 
 
 # Checkpoints (worker <-> coordinator's store).
@@ -435,8 +568,7 @@ class CheckpointUpload:
     lease_epoch: int
     sha256: str
     """hex SHA-256 of `blob`; the store checks it before writing anything"""
-    metadata: dict[str, JsonValue]
-    """policy_id, timesteps, iteration, ...: what the database records about it"""
+    metadata: CheckpointMetadata
     blob: bytes
     """the checkpoint, a safetensors file (see `policies.checkpoint`)"""
 
@@ -708,10 +840,9 @@ FIELD_LIMITS: dict[str, int] = {
     "Heartbeat.worker_id": MAX_ID_CHARS, "Heartbeat.leases": MAX_LEASES_PER_WORKER,
     "Heartbeat.rollouts": MAX_LEASES_PER_WORKER,
     "Disconnect.reason": MAX_STR_CHARS,
-    "TaskDone.result": 10_000,
     "TaskFailed.error": MAX_TEXT_CHARS,
     "MetricsReport.records": MAX_METRICS_RECORDS,
-    "CheckpointUpload.sha256": MAX_ID_CHARS, "CheckpointUpload.metadata": 10_000,
+    "CheckpointUpload.sha256": MAX_ID_CHARS,
     "CheckpointRequest.sha256": MAX_ID_CHARS, "CheckpointData.sha256": MAX_ID_CHARS,
     "VersionRequest.policy_id": MAX_ID_CHARS, "VersionReady.policy_id": MAX_ID_CHARS,
     "VersionReady.sha256": MAX_ID_CHARS, "VersionPending.policy_id": MAX_ID_CHARS,
@@ -727,7 +858,8 @@ FIELD_LIMITS: dict[str, int] = {
 `MAX_LIST_ITEMS`, `MAX_JSON_ITEMS`; a string inside a JsonValue at most `MAX_TEXT_CHARS`). Integers
 are signed 64-bit everywhere (what a database column holds); ranges beyond that are the handlers'."""
 
-RECORD_TYPES: tuple[type, ...] = (TaskAssigned, RolloutAssigned)
+RECORD_TYPES: tuple[type, ...] = (TaskAssigned, RolloutAssigned, TrainTask, EvaluateTask, PolicyResult, TrainResult,
+                                  EvaluationResult, MetricsRecord, CheckpointMetadata)
 """Records: the dataclasses that travel only inside a message, as the value of a field."""
 
 
@@ -891,6 +1023,24 @@ class _Record(_Codec):
             raise ProtocolError(ErrorCode.BAD_FIELDS, f"{path}: {self.cls.__name__} fields {'; '.join(problems)}")
         return self.cls(**{name: codec.from_wire(value[name], inp, f"{path}.{name}", depth + 1)
                            for name, codec in self.fields})
+
+
+class _OneOf(_Codec):
+    """One of several records (a field typed `A | B`): [its type's name, its map] on the wire."""
+
+    def __init__(self, records: dict[str, _Codec]):
+        self.records = records
+
+    def to_wire(self, value, out, path, depth):
+        codec = self.records.get(type(value).__name__)
+        if codec is None or codec.cls is not type(value):
+            raise _mismatch(path, " or ".join(self.records), value)
+        return [type(value).__name__, codec.to_wire(value, out, path, depth)]
+
+    def from_wire(self, value, inp, path, depth):
+        if not (isinstance(value, list) and len(value) == 2 and value[0] in self.records):
+            raise _mismatch(path, f"[name, map] of {' or '.join(self.records)}", value)
+        return self.records[value[0]].from_wire(value[1], inp, path, depth)
 
 
 class _Json(_Codec):
@@ -1133,6 +1283,8 @@ def _codec_for(annotation: object, limit: int | None = None) -> _Codec:
     if origin in (Union, types.UnionType) and len(args) == 2 and type(None) in args:
         (inner,) = (a for a in args if a is not type(None))
         return _Optional(_codec_for(inner, limit))
+    if origin in (Union, types.UnionType) and all(arg in RECORD_TYPES for arg in args):
+        return _OneOf({arg.__name__: _codec_for(arg) for arg in args})
     if origin is list and len(args) == 1:
         return _List(_codec_for(args[0]), MAX_LIST_ITEMS if limit is None else limit)
     if origin is dict and len(args) == 2 and args[0] is str:

@@ -79,13 +79,12 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import math
 from typing import Any, ContextManager, Iterable, Sequence
 
 from sqlalchemy import Connection, Row, bindparam, delete, exists, func, insert, or_, select, update
 from sqlalchemy.orm import Session, SessionTransactionOrigin, aliased
 
-from contract import metrics
+from contract.protocol import MetricsRecord
 from coordinator.models import (
     TERMINAL_JOB_STATES,
     Checkpoint,
@@ -680,9 +679,9 @@ def _carry_job_end_to_parent(conn: Connection, parent_id: int | None, now: float
 # --- results ------------------------------------------------------------------------------------
 
 
-def record_metrics(session: Session, task_id: int, lease_epoch: int, records: Iterable[dict[str, Any]],
+def record_metrics(session: Session, task_id: int, lease_epoch: int, records: Iterable[MetricsRecord],
                    now: float) -> int:
-    """Store metrics records (`worker.procedures.update`'s dicts) produced under a lease.
+    """Store metrics records produced under a lease, each named by its database policy id.
 
     Returns how many rows were written: 0 for a lease not held; records already stored under this
     lease are not counted again (module docstring: the metrics rule). Raises ValueError, writing
@@ -695,7 +694,7 @@ def record_metrics(session: Session, task_id: int, lease_epoch: int, records: It
         written = 0
         policy_ids = set()
         for record in records:
-            values = _metric_values(record)
+            values = dataclasses.asdict(record)
             check_policy(session, task, values["policy_id"])
             policy_ids.add(values["policy_id"])
             row = session.get(Metric, (values["policy_id"], values["iteration"]), populate_existing=True)
@@ -710,22 +709,6 @@ def record_metrics(session: Session, task_id: int, lease_epoch: int, records: It
             written += 1
         _update_progress(session, task.job_id, policy_ids)
     return written
-
-
-def _metric_values(record: dict[str, Any]) -> dict[str, Any]:
-    """The columns of a metrics row from a record, type-checked; non-finite floats become NULL."""
-    try:
-        values: dict[str, Any] = {"policy_id": str(record["policy_id"]), "iteration": int(record["iteration"]),
-                                  "timesteps": int(record["timesteps"]),
-                                  "episode_count": int(record.get("episode_count", 0))}
-        for key in metrics.FLOATS:
-            value = record.get(key)
-            values[key] = float(value) if value is not None and math.isfinite(float(value)) else None
-    except KeyError as error:
-        raise ValueError(f"metrics record lacks {error.args[0]!r}: {record!r}") from None
-    except (TypeError, ValueError) as error:
-        raise ValueError(f"malformed metrics record ({error}): {record!r}") from None
-    return values
 
 
 def check_policy(session: Session, task: Row, policy_id: str) -> None:

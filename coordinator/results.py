@@ -40,9 +40,8 @@ victim's checkpoint).
 from __future__ import annotations
 
 import logging
-import math
-from dataclasses import dataclass
-from typing import Any, Callable
+from dataclasses import asdict, dataclass, replace
+from typing import Callable
 
 from sqlalchemy import delete, select
 from sqlalchemy.orm import Session, sessionmaker
@@ -50,8 +49,8 @@ from sqlalchemy.orm import Session, sessionmaker
 from contract import jobs, refs
 from contract.crossings import crossings
 from contract.protocol import (
-    Ack, CheckpointData, CheckpointRequest, CheckpointUpload, Error, ErrorCode, Message, MetricsReport, TaskDone,
-    TaskFailed,
+    Ack, CheckpointData, CheckpointMetadata, CheckpointRequest, CheckpointUpload, Error, ErrorCode, EvaluationResult, Message, MetricsReport,
+    TaskDone, TaskFailed, TrainResult,
 )
 from contract.store import (
     BlobNotFoundError, BlobStore, CorruptBlobError, HashMismatchError, InvalidHashError, StoreFullError,
@@ -76,7 +75,7 @@ class AcceptedUpload:
     sha256: str
     policy_id: str
     size_bytes: int
-    metadata: dict[str, Any]
+    metadata: CheckpointMetadata
 
 
 class Results:
@@ -95,12 +94,9 @@ class Results:
             task = held_task(session, msg.task_id, msg.lease_epoch)
             if task is None:
                 return stale_lease(msg.task_id, msg.lease_epoch)
-            records = []
-            for record in msg.records:
-                if not isinstance(record.get("policy_id"), str):
-                    return Error(ErrorCode.BAD_RECORD, f"metrics record without a str policy_id: {str(record)[:200]}")
-                records.append({**record, "policy_id": refs.policy_id(task.job_id, record["policy_id"])})
             try:
+                records = [replace(record, policy_id=refs.policy_id(task.job_id, record.policy_id))
+                           for record in msg.records]
                 leases.record_metrics(session, msg.task_id, msg.lease_epoch, records, self.clock())
             except ValueError as error:
                 return Error(ErrorCode.BAD_RECORD, str(error)[:1000])
@@ -120,14 +116,9 @@ class Results:
         """The checks of an upload made before its blob is written (metadata, lease, policy): a refused
         upload leaves nothing in the store. Reads the database; never touches the blob."""
         meta = msg.metadata
-        fields = {"policy_id": str, "timesteps": int, "iteration": int}
-        wrong = [name for name, kind in fields.items() if type(meta.get(name)) is not kind]
-        if wrong:
-            return Error(ErrorCode.BAD_CHECKPOINT, f"checkpoint metadata needs {', '.join(wrong)} "
-                                                   f"(policy_id: str, timesteps: int, iteration: int)")
-        out_of_range = [f"{name} {meta[name]}" for name in ("timesteps", "iteration")
-                        if not 0 <= meta[name] <= jobs.MAX_TIMESTEPS]
-        if out_of_range or len(meta["policy_id"]) > 200:
+        out_of_range = [f"{name} {getattr(meta, name)}" for name in ("timesteps", "iteration")
+                        if not 0 <= getattr(meta, name) <= jobs.MAX_TIMESTEPS]
+        if out_of_range or len(meta.policy_id) > 200:
             return Error(ErrorCode.BAD_CHECKPOINT,
                          f"checkpoint metadata out of range: {', '.join(out_of_range) or 'policy_id too long'} "
                          f"(timesteps and iteration are 0 to {jobs.MAX_TIMESTEPS:,}); nothing was stored")
@@ -135,8 +126,8 @@ class Results:
             task = held_task(session, msg.task_id, msg.lease_epoch)
             if task is None:
                 return stale_lease(msg.task_id, msg.lease_epoch)
-            policy_id = refs.policy_id(task.job_id, meta["policy_id"])
             try:
+                policy_id = refs.policy_id(task.job_id, meta.policy_id)
                 with leases.transaction(session):
                     leases.check_policy(session, task, policy_id)
             except ValueError as error:
@@ -162,7 +153,7 @@ class Results:
         """Record an accepted upload whose blob is stored, fenced by its lease: Ack, or the Error that
         says why nothing was recorded. A spread job's learner publishes a version so: the requests
         waiting for it are answered, and the versions it leaves behind pruned (`coordinator.phases`)."""
-        meta = upload.metadata
+        meta = asdict(upload.metadata)
         with self.sessions() as session, leases.transaction(session):
             try:
                 recorded = leases.record_checkpoint(
@@ -205,9 +196,13 @@ class Results:
             # rolls all back (the exception leaves the session's block, as
             # `coordinator.db.TurnSessions` asks).
             with self.sessions() as session, leases.transaction(session):
-                done = leases.complete_task(session, msg.task_id, msg.lease_epoch, msg.result, now)
+                done = leases.complete_task(session, msg.task_id, msg.lease_epoch, asdict(msg.result), now)
                 if done is None:
                     return stale_lease(msg.task_id, msg.lease_epoch)
+                evaluated = done.job_kind in (JobKind.EVALUATE, JobKind.CROSSPLAY)
+                if not isinstance(msg.result, EvaluationResult if evaluated else TrainResult):
+                    raise ValueError(f"a {done.job_kind} job's task reports a "
+                                     f"{'EvaluationResult' if evaluated else 'TrainResult'}, not a {type(msg.result).__name__}")
                 if done.job_kind == JobKind.ATTACK:
                     _write_exploitability(session, session.get(Job, done.job_id), msg.result, now)
                 elif done.job_kind in (JobKind.EVALUATE, JobKind.CROSSPLAY):
@@ -235,17 +230,12 @@ class Results:
         return Ack(str(state))
 
 
-def _number(result: dict[str, Any], key: str) -> float:
-    value = result.get(key)
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise ValueError(f"result.{key} must be a finite number, got {value!r}")
-    return float(value)
-
-
-def _write_exploitability(session: Session, job: Job, result: dict[str, Any], now: float) -> None:
+def _write_exploitability(session: Session, job: Job, result: TrainResult | EvaluationResult, now: float) -> None:
     """The attack's exploitability_results row (replacing one written before for the same job), its
     timesteps-to-exploit computed from the adversary's stored curve (module docstring)."""
-    threshold = _number(result, "threshold")
+    if not isinstance(result, TrainResult) or result.threshold is None:
+        raise ValueError(f"an attack's result must be a TrainResult with its threshold, got {str(result)[:200]}")
+    threshold = result.threshold
     adversary = refs.policy_id(job.id, "adversary")
     ref = job.spec["refs"]["victim"]
     victim = session.get(Policy, ref["policy_id"])
@@ -290,14 +280,17 @@ def fill_held_crossings(sessions: sessionmaker[Session]) -> int:
     return filled
 
 
-def _write_evaluation(session: Session, job: Job, task: Task, result: dict[str, Any], now: float) -> None:
+def _write_evaluation(session: Session, job: Job, task: Task, result: TrainResult | EvaluationResult,
+                      now: float) -> None:
     """The evaluations row of an evaluate task (replacing one written before for the same task): the
     pair it played (`jobs.evaluated_pair`), and each side's statistics as `worker.evaluation` computed
     them, checked to be consistent."""
-    episodes = result.get("episodes")
-    if type(episodes) is not int or episodes <= 0:
+    if not isinstance(result, EvaluationResult):
+        raise ValueError(f"an evaluate task's result must be an EvaluationResult, got {type(result).__name__}")
+    episodes = result.episodes
+    if episodes <= 0:
         raise ValueError(f"result.episodes must be an integer > 0, got {episodes!r}")
-    (a_ref, a), (b_ref, b) = jobs.evaluated_pair(job.spec, task.spec)
+    (a_ref, a), (b_ref, b) = jobs.evaluated_pair(job.spec, jobs.task_spec("evaluate", task.spec))
     values = {"a_policy_id": a["policy_id"], "b_policy_id": b["policy_id"]}
     for side in ("a", "b"):
         values.update(_return_statistics(result, side))
@@ -306,13 +299,12 @@ def _write_evaluation(session: Session, job: Job, task: Task, result: dict[str, 
                            created_at=now, **values))
 
 
-def _return_statistics(result: dict[str, Any], side: str) -> dict[str, float | None]:
+def _return_statistics(result: EvaluationResult, side: str) -> dict[str, float | None]:
     """One side's mean return, standard deviation and interval from an evaluation's result: the last
-    three all None (one episode, or a worker older than them) or all numbers, std >= 0 and low <= mean
-    <= high."""
+    three all None (one episode) or all numbers, std >= 0 and low <= mean <= high."""
     names = [f"{side}_return_{statistic}" for statistic in ("mean", "std", "ci_low", "ci_high")]
-    mean = _number(result, names[0])
-    spread = [None if result.get(name) is None else _number(result, name) for name in names[1:]]
+    mean = getattr(result, names[0])
+    spread = [getattr(result, name) for name in names[1:]]
     if spread.count(None) not in (0, 3):
         raise ValueError(f"result.{', '.join(names[1:])} must be all numbers or all null, got {spread}")
     std, low, high = spread

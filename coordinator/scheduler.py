@@ -364,23 +364,24 @@ class Scheduler:
         """The assignment of a claimed task, its spec completed; None if it cannot run (then failed).
         Runs in the claim's transaction."""
         task_id, epoch, job_id, kind = task.id, task.lease_epoch, task.job_id, task.kind
-        spec = dict(task.spec)
+        spec = jobs.task_spec(str(kind), task.spec)
         superseded: dict[str, int] = {}
         problem = None
-        refs = task.job_spec.get("refs", {})
+        job_refs = task.job_spec.get("refs", {})
         try:
             if kind == TaskKind.EVALUATE:
-                (_, a), (_, b) = jobs.evaluated_pair(task.job_spec, task.spec)
-                spec["a_sha256"], spec["b_sha256"] = checkpoint_of(session, a), checkpoint_of(session, b)
+                (_, a), (_, b) = jobs.evaluated_pair(task.job_spec, spec)
+                spec = dataclasses.replace(spec, a_sha256=checkpoint_of(session, a), b_sha256=checkpoint_of(session, b))
             else:
-                if "victim" in refs:
-                    spec["victim_sha256"] = checkpoint_of(session, refs["victim"])
+                if "victim" in job_refs:
+                    spec = dataclasses.replace(spec, victim_sha256=checkpoint_of(session, job_refs["victim"]))
                 # A job's checkpoints are recorded only under the leases of its train task: its first
                 # lease has none to resume from (and the burst of a cluster's first claims one query less).
                 # A spread job's learner resumes from its own policy's newest version.
-                spec["resume"], superseded = (
+                resume, superseded = (
                     (None, {}) if epoch == 1 else _resume_point(session, job_id) if task.policy_id is None
                     else _learner_resume_point(session, task.policy_id))
+                spec = dataclasses.replace(spec, resume=resume)
         except LookupError as error:
             problem = str(error.args[0])
         if problem is not None:

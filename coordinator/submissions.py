@@ -135,9 +135,9 @@ class Submissions:
 def _task_rows(job_id: int, spec: dict[str, Any], now: float) -> list[dict[str, Any]]:
     """The tasks table rows of a validated job's tasks (`jobs.job_tasks`), for a bulk INSERT; a
     learner's names its policy (one lease per policy at a time)."""
-    return [{"job_id": job_id, "kind": TaskKind(kind), "spec": task_spec, "created_at": now,
-             "policy_id": refs.policy_id(job_id, task_spec["learner"]) if "learner" in task_spec else None}
-            for kind, task_spec in jobs.job_tasks(spec)]
+    return [{"job_id": job_id, "kind": TaskKind(kind), "spec": jobs.stored_task_spec(task), "created_at": now,
+             "policy_id": refs.policy_id(job_id, task.learner) if getattr(task, "learner", None) else None}
+            for kind, task in jobs.job_tasks(spec)]
 
 
 def _insert_jobs(session: Session, rows: list[dict[str, Any]]) -> list[int]:

@@ -29,8 +29,6 @@ import time
 
 
 from contract import jobs
-from contract.refs import FORMS as REF_FORMS
-from contract.refs import parse_ref
 from contract.client import (
     CLIENT_KEY_ENV,
     DEFAULT_HOST,
@@ -48,6 +46,8 @@ from contract.protocol import (
     Cancel, Cancelled, CheckpointData, CheckpointRequest, CurveKeys, Error, ErrorCode, Query, QueryResult, Submit,
     Submitted, is_loopback_endpoint,
 )
+from contract.refs import FORMS as REF_FORMS
+from contract.refs import parse_ref
 from coordinator.cli import format_table
 from coordinator.models import TERMINAL_JOB_STATES
 from pbrl.progress import JobBars, job_details, job_rows

@@ -25,8 +25,9 @@ import time
 from contract import protocol
 from contract.client import CoordinatorClient, CoordinatorUnavailable
 from contract.protocol import (
-    VERSION_WAIT_S, CheckpointData, CheckpointRequest, CheckpointUpload, Error, ErrorCode, Message, MetricsReport,
-    RolloutOffer, TaskDone, TaskFailed, VersionPending, VersionReady, VersionRequest,
+    VERSION_WAIT_S, CheckpointData, CheckpointMetadata, CheckpointRequest, CheckpointUpload, Error, ErrorCode,
+    EvaluationResult, Message, MetricsRecord, MetricsReport, RolloutOffer, TaskDone, TaskFailed, TrainResult,
+    VersionPending, VersionReady, VersionRequest,
 )
 from contract.store import BlobCache, StoreError, sha256_hex
 
@@ -122,10 +123,10 @@ class Lease:
                             retryable=True)
         return reply
 
-    def report_metrics(self, records: list[dict]) -> None:
+    def report_metrics(self, records: list[MetricsRecord]) -> None:
         self.request(MetricsReport(self.task_id, self.lease_epoch, records))
 
-    def upload_checkpoint(self, blob: bytes, metadata: dict) -> str:
+    def upload_checkpoint(self, blob: bytes, metadata: CheckpointMetadata) -> str:
         """Upload one checkpoint blob; returns its SHA-256."""
         sha256 = sha256_hex(blob)
         self.request(CheckpointUpload(self.task_id, self.lease_epoch, sha256, metadata, blob))
@@ -171,7 +172,7 @@ class Lease:
         self.request(RolloutOffer(self.task_id, self.lease_epoch, endpoint, credentials.server_public,
                                   credentials.client_public, credentials.client_secret, helpers))
 
-    def done(self, result: dict) -> None:
+    def done(self, result: TrainResult | EvaluationResult) -> None:
         self.request(TaskDone(self.task_id, self.lease_epoch, result))
 
     def failed(self, error: str, retryable: bool) -> None:

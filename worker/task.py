@@ -34,8 +34,10 @@ import signal
 import traceback
 from pathlib import Path
 
+from contract import metrics
 from contract.client import WORKER, CoordinatorClient
-from contract.protocol import CurveKeys, RolloutAssigned, TaskAssigned
+from contract.protocol import (CheckpointMetadata, CurveKeys, EvaluateTask, EvaluationResult, PolicyResult, RolloutAssigned,
+                               TaskAssigned, TrainResult, TrainTask)
 from contract.store import BlobCache
 from worker import failpoints
 from worker.lease import Lease, Orphaned, StaleLease, TaskError, fetch_blob
@@ -48,12 +50,6 @@ ERROR_SUMMARY_CHARS = 4000
 
 
 # --- the tasks -------------------------------------------------------------------------------------
-
-
-def _require(spec: dict, key: str, task_kind: str):
-    if spec.get(key) is None:
-        raise TaskError(f"{task_kind} task spec has no {key!r}", retryable=False)
-    return spec[key]
 
 
 class LeaseSink:
@@ -80,7 +76,7 @@ class LeaseSink:
                      procedure.reported.timesteps)
 
     def record(self, records: list[dict]) -> None:
-        self.lease.report_metrics(records)
+        self.lease.report_metrics([metrics.record_of(record) for record in records])
         if self._offer:  # again, for a coordinator restarted since (it keeps offers in memory only)
             self._offer()
         self.lease.check_parent()
@@ -91,10 +87,10 @@ class LeaseSink:
                                                                           self._metadata(procedure, policy))
             failpoints.reached("upload")
 
-    def _metadata(self, procedure, policy) -> dict:
-        """What the coordinator records of a checkpoint (`CheckpointUpload.metadata`)."""
-        return {"policy_id": policy.policy_id, "role": policy.role, "side": policy.side,
-                "timesteps": policy.timesteps, "iteration": policy.iteration}
+    def _metadata(self, procedure, policy) -> CheckpointMetadata:
+        """What the coordinator records of a checkpoint."""
+        return CheckpointMetadata(policy_id=policy.policy_id, role=policy.role, side=policy.side,
+                                  timesteps=policy.timesteps, iteration=policy.iteration)
 
     def checkpoints(self) -> dict[str, dict]:
         return {policy_id: {"sha256": sha256} for policy_id, sha256 in self._latest.items()}
@@ -122,21 +118,18 @@ class LearnerSink(LeaseSink):
         super().record(records)
         self._returns.update((r["policy_id"], r["episode_return_mean"]) for r in records)
 
-    def _metadata(self, procedure, policy) -> dict:
+    def _metadata(self, procedure, policy) -> CheckpointMetadata:
         done = policy.timesteps >= procedure.run.timesteps
-        return {**super()._metadata(procedure, policy),
-                "keep": policy.timesteps > 0 and (policy.timesteps % self._every == 0 or done),
-                "episode_return_mean": self._returns.get(policy.policy_id)}
+        return dataclasses.replace(super()._metadata(procedure, policy),
+                                   keep=policy.timesteps > 0 and (policy.timesteps % self._every == 0 or done),
+                                   episode_return_mean=self._returns.get(policy.policy_id))
 
 
-def run_train_task(lease: Lease, job_id: int, spec: dict, cache: BlobCache, device: str,
-                   rollout_procs: int = 0, data_host: str = "127.0.0.1") -> dict:
-    """Run a self-play, PBRL or attack procedure to its end, reporting as it goes; returns the result.
-
-    The spec is {"procedure", "env", "env_options", "timesteps", "seed", "preset", "overrides",
-    "opponents", "side", "victim_sha256", "checkpoint_every", "rollout_helpers", "resume"};
-    `resume` maps each policy id of the procedure to the SHA-256 of the checkpoint it continues
-    from. The loop is `pbrl train`'s (`worker.training.train`), with a `LeaseSink`.
+def run_train_task(lease: Lease, job_id: int, spec: TrainTask, cache: BlobCache, device: str,
+                   rollout_procs: int = 0, data_host: str = "127.0.0.1") -> TrainResult:
+    """Run a self-play, PBRL or attack procedure (or a spread job's learner of one policy) to its
+    end, reporting as it goes; returns the result. The loop is `pbrl train`'s
+    (`worker.training.train`), with a `LeaseSink`.
 
     This process is the learner of the procedure's policies (updates, optimizer state,
     checkpoints); with `rollout_procs` > 0 its rollouts are played by that many rollout processes
@@ -144,26 +137,23 @@ def run_train_task(lease: Lease, job_id: int, spec: dict, cache: BlobCache, devi
     every rollout is cut into max(1, rollout_procs) + H shares, played by its own processes and by
     whichever helpers on other workers connect to it at `data_host`.
     """
-    from contract.jobs import DEFAULT_PRESET, default_checkpoint_every
+    from contract.jobs import default_checkpoint_every
     from worker.procedures import make_learner, make_procedure, make_run
     from worker.training import train
 
-    kind = _require(spec, "procedure", "train")
-    victim_sha256 = spec.get("victim_sha256")
     victim_path = None
-    if kind == "attack":
-        victim_sha256 = _require(spec, "victim_sha256", "attack")
-        fetch_blob(lease, cache, victim_sha256)
+    if spec.procedure == "attack":
+        if spec.victim_sha256 is None:
+            raise TaskError("an attack's train task names no victim checkpoint (victim_sha256)", retryable=False)
+        fetch_blob(lease, cache, spec.victim_sha256)
         # `Run` reads the victim from a file: the verified blob in the cache is one.
-        victim_path = str(cache.path(victim_sha256))
+        victim_path = str(cache.path(spec.victim_sha256))
     # JSON has no tuples; PPOConfig's sizes are tuples.
-    overrides = {k: tuple(v) if isinstance(v, list) else v for k, v in (spec.get("overrides") or {}).items()}
-    run = make_run(kind, _require(spec, "env", "train"), _require(spec, "timesteps", "train"),
-                   seed=spec.get("seed") or 0, preset=spec.get("preset") or DEFAULT_PRESET,
-                   opponents=spec.get("opponents"),
-                   side=spec.get("side"), victim=victim_path, device=device, overrides=overrides,
-                   env_options=spec.get("env_options"), victim_ref=victim_sha256, job_id=job_id)
-    helpers = spec.get("rollout_helpers") or 0
+    overrides = {k: tuple(v) if isinstance(v, list) else v for k, v in spec.overrides.items()}
+    run = make_run(spec.procedure, spec.env, spec.timesteps, seed=spec.seed, preset=spec.preset,
+                   opponents=spec.opponents, side=spec.side, victim=victim_path, device=device, overrides=overrides,
+                   env_options=spec.env_options, victim_ref=spec.victim_sha256, job_id=job_id)
+    helpers = spec.rollout_helpers
     rollouts = contextlib.nullcontext()
     if rollout_procs or helpers:
         # Imported here, like the training code: it brings torch, which the main process never loads.
@@ -172,7 +162,7 @@ def run_train_task(lease: Lease, job_id: int, spec: dict, cache: BlobCache, devi
         rollouts = RolloutService(run.env_name, run.env_options, max(1, rollout_procs), device=device,
                                   name=f"task{lease.task_id}", helpers=helpers,
                                   bind=f"tcp://{data_host}:*" if helpers else None)
-    learner = spec.get("learner")
+    learner = spec.learner
     with rollouts as collector:
         procedure = make_procedure(run, collector) if learner is None else make_learner(run, learner, lease.version,
                                                                                          collector)
@@ -183,26 +173,33 @@ def run_train_task(lease: Lease, job_id: int, spec: dict, cache: BlobCache, devi
 
             offer()
         if learner is not None:
-            every = spec.get("checkpoint_every") or default_checkpoint_every(run.timesteps, run.config.batch_size)
-            sink = LearnerSink(lease, cache, spec.get("resume"), every, offer)
+            every = spec.checkpoint_every or default_checkpoint_every(run.timesteps, run.config.batch_size)
+            sink = LearnerSink(lease, cache, spec.resume, every, offer)
             # Every iteration's weights are a version (the sink says which ones the cadence keeps).
-            return train(procedure, sink, checkpoint_every=run.config.batch_size)
-        sink = LeaseSink(lease, cache, spec.get("resume"), offer)
+            return train_result(train(procedure, sink, checkpoint_every=run.config.batch_size))
+        sink = LeaseSink(lease, cache, spec.resume, offer)
         # An attack's timesteps-to-exploit is not part of the result: the coordinator computes it
         # from the whole stored curve (`contract.crossings`), which a resumed task never saw.
-        return train(procedure, sink, checkpoint_every=spec.get("checkpoint_every"))
+        return train_result(train(procedure, sink, checkpoint_every=spec.checkpoint_every))
 
 
-def run_evaluate_task(lease: Lease, spec: dict, cache: BlobCache) -> dict:
-    """Play checkpoint A against checkpoint B; the spec is {"env", "env_options", "a_sha256",
-    "b_sha256", "episodes", "seed"} (a crossplay job's task, one per pair, also names its "pair",
-    which only the coordinator reads)."""
+def train_result(result: dict) -> TrainResult:
+    """`worker.training.train`'s result, of a `LeaseSink`, as the `TrainResult` a task reports."""
+    policies = {policy_id: PolicyResult(side=policy["side"], timesteps=policy["timesteps"], sha256=policy["sha256"])
+                for policy_id, policy in result["policies"].items()}
+    return TrainResult(timesteps=result["timesteps"], resumed_at=result["resumed_at"], policies=policies,
+                       threshold=result.get("threshold"))
+
+
+def run_evaluate_task(lease: Lease, spec: EvaluateTask, cache: BlobCache) -> EvaluationResult:
+    """Play checkpoint A against checkpoint B."""
     from worker.evaluation import evaluate
 
-    a_blob = fetch_blob(lease, cache, _require(spec, "a_sha256", "evaluate"))
-    b_blob = fetch_blob(lease, cache, _require(spec, "b_sha256", "evaluate"))
-    return evaluate(_require(spec, "env", "evaluate"), a_blob, b_blob, _require(spec, "episodes", "evaluate"),
-                    spec.get("seed") or 0, spec.get("env_options"))
+    if spec.a_sha256 is None or spec.b_sha256 is None:
+        raise TaskError("an evaluate task names no checkpoint of A or B (a_sha256, b_sha256)", retryable=False)
+    a_blob = fetch_blob(lease, cache, spec.a_sha256)
+    b_blob = fetch_blob(lease, cache, spec.b_sha256)
+    return EvaluationResult(**evaluate(spec.env, a_blob, b_blob, spec.episodes, spec.seed, spec.env_options))
 
 
 # --- the task process ------------------------------------------------------------------------------

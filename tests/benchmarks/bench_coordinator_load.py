@@ -70,7 +70,7 @@ from sqlalchemy import create_engine, event, func, insert, inspect, make_url, se
 from contract.client import CoordinatorClient
 from contract.protocol import (
     HEARTBEAT_INTERVAL_S, HEARTBEAT_LIVENESS, Ack, Error, ErrorCode, Heartbeat, HeartbeatReply, Query, Ready,
-    Registered, Submit, Submitted, TaskAssigned, TaskDone, decode, encode, heartbeat_delay,
+    PolicyResult, Registered, Submit, Submitted, TaskAssigned, TaskDone, TrainResult, decode, encode, heartbeat_delay,
 )
 from coordinator import server as server_module
 from coordinator.db import open_engine
@@ -289,8 +289,7 @@ async def simulate_worker(worker_id: str, sock: zmq.asyncio.Socket, join_at: flo
             continue
         if running is not None and time.perf_counter() >= running[1]:
             task = running[0]
-            result = {"timesteps": TIMESTEPS, "resumed_at": None,
-                      "policies": {"shared": {"side": "player_0", "timesteps": TIMESTEPS, "sha256": "0" * 64}}}
+            result = TrainResult(TIMESTEPS, None, {"shared": PolicyResult("player_0", TIMESTEPS, "0" * 64)})
             running = None
             if isinstance(await stats.request(sock, TaskDone(task.task_id, task.lease_epoch, result)), Ack):
                 with tasks_done.get_lock():

@@ -42,7 +42,8 @@ import numpy as np
 
 from contract.client import CoordinatorClient, NoReply
 from contract.protocol import (
-    Cancel, CheckpointRequest, CheckpointUpload, Error, Heartbeat, HeartbeatReply, Query, QueryResult, Ready, Submit, Submitted,
+    Cancel, CheckpointMetadata, CheckpointRequest, CheckpointUpload, Error, Heartbeat, HeartbeatReply, Query, QueryResult,
+    Ready, Submit, Submitted,
 )
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "support"))  # `helpers`, as tests/conftest.py finds it
@@ -83,7 +84,7 @@ def heavy(kind: str, address: str, stop_at: float, counts, lease=None, upload_mi
     with CoordinatorClient(address) as client:
         if kind == "fetch":
             fetched = hashlib.sha256(content).hexdigest()
-            meta = {"policy_id": "agent_0", "timesteps": 10**9, "iteration": 10**9}
+            meta = CheckpointMetadata("agent_0", "agent_0", "agent_0", 10**9, 10**9)
             reply = client.request(CheckpointUpload(*lease, fetched, meta, bytes(content)), timeout_s=120)
             assert not isinstance(reply, Error), reply
         while time.time() < stop_at:
@@ -94,7 +95,7 @@ def heavy(kind: str, address: str, stop_at: float, counts, lease=None, upload_mi
                     uploaded += 1
                     content[:8] = uploaded.to_bytes(8, "little")  # new content, a new blob
                     blob = bytes(content)
-                    meta = {"policy_id": "agent_0", "timesteps": uploaded, "iteration": uploaded}
+                    meta = CheckpointMetadata("agent_0", "agent_0", "agent_0", uploaded, uploaded)
                     reply = client.request(CheckpointUpload(*lease, hashlib.sha256(blob).hexdigest(), meta, blob),
                                            timeout_s=120)
                     client.request(Heartbeat("bench-uploader", [lease]), timeout_s=60)  # renews the lease

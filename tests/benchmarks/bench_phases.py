@@ -150,7 +150,7 @@ class TimedClient(CoordinatorClient):
         if isinstance(message, VersionRequest):
             key = (message.policy_id, message.iteration)
         elif isinstance(message, CheckpointUpload):
-            key = (message.metadata["policy_id"], message.metadata["iteration"])
+            key = (message.metadata.policy_id, message.metadata.iteration)
         elif isinstance(message, CheckpointRequest):
             key = self._last_ready
         else:
@@ -225,18 +225,18 @@ def run_learner(endpoint: str, context, task: TaskAssigned, stamps: list[Stamp],
     from worker.training import train
 
     spec = task.spec
-    policy_id = spec["learner"]
+    policy_id = spec.learner
     client = TimedClient(endpoint, policy_id, stamps, context)
     try:
         lease = Lease(client, task.task_id, task.lease_epoch)
-        overrides = {k: tuple(v) if isinstance(v, list) else v for k, v in (spec.get("overrides") or {}).items()}
-        run = make_run(spec["procedure"], spec["env"], spec["timesteps"], seed=spec.get("seed") or 0,
-                       preset=spec.get("preset") or PRESET, opponents=spec.get("opponents"), side=spec.get("side"),
-                       overrides=overrides, env_options=spec.get("env_options"), job_id=task.job_id)
+        overrides = {k: tuple(v) if isinstance(v, list) else v for k, v in spec.overrides.items()}
+        run = make_run(spec.procedure, spec.env, spec.timesteps, seed=spec.seed, preset=spec.preset,
+                       opponents=spec.opponents, side=spec.side, overrides=overrides, env_options=spec.env_options,
+                       job_id=task.job_id)
         size = blob_bytes["protagonist" if policy_id == "protagonist" else "opponent"]
         procedure = simulated_learner_class()(run, policy_id, lease.version, learn_s, size, filler)
-        every = spec.get("checkpoint_every") or default_checkpoint_every(run.timesteps, run.config.batch_size)
-        sink = LearnerSink(lease, BlobCache(Path(cache_dir)), spec.get("resume"), every)
+        every = spec.checkpoint_every or default_checkpoint_every(run.timesteps, run.config.batch_size)
+        sink = LearnerSink(lease, BlobCache(Path(cache_dir)), spec.resume, every)
         lease.done(train(procedure, sink, checkpoint_every=run.config.batch_size))
     finally:
         client.close()
@@ -313,7 +313,7 @@ def client_process(index: int, workers: list[tuple[str, int]], endpoint: str, le
             with learners_done.get_lock():
                 learners_done.value += 1
         except BaseException:
-            failures.append(f"learner {task.spec.get('learner')} (task {task.task_id}):\n{traceback.format_exc()}")
+            failures.append(f"learner {task.spec.learner} (task {task.task_id}):\n{traceback.format_exc()}")
 
     def start_learner(task: TaskAssigned) -> threading.Thread:
         thread = threading.Thread(target=learner_body, args=(task,), name=f"learner-{task.task_id}", daemon=True)

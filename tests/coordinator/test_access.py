@@ -20,7 +20,7 @@ from contract.protocol import (
 from coordinator import access, scheduler
 from coordinator.access import LOCAL, Peer, Permission
 from coordinator.models import Checkpoint, ExploitabilityResult, Job, Metric, Task, Worker
-from handling import ok, refused
+from handling import meta, ok, record, refused, trained
 
 LASER = {"agents": ["player_0", "player_1"], "symmetric": True}
 SPEC = {"kind": "selfplay", "env": "laser_tag", "game": LASER, "timesteps": 20000}
@@ -61,11 +61,11 @@ def leased(coord, worker=GPU01, worker_id="w1", owner=ALICE):
 def results_under(task):
     blob = b"not a safetensors file, 40 bytes long.."
     return [
-        MetricsReport(task.task_id, task.lease_epoch, [{"policy_id": "shared", "iteration": 1, "timesteps": 10_000_000}]),
+        MetricsReport(task.task_id, task.lease_epoch, [record("shared", 1, 10_000_000)]),
         CheckpointUpload(task.task_id, task.lease_epoch, hashlib.sha256(blob).hexdigest(),
-                         {"policy_id": "shared", "timesteps": 10_000_000, "iteration": 1}, blob),
+                         meta("shared", 10_000_000, 1), blob),
         RolloutOffer(task.task_id, task.lease_epoch, "tcp://10.0.0.66:6000", b"s" * 40, b"p" * 40, b"c" * 40, 1),
-        TaskDone(task.task_id, task.lease_epoch, {"threshold": 0.0}),
+        TaskDone(task.task_id, task.lease_epoch, trained(0.0)),
         TaskFailed(task.task_id, task.lease_epoch, "forged", False),
     ]
 
@@ -74,7 +74,7 @@ def results_under(task):
 
 
 WORKER_MESSAGES = [Ready("wx", "host", 2, "cpu", 1), Heartbeat("wx", []),
-                   MetricsReport(1, 1, []), CheckpointUpload(1, 1, "0" * 64, {}, b""), TaskDone(1, 1, {}),
+                   MetricsReport(1, 1, []), CheckpointUpload(1, 1, "0" * 64, meta("shared", 0, 0), b""), TaskDone(1, 1, trained()),
                    TaskFailed(1, 1, "x", True), RolloutOffer(1, 1, "tcp://h:1", b"", b"", b"", 1)]
 USER_MESSAGES = [Submit(dict(SPEC)), Query("SELECT 1"), Cancel(1)]
 
@@ -163,8 +163,8 @@ def test_a_user_queries_and_an_admin_does_everything(coord):
     assert ok(coord.handle(Query("SELECT 1"), ALICE), QueryResult).rows == [[1]]
     job_id, task = leased(coord, worker=ROOT, owner=ROOT)
     ok(coord.handle(MetricsReport(task.task_id, task.lease_epoch,
-                                  [{"policy_id": "shared", "iteration": 1, "timesteps": 20000}]), ROOT), Ack)
-    assert ok(coord.handle(TaskDone(task.task_id, task.lease_epoch, {}), ROOT), Ack) == Ack("succeeded")
+                                  [record("shared", 1, 20000)]), ROOT), Ack)
+    assert ok(coord.handle(TaskDone(task.task_id, task.lease_epoch, trained()), ROOT), Ack) == Ack("succeeded")
 
 
 # --- worker ids and leases belong to the key that holds them -------------------------------------------
@@ -211,7 +211,7 @@ def test_results_under_another_key_s_lease_are_refused_and_record_nothing(coord,
 
 def test_a_stale_lease_from_another_key_is_still_just_stale(coord):
     _, task = leased(coord)
-    refused(coord.handle(TaskDone(task.task_id, task.lease_epoch + 1, {}), GPU02), ErrorCode.STALE_LEASE)
+    refused(coord.handle(TaskDone(task.task_id, task.lease_epoch + 1, trained()), GPU02), ErrorCode.STALE_LEASE)
 
 
 def test_a_heartbeat_listing_another_worker_s_lease_renews_nothing(coord):

@@ -13,6 +13,7 @@ from contract.protocol import Ack, Error, ErrorCode, Heartbeat, Query, Ready, Su
 from coordinator import access, leases
 from coordinator.batches import Batches
 from coordinator.db import TurnSessions, make_engine, session_factory
+from handling import trained
 
 
 @pytest.fixture
@@ -86,7 +87,7 @@ def test_only_a_backlog_of_batched_messages_opens_a_batch(service):
     assert batches.admit(Ready("w", "host", 2, "cpu", 1), waiting(True)) and batches.transaction is not None
     assert service.sessions.batching
     # Once a batch is open, the messages of its types join it whether or not more wait.
-    assert batches.admit(TaskDone(1, 1, {}), waiting(False)) and asked == [False, True]
+    assert batches.admit(TaskDone(1, 1, trained()), waiting(False)) and asked == [False, True]
     assert not batches.admit(Submit({}), waiting(True))
     batches.end(service.send)
     assert batches.transaction is None and not service.sessions.batching

@@ -10,10 +10,10 @@ from sqlalchemy import select
 from contract import jobs
 from contract.protocol import (
     Ack, CheckpointUpload, Error, ErrorCode, Heartbeat, HeartbeatReply, Query, Ready, Registered, Submit, Submitted,
-    TaskDone,
+    EvaluationResult, TaskDone,
 )
 from coordinator.models import Evaluation, Job, JobDependency, Task
-from handling import ok
+from handling import meta, ok, trained
 from pbrl.progress import job_rows
 
 LASER = {"agents": ["player_0", "player_1"], "symmetric": True}
@@ -41,16 +41,16 @@ def finish(coord, task, roles):
         blob = f"{task.job_id}:{role}".encode()
         shas[role] = hashlib.sha256(blob).hexdigest()
         ok(coord.handle(CheckpointUpload(task.task_id, task.lease_epoch, shas[role],
-                                         {"policy_id": role, "timesteps": 20000, "iteration": 1}, blob)))
-    ok(coord.handle(TaskDone(task.task_id, task.lease_epoch, {"threshold": 0.0})), Ack)
+                                         meta(role, 20000, 1), blob)))
+    ok(coord.handle(TaskDone(task.task_id, task.lease_epoch, trained(0.0))), Ack)
     return shas
 
 
-def result(a_mean, b_mean, episodes=5, half_width=0.5):
-    return {"episodes": episodes, "a_side": "player_1", "b_side": "player_0",
-            **{f"{side}_return_{name}": value for side, mean in (("a", a_mean), ("b", b_mean))
-               for name, value in (("mean", mean), ("std", 0.4), ("ci_low", mean - half_width),
-                                   ("ci_high", mean + half_width))}}
+def result(a_mean, b_mean, episodes=5, half_width=0.5, **changed):
+    return EvaluationResult(**{"episodes": episodes, "a_side": "player_1", "b_side": "player_0",
+                               **{f"{side}_return_{name}": value for side, mean in (("a", a_mean), ("b", b_mean))
+                                  for name, value in (("mean", mean), ("std", 0.4), ("ci_low", mean - half_width),
+                                                      ("ci_high", mean + half_width))}, **changed})
 
 
 def test_a_crossplay_waits_for_its_refs_then_plays_every_pair_into_the_view(coord):
@@ -72,20 +72,20 @@ def test_a_crossplay_waits_for_its_refs_then_plays_every_pair_into_the_view(coor
     pairs = tasks_of(coord)
     assert [task.kind for task in pairs] == ["evaluate"] * 4 and {task.job_id for task in pairs} == {cross}
     expected = {(i, j): (adversary[attacks[i]], victim_sha) for i in range(2) for j in range(2)}
-    assert {tuple(task.spec["pair"]): (task.spec["a_sha256"], task.spec["b_sha256"]) for task in pairs} == expected
-    assert all(task.spec["episodes"] == 5 and task.spec["seed"] == 4 for task in pairs)
+    assert {task.spec.pair: (task.spec.a_sha256, task.spec.b_sha256) for task in pairs} == expected
+    assert all(task.spec.episodes == 5 and task.spec.seed == 4 for task in pairs)
 
     rows = {}
     for n, task in enumerate(pairs):
-        rows[tuple(task.spec["pair"])] = result(a_mean=n + 0.25, b_mean=-(n + 0.25))
-        ok(coord.handle(TaskDone(task.task_id, task.lease_epoch, rows[tuple(task.spec["pair"])])), Ack)
+        rows[task.spec.pair] = result(a_mean=n + 0.25, b_mean=-(n + 0.25))
+        ok(coord.handle(TaskDone(task.task_id, task.lease_epoch, rows[task.spec.pair])), Ack)
     a_refs, b_refs = [f"{job}:adversary" for job in attacks], [f"{victim}:shared", victim_sha]
     view = coord.handle(Query("SELECT * FROM crossplay ORDER BY a_ref, b_ref"))
     assert view.columns == ["job_id", "a_ref", "b_ref", "a_return_mean", "a_return_ci_low", "a_return_ci_high",
                             "b_return_mean", "b_return_ci_low", "b_return_ci_high", "episodes", "a_policy_id",
                             "b_policy_id", "experiment_id"]
-    want = sorted([cross, a_refs[i], b_refs[j], r["a_return_mean"], r["a_return_ci_low"], r["a_return_ci_high"],
-                   r["b_return_mean"], r["b_return_ci_low"], r["b_return_ci_high"], 5, a_refs[i], f"{victim}:shared",
+    want = sorted([cross, a_refs[i], b_refs[j], r.a_return_mean, r.a_return_ci_low, r.a_return_ci_high,
+                   r.b_return_mean, r.b_return_ci_low, r.b_return_ci_high, 5, a_refs[i], f"{victim}:shared",
                    None] for (i, j), r in rows.items())
     assert view.rows == want
     with coord.sessions() as session:
@@ -101,16 +101,16 @@ def test_a_result_whose_statistics_disagree_records_nothing(coord):
     finish(coord, task, ["shared"])
     cross = submit(coord, kind="crossplay", a=[f"{victim}:shared"], b=[f"{victim}:shared"], episodes=5).job_id
     (pair,) = tasks_of(coord)
-    outside = {**result(1.0, -1.0), "a_return_ci_low": 1.5}
+    outside = result(1.0, -1.0, a_return_ci_low=1.5)
     for bad, message in [(outside, "result.a_return_mean 1.0 must lie in [a_return_ci_low, a_return_ci_high]"),
-                         ({**result(1.0, -1.0), "b_return_std": None}, "must be all numbers or all null"),
-                         ({**result(1.0, -1.0), "b_return_std": -0.5}, "b_return_std -0.5 must be >= 0")]:
+                         (result(1.0, -1.0, b_return_std=None), "must be all numbers or all null"),
+                         (result(1.0, -1.0, b_return_std=-0.5), "b_return_std -0.5 must be >= 0")]:
         reply = coord.handle(TaskDone(pair.task_id, pair.lease_epoch, bad))
         assert isinstance(reply, Error) and reply.code == ErrorCode.BAD_RESULT and message in reply.message, reply
     assert coord.handle(Query("SELECT COUNT(*) FROM evaluations")).rows == [[0]]
     # One episode: no spread, no interval, NULL in the view
-    single = {**result(1.0, -1.0, episodes=1), **{f"{side}_return_{name}": None for side in "ab"
-                                                   for name in ("std", "ci_low", "ci_high")}}
+    single = result(1.0, -1.0, episodes=1, **{f"{side}_return_{name}": None for side in "ab"
+                                              for name in ("std", "ci_low", "ci_high")})
     ok(coord.handle(TaskDone(pair.task_id, pair.lease_epoch, single)), Ack)
     assert coord.handle(Query(f"SELECT a_return_mean, a_return_ci_low, b_return_ci_high, episodes FROM crossplay "
                               f"WHERE job_id = {cross}")).rows == [[1.0, None, None, 1]]

@@ -3,14 +3,17 @@
 Every check runs here, with no CLI in between: what a raw protocol client sends is checked as
 `pbrl submit`'s is."""
 
+import dataclasses
+import json
 import tomllib
 from pathlib import Path
 
 import pytest
 
-from contract import jobs
-from contract.refs import PolicyRef
 import envs
+from contract import jobs
+from contract.protocol import TrainTask
+from contract.refs import PolicyRef
 from policies import settings
 
 PUSH = {"agents": ["adversary_0", "agent_0"], "symmetric": False}
@@ -259,11 +262,11 @@ def test_victim_refs_resolve_with_a_dependency_only_while_the_victim_runs():
 def test_placement_spread_gives_each_policy_a_learner_task_and_one_policy_one_task():
     spec, errors = validate(kind="pbrl", timesteps=5000, opponents=2, side="agent_0", placement="spread")
     assert errors == [] and jobs.is_spread(spec)
-    assert [task_spec["learner"] for _, task_spec in jobs.job_tasks(spec)] == ["protagonist", "opponent_0",
+    assert [task.learner for _, task in jobs.job_tasks(spec)] == ["protagonist", "opponent_0",
                                                                                "opponent_1"]
     one, errors = validate(kind="pbrl", timesteps=5000, opponents=2, side="agent_0")
     assert one["placement"] == jobs.DEFAULT_PLACEMENT == "one"
-    assert [("learner" in task_spec) for _, task_spec in jobs.job_tasks(one)] == [False]
+    assert [task.learner for _, task in jobs.job_tasks(one)] == [None]
     # an attack trains one policy: there is nothing to spread
     attack = {"kind": "attack", "placement": "spread", "game": PUSH, "side": "adversary_0", "env": "simple_push",
               "env_options": {}, "timesteps": 5000, "seed": 0, "preset": "paper", "overrides": {}}
@@ -359,12 +362,17 @@ def test_experiment_errors_name_the_field(fields, field):
 def test_train_task_spec_has_the_fields_the_worker_reads():
     spec, _ = validate(kind="attack", timesteps=5000, side="adversary_0", victim="1:protagonist", checkpoint_every=5000,
                        rollout_helpers=3)
-    assert jobs.train_task_spec(spec) == {
-        "procedure": "attack", "env": "simple_push", "env_options": {}, "timesteps": 5000, "seed": 0,
-        "preset": "paper", "overrides": {}, "opponents": None, "side": "adversary_0", "victim_sha256": None,
-        "checkpoint_every": 5000, "rollout_helpers": 3, "resume": None}
-    # A spec stored before the field existed runs without helpers.
-    assert jobs.train_task_spec({k: v for k, v in spec.items() if k != "rollout_helpers"})["rollout_helpers"] == 0
+    task = jobs.train_task_spec(spec)
+    assert task == TrainTask(procedure="attack", env="simple_push", env_options={}, timesteps=5000, seed=0,
+                             preset="paper", overrides={}, opponents=None, side="adversary_0", checkpoint_every=5000,
+                             rollout_helpers=3, learner=None, victim_sha256=None, resume=None)
+    # as the tasks table stores it, and back
+    assert jobs.task_spec("train", json.loads(json.dumps(jobs.stored_task_spec(task)))) == task
+    # A job spec stored before the field existed runs without helpers; a task spec stored before
+    # `rollout_helpers` and `learner` existed takes their defaults.
+    assert jobs.train_task_spec({k: v for k, v in spec.items() if k != "rollout_helpers"}).rollout_helpers == 0
+    old = {k: v for k, v in jobs.stored_task_spec(task).items() if k not in ("rollout_helpers", "learner")}
+    assert jobs.task_spec("train", old) == dataclasses.replace(task, rollout_helpers=0)
 
 
 class ExamplesLookup(FakeLookup):
@@ -418,8 +426,10 @@ def test_a_crossplay_plays_every_pair_and_waits_for_the_jobs_still_running():
     tasks = jobs.job_tasks(spec)
     assert [kind for kind, _ in tasks] == ["evaluate"] * 6
     # A-major, each task naming its pair, which `evaluated_pair` resolves back to the REFs and references
-    assert [task["pair"] for _, task in tasks] == [[0, 0], [0, 1], [0, 2], [1, 0], [1, 1], [1, 2]]
-    assert all(task["episodes"] == 7 and task["seed"] == 3 for _, task in tasks)
+    assert [task.pair for _, task in tasks] == [(0, 0), (0, 1), (0, 2), (1, 0), (1, 1), (1, 2)]
+    assert all(task.episodes == 7 and task.seed == 3 for _, task in tasks)
+    stored = json.loads(json.dumps(jobs.stored_task_spec(tasks[4][1])))
+    assert stored["pair"] == [1, 1] and jobs.task_spec("evaluate", stored) == tasks[4][1]
     (a_ref, a), (b_ref, b) = jobs.evaluated_pair(spec, tasks[4][1])
     assert (a_ref, b_ref) == ("2:adversary_0", "a" * 64)
     assert (a, b) == (spec["refs"]["a"][1], spec["refs"]["b"][1])
@@ -435,7 +445,7 @@ def test_an_evaluate_job_is_its_one_pair():
     spec, errors = jobs.validate_spec({"kind": "evaluate", "a": "4:adversary", "b": "1:protagonist"}, CrossplayLookup())
     assert errors == []
     ((kind, task),) = jobs.job_tasks(spec)
-    assert kind == "evaluate" and "pair" not in task
+    assert kind == "evaluate" and task.pair is None
     assert jobs.evaluated_pair(spec, task) == (("4:adversary", spec["refs"]["a"]), ("1:protagonist", spec["refs"]["b"]))
 
 

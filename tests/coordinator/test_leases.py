@@ -10,6 +10,7 @@ import time
 import pytest
 from sqlalchemy import event, select
 
+from contract import metrics
 from coordinator import leases
 from coordinator.db import make_engine, session_factory
 from coordinator.models import (
@@ -80,12 +81,13 @@ def reap(session, now, **kwargs):
 
 
 def record(policy_id, iteration, timesteps, episode_return_mean=0.0):
-    """A metrics record as `worker.procedures.update` returns it (the fields that matter here)."""
-    return {"policy_id": policy_id, "role": "shared", "side": "agent_0", "iteration": iteration,
+    """A metrics record as a learner sends it: `worker.procedures.update`'s dict (the fields that
+    matter here) as `contract.metrics.record_of` makes it a MetricsRecord."""
+    return metrics.record_of({"policy_id": policy_id, "role": "shared", "side": "agent_0", "iteration": iteration,
             "timesteps": timesteps, "episode_return_mean": episode_return_mean, "episode_count": 4,
             "pg_loss": -0.01, "v_loss": 0.5, "entropy": 1.0, "approx_kl": 0.01, "clipfrac": 0.1,
             "explained_variance": float("nan"), "kl_coef": 0.2, "learning_rate": 3e-4, "rollout_s": 0.5,
-            "learn_s": 0.1, "steps_per_s": 1000.0}
+            "learn_s": 0.1, "steps_per_s": 1000.0})
 
 
 # --- claiming -----------------------------------------------------------------------------------
@@ -559,8 +561,6 @@ def test_record_metrics_rejects_a_policy_the_task_does_not_train(session):
     with pytest.raises(ValueError, match="does not train"):
         leases.record_metrics(session, task_id, 1, [record(f"{job_id}:agent_0", 1, 100),
                                                     record(f"{job_id}:adversary_0", 1, 100)], now=1.0)
-    with pytest.raises(ValueError, match="lacks 'timesteps'"):
-        leases.record_metrics(session, task_id, 1, [{"policy_id": f"{job_id}:agent_0", "iteration": 1}], now=1.0)
     with session.begin():
         assert session.scalars(select(Metric)).all() == []  # the valid first record was rolled back too
 

@@ -10,6 +10,7 @@ as it is then. (tests/integration/test_heavy_clients.py measures a 64 MiB upload
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import threading
 import time
@@ -26,6 +27,7 @@ from contract.protocol import (
 from coordinator.models import Checkpoint
 from coordinator.offload import Offload
 from coordinator.server import Coordinator
+from handling import meta, trained
 from helpers import free_address
 
 LASER = {"agents": ["player_0", "player_1"], "symmetric": True}
@@ -154,7 +156,7 @@ def gate_blob_work(monkeypatch, results, name):
 
 def upload(lease, content: bytes, timesteps: int) -> CheckpointUpload:
     return CheckpointUpload(*lease, hashlib.sha256(content).hexdigest(),
-                            {"policy_id": "shared", "timesteps": timesteps, "iteration": 1}, content)
+                            meta("shared", timesteps, 1), content)
 
 
 def test_an_upload_is_answered_once_its_blob_is_stored_and_recorded_and_heartbeats_meanwhile(served, monkeypatch):
@@ -182,7 +184,7 @@ def test_an_upload_is_answered_once_its_blob_is_stored_and_recorded_and_heartbea
         assert served.checkpoints() == 2 and served.coord.store.has(second.sha256)
         assert not served.coord.store.has(third.sha256) and served.coord.blobs.in_flight == 0
         # A TaskDone sent after the Ack finds the checkpoint recorded.
-        assert served.request(TaskDone(*lease, {})) == Ack("succeeded")
+        assert served.request(TaskDone(*lease, trained())) == Ack("succeeded")
     finally:
         gate.set()
         dealer.close()
@@ -210,7 +212,7 @@ def test_a_refused_upload_never_reaches_the_blob_thread(served, monkeypatch):
     lease = served.leased()
     gate = gate_blob_work(monkeypatch, served.coord.results, "store_upload")  # never opened
     message = upload(lease, b"for another policy", 20000)
-    message.metadata["policy_id"] = "opponent_7"
+    message = dataclasses.replace(message, metadata=dataclasses.replace(message.metadata, policy_id="opponent_7"))
     reply = served.request(message)
     assert isinstance(reply, Error) and reply.code == ErrorCode.BAD_CHECKPOINT and "nothing was stored" in reply.message
     stale = upload((lease[0], lease[1] + 1), b"under another epoch", 20000)

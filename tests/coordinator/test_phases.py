@@ -8,8 +8,8 @@ from sqlalchemy import select
 from coordinator.models import Checkpoint, Task
 from contract.protocol import (Ack, CheckpointUpload, ErrorCode, MetricsReport, VersionPending, VersionReady,
                                VersionRequest)
-from handling import TIMEOUT_S, ok, refused
-from test_server import PUSH, heartbeat, join, record, submit
+from handling import TIMEOUT_S, meta, ok, record, refused
+from test_server import PUSH, heartbeat, join, submit
 from contract.store import sha256_hex
 
 PBRL2 = dict(kind="pbrl", env="simple_push", game=PUSH, timesteps=15000, opponents=2, side="agent_0",
@@ -27,17 +27,17 @@ def claim_all(coord, worker_id="w1", procs=3, new_job=True) -> dict[str, object]
     for _ in range(procs):
         for task in heartbeat(coord, worker_id, held).tasks:
             held.append((task.task_id, task.lease_epoch))
-            claimed[task.spec["learner"]] = task
+            claimed[task.spec.learner] = task
     return claimed
 
 
 def publish(coord, task, role, version, keep=False, ret=0.25):
     blob = f"{task.task_id}-{role}-{version}-{task.lease_epoch}".encode()
-    meta = {"policy_id": role, "timesteps": 5000 * version, "iteration": version, "keep": keep,
-            "episode_return_mean": ret}
     if version:
         ok(coord.handle(MetricsReport(task.task_id, task.lease_epoch, [record(role, version, 5000 * version)])))
-    return ok(coord.handle(CheckpointUpload(task.task_id, task.lease_epoch, sha256_hex(blob), meta, blob)), Ack)
+    return ok(coord.handle(CheckpointUpload(task.task_id, task.lease_epoch, sha256_hex(blob),
+                                            meta(role, 5000 * version, version, keep=keep, episode_return_mean=ret),
+                                            blob)), Ack)
 
 
 def ask(coord, task, role, version):
@@ -57,15 +57,15 @@ def test_a_spread_job_has_a_learner_task_per_policy_claimed_one_per_heartbeat(co
     join(coord, "w1", procs=3)
     (first,) = heartbeat(coord, "w1").tasks  # three free procs, one learner
     (second,) = heartbeat(coord, "w1", [(first.task_id, 1)]).tasks
-    assert (first.spec["learner"], second.spec["learner"]) == ("protagonist", "opponent_0")
-    assert first.spec["resume"] is None
+    assert (first.spec.learner, second.spec.learner) == ("protagonist", "opponent_0")
+    assert first.spec.resume is None
 
 
 def test_one_task_placement_keeps_one_task_for_the_whole_procedure(coord):
     submit(coord, **{**PBRL2, "placement": "one"})
     with coord.sessions() as session:
         ((policy_id, spec),) = [(t.policy_id, t.spec) for t in session.scalars(select(Task))]
-    assert policy_id is None and "learner" not in spec
+    assert policy_id is None and spec["learner"] is None
 
 
 def test_a_version_is_answered_once_recorded_and_pending_before(coord):
@@ -133,8 +133,8 @@ def test_a_lost_learner_resumes_from_its_own_newest_version(coord, clock):
     again = claim_all(coord, "w2", new_job=False)
     assert again["opponent_1"].lease_epoch == 2
     sha = sha256_hex(f"{lost.task_id}-opponent_1-1-1".encode())
-    assert again["opponent_1"].spec["resume"] == {"opponent_1": sha}
-    assert again["opponent_0"].spec["resume"] == {"opponent_0": sha256_hex(f"{learners['opponent_0'].task_id}"
+    assert again["opponent_1"].spec.resume == {"opponent_1": sha}
+    assert again["opponent_0"].spec.resume == {"opponent_0": sha256_hex(f"{learners['opponent_0'].task_id}"
                                                                           f"-opponent_0-0-1".encode())}
 
 

@@ -1,6 +1,7 @@
 """The wire protocol: every message round-trips, and decode refuses every malformed input with a
 ProtocolError (and never with anything else)."""
 
+import dataclasses
 import pickle
 import subprocess
 import sys
@@ -14,10 +15,11 @@ from hypothesis import strategies as st
 
 from contract import protocol
 from contract.protocol import (
-    ALLOWED_DTYPES, MESSAGE_TYPES, PROTOCOL_VERSION, Ack, Cancel, Cancelled, CheckpointData, CheckpointRequest,
-    CheckpointUpload, Disconnect, Error, ErrorCode, Heartbeat, HeartbeatReply, MetricsReport, OfferTaken, ProtocolError,
-    Query, QueryResult, Ready, Registered, RolloutAssigned, RolloutOffer, RolloutReady, RolloutRequest, Submit, Submitted,
-    TaskAssigned, TaskDone, TaskFailed, TrajectoryBatch, VersionPending, VersionReady, VersionRequest, Weights,
+    ALLOWED_DTYPES, MESSAGE_TYPES, PROTOCOL_VERSION, Ack, Cancel, Cancelled, CheckpointData, CheckpointMetadata,
+    CheckpointRequest, CheckpointUpload, Disconnect, Error, ErrorCode, EvaluateTask, EvaluationResult, Heartbeat,
+    HeartbeatReply, MetricsRecord, MetricsReport, OfferTaken, PolicyResult, ProtocolError, Query, QueryResult, Ready,
+    Registered, RolloutAssigned, RolloutOffer, RolloutReady, RolloutRequest, Submit, Submitted, TaskAssigned, TaskDone,
+    TaskFailed, TrainResult, TrainTask, TrajectoryBatch, VersionPending, VersionReady, VersionRequest, Weights,
     WeightsRequest, decode, encode,
 )
 
@@ -25,6 +27,12 @@ V = PROTOCOL_VERSION  # the header's "v" in the frames crafted below
 
 SHA = "ab" * 32
 
+TRAIN_TASK = TrainTask(procedure="pbrl", env="laser_tag", env_options={"horizon": 100},
+                       timesteps=2_000_000, seed=3, preset="paper", overrides={"learning_rate": 3e-4,
+                                                                                "hidden_sizes": [64, 64]},
+                       opponents=2, side="player_0", checkpoint_every=None, rollout_helpers=1,
+                       learner="opponent_1", victim_sha256=None, resume={"opponent_1": SHA})
+META = CheckpointMetadata("protagonist", "protagonist", "adversary_0", 4096, 1, None, -0.5)
 SAMPLES = [
     Ready(worker_id="w-1", hostname="host-a", cores=16, device="cuda", procs=8),
     Registered(heartbeat_interval_s=1.0, heartbeat_timeout_s=30.0, lease_s=30.0),
@@ -32,23 +40,26 @@ SAMPLES = [
     Heartbeat(worker_id="w-2", leases=[]),
     Heartbeat(worker_id="w-3", leases=[(3, 1)], rollouts=[(9, 1), (12, 3)]),
     HeartbeatReply(stale=[(2, 1)], tasks=[
-        TaskAssigned(task_id=3, lease_epoch=1, job_id=12, kind="train",
-                     spec={"env": "laser_tag_v0", "ppo": {"learning_rate": 3e-4, "num_envs": 8}, "victim": None,
-                           "opponents": ["opponent_0", "opponent_1"], "deterministic": False}),
-        TaskAssigned(task_id=4, lease_epoch=9, job_id=12, kind="evaluate", spec={})],
+        TaskAssigned(task_id=3, lease_epoch=1, job_id=12, kind="train", spec=TRAIN_TASK),
+        TaskAssigned(task_id=4, lease_epoch=9, job_id=12, kind="evaluate",
+                     spec=EvaluateTask("laser_tag", {}, episodes=5, seed=1, pair=(0, 2), a_sha256=SHA, b_sha256=SHA))],
         rollouts=[RolloutAssigned(task_id=5, lease_epoch=2, endpoint="tcp://10.0.0.5:41234", server_key="s" * 40,
                                   client_public="p" * 40, client_secret="x" * 40)],
         stale_rollouts=[(6, 1)]),
     HeartbeatReply(stale=[], tasks=[], rollouts=[], stale_rollouts=[]),
     Disconnect(reason="worker stopping"),
-    TaskDone(task_id=3, lease_epoch=1, result={"timesteps": 2_000_000, "episode_return_mean": -0.25}),
+    TaskDone(task_id=3, lease_epoch=1, result=TrainResult(2_000_000, 0, {"adversary": PolicyResult("agent_0", 2_000_000,
+                                                                                                   SHA)}, -0.25)),
+    TaskDone(task_id=4, lease_epoch=1, result=EvaluationResult(5, "player_0", "player_1", 1.0, 0.5, 0.4, 1.6, -1.0,
+                                                               None, None, None)),
     TaskFailed(task_id=3, lease_epoch=2, error="loss is NaN at iteration 41", retryable=False),
     MetricsReport(task_id=3, lease_epoch=1,
-                  records=[{"iteration": 1, "pg_loss": 0.1}, {"iteration": 2, "pg_loss": -1}]),
+                  records=[MetricsRecord("shared", 1, 5000, 4, pg_loss=0.1), MetricsRecord("shared", 2, 10000, 0)]),
     MetricsReport(task_id=3, lease_epoch=1, records=[]),
-    CheckpointUpload(task_id=3, lease_epoch=1, sha256=SHA, metadata={"policy_id": "protagonist", "timesteps": 4096},
-                     blob=b"\x00\x01safetensors\xff" * 10),
-    CheckpointUpload(task_id=3, lease_epoch=1, sha256=SHA, metadata={}, blob=b""),
+    CheckpointUpload(task_id=3, lease_epoch=1, sha256=SHA, metadata=META, blob=b"\x00\x01safetensors\xff" * 10),
+    CheckpointUpload(task_id=3, lease_epoch=1, sha256=SHA, metadata=CheckpointMetadata("opponent_1", "opponent",
+                                                                                          "agent_0", 0, 0, True, None),
+                     blob=b""),
     CheckpointRequest(sha256=SHA),
     CheckpointData(sha256=SHA, blob=bytes(range(256))),
     VersionRequest(task_id=7, lease_epoch=2, policy_id="opponent_3", iteration=12),
@@ -204,8 +215,20 @@ def test_header_describes_raw_frames_with_placeholders():
 
 
 def test_tuples_in_json_arrive_as_lists():
-    got = decode(encode(TaskDone(task_id=1, lease_epoch=1, result={"pair": (1, 2)})))
-    assert got.result == {"pair": [1, 2]}
+    got = decode(encode(Submit(spec={"pair": (1, 2)})))
+    assert got.spec == {"pair": [1, 2]}
+
+
+def test_a_field_of_several_records_carries_the_one_it_holds():
+    train = TaskAssigned(3, 1, 12, "train", TRAIN_TASK)
+    assert body_of(HeartbeatReply([], [train], [], []))["tasks"][0]["spec"][0] == "TrainTask"
+    body = heartbeat_reply_body(body_of(HeartbeatReply([], [train], [], []))["tasks"][0])
+    for bad in (["MetricsRecord", {}], ["TrainTask"], {"procedure": "selfplay"}, ["RolloutAssigned", {}]):
+        body["tasks"][0]["spec"] = bad
+        expect(ErrorCode.BAD_VALUE, craft({"v": V, "type": "HeartbeatReply", "body": body}),
+               "HeartbeatReply.tasks[0].spec", "TrainTask or EvaluateTask")
+    with pytest.raises(ProtocolError, match="expected TrainTask or EvaluateTask"):
+        encode(HeartbeatReply([], [TaskAssigned(3, 1, 12, "train", {"procedure": "selfplay"})], [], []))
 
 
 def test_protocol_error_survives_pickling_between_processes():
@@ -318,15 +341,16 @@ def heartbeat_reply_body(task):
 
 
 def test_records_are_checked_field_by_field():
-    task = body_of(HeartbeatReply([], [TaskAssigned(3, 1, 12, "train", {})], [], []))["tasks"][0]
-    assert task == {"task_id": 3, "lease_epoch": 1, "job_id": 12, "kind": "train", "spec": {}}
+    task = body_of(HeartbeatReply([], [TaskAssigned(3, 1, 12, "train", TRAIN_TASK)], [], []))["tasks"][0]
+    assert {k: v for k, v in task.items() if k != "spec"} == {"task_id": 3, "lease_epoch": 1, "job_id": 12,
+                                                             "kind": "train"}
     reply = decode(craft({"v": V, "type": "HeartbeatReply", "body": heartbeat_reply_body(task)}))
-    assert reply.tasks == [TaskAssigned(3, 1, 12, "train", {})] and type(reply.tasks[0]) is TaskAssigned
+    assert reply.tasks == [TaskAssigned(3, 1, 12, "train", TRAIN_TASK)] and type(reply.tasks[0]) is TaskAssigned
     for bad, code, words in [
         ({k: v for k, v in task.items() if k != "spec"}, ErrorCode.BAD_FIELDS, ["HeartbeatReply.tasks[0]", "missing"]),
         (task | {"admin": True}, ErrorCode.BAD_FIELDS, ["HeartbeatReply.tasks[0]", "unexpected", "admin"]),
         (task | {"lease_epoch": "1"}, ErrorCode.BAD_VALUE, ["HeartbeatReply.tasks[0].lease_epoch", "expected int"]),
-        ([3, 1, 12, "train", {}], ErrorCode.BAD_VALUE, ["HeartbeatReply.tasks[0]", "TaskAssigned map", "list"]),
+        ([3, 1, 12, "train", task["spec"]], ErrorCode.BAD_VALUE, ["HeartbeatReply.tasks[0]", "TaskAssigned map", "list"]),
         (None, ErrorCode.BAD_VALUE, ["HeartbeatReply.tasks[0]"]),
     ]:
         expect(code, craft({"v": V, "type": "HeartbeatReply", "body": heartbeat_reply_body(bad)}), *words)
@@ -335,11 +359,11 @@ def test_records_are_checked_field_by_field():
     with pytest.raises(ProtocolError, match=r"HeartbeatReply.tasks\[0\]: expected TaskAssigned"):
         encode(HeartbeatReply([], [RolloutAssigned(1, 1, "e", "s", "p", "x")], [], []))
     with pytest.raises(ProtocolError, match="unknown_type|not a protocol message"):
-        encode(TaskAssigned(3, 1, 12, "train", {}))
+        encode(TaskAssigned(3, 1, 12, "train", TRAIN_TASK))
 
 
 def test_records_are_picklable_for_the_task_processes():
-    task = TaskAssigned(3, 1, 12, "train", {"resume": {"shared": SHA}})
+    task = TaskAssigned(3, 1, 12, "train", dataclasses.replace(TRAIN_TASK, resume={"shared": SHA}))
     assert pickle.loads(pickle.dumps(task)) == task
 
 
@@ -567,7 +591,7 @@ def test_every_field_limit_names_a_field_of_a_message():
 
 
 def test_blobs_of_the_named_types_are_decoded_as_read_only_views_of_their_frames():
-    upload = CheckpointUpload(task_id=3, lease_epoch=1, sha256=SHA, metadata={}, blob=b"weights")
+    upload = CheckpointUpload(task_id=3, lease_epoch=1, sha256=SHA, metadata=META, blob=b"weights")
     frames = [bytearray(frame) for frame in encode(upload)]
     viewed = decode(frames, blob_views_for=(CheckpointUpload,))
     assert isinstance(viewed.blob, memoryview) and viewed.blob.readonly and bytes(viewed.blob) == b"weights"

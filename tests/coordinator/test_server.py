@@ -18,13 +18,13 @@ from sqlalchemy.exc import OperationalError
 from contract.protocol import (
     PROTOCOL_VERSION, Cancel, CheckpointRequest, CheckpointUpload, CheckpointData, Error, Heartbeat, MetricsReport,
     Ack, Cancelled, ErrorCode, HeartbeatReply, OfferTaken, Query, Ready, Registered, RolloutAssigned,
-    RolloutOffer, Submit, Submitted, TaskDone, TaskFailed, decode, encode,
+    RolloutOffer, Submit, Submitted, TaskDone, TaskFailed, TrainTask, decode, encode,
 )
 from coordinator import leases
 from coordinator.models import (Checkpoint, ExploitabilityResult, Job, JobDependency, LeaseRecord, Metric, Policy, Task,
                                 Worker)
 from coordinator.results import fill_held_crossings
-from handling import TIMEOUT_S, ok, start_coordinator
+from handling import TIMEOUT_S, meta, ok, record, start_coordinator, trained
 from pbrl.progress import job_details
 
 PUSH = {"agents": ["adversary_0", "agent_0"], "symmetric": False}
@@ -79,14 +79,8 @@ def blob_and_hash(content: bytes):
 
 def upload(coord, task, policy_id, timesteps, iteration, content=None, epoch=None):
     blob, sha = blob_and_hash(content or f"{task.job_id}-{policy_id}-{timesteps}".encode())
-    meta = {"policy_id": policy_id, "timesteps": timesteps, "iteration": iteration}
     return coord.handle(CheckpointUpload(task.task_id, task.lease_epoch if epoch is None else epoch, sha,
-                                         meta, blob)), sha
-
-
-def record(policy_id, iteration, timesteps):
-    return {"policy_id": policy_id, "iteration": iteration, "timesteps": timesteps, "episode_return_mean": 0.5,
-            "episode_count": 4}
+                                         meta(policy_id, timesteps, iteration), blob)), sha
 
 
 def test_ready_and_heartbeat_assign_a_train_task_with_its_spec(coord):
@@ -103,10 +97,9 @@ def test_ready_and_heartbeat_assign_a_train_task_with_its_spec(coord):
     assert body.stale == []
     (task,) = body.tasks
     assert task.job_id == job_id and task.kind == "train" and task.lease_epoch == 1
-    assert task.spec == {"procedure": "pbrl", "env": "simple_push", "env_options": {}, "timesteps": 10000,
-                            "seed": 3, "preset": "paper", "overrides": {}, "opponents": 2, "side": "agent_0",
-                            "victim_sha256": None, "checkpoint_every": 5000, "rollout_helpers": 0,
-                            "resume": None}
+    assert task.spec == TrainTask(procedure="pbrl", env="simple_push", env_options={}, timesteps=10000, seed=3,
+                                  preset="paper", overrides={}, opponents=2, side="agent_0", checkpoint_every=5000,
+                                  rollout_helpers=0, learner=None, victim_sha256=None, resume=None)
     # the lease is renewed, nothing new to claim; a lease it does not hold is reported stale
     assert heartbeat(coord, leases=[(task.task_id, 1), (task.task_id, 7)]) == idle([(task.task_id, 7)])
 
@@ -230,7 +223,7 @@ def test_results_under_a_stale_epoch_are_rejected_and_not_recorded(coord, clock)
     reply, sha = upload(coord, task, "shared", 20000, 1, epoch=stale)
     assert isinstance(reply, Error) and reply.code == "stale_lease"
     assert not coord.store.has(sha)
-    for message in (TaskDone(task.task_id, stale, {}), TaskFailed(task.task_id, stale, "boom", True)):
+    for message in (TaskDone(task.task_id, stale, trained()), TaskFailed(task.task_id, stale, "boom", True)):
         assert coord.handle(message).code == "stale_lease"
     assert count(coord, Metric) == 0 and count(coord, Checkpoint) == 0
     # under the current epoch the same results are recorded
@@ -239,7 +232,7 @@ def test_results_under_a_stale_epoch_are_rejected_and_not_recorded(coord, clock)
     assert upload(coord, task, "shared", 20000, 1)[0] == Ack("leased")
     with coord.sessions() as session:
         assert session.get(Policy, f"{task.job_id}:shared").latest_checkpoint == sha
-    assert coord.handle(TaskDone(task.task_id, task.lease_epoch, {})) == Ack("succeeded")
+    assert coord.handle(TaskDone(task.task_id, task.lease_epoch, trained())) == Ack("succeeded")
     assert coord.handle(Query("SELECT state FROM jobs")).rows == [["succeeded"]]
 
 
@@ -249,11 +242,11 @@ def test_a_checkpoint_whose_hash_does_not_match_is_rejected(coord):
     (task,) = heartbeat(coord).tasks
     _, other_sha = blob_and_hash(b"other bytes")
     reply = coord.handle(CheckpointUpload(task.task_id, task.lease_epoch, other_sha,
-                                          {"policy_id": "shared", "timesteps": 20000, "iteration": 1}, b"payload"))
+                                          meta("shared", 20000, 1), b"payload"))
     assert isinstance(reply, Error) and reply.code == "hash_mismatch" and other_sha in reply.message
     assert count(coord, Checkpoint) == 0 and not coord.store.has(other_sha)
     reply = coord.handle(CheckpointUpload(task.task_id, task.lease_epoch, "not-a-hash",
-                                          {"policy_id": "shared", "timesteps": 20000, "iteration": 1}, b"payload"))
+                                          meta("shared", 20000, 1), b"payload"))
     assert reply.code == "bad_hash"
 
 
@@ -284,7 +277,7 @@ def test_a_requeued_task_resumes_from_the_last_complete_set_of_checkpoints(coord
     join(coord, "w2")
     (again,) = heartbeat(coord, "w2").tasks
     assert again.task_id == task.task_id and again.lease_epoch == task.lease_epoch + 1
-    assert again.spec["resume"] == resume
+    assert again.spec.resume == resume
     # metrics past the resume point are superseded: the successor redoes iterations 2 and 3
     rows = coord.handle(Query("SELECT policy_id, iteration FROM metrics ORDER BY policy_id, iteration")).rows
     assert rows == [[f"{job_id}:adversary_0", 1], [f"{job_id}:agent_0", 1]]
@@ -306,22 +299,21 @@ def test_an_attack_waits_for_its_victim_and_records_exploitability(coord):
     assert task.job_id == victim_job
     _, sha = upload(coord, task, "protagonist", 20000, 1)
     upload(coord, task, "opponent_0", 20000, 1)
-    ok(coord.handle(TaskDone(task.task_id, task.lease_epoch, {})))
+    ok(coord.handle(TaskDone(task.task_id, task.lease_epoch, trained())))
     (attack,) = heartbeat(coord).tasks
-    assert attack.job_id == attack_job and attack.spec["victim_sha256"] == sha
-    bad = coord.handle(TaskDone(attack.task_id, attack.lease_epoch, {"timesteps_to_exploit": 20000}))
+    assert attack.job_id == attack_job and attack.spec.victim_sha256 == sha
+    bad = coord.handle(TaskDone(attack.task_id, attack.lease_epoch, trained()))
     assert bad.code == ErrorCode.BAD_RESULT and "threshold" in bad.message
     # No metrics stored: never exploited, whatever the result claims.
     ok(coord.handle(TaskDone(attack.task_id, attack.lease_epoch,
-                             {"threshold": 0.0, "timesteps_to_exploit": 20000})), Ack)
+                             trained(0.0))), Ack)
     view = coord.handle(Query("SELECT attack_job_id, victim_job_id, victim_kind, population_size, adversary_seed, "
                               "threshold, timesteps_to_exploit, attack_timesteps FROM exploitability"))
     assert view.rows == [[attack_job, victim_job, "pbrl", 1, 7, 0.0, None, 40000]]
 
 
 def curve_record(iteration, timesteps, mean_return):
-    return {"policy_id": "adversary", "iteration": iteration, "timesteps": timesteps,
-            "episode_return_mean": mean_return, "episode_count": 0 if mean_return is None else 4}
+    return record("adversary", iteration, timesteps, mean_return, 0 if mean_return is None else 4)
 
 
 def exploited_at(coord, attack_job):
@@ -338,7 +330,7 @@ def start_attack(coord):
     join(coord, "w1")
     (victim,) = heartbeat(coord, "w1").tasks
     upload(coord, victim, "shared", 20000, 1)
-    ok(coord.handle(TaskDone(victim.task_id, victim.lease_epoch, {})), Ack)
+    ok(coord.handle(TaskDone(victim.task_id, victim.lease_epoch, trained())), Ack)
     (first,) = heartbeat(coord, "w1").tasks
     assert first.job_id == attack_job
     return attack_job, first
@@ -351,12 +343,11 @@ def lose_and_release(coord, clock, lost):
     join(coord, "w2")
     (again,) = heartbeat(coord, "w2").tasks
     assert (again.task_id, again.lease_epoch) == (lost.task_id, lost.lease_epoch + 1)
-    assert again.spec["resume"] is not None
+    assert again.spec.resume is not None
     return again
 
 
-@pytest.mark.parametrize("claimed", [{}, {"timesteps_to_exploit": 5000}, {"timesteps_to_exploit": None}])
-def test_timesteps_to_exploit_is_computed_from_the_stored_curve_of_the_current_leases(coord, clock, claimed):
+def test_timesteps_to_exploit_is_computed_from_the_stored_curve_of_the_current_leases(coord, clock):
     attack_job, first = start_attack(coord)
     # The first lease crosses the threshold (0.5 > 0.25) at 20000 and checkpoints at 10000, then is
     # lost: its rows after the checkpoint (iterations 2 and 3) are superseded, the crossing with them.
@@ -368,9 +359,9 @@ def test_timesteps_to_exploit_is_computed_from_the_stored_curve_of_the_current_l
     ok(coord.handle(MetricsReport(again.task_id, again.lease_epoch,
                                   [curve_record(2, 20000, 0.2), curve_record(3, 30000, 0.3),
                                    curve_record(4, 40000, 0.9)])), Ack)
-    # Whatever the result claims (or does not), the row holds the stored curve's first crossing;
-    # it held two iterations, not three.
-    ok(coord.handle(TaskDone(again.task_id, again.lease_epoch, {"threshold": 0.25, **claimed})), Ack)
+    # A result cannot claim a crossing (TrainResult has no such field): the row holds the stored
+    # curve's first crossing; it held two iterations, not three.
+    ok(coord.handle(TaskDone(again.task_id, again.lease_epoch, trained(0.25))), Ack)
     assert exploited_at(coord, attack_job) == [[30000, None]]
 
 
@@ -384,7 +375,7 @@ def test_timesteps_to_exploit_counts_a_crossing_before_the_resume_point(coord, c
     again = lose_and_release(coord, clock, first)
     ok(coord.handle(MetricsReport(again.task_id, again.lease_epoch,
                                   [curve_record(3, 30000, -1.0), curve_record(4, 40000, -1.0)])), Ack)
-    ok(coord.handle(TaskDone(again.task_id, again.lease_epoch, {"threshold": 0.0, "timesteps_to_exploit": None})),
+    ok(coord.handle(TaskDone(again.task_id, again.lease_epoch, trained(0.0))),
        Ack)
     assert exploited_at(coord, attack_job) == [[10000, None]]
 
@@ -396,7 +387,7 @@ def test_the_held_crossing_is_stored_and_filled_in_for_rows_recorded_before_it(c
     curve = [(10000, 0.5), (20000, -0.5), (30000, 0.6), (40000, None), (50000, 0.7), (60000, 0.8)]
     ok(coord.handle(MetricsReport(lease.task_id, lease.lease_epoch,
                                   [curve_record(i, t, r) for i, (t, r) in enumerate(curve, 1)])), Ack)
-    ok(coord.handle(TaskDone(lease.task_id, lease.lease_epoch, {"threshold": 0.0})), Ack)
+    ok(coord.handle(TaskDone(lease.task_id, lease.lease_epoch, trained(0.0))), Ack)
     assert exploited_at(coord, attack_job) == [[10000, 30000]]
     # A database of a pbrl before the held crossing: its migration adds the column empty.
     with coord.sessions.begin() as session:
@@ -523,7 +514,7 @@ def test_a_burst_of_claims_and_completions_is_answered_in_one_transaction(coord,
     # Completions and the heartbeats after them, interleaved: still one transaction, and the
     # heartbeats see the completions made before them in it.
     socket = FakeRouter(*((w, message) for w in workers for message in (
-        TaskDone(tasks[w].task_id, tasks[w].lease_epoch, {}),
+        TaskDone(tasks[w].task_id, tasks[w].lease_epoch, trained()),
         Heartbeat(w.decode(), [(tasks[w].task_id, tasks[w].lease_epoch)]))))
     with commits(coord) as seen:
         coord._drain(socket)
@@ -550,7 +541,7 @@ def test_a_result_refused_in_a_batch_rolls_back_alone(coord, unhurried_batches):
     attack_job, attack = start_attack(coord)
     other = selfplay_jobs(coord, 1)[0]
     join(coord, "w2")
-    socket = FakeRouter((b"w1", TaskDone(attack.task_id, attack.lease_epoch, {"timesteps_to_exploit": 20000})),
+    socket = FakeRouter((b"w1", TaskDone(attack.task_id, attack.lease_epoch, trained())),
                         (b"w2", Heartbeat("w2", [])))
     coord._drain(socket)
     (_, refused), (_, claimed) = socket.replies
@@ -683,11 +674,11 @@ def test_a_first_claim_looks_for_no_resume_point(coord, clock):
     join(coord)
     with statements(coord) as seen:
         (first,) = heartbeat(coord).tasks
-    assert first.spec["resume"] is None and not any("checkpoints" in statement for statement in seen)
+    assert first.spec.resume is None and not any("checkpoints" in statement for statement in seen)
     upload(coord, first, "shared", 20000, 1)
     ok(coord.handle(TaskFailed(first.task_id, first.lease_epoch, "lost", True)), Ack)
     (second,) = heartbeat(coord).tasks
-    assert second.lease_epoch == 2 and set(second.spec["resume"]) == {"shared"}
+    assert second.lease_epoch == 2 and set(second.spec.resume) == {"shared"}
 
 
 @pytest.mark.parametrize("seed", range(4))
@@ -722,7 +713,7 @@ def test_heartbeat_replies_match_the_database_through_every_kind_of_lease_change
             given[worker_id] += [(task.task_id, task.lease_epoch) for task in body.tasks]
         elif step < 0.65 and given[worker_id]:
             task_id, epoch = rng.choice(given[worker_id])
-            coord.handle(TaskDone(task_id, epoch, {"timesteps": 20000, "policies": {}}))
+            coord.handle(TaskDone(task_id, epoch, trained(timesteps=20000)))
         elif step < 0.75 and given[worker_id]:
             task_id, epoch = rng.choice(given[worker_id])
             coord.handle(TaskFailed(task_id, epoch, "injected", rng.random() < 0.5))
@@ -771,7 +762,7 @@ def test_rollout_helpers_are_placed_on_other_workers_one_each_until_the_learner_
     # w3's helper ended: its place is free again, and w3 the first to have room
     assert len(ok(coord.handle(Heartbeat("w3", [], []))).rollouts) == 1
     assert heartbeat(coord, "w4").rollouts == []
-    ok(coord.handle(TaskDone(task.task_id, task.lease_epoch, {"timesteps": 20000, "policies": {}})))
+    ok(coord.handle(TaskDone(task.task_id, task.lease_epoch, trained(timesteps=20000))))
     body = ok(coord.handle(Heartbeat("w2", [], [lease])))
     assert body.stale_rollouts == [lease] and body.rollouts == []
     assert offer(coord, task) == Error("stale_lease", offer(coord, task).message)

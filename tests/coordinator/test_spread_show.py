@@ -19,7 +19,7 @@ from contract.protocol import (Ack, Cancel, Cancelled, CheckpointUpload, Heartbe
                                Query, QueryResult, Ready, Registered, Submit, Submitted, TaskDone)
 from coordinator.queries import MAX_QUERY_ROWS
 from coordinator.server import Coordinator
-from handling import TIMEOUT_S, ok
+from handling import TIMEOUT_S, meta, ok, record, trained
 from helpers import free_address
 from pbrl.cli import pbrl_main
 from pbrl.progress import job_rows
@@ -72,23 +72,21 @@ def lease_learners(coord, worker_id, procs) -> dict:
     for _ in range(procs):
         leases = [(task.task_id, task.lease_epoch) for task in taken.values()]
         for task in ok(coord.handle(Heartbeat(worker_id, leases, [])), HeartbeatReply).tasks:
-            taken[task.spec["learner"]] = task
+            taken[task.spec.learner] = task
     return taken
 
 
 def publish(coord, task, versions) -> None:
     """The learner of `task` publishes `versions` of its policy as a learner does: each version's
     metrics record (from version 1 on), then its checkpoint."""
-    role = task.spec["learner"]
+    role = task.spec.learner
     for version in versions:
         if version:
-            ok(coord.handle(MetricsReport(task.task_id, task.lease_epoch, [
-                {"policy_id": role, "iteration": version, "timesteps": version * STEP, "episode_return_mean": 0.5,
-                 "episode_count": 4}])), Ack)
+            ok(coord.handle(MetricsReport(task.task_id, task.lease_epoch, [record(role, version, version * STEP)])),
+               Ack)
         blob = f"{task.job_id}:{role}:{version}".encode()
         ok(coord.handle(CheckpointUpload(task.task_id, task.lease_epoch, hashlib.sha256(blob).hexdigest(),
-                                         {"policy_id": role, "timesteps": version * STEP, "iteration": version},
-                                         blob)), Ack)
+                                         meta(role, version * STEP, version), blob)), Ack)
 
 
 def learner_lines(shown: str) -> dict[str, list[str]]:
@@ -188,7 +186,7 @@ def test_self_play_seats_the_one_ahead_waits_for_the_other_then_the_job_is_done(
     assert in_step == {"iteration": 13, "phase": None, "holding": [], "stale": [], "done": False,
                        "text": "iteration 13: adversary_0 at 13, agent_0 at 13"}
     for task in tasks.values():
-        ok(coord.handle(TaskDone(task.task_id, task.lease_epoch, {})), Ack)
+        ok(coord.handle(TaskDone(task.task_id, task.lease_epoch, trained())), Ack)
     with serving(coord):
         done = json.loads(pbrl(coord, capsys, "show", str(job_id), "--format", "json"))
         (listed,) = json.loads(pbrl(coord, capsys, "jobs", str(job_id), "--format", "json"))

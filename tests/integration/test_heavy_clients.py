@@ -24,11 +24,12 @@ import zmq
 
 from contract.client import CoordinatorClient, NoReply
 from contract.protocol import (
-    PROTOCOL_VERSION, Ack, CheckpointRequest, CheckpointUpload, Error, ErrorCode, Heartbeat,
+    PROTOCOL_VERSION, Ack, CheckpointMetadata, CheckpointRequest, CheckpointUpload, Error, ErrorCode, Heartbeat,
     HeartbeatReply, Query, QueryResult, Ready, Registered, Submit, TaskFailed, decode, encode,
 )
 from contract.store import BlobStore
-from harness import TINY, check_results, free_port, service, wait_for
+from harness import TINY, check_results, service
+from helpers import free_port, wait_for
 
 QUERY_TIMEOUT_S = 2.0
 QUOTA = 100 * 1024**2
@@ -286,7 +287,8 @@ def test_out_of_range_specs_are_refused(live, changes, expected):
 
 
 def upload(live, blob: bytes, **metadata):
-    meta = {"policy_id": "agent_0", "timesteps": 200, "iteration": 1, **metadata}
+    meta = CheckpointMetadata(**{"policy_id": "agent_0", "role": "agent_0", "side": "agent_0", "timesteps": 200,
+                                 "iteration": 1, **metadata})
     live.heartbeat()
     return live.worker.request(CheckpointUpload(*live.lease, hashlib.sha256(blob).hexdigest(), meta, blob),
                                timeout_s=60)
@@ -344,7 +346,7 @@ def test_heartbeats_are_answered_while_a_64_mib_upload_is_hashed_and_written(roo
     start = time.perf_counter()
     BlobStore(tmp_path / "here").verify_put(sha, blob)
     blob_s = time.perf_counter() - start
-    message = CheckpointUpload(*roomy.lease, sha, {"policy_id": "agent_0", "timesteps": 200, "iteration": 1}, blob)
+    message = CheckpointUpload(*roomy.lease, sha, CheckpointMetadata("agent_0", "agent_0", "agent_0", 200, 1), blob)
     outcome = {}
 
     def send():

@@ -12,6 +12,7 @@ database (job states, checkpoints, exploitability rows, workers rows).
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import sqlite3
@@ -23,11 +24,12 @@ import pytest
 
 from contract.client import CoordinatorClient
 from contract.protocol import (
-    PROTOCOL_VERSION, Cancel, CheckpointUpload, CurveKeys, Error, ErrorCode, Heartbeat, HeartbeatReply, MetricsReport, Query, Ready,
-    Registered, Submit, TaskDone, TaskFailed,
+    PROTOCOL_VERSION, Cancel, CheckpointMetadata, CheckpointUpload, CurveKeys, Error, ErrorCode, Heartbeat,
+    HeartbeatReply, MetricsRecord, MetricsReport, Query, Ready, Registered, Submit, TaskDone, TaskFailed, TrainResult,
 )
 from coordinator import scheduler
-from harness import BIN, TINY, check_results, curve_flags, free_port, make_keys, query, service, wait_for
+from harness import BIN, TINY, check_results, curve_flags, make_keys, service
+from helpers import free_port, query, wait_for
 
 EVERY = 400
 ROLES = {"gpu01": "worker", "gpu02": "worker", "alice": "user", "bob": "user", "root": "admin"}
@@ -103,12 +105,12 @@ def database(svc) -> dict:
 
 
 def forged_results(task_id: int, epoch: int) -> list:
-    metadata = {"policy_id": "adversary", "timesteps": 10_000_000, "iteration": 50_000}
-    return [MetricsReport(task_id, epoch, [{"policy_id": "adversary", "iteration": 50_000, "timesteps": 10_000_000,
-                                            "episode_return_mean": 99.0}]),
+    metadata = CheckpointMetadata("adversary", "adversary", "agent_0", 10_000_000, 50_000)
+    return [MetricsReport(task_id, epoch, [MetricsRecord("adversary", 50_000, 10_000_000, 4, episode_return_mean=99.0)]),
             CheckpointUpload(task_id, epoch, FORGED_SHA, metadata, FORGED_BLOB),
-            CheckpointUpload(task_id, epoch, FORGED_SHA, {**metadata, "timesteps": 10_000_000 - 200}, FORGED_BLOB),
-            TaskDone(task_id, epoch, {"threshold": 0.0, "timesteps": 10_000_000})]
+            CheckpointUpload(task_id, epoch, FORGED_SHA, dataclasses.replace(metadata, timesteps=10_000_000 - 200),
+                             FORGED_BLOB),
+            TaskDone(task_id, epoch, TrainResult(10_000_000, None, {}, 0.0))]
 
 
 def refused(reply, code: str) -> Error:
@@ -145,7 +147,7 @@ def test_a_forged_task_done_writes_no_exploitability_row(svc):
     for name, code in (("gpu02", ErrorCode.NOT_YOUR_LEASE), ("alice", ErrorCode.FORBIDDEN),
                        ("root", ErrorCode.NOT_YOUR_LEASE)):
         with client(svc, name) as forger:
-            refused(forger.request(TaskDone(*lease, {"threshold": 0.0, "timesteps_to_exploit": 200})), code)
+            refused(forger.request(TaskDone(*lease, TrainResult(200, None, {}, 0.0))), code)
     assert query(svc.db, "SELECT COUNT(*) FROM exploitability WHERE attack_job_id = ?", svc.target) == [(0,)]
     assert query(svc.db, "SELECT state FROM jobs WHERE id = ?", svc.target) == [("running",)]
 

@@ -13,7 +13,8 @@ import zmq
 from contract import protocol
 from contract.protocol import (
     Ack, CheckpointData, CheckpointRequest, CheckpointUpload, Disconnect, Error, ErrorCode, Heartbeat, HeartbeatReply,
-    MetricsReport, OfferTaken, Ready, Registered, RolloutAssigned, RolloutOffer, TaskAssigned, TaskDone, TaskFailed,
+    MetricsReport, OfferTaken, PolicyResult, Ready, Registered, RolloutAssigned, RolloutOffer, TaskAssigned, TaskDone,
+    TaskFailed, TrainTask,
 )
 from contract.store import BlobCache, sha256_hex
 import envs
@@ -208,9 +209,9 @@ def test_runs_an_attack_task_and_reports_under_its_lease(fake, tmp_path):
     cache.put(victim)
     cache.path(victim_sha).write_bytes(victim[:-10])
     fake.on(CheckpointRequest, lambda msg: CheckpointData(msg.sha256, victim))
-    spec = {"procedure": "attack", "env": "simple_push", "env_options": {}, "timesteps": 600, "seed": 1,
-            "preset": "fast", "overrides": TINY_PUSH, "opponents": None, "side": "agent_0",
-            "victim_sha256": victim_sha, "checkpoint_every": 400, "resume": None}
+    spec = TrainTask(procedure="attack", env="simple_push", env_options={}, timesteps=600, seed=1, preset="fast",
+                     overrides=TINY_PUSH, opponents=None, side="agent_0", checkpoint_every=400,
+                     victim_sha256=victim_sha)
     fake.tasks_to_assign = [TaskAssigned(task_id=7, lease_epoch=3, job_id=2, kind="train", spec=spec)]
     agent, thread = start_agent(fake, tmp_path, max_tasks=1)
     thread.join(90)
@@ -218,17 +219,17 @@ def test_runs_an_attack_task_and_reports_under_its_lease(fake, tmp_path):
 
     assert [m.sha256 for m in fake.messages(CheckpointRequest)] == [victim_sha]
     metrics = fake.messages(MetricsReport)
-    assert [r["timesteps"] for m in metrics for r in m.records] == [200, 400, 600]
+    assert [r.timesteps for m in metrics for r in m.records] == [200, 400, 600]
     uploads = fake.messages(CheckpointUpload)
-    assert [u.metadata["timesteps"] for u in uploads] == [400, 600]  # the interval, and the end
+    assert [u.metadata.timesteps for u in uploads] == [400, 600]  # the interval, and the end
     assert all(sha256_hex(u.blob) == u.sha256 for u in uploads)
     (done,) = fake.messages(TaskDone)
     assert not fake.messages(TaskFailed)
     assert all((m.task_id, m.lease_epoch) == (7, 3) for m in [*metrics, *uploads, done])
-    assert done.result["timesteps"] == 600
-    assert done.result["policies"] == {"adversary": {"side": "agent_0", "timesteps": 600, "sha256": uploads[-1].sha256}}
+    assert done.result.timesteps == 600
+    assert done.result.policies == {"adversary": PolicyResult("agent_0", 600, uploads[-1].sha256)}
     # The coordinator computes timesteps-to-exploit from the stored curve; the worker never sends it.
-    assert done.result["threshold"] == -1.0 and "timesteps_to_exploit" not in done.result
+    assert done.result.threshold == -1.0
     # Heartbeats carried the lease while the task ran.
     assert any(hb.leases == [(7, 3)] for hb in fake.messages(Heartbeat))
 
@@ -238,8 +239,8 @@ def test_a_stale_lease_stops_the_task_at_once(fake, tmp_path):
         return Error(ErrorCode.STALE_LEASE, "task 8 is leased to another worker")
 
     fake.on(MetricsReport, stale_after_first_report)
-    spec = {"procedure": "selfplay", "env": "simple_push", "timesteps": 200 * 1000, "preset": "fast",
-            "overrides": TINY_PUSH}
+    spec = TrainTask(procedure="selfplay", env="simple_push", env_options={}, timesteps=200 * 1000, seed=0,
+                     preset="fast", overrides=TINY_PUSH, opponents=None, side=None, checkpoint_every=None)
     fake.tasks_to_assign = [TaskAssigned(task_id=8, lease_epoch=1, job_id=3, kind="train", spec=spec)]
     agent, thread = start_agent(fake, tmp_path, max_tasks=1)
     thread.join(90)

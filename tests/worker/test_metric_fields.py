@@ -26,3 +26,11 @@ def test_the_three_sets_do_not_overlap_and_every_stored_key_has_its_column():
     assert len(stored) == len(metrics.KEYS) + len(metrics.FLOATS) and not stored & set(metrics.NOT_STORED)
     assert stored <= set(Metric.__table__.columns.keys())
     assert all(reason for reason in metrics.NOT_STORED.values())
+
+
+def test_a_record_travels_with_its_stored_keys_and_finite_floats_only():
+    sent = metrics.record_of({"policy_id": "shared", "iteration": 2, "timesteps": 400, "episode_count": 0,
+                              "pg_loss": float("nan"), "entropy": float("inf"), "v_loss": 0.5, "loss": 1.0})
+    assert (sent.pg_loss, sent.entropy, sent.v_loss, sent.episode_return_mean) == (None, None, 0.5, None)
+    with pytest.raises(KeyError, match="timesteps"):
+        metrics.record_of({"policy_id": "shared", "iteration": 1})
