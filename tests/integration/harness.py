@@ -16,7 +16,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from helpers import connect, free_port, query, wait_for  # noqa: F401 (query, wait_for: until test_heavy_clients and test_permissions take them from helpers)
+from helpers import connect, free_port
 
 BIN = Path(sys.executable).parent
 # A tiny Simple Push comm10 run: 8 copies x 25 steps = 200 env steps per iteration.
