@@ -52,7 +52,7 @@ experiment     the paper's sweep; see `EXPERIMENT_FIELDS` and experiments/experi
                child after the attacks, every adversary against every attacked victim),
                transfer_episodes (its episodes per pair, default 100).
 
-Policy ids: the Procedure's ids (`worker.procedures`) are the roles, and the database id of a policy
+Policy ids: the Procedure's ids (`worker.procedures`) are the slots, and the database id of a policy
 is "<job_id>:<slot>" (`contract.refs.PolicyRef`).
 """
 
@@ -76,7 +76,7 @@ PRESETS = tuple(settings.PRESETS)
 """the names of the PPO presets (`policies.settings.PRESETS`)"""
 DEFAULT_PRESET = settings.DEFAULT_PRESET
 PROTAGONIST = "protagonist"
-"""the PBRL protagonist's role (`policy_roles`); every other policy of a PBRL job is an opponent"""
+"""the PBRL protagonist's slot (`policy_slots`); every other policy of a PBRL job is an opponent"""
 PLACEMENTS = ("one", "spread")
 """where a training job's policies learn: "one" task runs the whole procedure in one worker process
 (every policy, one after the other); "spread" gives each policy of a PBRL or two-policy self-play job
@@ -146,7 +146,7 @@ class JobInfo:
     kind: str
     state: str
     policies: tuple[str, ...]
-    """the roles of its policies"""
+    """the slots of its policies"""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -395,7 +395,7 @@ def _resolve(c: _Checker, field: str, ref: str, lookup: Lookup) -> Reference | N
             c.error(field, f"no checkpoint {ref} is recorded")
             return None
         return Reference(policy_id, ref, None)
-    job_id, role = parsed.job_id, parsed.slot
+    job_id, slot = parsed.job_id, parsed.slot
     job = lookup.job(job_id)
     if job is None:
         c.error(field, f"job {job_id} does not exist")
@@ -403,9 +403,9 @@ def _resolve(c: _Checker, field: str, ref: str, lookup: Lookup) -> Reference | N
     if job.state in ENDED_BADLY:
         c.error(field, f"job {job_id} is {job.state}: it will never have a checkpoint to use")
         return None
-    if role not in job.policies:
-        roles = ", ".join(job.policies) or "none (it trains no policy)"
-        c.error(field, f"job {job_id} ({job.kind}) has no policy {role!r}; its policies are {roles}")
+    if slot not in job.policies:
+        slots = ", ".join(job.policies) or "none (it trains no policy)"
+        c.error(field, f"job {job_id} ({job.kind}) has no policy {slot!r}; its policies are {slots}")
         return None
     return Reference(parsed.format(), None, None if job.state == "succeeded" else job_id)
 
@@ -555,12 +555,12 @@ def _check_experiment(c: _Checker, env: envs.EnvSpec | None, agents: list[str] |
 class ChildJob:
     """One job of an expanded experiment. The policies it refers to are its siblings', named by index,
     since the siblings have no ids until they are stored: `with_siblings` names them once they are.
-    An attack's victim is sibling `victim_of`'s policy `victim_role`; a crossplay's `plays` are its
-    A's and its B's, (sibling index, role) each."""
+    An attack's victim is sibling `victim_of`'s policy `victim_slot`; a crossplay's `plays` are its
+    A's and its B's, (sibling index, slot) each."""
 
     spec: dict[str, Any]
     victim_of: int | None = None
-    victim_role: str | None = None
+    victim_slot: str | None = None
     plays: tuple[tuple[tuple[int, str], ...], tuple[tuple[int, str], ...]] | None = None
 
     @property
@@ -573,15 +573,15 @@ class ChildJob:
     def with_siblings(self, ids: list[int]) -> dict[str, Any]:
         """Its spec with the policies of its siblings named by `ids` (the stored ids, by index), and
         their references resolved ("refs"), each waiting for its sibling's job."""
-        def ref(index: int, role: str) -> dict[str, Any]:
-            return dataclasses.asdict(Reference(refs.policy_id(ids[index], role), None, ids[index]))
+        def ref(index: int, slot: str) -> dict[str, Any]:
+            return dataclasses.asdict(Reference(refs.policy_id(ids[index], slot), None, ids[index]))
 
         spec = dict(self.spec)
         if self.victim_of is not None:
-            spec["refs"] = {"victim": ref(self.victim_of, self.victim_role)}
+            spec["refs"] = {"victim": ref(self.victim_of, self.victim_slot)}
             spec["victim"] = spec["refs"]["victim"]["policy_id"]
         if self.plays is not None:
-            spec["refs"] = {field: [ref(index, role) for index, role in side]
+            spec["refs"] = {field: [ref(index, slot) for index, slot in side]
                             for field, side in zip(("a", "b"), self.plays)}
             for field, resolved in spec["refs"].items():
                 spec[field] = [reference["policy_id"] for reference in resolved]
@@ -601,12 +601,12 @@ def expand_experiment(spec: dict[str, Any]) -> list[ChildJob]:
                                        "rollout_helpers")}
     base["placement"] = spec.get("placement", DEFAULT_PLACEMENT)  # absent from specs stored before it existed
     label = spec.get("name") or "experiment"
-    victims: list[tuple[dict[str, Any], str]] = []  # (spec, the role of its attacked policy)
+    victims: list[tuple[dict[str, Any], str]] = []  # (spec, the slot of its attacked policy)
     for seed in spec["victim_seeds"]:
         if spec["selfplay"]:
-            role = "shared" if spec["game"]["symmetric"] else spec["victim_side"]
+            slot = "shared" if spec["game"]["symmetric"] else spec["victim_side"]
             victims.append(({**base, "kind": "selfplay", "seed": seed, "timesteps": spec["victim_timesteps"],
-                             "name": f"{label}/selfplay-s{seed}"}, role))
+                             "name": f"{label}/selfplay-s{seed}"}, slot))
         for n in spec["pbrl_opponents"]:
             victims.append(({**base, "kind": "pbrl", "seed": seed, "timesteps": spec["victim_timesteps"],
                              "opponents": n, "side": spec["victim_side"], "name": f"{label}/pbrl{n}-s{seed}"},
@@ -614,14 +614,14 @@ def expand_experiment(spec: dict[str, Any]) -> list[ChildJob]:
     attacks = [
         ChildJob({**base, "kind": "attack", "seed": adversary_seed, "timesteps": spec["attack_timesteps"],
                   "side": spec["attack_side"], "name": f"{victim['name']}/attack-a{adversary_seed}"},
-                 victim_of=index, victim_role=role)
-        for index, (victim, role) in enumerate(victims)
+                 victim_of=index, victim_slot=slot)
+        for index, (victim, slot) in enumerate(victims)
         for adversary_seed in spec["adversary_seeds"]
     ]
     children = [ChildJob(victim) for victim, _ in victims] + attacks
     if spec.get("transfer"):  # absent from specs stored before it existed
         adversaries = tuple((len(victims) + index, "adversary") for index in range(len(attacks)))
-        attacked = tuple((index, role) for index, (_, role) in enumerate(victims))
+        attacked = tuple((index, slot) for index, (_, slot) in enumerate(victims))
         children.append(ChildJob({key: spec[key] for key in ("env", "game", "env_options", "seed")}
                                  | {"kind": "crossplay", "episodes": spec["transfer_episodes"],
                                     "name": f"{label}/crossplay"}, plays=(adversaries, attacked)))
@@ -631,14 +631,14 @@ def expand_experiment(spec: dict[str, Any]) -> list[ChildJob]:
 # --- what a job trains and what its task runs -----------------------------------------------------
 
 
-def policy_roles(kind: str, agents: tuple[str, ...] | list[str], symmetric: bool, side: str | None = None,
+def policy_slots(kind: str, agents: tuple[str, ...] | list[str], symmetric: bool, side: str | None = None,
                  opponents: int | None = None) -> list[tuple[str, str]]:
-    """(role, side) of every policy a job of `kind` trains, in the Procedure's order: the one
-    definition of the roles, for the coordinator (`job_policies`) and the worker alike.
+    """(slot, side) of every policy a job of `kind` trains, in the Procedure's order: the one
+    definition of the slots, for the coordinator (`job_policies`) and the worker alike.
 
     `agents` are the game's two seats, `symmetric` whether one shared policy plays both; `side` is
     the pbrl protagonist's or the attack adversary's seat (an agent name), `opponents` the pbrl
-    population size. A kind that trains nothing has no roles.
+    population size. A kind that trains nothing has no slots.
 
     selfplay   symmetric: [("shared", agents[0])]; else one per seat, named by it: [(a, a), (b, b)]
     pbrl       [("protagonist", side), ("opponent_0", other seat), ..., ("opponent_{n-1}", other seat)]
@@ -659,8 +659,8 @@ def policy_roles(kind: str, agents: tuple[str, ...] | list[str], symmetric: bool
 
 
 def job_policies(spec: dict[str, Any]) -> list[tuple[str, str]]:
-    """(role, side) of every policy a validated training job trains, in the Procedure's order."""
-    return policy_roles(spec["kind"], spec["game"]["agents"], spec["game"]["symmetric"], spec.get("side"),
+    """(slot, side) of every policy a validated training job trains, in the Procedure's order."""
+    return policy_slots(spec["kind"], spec["game"]["agents"], spec["game"]["symmetric"], spec.get("side"),
                         spec.get("opponents"))
 
 
@@ -710,14 +710,14 @@ def task_spec(kind: str, stored: dict[str, Any]) -> TrainTask | EvaluateTask:
 def job_tasks(spec: dict[str, Any]) -> list[tuple[str, TrainTask | EvaluateTask]]:
     """(task kind, task spec) of every task a validated job runs, the one definition for a job
     submitted alone and an experiment's child: a training job one "train" task (spread: one per
-    policy, in the Procedure's order, each naming its policy's role as "learner"), an evaluate job one
+    policy, in the Procedure's order, each naming its policy's slot as "learner"), an evaluate job one
     "evaluate" task, a crossplay job one "evaluate" task per pair (A-major: every B of the first A,
     then of the next), so that pairs run on any number of workers at once and a lost worker costs
     one pair; an experiment none (its children run)."""
     kind = spec["kind"]
     if kind in TRAINING_KINDS:
         if is_spread(spec):
-            return [("train", train_task_spec(spec, role)) for role, _ in job_policies(spec)]
+            return [("train", train_task_spec(spec, slot)) for slot, _ in job_policies(spec)]
         return [("train", train_task_spec(spec))]
     if kind == "evaluate":
         return [("evaluate", evaluate_task_spec(spec))]

@@ -25,7 +25,7 @@ FLOATS = tuple(name for name in FIELDS if _HINTS[name] == float | None)
 """optional floats, each a column of `metrics` of the same name; NULL when missing or not finite"""
 
 NOT_STORED = {
-    "role": "the policy's part in its procedure; the policies table has the slot (`policies.role`)",
+    "role": "the policy's part in its procedure, which its slot names (`policies.slot`)",
     "side": "the seat it plays; the policies table has it (`policies.side`)",
     "loss": "the total PPO loss, pg_loss - ent_coef * entropy + vf_coef * v_loss: it follows from the stored parts",
     "learning_rate": "a setting, not a measurement: the job's PPO config (its spec and every checkpoint) has it",

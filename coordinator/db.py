@@ -15,7 +15,8 @@ leaves nothing behind:
 2. `open_engine`: the URL's dialect and driver load (DatabaseSetupError if not).
 3. `init_db` with a `DatabaseLock`, in one transaction: connect (a server that does not answer:
    DatabaseSetupError), compare the tables and columns with `coordinator.models` (`check_schema`:
-   nullable columns and `ADDED_TABLES` are added in place and logged at INFO, any other difference
+   nullable columns and `ADDED_TABLES` are added in place and `RENAMED_COLUMNS` renamed, each
+   logged at INFO, any other difference
    is SchemaMismatch), take the `coordinator_lock` row (DatabaseLocked while another coordinator
    holds it), create what is missing, recreate the views. A refusal rolls all of it back.
 
@@ -54,7 +55,7 @@ from datetime import datetime
 from pathlib import Path
 from typing import Callable, Iterator
 
-from sqlalchemy import Column, Engine, Inspector, create_engine, delete, event, exc, inspect, insert, make_url, select, \
+from sqlalchemy import Column, Connection, Engine, Inspector, create_engine, delete, event, exc, inspect, insert, make_url, select, \
     text, types, update
 from sqlalchemy.orm import Session, sessionmaker
 from sqlalchemy.schema import CreateColumn
@@ -73,6 +74,9 @@ LOCK_TIMEOUT_S = 3 * LOCK_HEARTBEAT_INTERVAL_S
 """a lock whose heartbeat is older than this is taken over by the next coordinator to start: its holder is
 gone (killed, or its host down). A holder on the same host whose process is gone is taken over at once."""
 ADDED_TABLES = frozenset({CoordinatorLock.__tablename__, LeaseRecord.__tablename__})
+RENAMED_COLUMNS = {("policies", "role"): "slot"}
+"""(table, old name) -> new name of the columns renamed since the first release: a start renames
+them in place (ALTER TABLE RENAME COLUMN), before the schema is compared"""
 """tables added to the schema after its first release: a database that lacks them gets them, empty, at the
 start (`check_schema`). Any other missing table means the database is not pbrl's, or is damaged."""
 SQLITE_HEADER = b"SQLite format 3\x00"
@@ -218,8 +222,9 @@ def init_db(engine: Engine, lock: DatabaseLock | None = None) -> None:
     url = _shown(engine)
     try:
         with engine.begin() as conn:
+            existing = set(inspect(conn).get_table_names())
+            _rename_columns(conn, url)
             inspector = inspect(conn)
-            existing = set(inspector.get_table_names())
             columns_to_add, tables_to_add = check_schema(inspector, url)
             if lock is not None:
                 # Taken before anything else changes: a refused start migrates nothing.
@@ -428,6 +433,23 @@ def _first_line(error: object) -> str:
 
 
 # --- the schema check and its migration rule -------------------------------------------------------
+
+
+def _rename_columns(conn: Connection, url: str) -> None:
+    """Rename the columns of `RENAMED_COLUMNS` that still have their old name. The views go first:
+    they name the columns, and the start creates them again."""
+    inspector = inspect(conn)
+    tables = set(inspector.get_table_names())
+    renames = [(table, old, new) for (table, old), new in RENAMED_COLUMNS.items() if table in tables
+               and {old} <= {column["name"] for column in inspector.get_columns(table)}]
+    if not renames:
+        return
+    for name in VIEWS:
+        conn.execute(text(f"DROP VIEW IF EXISTS {name}"))
+    quote = conn.dialect.identifier_preparer.quote
+    for table, old, new in renames:
+        conn.exec_driver_sql(f"ALTER TABLE {quote(table)} RENAME COLUMN {quote(old)} TO {quote(new)}")
+        log.info("database %s: renamed the column %s.%s to %s, as this pbrl names it", url, table, old, new)
 
 
 def check_schema(inspector: Inspector, url: str = "") -> tuple[list[Column], list[str]]:

@@ -26,7 +26,7 @@ tasks               the leased unit of work. A training job is one "train" task 
                     At most one leased task per policy (a partial unique index).
 workers             one row per `worker join`: resources, last_heartbeat, alive|lost, key_name (the
                     client key that registered it).
-policies            one row per trained policy, id "<job_id>:<role>"; timesteps of its latest metrics
+policies            one row per trained policy, id "<job_id>:<slot>"; timesteps of its latest metrics
                     row, sha256 of its latest checkpoint.
 checkpoints         content-addressed blobs in the store (sha256 primary key), one per (policy_id,
                     timesteps), with the lease that produced it and the upload's metadata.
@@ -54,8 +54,8 @@ children succeeded) | failed (a task failed for good, a dependency or a child fa
 
 Views (created by `coordinator.db.init_db`; SQL in `VIEWS`)
 -----------------------------------------------------------
-learning_curves(job_id, policy_id, role, side, seed, timesteps, episode_return_mean, iteration)
-    every metrics row with its policy's role, side and seed.
+learning_curves(job_id, policy_id, slot, side, seed, timesteps, episode_return_mean, iteration)
+    every metrics row with its policy's slot, side and seed.
 exploitability(attack_job_id, victim_job_id, victim_kind, population_size, adversary_seed, threshold,
                timesteps_to_exploit, timesteps_to_exploit_held, victim_policy_id, victim_seed, env, side,
                attack_timesteps, experiment_id)
@@ -234,12 +234,12 @@ class Worker(Base):
 class Policy(Base):
     __tablename__ = "policies"
 
-    # "<job_id>:<role>", the REF that `--victim 12:protagonist` names
+    # "<job_id>:<slot>", the REF that `--victim 12:protagonist` names
     id: Mapped[str] = mapped_column(String(200), primary_key=True)
     # the job that trains it
     job_id: Mapped[int] = mapped_column(ForeignKey("jobs.id"), index=True)
     # protagonist | opponent_<i> | adversary | shared | <agent name> (self-play, one per seat)
-    role: Mapped[str] = mapped_column(String(64))
+    slot: Mapped[str] = mapped_column(String(64))
     # the seat (agent name) it plays; a shared self-play policy: its first seat
     side: Mapped[str] = mapped_column(String(64))
     # the run seed its training derives its random streams from
@@ -492,7 +492,7 @@ class CoordinatorLock(Base):
 # also replaces a definition changed by a newer pbrl.
 VIEWS: dict[str, str] = {
     "learning_curves": """
-        SELECT m.job_id, m.policy_id, p.role, p.side, p.seed, m.timesteps, m.episode_return_mean, m.iteration
+        SELECT m.job_id, m.policy_id, p.slot, p.side, p.seed, m.timesteps, m.episode_return_mean, m.iteration
         FROM metrics AS m JOIN policies AS p ON p.id = m.policy_id
     """,
     "exploitability": """

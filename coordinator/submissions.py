@@ -61,8 +61,8 @@ class Submissions:
                   timesteps_total=spec.get("timesteps"), created_at=self.clock(), owner=owner)
         session.add(job)
         session.flush()
-        session.add_all(Policy(id=refs.policy_id(job.id, role), job_id=job.id, role=role, side=side,
-                               seed=spec["seed"], env=spec["env"]) for role, side in jobs.job_policies(spec))
+        session.add_all(Policy(id=refs.policy_id(job.id, slot), job_id=job.id, slot=slot, side=side,
+                               seed=spec["seed"], env=spec["env"]) for slot, side in jobs.job_policies(spec))
         session.add_all(JobDependency(job_id=job.id, depends_on_job_id=other) for other in jobs.waits_for(spec))
         session.flush()
         # One bulk INSERT: a crossplay job has up to `jobs.MAX_CROSSPLAY_PAIRS` tasks.
@@ -97,9 +97,9 @@ class Submissions:
                      "timesteps_total": s.get("timesteps"), "created_at": now, "owner": owner} for s in batch_specs]
             ids.extend(_insert_jobs(session, rows))
             specs.extend(batch_specs)
-        policies = [{"id": refs.policy_id(job_id, role), "job_id": job_id, "role": role, "side": side,
+        policies = [{"id": refs.policy_id(job_id, slot), "job_id": job_id, "slot": slot, "side": side,
                      "seed": s["seed"], "env": s["env"]}
-                    for job_id, s in zip(ids, specs) for role, side in jobs.job_policies(s)]
+                    for job_id, s in zip(ids, specs) for slot, side in jobs.job_policies(s)]
         dependencies = [{"job_id": job_id, "depends_on_job_id": other}
                         for job_id, s in zip(ids, specs) for other in jobs.waits_for(s)]
         tasks = [row for job_id, s in zip(ids, specs) for row in _task_rows(job_id, s, now)]
@@ -170,8 +170,8 @@ class _SessionLookup:
         job = self.session.get(Job, job_id)
         if job is None:
             return None
-        roles = self.session.scalars(select(Policy.role).where(Policy.job_id == job_id).order_by(Policy.id)).all()
-        return jobs.JobInfo(kind=str(job.kind), state=str(job.state), policies=tuple(roles))
+        slots = self.session.scalars(select(Policy.slot).where(Policy.job_id == job_id).order_by(Policy.id)).all()
+        return jobs.JobInfo(kind=str(job.kind), state=str(job.state), policies=tuple(slots))
 
     def policy(self, policy_id: str) -> jobs.PolicyInfo | None:
         policy = self.session.get(Policy, policy_id)

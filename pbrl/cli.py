@@ -14,7 +14,7 @@ Every connection is CURVE (`coordinator serve --keys DIR`; clients `--server-key
 loopback only: the coordinator refuses to serve it elsewhere, and the clients to send it.
 
 Exit codes: 0 success, 1 runtime error (no coordinator, a job that failed, a refused key, a
-message the key's role may not send: `forbidden`, shown with the role that may), 2 bad
+message the key's permission does not allow: `forbidden`, shown with the permission that does), 2 bad
 usage (argparse's convention; also an invalid job spec or SQL, missing keys).
 """
 
@@ -272,8 +272,7 @@ def _add_client_commands(commands) -> None:
         description="Play A (on the seat it was trained on) against B (the other seat), sampling as in "
                     "training, and write every step as a .gif or .mp4. A REF is a checkpoint file, "
                     "JOB:SLOT (the policy's latest checkpoint) or a checkpoint's SHA-256; the last two are "
-                    "fetched from the coordinator (--host; a key whose role may fetch checkpoints: admin, "
-                    "or --insecure on loopback).")
+                    "fetched from the coordinator (--host, with any client key, or --insecure on loopback).")
     render.add_argument("--env", required=True, help="environment name (see `pbrl envs`)")
     render.add_argument("--a", required=True, metavar="REF", help="checkpoint A: a file, JOB:SLOT or sha256")
     render.add_argument("--b", required=True, metavar="REF", help="checkpoint B: a file, JOB:SLOT or sha256")
@@ -639,9 +638,9 @@ def _learners_table(details: dict) -> str:
         worker = learner["worker"] or "-"
         if learner["worker"] and learner["state"] != "leased":
             worker = f"{worker} (last)"
-        mark = ("stale" if learner["role"] in phase["stale"] else "others wait for it"
-                if learner["role"] in phase["holding"] else "")
-        table.append([learner["role"], str(learner["task_id"]), learner["state"], str(learner["lease_epoch"]), worker,
+        mark = ("stale" if learner["slot"] in phase["stale"] else "others wait for it"
+                if learner["slot"] in phase["holding"] else "")
+        table.append([learner["slot"], str(learner["task_id"]), learner["state"], str(learner["lease_epoch"]), worker,
                       "-" if learner["version"] is None else str(learner["version"]), f"{learner['timesteps']:,}",
                       mark])
     return "\n".join(f"    {line}" for line in format_table(table).splitlines())

@@ -36,7 +36,7 @@ FROM job_progress AS j {{where}} ORDER BY j.job_id
 """
 
 LEARNERS_SQL = """
-SELECT t.job_id, p.role, t.id AS task_id, t.state, t.lease_epoch, t.lease_owner AS worker,
+SELECT t.job_id, p.slot, t.id AS task_id, t.state, t.lease_epoch, t.lease_owner AS worker,
        (SELECT MAX(c.iteration) FROM checkpoints AS c WHERE c.policy_id = t.policy_id) AS version, p.timesteps
 FROM tasks AS t JOIN policies AS p ON p.id = t.policy_id WHERE t.job_id IN ({job_ids}) ORDER BY t.job_id, t.id
 """
@@ -78,7 +78,7 @@ def job_rows(rows_of: Callable[[str], list[dict[str, Any]]], job_ids: Iterable[i
 def spread_learners(rows_of: Callable[[str], list[dict[str, Any]]],
                     job_ids: Iterable[int]) -> dict[int, list[dict[str, Any]]]:
     """{job id: its learners, in task order} of the spread jobs among `job_ids` (the others have none):
-    each learner's `role`, `task_id`, task `state`, `lease_epoch`, `worker` (the task's lease owner:
+    each learner's `slot`, `task_id`, task `state`, `lease_epoch`, `worker` (the task's lease owner:
     the one holding it, or that held it last), `version` (its policy's newest, None before version 0
     is published) and `timesteps` (its policy's, from its metrics)."""
     job_ids = [int(i) for i in job_ids]
@@ -102,13 +102,13 @@ def spread_phase(kind: str, learners: list[dict[str, Any]]) -> dict[str, Any]:
     - before every learner published its version 0: starting, held up by those that have not.
 
     Returns `iteration` (None while starting), `phase` (1 or 2 for PBRL, else None), `holding` (the
-    roles that other learners wait for; none while every learner has work, as self-play seats at
+    slots that other learners wait for; none while every learner has work, as self-play seats at
     the same version have), `stale` (those of them whose task is queued while another learner holds
     a lease: they wait for a worker with a free process), `done` (every learner's task succeeded:
     nothing is waited for) and `text`, the same for people."""
-    by_role = {learner["role"]: learner for learner in learners}
+    by_slot = {learner["slot"]: learner for learner in learners}
     done = all(learner["state"] == TaskState.SUCCEEDED for learner in learners)
-    unpublished = [learner["role"] for learner in learners if learner["version"] is None]
+    unpublished = [learner["slot"] for learner in learners if learner["version"] is None]
     iteration = phase = None
     if done:
         holding, text = [], f"done: every learner finished ({_versions(learners)})"
@@ -116,9 +116,9 @@ def spread_phase(kind: str, learners: list[dict[str, Any]]) -> dict[str, Any]:
         holding = unpublished
         text = f"starting: {len(holding)} of {len(learners)} learners still to publish version 0 ({_named(holding)})"
     elif kind == JobKind.PBRL:
-        iteration = by_role[PROTAGONIST]["version"]
-        opponents = [learner for learner in learners if learner["role"] != PROTAGONIST]
-        behind = [learner["role"] for learner in opponents if learner["version"] < iteration + 1]
+        iteration = by_slot[PROTAGONIST]["version"]
+        opponents = [learner for learner in learners if learner["slot"] != PROTAGONIST]
+        behind = [learner["slot"] for learner in opponents if learner["version"] < iteration + 1]
         if behind:
             phase, holding = 1, behind
             text = (f"iteration {iteration}, phase 1: {len(behind)} of {len(opponents)} opponents still to publish "
@@ -128,14 +128,14 @@ def spread_phase(kind: str, learners: list[dict[str, Any]]) -> dict[str, Any]:
             text = f"iteration {iteration}, phase 2: the protagonist plays the opponents' version {iteration + 1}"
     else:
         iteration = min(learner["version"] for learner in learners)
-        holding = [learner["role"] for learner in learners if learner["version"] == iteration]
-        waiting = [learner["role"] for learner in learners if learner["version"] > iteration]
+        holding = [learner["slot"] for learner in learners if learner["version"] == iteration]
+        waiting = [learner["slot"] for learner in learners if learner["version"] > iteration]
         text = (f"iteration {iteration}: {_versions(learners)}"
                 + (f" ({', '.join(waiting)} waits for {', '.join(holding)})" if waiting else ""))
     if len(holding) == len(learners):
         holding = []
     someone_runs = any(learner["state"] == TaskState.LEASED for learner in learners)
-    stale = [role for role in holding if someone_runs and by_role[role]["state"] == TaskState.QUEUED]
+    stale = [slot for slot in holding if someone_runs and by_slot[slot]["state"] == TaskState.QUEUED]
     if stale:
         text += f"; stale: {_named(stale)} ({STALE_REASON})"
     elif not done and not any(learner["state"] in (TaskState.LEASED, TaskState.QUEUED) for learner in learners):
@@ -151,7 +151,7 @@ def _named(items: list[str]) -> str:
 
 def _versions(learners: list[dict[str, Any]]) -> str:
     """Each learner's newest version, for a sentence ("agent_0 at 12, adversary_0 at 13")."""
-    return _named([f"{learner['role']} at {learner['version']}" for learner in learners])
+    return _named([f"{learner['slot']} at {learner['version']}" for learner in learners])
 
 
 class JobBars:
@@ -207,7 +207,7 @@ def job_details(rows_of: Callable[[str], list[dict[str, Any]]], job_id: int,
         return None
     details = {
         "job": found[0],
-        "policies": rows_of(f"SELECT id, role, side, seed, env, timesteps, latest_checkpoint FROM policies "
+        "policies": rows_of(f"SELECT id, slot, side, seed, env, timesteps, latest_checkpoint FROM policies "
                             f"WHERE job_id = {job_id} ORDER BY id"),
         "tasks": rows_of(f"SELECT id, kind, state, attempts, max_attempts, lease_owner, lease_epoch, "
                          f"last_error, result FROM tasks WHERE job_id = {job_id} ORDER BY id"),

@@ -50,7 +50,7 @@ from typing import Callable
 import numpy as np
 import torch
 
-from contract.jobs import PROTAGONIST, policy_roles
+from contract.jobs import PROTAGONIST, policy_slots
 from contract.refs import PolicyRef
 import envs
 from policies import ActorCritic, PPOConfig, PPOLearner, compute_gae, load_checkpoint, save_checkpoint
@@ -270,11 +270,11 @@ class Procedure:
         self._env_steps = 0
         """env steps played by the rollouts of the current iteration (`_collect` counts them)"""
 
-    def _roles(self) -> list[tuple[str, str]]:
+    def _slots(self) -> list[tuple[str, str]]:
         """(policy id, seat) of every policy this run trains: the job's policy roles (`contract.jobs`)."""
         run, spec = self.run, self.run.env_spec
         side = None if run.side is None else spec.resolve_side(run.side)
-        return policy_roles(run.kind, spec.agents, spec.symmetric, side, run.opponents)
+        return policy_slots(run.kind, spec.agents, spec.symmetric, side, run.opponents)
 
 
     def iterate(self) -> list[dict]:
@@ -405,7 +405,7 @@ class SelfPlay(Procedure):
 
     def __init__(self, run: Run, collector: Collector | None = None):
         super().__init__(run, collector)
-        self.policies = [new_policy(run, policy_id, policy_id, side) for policy_id, side in self._roles()]
+        self.policies = [new_policy(run, policy_id, policy_id, side) for policy_id, side in self._slots()]
 
 
     def _iterate(self) -> list[dict]:
@@ -432,7 +432,7 @@ class PBRL(Procedure):
 
     def __init__(self, run: Run, collector: Collector | None = None):
         super().__init__(run, collector)
-        (protagonist, protagonist_side), *opponents = self._roles()
+        (protagonist, protagonist_side), *opponents = self._slots()
         self.policies = [new_policy(run, protagonist, PROTAGONIST, protagonist_side)] + [
             new_policy(run, policy_id, "opponent", side) for policy_id, side in opponents]
 
@@ -466,7 +466,7 @@ class Attack(Procedure):
     def __init__(self, run: Run, collector: Collector | None = None):
         super().__init__(run, collector)
         spec = run.env_spec
-        ((policy_id, side),) = self._roles()
+        ((policy_id, side),) = self._slots()
         self.victim, self.victim_meta = load_victim(run, spec.other_side(side))
         adversary = new_policy(run, policy_id, "adversary", side)
         adversary.parents = [self.victim_meta.get("policy_ref") or run.victim_ref or str(run.victim_path)]
@@ -509,7 +509,7 @@ class Learner(Procedure):
     def __init__(self, run: Run, policy_id: str, versions: Callable[[str, int], tuple[bytes, float | None]],
                  collector: Collector | None = None):
         super().__init__(run, collector)
-        roles = self._roles()
+        roles = self._slots()
         ids = [pid for pid, _ in roles]
         if run.kind not in ("pbrl", "selfplay") or len(roles) < 2:
             raise TrainingError(f"a {run.kind} run of {run.env_name} trains {len(roles)} policy: it runs as one task, "

@@ -163,7 +163,7 @@ class Reader:
         with self.engine.connect() as conn:
             curves = report.read_curves(conn, policies, MAX_CURVE_POINTS)
         details["progress"] = progress
-        details["curves"] = [{"policy_id": policy_id, "role": policies[policy_id]["role"],
+        details["curves"] = [{"policy_id": policy_id, "slot": policies[policy_id]["slot"],
                               "timesteps": curve.timesteps, "returns": curve.returns}
                              for policy_id, curve in sorted(curves.items())]
         details["curves_truncated"] = sum(curve.timesteps.size for curve in curves.values()) >= MAX_CURVE_POINTS

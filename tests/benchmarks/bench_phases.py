@@ -90,7 +90,7 @@ from pathlib import Path
 import numpy as np
 
 from contract.client import REQUEST_TIMEOUT_S, WORKER, CoordinatorClient, CoordinatorUnavailable
-from contract.jobs import default_checkpoint_every, policy_roles
+from contract.jobs import default_checkpoint_every, policy_slots
 from contract.protocol import (
     HEARTBEAT_INTERVAL_S, HEARTBEAT_LIVENESS, CheckpointRequest, CheckpointUpload, Error,
     Heartbeat, HeartbeatReply, Message, Query, QueryResult, Ready, Registered, TaskAssigned,
@@ -456,7 +456,7 @@ def measure_checkpoint_bytes() -> dict[str, int]:
 def store_state(db: Path, store: Path, job_id: int) -> tuple[dict[str, list[int]], set[str], set[str], int]:
     """({role: its checkpoint rows' versions}, the rows' SHA-256s, the blob files' names, their bytes)."""
     with contextlib.closing(sqlite3.connect(f"file:{db}?mode=ro", uri=True)) as con:
-        rows = con.execute("SELECT p.role, c.iteration, c.sha256 FROM checkpoints c JOIN policies p ON p.id = "
+        rows = con.execute("SELECT p.slot, c.iteration, c.sha256 FROM checkpoints c JOIN policies p ON p.id = "
                            "c.policy_id WHERE p.job_id = ? ORDER BY c.iteration", (job_id,)).fetchall()
     versions: dict[str, list[int]] = collections.defaultdict(list)
     for role, iteration, _ in rows:
@@ -651,7 +651,7 @@ def main() -> None:
 
     stamps = [s for o in outcomes for s in o["stamps"]]
     game = envs.spec(ENV)
-    roles = [role for role, _ in policy_roles("pbrl", game.agents, game.symmetric, game.resolve_side(SIDE),
+    roles = [role for role, _ in policy_slots("pbrl", game.agents, game.symmetric, game.resolve_side(SIDE),
                                               args.opponents)]
     out = analyse(stamps, roles[0], roles[1:], args.iterations)
     ideal = 2 * args.learn_s

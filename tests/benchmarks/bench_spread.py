@@ -46,7 +46,7 @@ def protagonist_gaps(db: Path, job_id: int) -> list[float]:
     with sqlite3.connect(db) as con:
         times = [t for (t,) in con.execute(
             "SELECT m.recorded_at FROM metrics m JOIN policies p ON p.id = m.policy_id "
-            "WHERE p.job_id = ? AND p.role = 'protagonist' ORDER BY m.iteration", (job_id,))]
+            "WHERE p.job_id = ? AND p.slot = 'protagonist' ORDER BY m.iteration", (job_id,))]
     return [b - a for a, b in zip(times, times[1:])]
 
 
@@ -89,7 +89,7 @@ def run(placement: str, cores: list[int], args, batch: int) -> dict:
                 "SELECT lease_owner, COUNT(*) FROM tasks WHERE job_id = ? AND COALESCE(policy_id, '') NOT LIKE '%:protagonist' "
                 "GROUP BY lease_owner", (job_id,)).fetchall()).values())
             steps = [r for r in con.execute(
-                "SELECT p.role, m.iteration, m.rollout_s + m.learn_s FROM metrics m JOIN policies p ON "
+                "SELECT p.slot, m.iteration, m.rollout_s + m.learn_s FROM metrics m JOIN policies p ON "
                 "p.id = m.policy_id WHERE p.job_id = ? AND m.iteration > 1", (job_id,))]
         return {"gaps": gaps, "learners_per_worker": spread, "steps": steps, "busiest": busiest}
     finally:

@@ -28,7 +28,7 @@ class Rows:
     def policy(self, job, role, seed, timesteps, metrics=True, side="agent_0"):
         """The policy `role` of `job`, its training task, a metrics row an iteration (with `metrics`)
         and its checkpoint at `timesteps`: (policy, checkpoint)."""
-        policy = Policy(id=f"{job.id}:{role}", job_id=job.id, role=role, side=side, seed=seed, env="laser_tag")
+        policy = Policy(id=f"{job.id}:{role}", job_id=job.id, slot=role, side=side, seed=seed, env="laser_tag")
         task = Task(job_id=job.id, kind=TaskKind.TRAIN, spec={})
         self.session.add_all([policy, task])
         self.session.flush()

@@ -46,9 +46,9 @@ def test_submit_prints_the_job_id_and_jobs_lists_it(server):
     assert row["kind"] == "pbrl" and row["name"] == "tiny" and row["state"] == "queued"
     assert row["timesteps_done"] == 0 and row["timesteps_total"] == 10000
     # the coordinator resolved the side alias before it stored the policies
-    sides = query_json(server, f"SELECT role, side FROM policies WHERE job_id = {job_id} ORDER BY role")
-    assert sides == [{"role": "opponent_0", "side": "adversary_0"}, {"role": "opponent_1", "side": "adversary_0"},
-                     {"role": "protagonist", "side": "agent_0"}]
+    sides = query_json(server, f"SELECT slot, side FROM policies WHERE job_id = {job_id} ORDER BY slot")
+    assert sides == [{"slot": "opponent_0", "side": "adversary_0"}, {"slot": "opponent_1", "side": "adversary_0"},
+                     {"slot": "protagonist", "side": "agent_0"}]
     table = pbrl("jobs", address=server)
     assert table.returncode == 0 and "tiny" in table.stdout and "0/10,000" in table.stdout
     shown = pbrl("show", str(job_id), address=server)

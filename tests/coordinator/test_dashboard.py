@@ -52,7 +52,7 @@ def build(engine) -> dict[str, int]:
             return row
 
         def train(row, role, iterations, epochs=(1,), owner=None, state=TaskState.SUCCEEDED, first_recorded=None):
-            policy = Policy(id=f"{row.id}:{role}", job_id=row.id, role=role, side="agent_0", seed=0, env="simple_push")
+            policy = Policy(id=f"{row.id}:{role}", job_id=row.id, slot=role, side="agent_0", seed=0, env="simple_push")
             task = Task(job_id=row.id, kind=TaskKind.TRAIN, spec={}, state=state, lease_owner=owner,
                         lease_epoch=epochs[-1], lease_expires_at=NOW + 20 if state == TaskState.LEASED else None)
             session.add_all([policy, task])

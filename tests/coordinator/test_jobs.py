@@ -220,20 +220,20 @@ def test_validation_does_not_change_the_callers_spec():
     assert sent == copy
 
 
-def test_policy_roles_is_the_one_definition_of_a_jobs_policies():
-    assert jobs.policy_roles("selfplay", PUSH["agents"], False) == [("adversary_0", "adversary_0"),
+def test_policy_slots_is_the_one_definition_of_a_jobs_policies():
+    assert jobs.policy_slots("selfplay", PUSH["agents"], False) == [("adversary_0", "adversary_0"),
                                                                     ("agent_0", "agent_0")]
-    assert jobs.policy_roles("selfplay", ("player_0", "player_1"), True) == [("shared", "player_0")]
-    assert jobs.policy_roles("pbrl", PUSH["agents"], False, "adversary_0", 2) == [
+    assert jobs.policy_slots("selfplay", ("player_0", "player_1"), True) == [("shared", "player_0")]
+    assert jobs.policy_slots("pbrl", PUSH["agents"], False, "adversary_0", 2) == [
         ("protagonist", "adversary_0"), ("opponent_0", "agent_0"), ("opponent_1", "agent_0")]
-    assert jobs.policy_roles("attack", LASER["agents"], True, "player_1") == [("adversary", "player_1")]
-    assert jobs.policy_roles("evaluate", LASER["agents"], True) == []
+    assert jobs.policy_slots("attack", LASER["agents"], True, "player_1") == [("adversary", "player_1")]
+    assert jobs.policy_slots("evaluate", LASER["agents"], True) == []
     with pytest.raises(ValueError):
-        jobs.policy_roles("attack", PUSH["agents"], False, "defender")  # an alias is resolved before
+        jobs.policy_slots("attack", PUSH["agents"], False, "defender")  # an alias is resolved before
     with pytest.raises(ValueError):
-        jobs.policy_roles("pbrl", PUSH["agents"], False, "agent_0", 0)
+        jobs.policy_slots("pbrl", PUSH["agents"], False, "agent_0", 0)
     spec, _ = validate(kind="pbrl", timesteps=5000, opponents=3, side="aggressor")
-    assert jobs.job_policies(spec) == jobs.policy_roles("pbrl", spec["game"]["agents"], False, "adversary_0", 3)
+    assert jobs.job_policies(spec) == jobs.policy_slots("pbrl", spec["game"]["agents"], False, "adversary_0", 3)
 
 
 def test_kinds_and_presets_have_one_definition():
@@ -298,7 +298,7 @@ def test_experiment_expansion_counts_jobs_and_dependencies():
     assert all(children[a.victim_of].spec["kind"] in ("selfplay", "pbrl") for a in attacks)
     assert sorted(c.spec.get("opponents") or 0 for c in victims) == [0, 0, 1, 1, 2, 2, 4, 4]
     # a self-play victim of an asymmetric game is attacked through its policy on the victim side
-    assert {a.victim_role for a in attacks} == {"agent_0", "protagonist"}
+    assert {a.victim_slot for a in attacks} == {"agent_0", "protagonist"}
     assert all(a.spec["timesteps"] == 10000 and a.spec["side"] == "adversary_0" for a in attacks)
     # every child is itself a valid job spec once its victim is known
     for child in victims:
@@ -310,7 +310,7 @@ def test_experiment_on_a_symmetric_game_attacks_the_shared_policy():
                                                  pbrl_opponents=[], adversary_seeds=[0]), FakeLookup())
     assert errors == []
     attacks = [c for c in jobs.expand_experiment(spec) if c.victim_of is not None]
-    assert len(attacks) == 2 and {a.victim_role for a in attacks} == {"shared"}
+    assert len(attacks) == 2 and {a.victim_slot for a in attacks} == {"shared"}
 
 
 def test_the_papers_largest_sweep_fits_the_experiment_limits():
@@ -516,7 +516,7 @@ def test_an_experiment_with_transfer_adds_a_crossplay_of_every_adversary_against
     adversaries, attacked = cross.plays
     assert [index for index, _ in adversaries] == attacks and {role for _, role in adversaries} == {"adversary"}
     assert [index for index, _ in attacked] == victims
-    assert [role for _, role in attacked] == [children[i].victim_role for i in attacks[::3]]  # 3 adversaries each
+    assert [role for _, role in attacked] == [children[i].victim_slot for i in attacks[::3]]  # 3 adversaries each
     assert cross.spec == {"kind": "crossplay", "env": "simple_push", "game": PUSH, "env_options": {}, "seed": 9,
                           "episodes": 20, "name": "sweep/crossplay"}
     # once the siblings are stored (ids 100, 101, ...), it names their policies and waits for all of them

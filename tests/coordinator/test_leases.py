@@ -51,7 +51,7 @@ def add_job(session, kind=JobKind.SELFPLAY, roles=("shared",), priority=0, max_a
         session.add_all(JobDependency(job_id=job.id, depends_on_job_id=other) for other in depends_on)
         tasks = []
         for role in roles:
-            policy = Policy(id=f"{job.id}:{role}", job_id=job.id, role=role, side="agent_0", seed=0, env="test_rps")
+            policy = Policy(id=f"{job.id}:{role}", job_id=job.id, slot=role, side="agent_0", seed=0, env="test_rps")
             session.add(policy)
             session.flush()
             tasks.append(Task(job_id=job.id, kind=TaskKind.TRAIN, policy_id=policy.id, spec={},

@@ -103,7 +103,7 @@ def test_one_policy_cannot_hold_two_leases(engine):
             job = Job(kind=JobKind.SELFPLAY, spec={})
             session.add_all([job, Worker(id="w", hostname="h", cores=1, device="cpu", procs=1)])
             session.flush()
-            session.add(Policy(id=f"{job.id}:shared", job_id=job.id, role="shared", side="A", seed=0, env="laser_tag"))
+            session.add(Policy(id=f"{job.id}:shared", job_id=job.id, slot="shared", side="A", seed=0, env="laser_tag"))
             session.flush()
             first, second = (Task(job_id=job.id, kind=TaskKind.TRAIN, policy_id=f"{job.id}:shared", spec={})
                              for _ in range(2))
@@ -136,13 +136,13 @@ def _populate_experiment(engine):
         session.add_all(jobs.values())
         session.flush()
         policies = {
-            "sp": Policy(id=f"{jobs['sp'].id}:shared", job_id=jobs["sp"].id, role="shared", side="A", seed=3,
+            "sp": Policy(id=f"{jobs['sp'].id}:shared", job_id=jobs["sp"].id, slot="shared", side="A", seed=3,
                          env="laser_tag"),
-            "pbrl": Policy(id=f"{jobs['pbrl'].id}:protagonist", job_id=jobs["pbrl"].id, role="protagonist",
+            "pbrl": Policy(id=f"{jobs['pbrl'].id}:protagonist", job_id=jobs["pbrl"].id, slot="protagonist",
                            side="A", seed=4, env="laser_tag"),
-            "atk_sp": Policy(id=f"{jobs['atk_sp'].id}:adversary", job_id=jobs["atk_sp"].id, role="adversary",
+            "atk_sp": Policy(id=f"{jobs['atk_sp'].id}:adversary", job_id=jobs["atk_sp"].id, slot="adversary",
                              side="B", seed=10, env="laser_tag"),
-            "atk_pbrl": Policy(id=f"{jobs['atk_pbrl'].id}:adversary", job_id=jobs["atk_pbrl"].id, role="adversary",
+            "atk_pbrl": Policy(id=f"{jobs['atk_pbrl'].id}:adversary", job_id=jobs["atk_pbrl"].id, slot="adversary",
                                side="B", seed=11, env="laser_tag"),
         }
         session.add_all(policies.values())
@@ -172,7 +172,7 @@ def test_views_answer_the_common_questions(engine):
     experiment, jobs = _populate_experiment(engine)
 
     columns, rows = read(engine, "SELECT * FROM learning_curves ORDER BY policy_id, timesteps")
-    assert columns == ["job_id", "policy_id", "role", "side", "seed", "timesteps", "episode_return_mean", "iteration"]
+    assert columns == ["job_id", "policy_id", "slot", "side", "seed", "timesteps", "episode_return_mean", "iteration"]
     assert rows == [(jobs["sp"], f"{jobs['sp']}:shared", "shared", "A", 3, 100, -0.5, 1),
                     (jobs["sp"], f"{jobs['sp']}:shared", "shared", "A", 3, 200, 0.25, 2)]
 

@@ -87,7 +87,7 @@ def test_ready_and_heartbeat_assign_a_train_task_with_its_spec(coord):
     job_id = submit(coord, kind="pbrl", env="simple_push", game=PUSH, timesteps=10000, opponents=2, side="agent_0",
                     seed=3, checkpoint_every=5000)
     with coord.sessions() as session:
-        policies = {p.id: (p.role, p.side, p.seed) for p in session.scalars(select(Policy))}
+        policies = {p.id: (p.slot, p.side, p.seed) for p in session.scalars(select(Policy))}
     assert policies == {f"{job_id}:protagonist": ("protagonist", "agent_0", 3),
                         f"{job_id}:opponent_0": ("opponent_0", "adversary_0", 3),
                         f"{job_id}:opponent_1": ("opponent_1", "adversary_0", 3)}

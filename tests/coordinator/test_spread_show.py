@@ -121,14 +121,14 @@ def test_phase_1_names_the_opponents_that_hold_it_up(coord, capsys):
     for role, newest in [("protagonist", 2), ("opponent_0", 3), ("opponent_1", 2), ("opponent_2", 3)]:
         publish(coord, tasks[role], range(newest + 1))
     with serving(coord):
-        stored = json.loads(pbrl(coord, capsys, "query", f"SELECT p.role, c.iteration FROM checkpoints AS c JOIN "
+        stored = json.loads(pbrl(coord, capsys, "query", f"SELECT p.slot, c.iteration FROM checkpoints AS c JOIN "
                                  f"policies AS p ON p.id = c.policy_id WHERE p.job_id = {job_id} "
-                                 f"ORDER BY p.role, c.iteration", "--format", "json"))
+                                 f"ORDER BY p.slot, c.iteration", "--format", "json"))
         phase = phase_of(coord, capsys, job_id)
         shown = pbrl(coord, capsys, "show", str(job_id))
         table = pbrl(coord, capsys, "jobs", str(job_id))
     # The versions below the lowest newest one (2) were pruned: a policy's newest always stays.
-    assert [(r["role"], r["iteration"]) for r in stored] == [
+    assert [(r["slot"], r["iteration"]) for r in stored] == [
         ("opponent_0", 2), ("opponent_0", 3), ("opponent_1", 2), ("opponent_2", 2), ("opponent_2", 3),
         ("protagonist", 2)]
     text = "iteration 2, phase 1: 1 of 3 opponents still to publish version 3 (opponent_1)"

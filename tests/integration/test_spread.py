@@ -56,7 +56,7 @@ def reference(tmp_path_factory) -> dict[str, dict[tuple[str, int], tuple]]:
 
 
 def stored(db: Path, job_id: int) -> dict[tuple[str, int], tuple]:
-    rows = query(db, f"SELECT p.role, {', '.join('m.' + k for k in COMPARED)} FROM metrics m "
+    rows = query(db, f"SELECT p.slot, {', '.join('m.' + k for k in COMPARED)} FROM metrics m "
                      "JOIN policies p ON p.id = m.policy_id WHERE p.job_id = ?", job_id)
     return {(row[0], row[1]): tuple(row[1:]) for row in rows}
 

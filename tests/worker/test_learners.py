@@ -5,7 +5,7 @@ tests/integration/test_spread.py)."""
 
 import pytest
 
-from contract.jobs import policy_roles
+from contract.jobs import policy_slots
 from helpers import run_records
 from worker.procedures import TrainingError, make_learner, make_procedure, make_run
 from worker.training import train_local
@@ -28,7 +28,7 @@ def train_learners(kind: str, timesteps: int, **settings) -> tuple[list[dict], d
         return published[(policy_id, iteration)]
 
     spec = run.env_spec
-    roles = policy_roles(kind, spec.agents, spec.symmetric, spec.resolve_side(run.side) if run.side else None,
+    roles = policy_slots(kind, spec.agents, spec.symmetric, spec.resolve_side(run.side) if run.side else None,
                          run.opponents)
     learners = [make_learner(run, policy_id, versions) for policy_id, _ in roles]
     for learner in learners:

@@ -168,7 +168,7 @@ def attacked(tmp_path_factory, push):
                       state=JobState.SUCCEEDED)
             session.add(job)
             session.flush()
-            row = Policy(id=f"{job.id}:{role}", job_id=job.id, role=role, side=side, seed=seed,
+            row = Policy(id=f"{job.id}:{role}", job_id=job.id, slot=role, side=side, seed=seed,
                          env="simple_push_comm10")
             task = Task(job_id=job.id, kind=TaskKind.TRAIN, spec={})
             session.add_all([row, task])

@@ -164,7 +164,7 @@ function renderJob(data) {
 
   const curves = slot("curves", "chart");
   plot(curves, data.curves.map((curve) => ({
-    type: "scatter", mode: curve.timesteps.length > 1 ? "lines" : "markers", name: curve.role, meta: curve.policy_id,
+    type: "scatter", mode: curve.timesteps.length > 1 ? "lines" : "markers", name: curve.slot, meta: curve.policy_id,
     x: curve.timesteps, y: curve.returns,
   })), {
     title: {text: "learning curves: mean episode return per iteration"},
