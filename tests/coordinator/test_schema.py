@@ -6,6 +6,8 @@ pbrl code, PostgreSQL (when PBRL_TEST_POSTGRES_URL is set) with plain SQL.
 
 import sqlite3
 
+import logging
+
 import pytest
 from sqlalchemy import exc, inspect, text
 
@@ -212,6 +214,23 @@ def test_a_missing_not_null_column_refuses_the_start_and_changes_nothing(engine)
     with pytest.raises(SchemaMismatch, match=r"table workers has no column cores \(INTEGER, NOT NULL\)"):
         init_db(engine)
     assert "job_progress" not in inspect(engine).get_view_names()  # rolled back: not even the views recreated
+
+
+def test_a_renamed_column_is_renamed_at_the_start_and_keeps_its_values(engine, caplog):
+    with session_factory(engine)() as session, session.begin():
+        job = Job(kind=JobKind.SELFPLAY, spec={})
+        session.add(job)
+        session.flush()
+        session.add(Policy(id=f"{job.id}:shared", job_id=job.id, slot="shared", side="A", seed=0, env="laser_tag"))
+    with engine.begin() as conn:  # the policies table as an older pbrl named its column
+        conn.execute(text("DROP VIEW learning_curves"))
+        conn.execute(text("ALTER TABLE policies RENAME COLUMN slot TO role"))
+    with caplog.at_level(logging.INFO, logger="coordinator.db"):
+        init_db(engine)
+    assert "renamed the column policies.role to slot" in caplog.text
+    assert read(engine, "SELECT id, slot FROM policies")[1] == [(f"{job.id}:shared", "shared")]
+    assert "learning_curves" in inspect(engine).get_view_names()
+    init_db(engine)  # and once renamed, a start leaves it
 
 
 # --- the crossplay view, and the evaluations table of an older pbrl --------------------------------------
