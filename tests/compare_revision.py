@@ -4,12 +4,15 @@
 
 For a redesign that must not change what is learned. Checks REV out into a temporary git worktree
 (and `--head`, if given, into another; else this checkout is compared as it is) and, for each tree
-(REV's, then the other), runs a fixed self-play, PBRL-2 and attack run on
-simple_push_comm10, twice: in process (`pbrl train`) and through the service (`coordinator serve`,
-one `worker join`, `pbrl submit`), each tree's code on `PYTHONPATH`. Then it compares every metrics
-record, field by field, except the timing fields (seconds and rates, which vary run to run):
-REV against this checkout, in process and through the service, and the two modes against each
-other. Prints the records compared and every difference; exit code 0 only if there is none.
+(REV's, then the other), runs a fixed self-play, PBRL-2 and attack run on simple_push_comm10,
+twice: in process (`pbrl train`) and through the service (`coordinator serve`, one `worker join`
+with three processes, `pbrl submit`), plus the PBRL-2 run as a spread job (one learner per policy)
+through the service. Each command runs the tree's own code (its modules on `PYTHONPATH`, started
+from its own entry point: the console scripts are this checkout's). Then it compares every
+metrics record, field by field, except the timing fields (seconds and rates, which vary run to
+run): REV against this checkout, in process and through the service, and the two modes against
+each other (the spread job against the in-process PBRL-2). Prints the records compared and every
+difference; exit code 0 only if there is none.
 """
 
 from __future__ import annotations
@@ -25,7 +28,7 @@ from pathlib import Path
 
 # The helper modules, found as tests/conftest.py has pytest find them: `helpers`, `harness`.
 sys.path[:0] = [str(Path(__file__).parent / folder) for folder in ("support", "integration")]
-from harness import BIN, TINY, service  # noqa: E402
+from harness import TINY, WAIT_S, service  # noqa: E402
 from helpers import free_address  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -38,7 +41,21 @@ RUNS = {  # name -> (kind, flags); the attack's victim is the self-play aggresso
     "pbrl": ("pbrl", ["--seed", "4", "--opponents", "2", "--side", "aggressor"]),
     "attack": ("attack", ["--seed", "5", "--side", "defender"]),
 }
+SERVICE_ONLY = {  # name -> (kind, flags, the in-process run it must equal)
+    "spread": ("pbrl", ["--seed", "4", "--opponents", "2", "--side", "aggressor", "--placement", "spread"], "pbrl"),
+}
 KEYS = ("policy_id", "iteration")
+
+
+def command(tree: Path, name: str) -> list[str]:
+    """The argv that runs the command `name` (pbrl, coordinator, worker) of `tree`'s code: where its
+    entry point lives depends on the revision (the `pbrl` commands were `coordinator.cli`'s)."""
+    module, function = {
+        "pbrl": "pbrl.cli:pbrl_main" if (tree / "pbrl" / "cli.py").is_file() else "coordinator.cli:pbrl_main",
+        "coordinator": "coordinator.cli:coordinator_main",
+        "worker": "worker.cli:main",
+    }[name].split(":")
+    return [sys.executable, "-c", f"import sys; from {module} import {function}; sys.exit({function}())"]
 
 
 def comparable(record: dict) -> dict:
@@ -52,8 +69,8 @@ def in_process(tree: Path, out: Path) -> dict[str, list[dict]]:
     for name, (kind, flags) in RUNS.items():
         extra = (["--victim", str(out / "selfplay" / "checkpoints" / f"adversary_0-{TIMESTEPS['selfplay']:012d}.safetensors")]
                  if kind == "attack" else [])
-        subprocess.run([str(BIN / "pbrl"), "train", kind, "--env", ENV, "--timesteps", str(TIMESTEPS[name]), *flags,
-                        *extra, *TINY, "--out", str(out / name), "--no-progress"], env=env, check=True,
+        subprocess.run([*command(tree, "pbrl"), "train", kind, "--env", ENV, "--timesteps", str(TIMESTEPS[name]),
+                        *flags, *extra, *TINY, "--out", str(out / name), "--no-progress"], env=env, check=True,
                        capture_output=True, cwd=tree)
         lines = (out / name / "metrics.jsonl").read_text().splitlines()
         records[name] = [comparable(json.loads(line)) for line in lines if line]
@@ -62,21 +79,28 @@ def in_process(tree: Path, out: Path) -> dict[str, list[dict]]:
 
 def through_service(tree: Path, out: Path) -> dict[str, list[dict]]:
     out.mkdir(parents=True, exist_ok=True)
-    env = {"PYTHONPATH": str(tree)}
-    prefix = ["env", f"PYTHONPATH={tree}"]
+    env = {**os.environ, "PYTHONPATH": str(tree)}
     host = free_address()
+
+    def pbrl(*args: str) -> str:
+        done = subprocess.run([*command(tree, "pbrl"), *args, "--host", host, "--insecure"], env=env, cwd=tree,
+                              capture_output=True, text=True, timeout=WAIT_S + 30)
+        assert done.returncode == 0, f"pbrl {' '.join(args)}: {done.stdout}{done.stderr}"
+        return done.stdout
+
     jobs = {}
     with service(out) as svc:
-        svc.start("coordinator", [str(BIN / "coordinator"), "serve", "--db", str(out / "pbrl.db"), "--store",
+        svc.start("coordinator", [*command(tree, "coordinator"), "serve", "--db", str(out / "pbrl.db"), "--store",
                                   str(out / "store"), "--bind", host, "--insecure"], env=env)
-        svc.start("worker", [str(BIN / "worker"), "join", "--host", host, "--procs", "1", "--cache",
+        svc.start("worker", [*command(tree, "worker"), "join", "--host", host, "--procs", "3", "--cache",
                              str(out / "cache"), "--insecure"], env=env)
-        for name, (kind, flags) in RUNS.items():
+        for name, (kind, flags, *same_as) in {**RUNS, **SERVICE_ONLY}.items():
             extra = ["--victim", f"{jobs['selfplay']}:adversary_0"] if kind == "attack" else []
-            jobs[name] = svc.submit(host, kind, "--env", ENV, "--timesteps", str(TIMESTEPS[name]), *flags, *extra,
-                                    prefix=prefix)
+            timesteps = TIMESTEPS[same_as[0] if same_as else name]
+            submitted = pbrl("submit", kind, "--env", ENV, "--timesteps", str(timesteps), *flags, *extra, *TINY)
+            jobs[name] = int(submitted.strip().splitlines()[-1])
         for job_id in jobs.values():
-            svc.wait(host, job_id, prefix=prefix)
+            pbrl("wait", str(job_id), "--timeout", str(WAIT_S))
     records = {}
     with sqlite3.connect(out / "pbrl.db") as con:
         con.row_factory = sqlite3.Row
@@ -90,10 +114,13 @@ def through_service(tree: Path, out: Path) -> dict[str, list[dict]]:
     return records
 
 
-def differences(a: dict[str, list[dict]], b: dict[str, list[dict]], what: str) -> list[str]:
+def differences(a: dict[str, list[dict]], b: dict[str, list[dict]], what: str,
+                pairs: dict[str, str] | None = None) -> list[str]:
+    """Every field that differs between the runs of `a` and `b` of the same name (`pairs`: b's run
+    -> a's, where they differ)."""
     found = []
-    for name in RUNS:
-        left = {tuple(r[k] for k in KEYS): r for r in a[name]}
+    for name, other in (pairs or {name: name for name in a.keys() & b.keys()}).items():
+        left = {tuple(r[k] for k in KEYS): r for r in a[other]}
         right = {tuple(r[k] for k in KEYS): r for r in b[name]}
         if left.keys() != right.keys():
             found.append(f"{what}, {name}: records {sorted(left.keys() ^ right.keys())} in one only")
@@ -129,13 +156,16 @@ def main() -> int:
         for tree in trees.values():
             if tree != ROOT:
                 subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(tree)], capture_output=True)
+    modes = {**{name: name for name in RUNS}, **{name: run[2] for name, run in SERVICE_ONLY.items()}}
     found = (differences(results["base"][0], results["this"][0], "in process, base vs this")
              + differences(results["base"][1], results["this"][1], "service, base vs this")
-             + differences(results["this"][0], results["this"][1], "this, in process vs service"))
-    compared = sum(len(records) for records in results["this"][0].values())
+             + differences(results["this"][0], results["this"][1], "this, in process vs service", modes))
+    compared = {mode: sum(len(records) for records in results["this"][index].values())
+                for index, mode in enumerate(("in process", "service"))}
     fields = len(results["this"][0]["selfplay"][0])
-    print(f"{compared} metrics records per tree and mode ({fields} fields each, timings left out), "
-          f"{len(RUNS)} runs: {'no difference' if not found else f'{len(found)} differences'}")
+    print(f"{compared['in process']} metrics records in process and {compared['service']} through the service per "
+          f"tree ({fields} fields each, timings left out), runs {', '.join(modes)}: "
+          f"{'no difference' if not found else f'{len(found)} differences'}")
     for line in found[:50]:
         print("  " + line)
     return 1 if found else 0
