@@ -4,7 +4,7 @@ The socket loop (`coordinator.server`) answers every request in turn, so a reque
 long would hold up every other one. Such work is submitted here instead: `Offload.submit(work,
 peer, done)` runs `work()` on one of the offload's threads and calls `done(result)` there when it
 ends (with `Error internal` if it raised); the server posts that back to its loop, which sends the
-reply (`Coordinator._defer`). Two offloads exist: the queries' (`coordinator.queries`, four
+reply (`coordinator.replies.LaterReplies`). Two offloads exist: the queries' (`coordinator.queries`, four
 threads) and the checkpoint blobs' (`Coordinator.blobs`, one thread: hashing, verifying and
 writing uploads, reading the blobs asked for).
 

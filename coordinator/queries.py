@@ -16,7 +16,7 @@ what could never return rows.
 
 Off the event loop: the socket loop hands each Query to `QueryEngine.submit`, which runs it on one
 of `QUERY_THREADS` threads (a `coordinator.offload.Offload`, below the loop in priority) and calls
-back with the reply (the server posts it to its loop, which sends it: `Coordinator._defer`);
+back with the reply (the server posts it to its loop, which sends it: `coordinator.replies.LaterReplies`);
 heartbeats and every other request are answered meanwhile. At most `MAX_QUERIES_IN_FLIGHT` queries
 run or wait at once, and at most `MAX_QUERIES_PER_PEER` of one connection: a query beyond that is
 answered at once with Error busy ("try again"), which the `pbrl` commands do.

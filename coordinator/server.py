@@ -124,8 +124,8 @@ from contract.store import DEFAULT_STORE_QUOTA_BYTES, BlobStore, InvalidHashErro
 from coordinator import access, leases
 from coordinator.batches import MAX_BATCH_MESSAGES, MAX_BATCH_S, Batches
 from coordinator.curve import TransportSecurity
-from coordinator.db import (DatabaseLock, TurnSessions, check_database_location, init_db, open_engine, remove_new_database,
-                            session_factory, start_wal_checkpointer)
+from coordinator.db import (DatabaseLock, TurnSessions, check_database_location, init_db, open_engine,
+                            remove_new_database, session_factory, start_wal_checkpointer)
 from coordinator.fairness import HeavyLast
 from coordinator.flow import CheckpointFlow, blob_offload
 from coordinator.phases import Phases
@@ -414,9 +414,11 @@ class Coordinator:
         if isinstance(accepted, Error):
             return accepted
         store = functools.partial(self.results.store_upload, msg)
+        def record(refused: Error | None) -> Message:
+            return refused if refused is not None else self.results.record_upload(accepted)
+
         return self.later.defer("CheckpointUpload",
-                                functools.partial(self.blobs.submit, store, cost=accepted.size_bytes),
-                                lambda refused: refused if refused is not None else self.results.record_upload(accepted))
+                                functools.partial(self.blobs.submit, store, cost=accepted.size_bytes), record)
 
     def _checkpoint_request(self, msg: CheckpointRequest, peer: Any = None) -> Message | None:
         """CheckpointRequest: the blob read and re-hashed on the blob thread, then sent by the loop (here
@@ -446,23 +448,6 @@ class Coordinator:
         if refused is None:
             self.flow.read_begins(identity, blob_bytes)
         return refused
-
-    # --- the parts' state under the names a benchmark and tests read ------------------------------
-
-    @property
-    def _batch(self) -> list:
-        """The open batch's requests (tests/benchmarks/bench_coordinator_load.py counts them)."""
-        return self.batches.requests
-
-    @property
-    def _batch_transaction(self) -> Any:
-        """The open batch's transaction, None when none is open (the same benchmark reads it)."""
-        return self.batches.transaction
-
-    @property
-    def _blob_bytes_read(self) -> dict[bytes, int]:
-        """ROUTER identity -> bytes of the blobs being read for it (`CheckpointFlow.reading`)."""
-        return self.flow.reading
 
 
 def _router(context: zmq.Context) -> zmq.Socket:

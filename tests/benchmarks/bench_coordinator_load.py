@@ -163,10 +163,10 @@ class TimedCoordinator(Coordinator):
     def _end_batch(self, *args, **kwargs):
         # The commit of a batch, and the sending of its replies, once they come (`coordinator.server`,
         # "Batches"): counted as a message type of its own, one per batch.
-        if self._batch_transaction is None:
+        if self.batches.transaction is None:
             return super()._end_batch(*args, **kwargs)
         self._bucket = "batch commit + replies"
-        self.batch_sizes.append(len(self._batch))
+        self.batch_sizes.append(len(self.batches.requests))
         start = time.perf_counter()
         try:
             return super()._end_batch(*args, **kwargs)

@@ -1,4 +1,4 @@
-"""Work handed off the coordinator's loop (`coordinator.offload`, `Coordinator._defer`).
+"""Work handed off the coordinator's loop (`coordinator.offload`, `coordinator.replies.LaterReplies`).
 
 `Offload`'s bounds on their own; then a real `Coordinator.serve` loop in a thread, on a loopback
 socket, whose blob thread is held at a gate: a CheckpointUpload and a CheckpointRequest are
@@ -235,7 +235,7 @@ def test_a_checkpoint_request_is_read_off_the_loop(served, monkeypatch):
         gate.set()
         assert dealer.poll(10_000)
         assert decode(dealer.recv_multipart()) == CheckpointData(sha, content)
-        assert not served.coord._blob_bytes_read
+        assert not served.coord.flow.reading
         # A name that is not a hash is refused at once, on the loop.
         assert served.request(CheckpointRequest("not-a-hash")).code == ErrorCode.BAD_HASH
     finally:
