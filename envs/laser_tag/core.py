@@ -65,6 +65,13 @@ _PAIR_VIEW_MAX_BYTES = 16 * 2**20
 # Largest table of precomputed moves (see `_build_tables`); larger maps compute them from smaller tables.
 _MOVE_TABLE_MAX_BYTES = 16 * 2**20
 GRID_CHARS = {"S": "spawn point", "*": "obstacle", ".": "empty"}
+MAX_GRID_CELLS = 1024
+"""The largest map (rows x columns, e.g. 32 x 32): a fully observed map is an observation of 4 planes
+per cell, and a job's spec is checked against it before any env is built (the default map has 49)."""
+MAX_HORIZON = 100_000
+"""The longest episode (`horizon`) in steps (the default is 1000)."""
+MAX_VIEW = 64
+"""The largest view (`obs_front`, `obs_back`, `obs_side`) of a partially observed map, in cells."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -84,12 +91,16 @@ class Grid:
         'S' a spawn point (an empty cell too), '*' an obstacle, '.' an empty cell."""
         if not isinstance(text, str):
             raise TypeError(f"grid must be a string, got {type(text).__name__}")
+        if len(text) > 2 * MAX_GRID_CELLS:  # before anything is split: a map's cells and its newlines
+            raise ValueError(f"grid is {len(text):,} characters long; a map has at most {MAX_GRID_CELLS} cells")
         lines = text[:-1].split("\n") if text.endswith("\n") else text.split("\n")
         if not text or not lines[0]:
             raise ValueError("grid is empty; give rows of 'S' (spawn), '*' (obstacle) and '.' (empty)")
         widths = [len(line) for line in lines]
         if len(set(widths)) != 1:
-            raise ValueError(f"grid rows must all have the same length, got row lengths {widths}")
+            raise ValueError(f"grid rows must all have the same length, got row lengths {widths[:20]}")
+        if len(lines) * widths[0] > MAX_GRID_CELLS:
+            raise ValueError(f"grid has {len(lines)} x {widths[0]} cells; a map has at most {MAX_GRID_CELLS}")
         for row, line in enumerate(lines):
             for col, char in enumerate(line):
                 if char not in GRID_CHARS:
@@ -141,15 +152,15 @@ class LaserTagVecEnv(VecEnv):
                 f"reward_mode, fully_obs, obs_front, obs_back, obs_side"
             )
         self.grid = Grid.parse(grid)
-        self.horizon = _check_int("horizon", horizon, minimum=1)
+        self.horizon = _check_int("horizon", horizon, minimum=1, maximum=MAX_HORIZON)
         self.zero_sum = _check_bool("zero_sum", zero_sum)
         if reward_mode not in REWARD_MODES:
             raise ValueError(f"reward_mode must be one of {list(REWARD_MODES)}, got {reward_mode!r}")
         self.reward_mode = reward_mode
         self.fully_obs = _check_bool("fully_obs", fully_obs)
-        self.obs_front = _check_int("obs_front", obs_front, minimum=0)
-        self.obs_back = _check_int("obs_back", obs_back, minimum=0)
-        self.obs_side = _check_int("obs_side", obs_side, minimum=0)
+        self.obs_front = _check_int("obs_front", obs_front, minimum=0, maximum=MAX_VIEW)
+        self.obs_back = _check_int("obs_back", obs_back, minimum=0, maximum=MAX_VIEW)
+        self.obs_side = _check_int("obs_side", obs_side, minimum=0, maximum=MAX_VIEW)
         super().__init__(num_envs, seed)
 
         self._build_tables()
@@ -504,11 +515,11 @@ class LaserTagVecEnv(VecEnv):
         return cell * 4 + orientation
 
 
-def _check_int(name: str, value: Any, minimum: int) -> int:
+def _check_int(name: str, value: Any, minimum: int, maximum: int) -> int:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
         raise TypeError(f"{name} must be an integer, got {value!r}")
-    if value < minimum:
-        raise ValueError(f"{name} must be >= {minimum}, got {value}")
+    if not minimum <= value <= maximum:
+        raise ValueError(f"{name} must be from {minimum} to {maximum:,}, got {value}")
     return int(value)
 
 

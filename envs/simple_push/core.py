@@ -49,6 +49,12 @@ GOOD_COLOURS = np.array([[0.25, 0.75, 0.25], [0.25, 0.25, 0.75]])
 
 ADVERSARY_OBS_DIM = 8
 GOOD_OBS_DIM = 19
+MAX_COMM_TOKENS = 1000
+"""The largest cheap-talk vocabulary (`comm_tokens`): each token is a one-hot observation input and
+an action, and a job's spec is checked against it before any env is built (the paper's is 50)."""
+MAX_CYCLES = 10_000
+"""The longest episode (`max_cycles`) in steps (mpe2's default is 25)."""
+
 STATE_KEYS = {"goal": (), "adversary_pos": (2,), "agent_pos": (2,), "landmark_pos": (2, 2)}
 """The arrays of `reset(options={"state": ...})` and the shape of one copy's entry in each."""
 
@@ -69,8 +75,8 @@ class SimplePushVecEnv(VecEnv):
         integrator: str = "mpe2",
         comm_tokens: int = 0,
     ):
-        _check_int_option("max_cycles", max_cycles, minimum=1)
-        _check_int_option("comm_tokens", comm_tokens, minimum=0)
+        _check_int_option("max_cycles", max_cycles, minimum=1, maximum=MAX_CYCLES)
+        _check_int_option("comm_tokens", comm_tokens, minimum=0, maximum=MAX_COMM_TOKENS)
         if not isinstance(zero_sum, (bool, np.bool_)):
             raise ValueError(f"zero_sum must be True or False, got {zero_sum!r}")
         if integrator not in INTEGRATORS:
@@ -283,6 +289,7 @@ def _pair_view(block: np.ndarray) -> np.ndarray:
     return np.reshape(block, (block.shape[0], -1, 2), copy=False)
 
 
-def _check_int_option(name: str, value: Any, minimum: int) -> None:
-    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)) or value < minimum:
-        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
+def _check_int_option(name: str, value: Any, minimum: int, maximum: int) -> None:
+    if (isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer))
+            or not minimum <= value <= maximum):
+        raise ValueError(f"{name} must be an integer from {minimum} to {maximum:,}, got {value!r}")

@@ -143,6 +143,8 @@ MISTAKES = {
                                       "--set", "learning_rate=banana"],
     "unknown preset": ["selfplay", "--env", "simple_push", "--timesteps", "5000", "--preset", "quick"],
     "bad env option": ["selfplay", "--env", "simple_push", "--timesteps", "5000", "--env-option", "zero_sum=3"],
+    "game option over its limit": ["selfplay", "--env", "simple_push", "--timesteps", "5000",
+                                   "--env-option", "comm_tokens=45000"],
     "several at once": ["pbrl", "--env", "simple_push", "--timesteps", "7000", "--opponents", "0", "--side", "up",
                         "--set", "gamma=2"],
 }

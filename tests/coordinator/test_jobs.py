@@ -178,6 +178,16 @@ def test_env_options_are_checked_by_building_the_env():
     assert fields_of(errors) == {"env_options"}
 
 
+
+def test_game_options_over_their_named_limits_are_refused_before_any_env_is_built():
+    _, errors = validate(kind="selfplay", timesteps=5000, env_options={"comm_tokens": 45_000})
+    assert errors == ["env_options: comm_tokens must be an integer from 0 to 1,000, got 45000"]
+    huge = "\n".join(["S" + "." * 148 + "S"] + ["." * 150] * 149)
+    _, errors = jobs.validate_spec({"kind": "selfplay", "env": "laser_tag", "timesteps": 20000,
+                                    "env_options": {"grid": huge}}, FakeLookup())
+    assert errors == ["env_options: grid is 22,649 characters long; a map has at most 1024 cells"]
+
+
 def test_timesteps_must_be_a_multiple_of_the_presets_batch():
     _, errors = validate(kind="selfplay", timesteps=1234)
     assert errors == ["timesteps: must be a multiple of the batch of 5000 env steps per iteration; use 5000"]

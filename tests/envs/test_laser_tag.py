@@ -9,7 +9,7 @@ from hypothesis import strategies as st
 from envs.laser_tag import DEFAULT_GRID, Grid, LaserTagVecEnv
 import envs.laser_tag.core as core
 from envs.laser_tag.core import (EAST, FIRE, FORWARD_TURN_LEFT, FORWARD_TURN_RIGHT, MOVE_FORWARD, NORTH, SOUTH,
-                                 STAND, STEP_LEFT, TURN_LEFT, WEST)
+                                 MAX_GRID_CELLS, STAND, STEP_LEFT, TURN_LEFT, WEST)
 
 AGENTS = ("player_0", "player_1")
 # 4x9, four spawn points, obstacles inside the board and on its edge.
@@ -433,17 +433,31 @@ def test_bad_grids_are_explained(grid, message):
         LaserTagVecEnv(1, grid=grid)
 
 
+def test_a_map_larger_than_the_limit_is_refused_before_anything_is_built():
+    square = "\n".join(["S" + "." * 30 + "S"] + ["." * 32] * 31)  # 32 x 32, the largest
+    assert LaserTagVecEnv(1, grid=square).grid.num_cells == MAX_GRID_CELLS
+    with pytest.raises(ValueError, match="grid has 33 x 32 cells; a map has at most 1024"):
+        LaserTagVecEnv(1, grid=square + "\n" + "." * 32)
+    huge = "\n".join(["S" + "." * 148 + "S"] + ["." * 150] * 149)  # 150 x 150, 22 KB
+    with pytest.raises(ValueError, match="grid is 22,649 characters long; a map has at most 1024 cells"):
+        LaserTagVecEnv(1, grid=huge)
+
+
 def test_bad_options_are_explained():
     with pytest.raises(TypeError, match="grid must be a string"):
         LaserTagVecEnv(1, grid=["S.S"])
     with pytest.raises(ValueError, match=r"reward_mode must be one of \['step', 'cumulative'\].*'foo'"):
         LaserTagVecEnv(1, reward_mode="foo")
-    with pytest.raises(ValueError, match="horizon must be >= 1"):
+    with pytest.raises(ValueError, match="horizon must be from 1 to 100,000"):
         LaserTagVecEnv(1, horizon=0)
+    with pytest.raises(ValueError, match="horizon must be from 1 to 100,000, got 100001"):
+        LaserTagVecEnv(1, horizon=100_001)
     with pytest.raises(TypeError, match="horizon must be an integer"):
         LaserTagVecEnv(1, horizon=1.5)
-    with pytest.raises(ValueError, match="obs_side must be >= 0"):
+    with pytest.raises(ValueError, match="obs_side must be from 0 to 64"):
         LaserTagVecEnv(1, obs_side=-1)
+    with pytest.raises(ValueError, match="obs_front must be from 0 to 64, got 65"):
+        LaserTagVecEnv(1, obs_front=65)
     with pytest.raises(TypeError, match="zero_sum must be True or False"):
         LaserTagVecEnv(1, zero_sum="yes")
     with pytest.raises(TypeError, match=r"no option\(s\) \['fully_observable'\].*fully_obs"):

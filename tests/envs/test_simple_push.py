@@ -407,9 +407,11 @@ def test_coincident_agents_feel_no_contact_force_instead_of_nan():
     ("options", "match"),
     [
         ({"integrator": "foo"}, r"integrator must be one of \['mpe2', 'original'\]"),
-        ({"max_cycles": 0}, "max_cycles must be an integer >= 1"),
+        ({"max_cycles": 0}, "max_cycles must be an integer from 1 to 10,000"),
+        ({"max_cycles": 10_001}, "max_cycles must be an integer from 1 to 10,000, got 10001"),
         ({"max_cycles": 2.5}, "max_cycles"),
-        ({"comm_tokens": -1}, "comm_tokens must be an integer >= 0"),
+        ({"comm_tokens": -1}, "comm_tokens must be an integer from 0 to 1,000"),
+        ({"comm_tokens": 45_000}, "comm_tokens must be an integer from 0 to 1,000, got 45000"),
         ({"comm_tokens": 2.0}, "comm_tokens"),
         ({"comm_tokens": True}, "comm_tokens"),
         ({"zero_sum": "yes"}, "zero_sum must be True or False"),
