@@ -26,7 +26,8 @@ Budgets: a query is interrupted after its time budget (`QUERY_TIMEOUT_S`, `coord
 travels in the header frame). On SQLite a single value is bounded too: the read-only connections
 refuse any string or blob over `MAX_QUERY_VALUE_BYTES` (SQLITE_LIMIT_LENGTH), so that
 `randomblob(300000000)` fails at once instead of allocating 300 MB, and keep at most
-`QUERY_CACHE_KIB` of pages in memory (sorts and recursive CTEs spill to temporary files).
+`QUERY_CACHE_KIB` of pages in memory (sorts and recursive CTEs spill to temporary files). They
+call only the SQL functions of `SQLITE_FUNCTIONS`.
 PostgreSQL streams the rows (a server-side cursor) and stops at the row and byte budgets; a single
 row is bounded by the server: the query runs wrapped (`_bounded_rows`) so that a row over
 `MAX_QUERY_VALUE_BYTES` (pg_column_size) fails on the server before it is sent, instead of reaching
@@ -77,7 +78,23 @@ _FIRST_KEYWORD = re.compile(r"\s*(?:(?:--[^\n]*(?:\n|$)|/\*.*?\*/)\s*)*([A-Za-z]
 
 # SQLite actions a query may perform: reading and calling functions. Everything else (writes,
 # PRAGMA, ATTACH, transactions, DDL) is refused by the connection itself, whatever the text says.
-_SQLITE_READ_ACTIONS = frozenset({21, 20, 31, 33})  # SQLITE_SELECT, SQLITE_READ, SQLITE_FUNCTION, SQLITE_RECURSIVE
+_SQLITE_READ_ACTIONS = frozenset({21, 20, 33})  # SQLITE_SELECT, SQLITE_READ, SQLITE_RECURSIVE
+_SQLITE_FUNCTION = 31
+SQLITE_FUNCTIONS = frozenset("""
+    abs avg char coalesce count format glob hex ifnull iif instr length like likelihood likely lower ltrim max min
+    nullif printf quote random randomblob replace round rtrim sign soundex substr substring sum total trim typeof
+    unicode unlikely upper zeroblob group_concat
+    date time datetime julianday strftime unixepoch current_date current_time current_timestamp
+    acos acosh asin asinh atan atan2 atanh ceil ceiling cos cosh degrees exp floor ln log log10 log2 mod pi pow
+    power radians sin sinh sqrt tan tanh trunc
+    json json_array json_array_length json_extract json_group_array json_group_object json_insert json_object
+    json_patch json_quote json_remove json_replace json_set json_type json_valid -> ->>
+    row_number rank dense_rank percent_rank cume_dist ntile lag lead first_value last_value nth_value
+""".split())
+"""the SQL functions a `Query` may call on SQLite: the core, date, math, JSON and window functions.
+Refused, with every other function: those that reach past the data (`fts3_tokenizer` returns a
+native pointer, `load_extension` loads code, `sqlite_log` writes the log), the full-text and R-tree
+internals, and any an extension adds"""
 
 
 class QueryEngine:
@@ -176,6 +193,14 @@ def _json_value(value: Any) -> Any:
     return str(value)
 
 
+def _authorize(action: int, first: str | None, second: str | None, *_: object) -> int:
+    """SQLITE_OK (0) for reading and for the functions of `SQLITE_FUNCTIONS`, SQLITE_DENY (1) for
+    anything else (writes, pragmas, ATTACH, other functions)."""
+    if action == _SQLITE_FUNCTION:
+        return 0 if (second or "").lower() in SQLITE_FUNCTIONS else 1
+    return 0 if action in _SQLITE_READ_ACTIONS else 1
+
+
 def _read_only_engine(engine: Engine, timeout_s: float = QUERY_TIMEOUT_S) -> Engine:
     """A second engine on the same database whose connections cannot write (for `Query`)."""
     url = engine.url
@@ -194,7 +219,6 @@ def _read_only_engine(engine: Engine, timeout_s: float = QUERY_TIMEOUT_S) -> Eng
         dbapi_connection.execute(f"PRAGMA cache_size = -{QUERY_CACHE_KIB}")
         dbapi_connection.execute("PRAGMA temp_store = FILE")
         dbapi_connection.setlimit(sqlite3.SQLITE_LIMIT_LENGTH, MAX_QUERY_VALUE_BYTES)
-        dbapi_connection.set_authorizer(
-            lambda action, *args: 0 if action in _SQLITE_READ_ACTIONS else 1)  # SQLITE_OK / SQLITE_DENY
+        dbapi_connection.set_authorizer(_authorize)
 
     return readonly

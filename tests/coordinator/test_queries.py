@@ -44,3 +44,21 @@ def test_the_bound_keeps_columns_order_and_values(queries):
                                if queries.engine.dialect.name == "sqlite" else
                                f"SELECT length(repeat('x', {half})), length(repeat('xx', {half // 2}))"))
     assert near.rows == [[half, half]]
+
+
+@pytest.mark.parametrize("sql", ["SELECT fts3_tokenizer('simple')", "SELECT load_extension('x')",
+                                 "SELECT sqlite_log(1, 'x')", "SELECT FTS3_TOKENIZER('porter')"])
+def test_sqlite_functions_that_reach_past_the_data_are_refused(queries, engine, sql):
+    if engine.dialect.name != "sqlite":
+        pytest.skip("SQLite's functions")
+    reply = queries.query(Query(sql))
+    assert isinstance(reply, Error) and reply.code == ErrorCode.BAD_QUERY and "not authorized" in reply.message, reply
+
+
+def test_the_functions_a_query_needs_still_answer(queries, engine):
+    if engine.dialect.name != "sqlite":
+        pytest.skip("SQLite's functions")
+    sql = ("SELECT COUNT(*), round(avg(x), 2), max(x), group_concat(x, ','), json_extract('{\"a\": 3}', '$.a'), "
+           "strftime('%Y', 0, 'unixepoch'), sqrt(16), row_number() OVER () "
+           "FROM (SELECT 1 AS x UNION ALL SELECT 2)")
+    assert queries.query(Query(sql)).rows == [[2, 1.5, 2, "1,2", 3, "1970", 4.0, 1]]
