@@ -13,9 +13,11 @@ Every connection is CURVE (`coordinator serve --keys DIR`; clients `--server-key
 `--client-key`, from `coordinator keys`) unless both ends say `--insecure`, which is plaintext on
 loopback only: the coordinator refuses to serve it elsewhere, and the clients to send it.
 
-Exit codes: 0 success, 1 runtime error (no coordinator, a job that failed, a refused key, a
-message the key's permission does not allow: `forbidden`, shown with the permission that does), 2 bad
-usage (argparse's convention; also an invalid job spec or SQL, missing keys).
+Exit codes (`EXIT_*`): 0 success; 1 a refusal or a runtime error (a job that failed, for `pbrl
+wait`; a refused key; a message the key's permission does not allow: `forbidden`, shown with the
+permission that does); 2 bad usage (argparse's convention; also an invalid job spec or SQL, missing
+keys, a job that does not exist); 3 the coordinator could not be asked (no answer, or it stayed
+busy): asking again later may work; 4 `pbrl wait --timeout` ran out while the job was still running.
 """
 
 from __future__ import annotations
@@ -39,6 +41,7 @@ from contract.client import (
     USER,
     CoordinatorClient,
     CoordinatorUnavailable,
+    HandshakeRefused,
     NoReply,
     coordinator_address,
 )
@@ -253,9 +256,13 @@ def _add_client_commands(commands) -> None:
     cancel.add_argument("job_id", type=int, metavar="JOB")
     cancel.set_defaults(func=_cancel)
 
-    wait = commands.add_parser("wait", parents=[host], help="wait for a job to end; exit 0 only if it succeeded")
+    wait = commands.add_parser(
+        "wait", parents=[host], help="wait for a job to end; exit 0 only if it succeeded",
+        description="Wait for a job to end, through coordinator restarts. Exit 0: it succeeded; 1: it failed or "
+                    "was cancelled; 2: no such job; 3: the coordinator could not be asked until --timeout ran "
+                    "out; 4: --timeout ran out while the job ran.")
     wait.add_argument("job_id", type=int, metavar="JOB")
-    wait.add_argument("--timeout", type=float, default=None, help="give up after S seconds (exit 1)")
+    wait.add_argument("--timeout", type=float, default=None, help="give up after S seconds (exit 4, or 3)")
     wait.add_argument("--interval", type=float, default=1.0, help="seconds between polls (default: 1)")
     wait.set_defaults(func=_wait)
 
@@ -385,6 +392,10 @@ class _Failure(Exception):
         self.code = code
 
 
+EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_UNREACHABLE, EXIT_TIMEOUT = range(5)
+"""the exit codes of the `pbrl` commands (module docstring)"""
+
+
 def _client_command(func):
     """Run a client command with a connection, turning failures into messages and exit codes."""
 
@@ -395,10 +406,13 @@ def _client_command(func):
                 return func(args, lambda msg: client.request(msg, args.request_timeout))
         except ValueError as error:  # a bad --host
             print(f"pbrl {args.command}: {error}", file=sys.stderr)
-            return 2
+            return EXIT_USAGE
+        except HandshakeRefused as error:  # a key the coordinator refuses: asking again will not help
+            print(f"pbrl {args.command}: {error}", file=sys.stderr)
+            return EXIT_FAILED
         except CoordinatorUnavailable as error:
             print(f"pbrl {args.command}: {error}", file=sys.stderr)
-            return 1
+            return EXIT_UNREACHABLE
         except _Failure as failure:
             print(f"pbrl {args.command}: {failure}", file=sys.stderr)
             return failure.code
@@ -444,6 +458,8 @@ def _query_result(request, sql: str) -> QueryResult:
         if not (isinstance(reply, Error) and reply.code == ErrorCode.BUSY):
             break
         time.sleep(min(0.05 * 2**attempt, 1.0))
+    else:
+        raise _Failure(f"the coordinator stayed busy ({reply.message}); ask again later", EXIT_UNREACHABLE)
     return _answer(reply, QueryResult)
 
 
@@ -665,16 +681,19 @@ def _wait(args: argparse.Namespace, request) -> int:
                 print(f"pbrl wait: {error}; retrying", file=sys.stderr)
             unreachable, found = True, None
         if found == []:
-            raise _Failure(f"job {args.job_id} does not exist", 2)
+            raise _Failure(f"job {args.job_id} does not exist", EXIT_USAGE)
         if found:
             unreachable = False
             state, error = found[0]["state"], found[0]["error"]
             if state in TERMINAL_JOB_STATES:
                 print(f"job {args.job_id} {state}" + (f": {error}" if error else ""))
-                return 0 if state == "succeeded" else 1
+                return EXIT_OK if state == "succeeded" else EXIT_FAILED
         if deadline is not None and time.monotonic() >= deadline:
-            raise _Failure(f"job {args.job_id} has not ended after {args.timeout:g} s"
-                           + (f" (it is {found[0]['state']})" if found else ""))
+            if unreachable:
+                raise _Failure(f"no answer from the coordinator about job {args.job_id} before the "
+                               f"{args.timeout:g} s timeout", EXIT_UNREACHABLE)
+            raise _Failure(f"job {args.job_id} has not ended after {args.timeout:g} s (it is {found[0]['state']})",
+                           EXIT_TIMEOUT)
         time.sleep(args.interval)
 
 

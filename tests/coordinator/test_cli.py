@@ -68,6 +68,20 @@ def test_experiment_file_cancel_and_wait(server):
     assert pbrl("cancel", "99999", address=server).returncode == 2
 
 
+def test_wait_tells_a_failed_job_from_one_still_running_and_from_no_answer(server):
+    """pbrl wait's exit codes: 1 the job failed (above: cancelled), 2 no such job, 3 no coordinator
+    answered, 4 the timeout ran out while the job ran (no worker here: it stays queued)."""
+    queued = pbrl("submit", "selfplay", "--env", "simple_push", "--timesteps", "5000", address=server)
+    job_id = int(queued.stdout.strip().splitlines()[-1])
+    running = pbrl("wait", str(job_id), "--timeout", "0.5", "--interval", "0.1", address=server)
+    assert running.returncode == 4 and f"job {job_id} has not ended after 0.5 s (it is queued)" in running.stderr
+    assert pbrl("wait", "99999", "--timeout", "0.5", address=server).returncode == 2
+    nobody = pbrl("wait", str(job_id), "--timeout", "1", "--interval", "0.1", "--timeout-request", "0.3",
+                  address=f"127.0.0.1:{free_port()}")
+    assert nobody.returncode == 3 and "no answer from the coordinator" in nobody.stderr, nobody.stderr
+    assert pbrl("cancel", str(job_id), address=server).returncode == 0
+
+
 def test_query_formats_and_read_only(server):
     csv_out = pbrl("query", "SELECT 1 AS one, 'a' AS two", "--format", "csv", address=server)
     assert csv_out.returncode == 0 and csv_out.stdout.splitlines() == ["one,two", "1,a"]
@@ -233,4 +247,4 @@ def test_malformed_toml_exits_2(server, tmp_path):
 
 def test_no_coordinator_is_a_clear_error():
     result = pbrl("jobs", "--timeout-request", "0.5", address=f"127.0.0.1:{free_port()}")
-    assert result.returncode == 1 and "no coordinator answered at tcp://127.0.0.1:" in result.stderr
+    assert result.returncode == 3 and "no coordinator answered at tcp://127.0.0.1:" in result.stderr
