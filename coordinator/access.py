@@ -105,5 +105,5 @@ def forbidden(message: Message, peer: Peer) -> Error | None:
         return Error(ErrorCode.FORBIDDEN, f"{what} refused: the permission of key {peer.name!r} is unknown to the "
                                           "coordinator; its operator can set one with `coordinator keys set-permission`")
     return Error(ErrorCode.FORBIDDEN, f"{what} refused: key {peer.name!r} has the permission {peer.permission}, and only "
-                                      f"{_who_may(permissions)} may send it (`coordinator keys set-permission NAME ROLE` "
+                                      f"{_who_may(permissions)} may send it (`coordinator keys set-permission NAME PERMISSION` "
                                       "changes a key's permission)")

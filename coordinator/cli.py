@@ -72,8 +72,8 @@ def build_coordinator_parser() -> argparse.ArgumentParser:
     keys_cmd = commands.add_parser(
         "keys", help="create and manage CURVE keys",
         description="The coordinator's keypair and its clients' (see coordinator/keys.py for the layout of DIR). "
-                    "The coordinator reads DIR/authorized/ at every new connection: added and revoked clients "
-                    "count from their next connection, no restart needed.")
+                    "The coordinator reads DIR/authorized/ at every new connection and whenever it changes: "
+                    "added, revoked and changed clients count within a second, no restart needed.")
     actions = keys_cmd.add_subparsers(dest="action", required=True, metavar="ACTION")
     where = argparse.ArgumentParser(add_help=False)
     where.add_argument("--dir", default=keys.DEFAULT_KEYS_DIR,
@@ -145,8 +145,8 @@ def _keys_add_client(args: argparse.Namespace) -> None:
 def _keys_set_permission(args: argparse.Namespace) -> None:
     before = keys.set_permission(args.dir, args.name, args.permission)
     was = f" (was {before})" if before is not None else ""
-    print(f"client {args.name} now has the permission {args.permission}{was}, from its next connection: restart its "
-          "`worker join` or `pbrl` command (or the coordinator) for a connection already open to count it")
+    print(f"client {args.name} now has the permission {args.permission}{was}: the coordinator applies it within "
+          f"{keys.RECHECK_S:g} s, on connections already open too")
 
 
 @_keys_command
@@ -155,7 +155,7 @@ def _keys_list(args: argparse.Namespace) -> None:
     if not clients:
         print(f"no clients yet: `coordinator keys add-client NAME --dir {args.dir}`")
         return
-    print(format_table([["NAME", "STATUS", "ROLE", "PUBLIC KEY"]] + [
+    print(format_table([["NAME", "STATUS", "PERMISSION", "PUBLIC KEY"]] + [
         [client.name, "authorized" if client.authorized else "revoked", client.permission, client.public_key]
         for client in clients]))
 
@@ -163,8 +163,8 @@ def _keys_list(args: argparse.Namespace) -> None:
 @_keys_command
 def _keys_revoke(args: argparse.Namespace) -> None:
     keys.revoke_client(args.dir, args.name)
-    print(f"client {args.name} is revoked: the coordinator refuses its new connections from now on. A connection "
-          "it has open stays until it closes; restart `coordinator serve` to drop it now.")
+    print(f"client {args.name} is revoked: the coordinator refuses its new connections from now on, and every "
+          f"message on a connection it has open within {keys.RECHECK_S:g} s.")
 
 
 def _serve(args: argparse.Namespace) -> int:

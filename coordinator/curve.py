@@ -8,10 +8,11 @@ peer's address, so those lines name the local endpoint only. Plaintext needs `in
 (`--insecure`) and a loopback `bind`; anything else is refused at construction, before the
 database is touched.
 
-Who sent a message: the authenticator makes each connection's ZMQ User-Id its client key's NAME,
-and keeps each name's permission as read at its handshake; `peer_of` reads the User-Id of a message
-and gives `access.Peer(name, permission)`, which the server checks before any handler runs. Over
---insecure the peer is `access.LOCAL`: allowed everything.
+Who sent a message: the authenticator makes each connection's ZMQ User-Id its client key (Z85);
+`peer_of` reads the User-Id of a message and gives `access.Peer(name, permission)` as DIR/authorized/
+says now (`Authenticator.who`), which the server checks before any handler runs: a key revoked or
+replaced since its handshake has no permission on the connection it already had. Over --insecure
+the peer is `access.LOCAL`: allowed everything.
 
 Imports zmq and `coordinator.keys` and `coordinator.access` only.
 """
@@ -55,8 +56,6 @@ class TransportSecurity:
         self.bind, self.keys_dir = bind, keys_dir
         self.keypair = check_transport(bind, keys_dir, insecure)
         """the server's (public, secret) keys; None when it serves plaintext"""
-        self.permissions: dict[str, access.Permission] = {}
-        """client name -> permission, the authenticator's (filled at each handshake); empty when plaintext"""
         self._authenticator: keys.Authenticator | None = None
         self._monitor: zmq.Socket | None = None
 
@@ -75,7 +74,6 @@ class TransportSecurity:
             return
         # Started before the socket binds: without a ZAP handler, libzmq admits every CURVE client.
         authenticator = keys.Authenticator(context, self.keys_dir)
-        self.permissions = authenticator.permissions
         authenticator.start()
         self._authenticator = authenticator
         socket.curve_publickey, socket.curve_secretkey = self.keypair
@@ -98,17 +96,19 @@ class TransportSecurity:
             self._authenticator = None
 
     def peer_of(self, frame: zmq.Frame) -> access.Peer:
-        """Who sent the message `frame` is part of: the client key's name, which the authenticator
-        made the connection's User-Id, and its permission as read at the key's handshake. O(1)."""
+        """Who sent the message `frame` is part of: the name and the permission, now, of the client
+        key that the authenticator made the connection's User-Id (`Authenticator.who`)."""
         if self.keypair is None:
             return access.LOCAL  # plaintext on loopback: no key, everything allowed (--insecure)
-        try:
-            name = frame.get("User-Id")
-        except zmq.ZMQError:
-            name = None
-        if not name:
+        if self._authenticator is None:  # not serving (yet, or any more): nobody may do anything
             return access.Peer("?", None)
-        return access.Peer(name, self.permissions.get(name))
+        try:
+            user_id = frame.get("User-Id")
+        except zmq.ZMQError:
+            user_id = None
+        if not user_id:
+            return access.Peer("?", None)
+        return access.Peer(*self._authenticator.who(user_id))
 
     def log_handshake(self, monitor: zmq.Socket) -> None:
         """Log the failed handshake waiting on `monitor` (refused keys are the authenticator's to log)."""

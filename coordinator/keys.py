@@ -14,22 +14,24 @@ A key directory (default `keys/`) holds, in `zmq.auth`'s certificate format:
                              key issued before permissions existed) is a "user" key
 
 Permissions: `add-client NAME --permission worker|user|admin` (default user) writes the permission into
-authorized/NAME.key; `set-permission NAME ROLE` rewrites that file in place (same key, new permission: how an
-operator migrates a worker key issued before permissions existed), `list` shows each client's permission. The
-authenticator reads a client's permission at each of its handshakes and keeps it by name
-(`Authenticator.permissions`); the ZMQ "User-Id" of every message on a connection is the client's NAME
-(`Authenticator.curve_user_id`), so that the coordinator knows the name and the permission of every
-message's sender without reading a file. A changed permission counts from the client's next connection
-(and then for all its connections). A permission that is not one of the three refuses the key, logged.
+authorized/NAME.key; `set-permission NAME PERMISSION` rewrites that file in place (same key, new permission: how an
+operator migrates a worker key issued before permissions existed), `list` shows each client's permission.
+The ZMQ "User-Id" of every message on a connection is the client's public key
+(`Authenticator.curve_user_id`), and the coordinator asks for each message who that key is now
+(`Authenticator.who`: its name and permission as DIR/authorized/ says, the directory looked at every
+`RECHECK_S` and its certificates read again only when it changed). So a permission follows the key,
+not the name: a changed permission counts within `RECHECK_S` on connections already open, and a
+revoked or replaced key has none from then on, even on its open connection. A permission that is not
+one of the three refuses the key, logged.
 
 Secret files are written 0600, into directories created 0700; a keypair is written in a private
 temporary directory and renamed into place, so that no secret is ever readable by others and an
 interrupted command leaves no half-written pair.
 
 The authenticator reads authorized/ afresh at every CURVE handshake: `add-client` and `revoke`
-apply to the next connection without a restart. A connection already open stays up until it
-closes; restarting `coordinator serve` drops every connection of a revoked client. Every refusal
-is logged at WARNING with the peer's address and the key it offered (pyzmq logs them at DEBUG).
+apply without a restart. A revoked key's connection already open stays up until it closes, but
+every message on it is refused (`forbidden`: its permission is unknown). Every refusal is logged at
+WARNING with the peer's address and the key it offered (pyzmq logs them at DEBUG).
 
 Imports zmq, `contract.protocol` and `coordinator.access`. Workers read their keys with `protocol.CurveKeys` (they may
 import only the protocol from here), so the certificate parser lives there.
@@ -39,9 +41,11 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 import os
 import re
 import tempfile
+import time
 from pathlib import Path
 
 import zmq
@@ -235,6 +239,11 @@ def authorized_clients(keys_dir: str | os.PathLike) -> dict[bytes, tuple[str, Pe
     return keys
 
 
+RECHECK_S = 0.5
+"""how often, at most, the coordinator looks whether DIR/authorized/ changed (a revoked key loses
+its permission on its open connections within this long)"""
+
+
 class Authenticator(ThreadAuthenticator):
     """pyzmq's ZAP handler thread, admitting the CURVE clients whose key is in DIR/authorized/.
 
@@ -246,8 +255,13 @@ class Authenticator(ThreadAuthenticator):
         super().__init__(context)
         self.keys_dir = Path(keys_dir)
         self._peer_address = "an unknown address"
-        self.permissions: dict[str, Permission] = {}
-        """client name -> its permission as read at its latest handshake (the coordinator reads it per message)"""
+        self.clients: dict[str, tuple[str, Permission]] = {}
+        """Z85 public key -> (name, permission) of every authorized key, as DIR/authorized/ was last
+        read: at each handshake, and by `who` when the directory changed"""
+        self._names: dict[str, str] = {}
+        """Z85 public key -> name of every key admitted since the start, revoked ones included (for logs)"""
+        self._read_listing: frozenset | None = None
+        self._checked_at = -math.inf
         self._admitted: tuple[bytes, str] | None = None
         """(Z85 key, name) of the client the callback just admitted, for `curve_user_id`"""
         # pyzmq asks a credentials provider `callback(domain, key)`; this object is its own.
@@ -264,7 +278,8 @@ class Authenticator(ThreadAuthenticator):
         """Whether the client with this Z85 public key may connect; refusals are logged."""
         self._admitted = None
         try:
-            name, permission = authorized_clients(self.keys_dir).get(client_key, (None, None))
+            self._read_clients()
+            name, permission = self.clients.get(client_key.decode(), (None, None))
         except Exception:
             # An exception would end the authenticator's thread, and every later handshake would
             # wait forever for its answer: refuse this one and keep serving.
@@ -276,20 +291,46 @@ class Authenticator(ThreadAuthenticator):
                         "add-client NAME` issues and authorizes a key)", self._peer_address, client_key.decode(),
                         self.keys_dir / AUTHORIZED)
             return False
-        self.permissions[name] = permission
+        self._names[client_key.decode()] = name
         self._admitted = (client_key, name)
         log.info("client %s (permission %s) connected from %s", name, permission, self._peer_address)
         return True
 
     def curve_user_id(self, client_public_key: bytes) -> str:
-        """The ZMQ User-Id of an admitted client's connection: its NAME (pyzmq calls this right
-        after `callback` admitted the key, in the same thread)."""
-        admitted = self._admitted
-        if admitted is None or z85.decode(admitted[0]) != client_public_key:
-            # Not the key just admitted: never expected; its messages then have no known permission.
-            log.error("the User-Id of an admitted key was asked out of turn; it gets no permission")
-            return "?" + z85.encode(client_public_key).decode()
-        return admitted[1]
+        """The ZMQ User-Id of an admitted client's connection: its Z85 public key, so that every
+        message is known by the key that sent it, not by a name a new key may take (pyzmq calls this
+        right after `callback` admitted the key, in the same thread)."""
+        return z85.encode(client_public_key).decode()
+
+    def who(self, user_id: str) -> tuple[str, Permission | None]:
+        """(name, permission) of the key behind a connection's User-Id, as DIR/authorized/ says now:
+        the permission is None for a key revoked (or replaced) since its handshake, which may then
+        do nothing. Re-reads the certificates when the directory changed, looking (a listing, not a
+        read) at most every `RECHECK_S`."""
+        now = time.monotonic()
+        if now - self._checked_at >= RECHECK_S:
+            self._checked_at = now
+            try:
+                if self._listing() != self._read_listing:
+                    self._read_clients()
+            except OSError as error:  # keep the last reading; the next look tries again
+                log.error("could not read the authorized keys in %s: %s", self.keys_dir / AUTHORIZED, error)
+        found = self.clients.get(user_id)
+        if found is None:
+            return self._names.get(user_id, "?"), None
+        return found
+
+    def _listing(self) -> frozenset:
+        """What identifies the directory's state: each file's name and inode (`coordinator keys`
+        writes a certificate under a new name and renames it, so every change gives a new inode)."""
+        with os.scandir(self.keys_dir / AUTHORIZED) as entries:
+            return frozenset((entry.name, entry.inode()) for entry in entries)
+
+    def _read_clients(self) -> None:
+        # Listed first: a change made while the files are read is read again next time.
+        listing = self._listing()
+        self.clients = {key.decode(): client for key, client in authorized_clients(self.keys_dir).items()}
+        self._read_listing = listing
 
 
 def _read_key_file(path: Path, missing: str) -> tuple[bytes, bytes | None]:

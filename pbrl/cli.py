@@ -649,7 +649,7 @@ def _show(args: argparse.Namespace, request) -> int:
 def _learners_table(details: dict) -> str:
     """A spread job's learners, a row each, marking those that the others wait for."""
     phase = details["phase"]
-    table = [["ROLE", "TASK", "STATE", "EPOCH", "WORKER", "VERSION", "TIMESTEPS", "NOTE"]]
+    table = [["SLOT", "TASK", "STATE", "EPOCH", "WORKER", "VERSION", "TIMESTEPS", "NOTE"]]
     for learner in details["learners"]:
         worker = learner["worker"] or "-"
         if learner["worker"] and learner["state"] != "leased":

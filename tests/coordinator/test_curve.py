@@ -10,7 +10,7 @@ from contract.transport import dealer
 from coordinator import access
 from coordinator.access import Permission
 from coordinator.curve import TransportSecurity, check_transport, log_failed_handshake
-from coordinator.keys import add_client, init_keys
+from coordinator.keys import add_client, init_keys, revoke_client, set_permission
 from helpers import free_address
 
 WAIT_MS = 10_000
@@ -91,7 +91,26 @@ def test_a_curve_peer_is_its_key_name_with_its_permission(served, keys, caplog):
     assert f"CURVE on: 1 client key(s) authorized in {keys / 'authorized'}" in caplog.text
     client = curve.client(CurveKeys.load(keys / "server.key", alice))
     assert curve.received_from(client) == access.Peer("alice", Permission.USER)
-    assert curve.security.permissions == {"alice": Permission.USER}
+    assert list(curve.security._authenticator.clients.values()) == [("alice", Permission.USER)]
+
+
+def test_a_revoked_or_replaced_key_loses_its_permission_on_the_connection_it_has(served, keys, monkeypatch):
+    """Permissions follow the key, not its name: `keys revoke mallory` then `keys add-client mallory
+    --force --permission admin` gives the new key admin; the old key's open connection gets nothing."""
+    monkeypatch.setattr("coordinator.keys.RECHECK_S", 0.0)
+    mallory = add_client(keys, "mallory", permission="user")
+    curve = served(keys)
+    old = curve.client(CurveKeys.load(keys / "server.key", mallory))
+    assert curve.received_from(old) == access.Peer("mallory", Permission.USER)
+    revoke_client(keys, "mallory")
+    assert curve.received_from(old) == access.Peer("mallory", None)
+    replaced = add_client(keys, "mallory", force=True, permission="admin")
+    assert curve.received_from(old) == access.Peer("mallory", None)
+    new = curve.client(CurveKeys.load(keys / "server.key", replaced))
+    assert curve.received_from(new) == access.Peer("mallory", Permission.ADMIN)
+    assert curve.received_from(old) == access.Peer("mallory", None)
+    set_permission(keys, "mallory", "worker")  # a changed permission counts on the open connection too
+    assert curve.received_from(new) == access.Peer("mallory", Permission.WORKER)
 
 
 def test_no_client_authorized_yet_is_a_warning(served, keys, caplog):

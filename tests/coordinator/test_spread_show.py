@@ -65,7 +65,7 @@ def submit(coord, **spec) -> int:
 
 
 def lease_learners(coord, worker_id, procs) -> dict:
-    """{role: assignment} of the learners that a worker with `procs` processes takes, one per heartbeat
+    """{slot: assignment} of the learners that a worker with `procs` processes takes, one per heartbeat
     (the coordinator hands out at most one learner of a spread job per heartbeat)."""
     ok(coord.handle(Ready(worker_id, "host", 2, "cpu", procs)), Registered)
     taken = {}
@@ -79,22 +79,22 @@ def lease_learners(coord, worker_id, procs) -> dict:
 def publish(coord, task, versions) -> None:
     """The learner of `task` publishes `versions` of its policy as a learner does: each version's
     metrics record (from version 1 on), then its checkpoint."""
-    role = task.spec.learner
+    slot = task.spec.learner
     for version in versions:
         if version:
-            ok(coord.handle(MetricsReport(task.task_id, task.lease_epoch, [record(role, version, version * STEP)])),
+            ok(coord.handle(MetricsReport(task.task_id, task.lease_epoch, [record(slot, version, version * STEP)])),
                Ack)
-        blob = f"{task.job_id}:{role}:{version}".encode()
+        blob = f"{task.job_id}:{slot}:{version}".encode()
         ok(coord.handle(CheckpointUpload(task.task_id, task.lease_epoch, hashlib.sha256(blob).hexdigest(),
-                                         meta(role, version * STEP, version), blob)), Ack)
+                                         meta(slot, version * STEP, version), blob)), Ack)
 
 
 def learner_lines(shown: str) -> dict[str, list[str]]:
-    """{role: the cells of its row after the role} of the learners table that `pbrl show` printed."""
+    """{slot: the cells of its row after the slot} of the learners table that `pbrl show` printed."""
     lines = shown.splitlines()
     start = lines.index("  learners")
     header = lines[start + 1]
-    assert header.split() == ["ROLE", "TASK", "STATE", "EPOCH", "WORKER", "VERSION", "TIMESTEPS", "NOTE"]
+    assert header.split() == ["SLOT", "TASK", "STATE", "EPOCH", "WORKER", "VERSION", "TIMESTEPS", "NOTE"]
     starts = [header.index(name) for name in header.split()] + [None]
     rows = {}
     for line in lines[start + 2:]:
@@ -118,8 +118,8 @@ def test_phase_1_names_the_opponents_that_hold_it_up(coord, capsys):
     tasks = lease_learners(coord, "w1", procs=4)
     assert sorted(tasks) == ["opponent_0", "opponent_1", "opponent_2", "protagonist"]
     # Iteration 2, phase 1: two opponents have played the protagonist's version 2 and published 3.
-    for role, newest in [("protagonist", 2), ("opponent_0", 3), ("opponent_1", 2), ("opponent_2", 3)]:
-        publish(coord, tasks[role], range(newest + 1))
+    for slot, newest in [("protagonist", 2), ("opponent_0", 3), ("opponent_1", 2), ("opponent_2", 3)]:
+        publish(coord, tasks[slot], range(newest + 1))
     with serving(coord):
         stored = json.loads(pbrl(coord, capsys, "query", f"SELECT p.slot, c.iteration FROM checkpoints AS c JOIN "
                                  f"policies AS p ON p.id = c.policy_id WHERE p.job_id = {job_id} "
@@ -151,8 +151,8 @@ def test_phase_2_once_every_opponent_published_the_next_version(coord, capsys):
     job_id = submit(coord, kind="pbrl", opponents=3, side="agent_0", placement="spread")
     tasks = lease_learners(coord, "w1", procs=4)
     publish(coord, tasks["protagonist"], range(13))
-    for role in ("opponent_0", "opponent_1", "opponent_2"):
-        publish(coord, tasks[role], range(14))
+    for slot in ("opponent_0", "opponent_1", "opponent_2"):
+        publish(coord, tasks[slot], range(14))
     with serving(coord):
         phase = phase_of(coord, capsys, job_id)
         shown = pbrl(coord, capsys, "show", str(job_id))
