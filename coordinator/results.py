@@ -39,24 +39,26 @@ victim's checkpoint).
 
 from __future__ import annotations
 
+import collections
 import logging
 from dataclasses import asdict, dataclass, replace
 from typing import Callable
 
-from sqlalchemy import delete, select
+from sqlalchemy import delete, exists, select
 from sqlalchemy.orm import Session, sessionmaker
 
 from contract import jobs, refs
 from contract.crossings import crossings
 from contract.protocol import (
-    Ack, CheckpointData, CheckpointMetadata, CheckpointRequest, CheckpointUpload, Error, ErrorCode, EvaluationResult, Message, MetricsReport,
-    TaskDone, TaskFailed, TrainResult,
+    Ack, CheckpointData, CheckpointMetadata, CheckpointRequest, CheckpointUpload, Error, ErrorCode, EvaluationResult,
+    Message, MetricsReport, TaskDone, TaskFailed, TrainResult,
 )
 from contract.store import (
     BlobNotFoundError, BlobStore, CorruptBlobError, HashMismatchError, InvalidHashError, StoreFullError,
 )
 from coordinator import leases
-from coordinator.models import Evaluation, ExploitabilityResult, Job, JobKind, Metric, Policy, Task, TaskState
+from coordinator.models import (Checkpoint, Evaluation, ExploitabilityResult, Job, JobKind, Metric, Policy, Task,
+                                TaskState)
 from coordinator.phases import Phases
 from coordinator.scheduler import Scheduler, checkpoint_of, held_task, stale_lease
 
@@ -88,6 +90,9 @@ class Results:
         self.scheduler = scheduler
         self.phases = phases
         self.clock = clock
+        self._unrecorded: collections.Counter[str] = collections.Counter()
+        """SHA-256 -> uploads of that blob accepted and not yet recorded or refused (the blob thread may
+        be writing it): an upload refused after its blob was written deletes the blob only when none"""
 
     def metrics(self, msg: MetricsReport) -> Message:
         with self.sessions() as session:
@@ -107,10 +112,7 @@ class Results:
         accepted = self.accept_upload(msg)
         if isinstance(accepted, Error):
             return accepted
-        refused = self.store_upload(msg)
-        if refused is not None:
-            return refused
-        return self.record_upload(accepted)
+        return self.record_upload(accepted, self.store_upload(msg))
 
     def accept_upload(self, msg: CheckpointUpload) -> AcceptedUpload | Error:
         """The checks of an upload made before its blob is written (metadata, lease, policy): a refused
@@ -132,6 +134,7 @@ class Results:
                     leases.check_policy(session, task, policy_id)
             except ValueError as error:
                 return Error(ErrorCode.BAD_CHECKPOINT, f"{error}; nothing was stored")
+        self._unrecorded[msg.sha256] += 1
         return AcceptedUpload(msg.task_id, msg.lease_epoch, msg.sha256, policy_id, len(msg.blob), meta)
 
     def store_upload(self, msg: CheckpointUpload) -> Error | None:
@@ -149,10 +152,37 @@ class Results:
             return Error(ErrorCode.STORE_FULL, str(error))
         return None
 
-    def record_upload(self, upload: AcceptedUpload) -> Message:
-        """Record an accepted upload whose blob is stored, fenced by its lease: Ack, or the Error that
-        says why nothing was recorded. A spread job's learner publishes a version so: the requests
-        waiting for it are answered, and the versions it leaves behind pruned (`coordinator.phases`)."""
+    def upload_ended(self, upload: AcceptedUpload) -> None:
+        """An accepted upload will not be recorded: its blob was refused, or never reached the blob thread."""
+        self._unrecorded[upload.sha256] -= 1
+        if not self._unrecorded[upload.sha256]:
+            del self._unrecorded[upload.sha256]
+
+    def record_upload(self, upload: AcceptedUpload, refused: Error | None = None) -> Message:
+        """Record an accepted upload whose blob is stored (`refused`: the Error that kept it from the
+        store), fenced by its lease: Ack, or the Error that says why nothing was recorded. A blob
+        stored for an upload that is then refused is deleted, unless a recorded checkpoint or another
+        upload under way has it: the store holds, and its quota counts, recorded checkpoints only. A
+        spread job's learner publishes a version so: the requests waiting for it are answered, and the
+        versions it leaves behind pruned (`coordinator.phases`)."""
+        self.upload_ended(upload)
+        if refused is not None:
+            return refused
+        reply = self._record(upload)
+        if isinstance(reply, Error):
+            self._drop_unrecorded_blob(upload.sha256)
+        return reply
+
+    def _drop_unrecorded_blob(self, sha256: str) -> None:
+        if self._unrecorded[sha256]:
+            return  # another upload of the same blob is under way
+        with self.sessions() as session:
+            recorded = session.scalar(select(exists().where(Checkpoint.sha256 == sha256)))
+        if not recorded:
+            freed = self.store.delete(sha256)
+            log.info("deleted the blob %s (%d bytes) of a refused upload: no checkpoint records it", sha256, freed)
+
+    def _record(self, upload: AcceptedUpload) -> Message:
         meta = asdict(upload.metadata)
         with self.sessions() as session, leases.transaction(session):
             try:
@@ -201,8 +231,9 @@ class Results:
                     return stale_lease(msg.task_id, msg.lease_epoch)
                 evaluated = done.job_kind in (JobKind.EVALUATE, JobKind.CROSSPLAY)
                 if not isinstance(msg.result, EvaluationResult if evaluated else TrainResult):
-                    raise ValueError(f"a {done.job_kind} job's task reports a "
-                                     f"{'EvaluationResult' if evaluated else 'TrainResult'}, not a {type(msg.result).__name__}")
+                    expected = "EvaluationResult" if evaluated else "TrainResult"
+                    raise ValueError(f"a {done.job_kind} job's task reports a {expected}, "
+                                     f"not a {type(msg.result).__name__}")
                 if done.job_kind == JobKind.ATTACK:
                     _write_exploitability(session, session.get(Job, done.job_id), msg.result, now)
                 elif done.job_kind in (JobKind.EVALUATE, JobKind.CROSSPLAY):

@@ -414,11 +414,12 @@ class Coordinator:
         if isinstance(accepted, Error):
             return accepted
         store = functools.partial(self.results.store_upload, msg)
-        def record(refused: Error | None) -> Message:
-            return refused if refused is not None else self.results.record_upload(accepted)
-
-        return self.later.defer("CheckpointUpload",
-                                functools.partial(self.blobs.submit, store, cost=accepted.size_bytes), record)
+        busy = self.later.defer("CheckpointUpload",
+                                functools.partial(self.blobs.submit, store, cost=accepted.size_bytes),
+                                functools.partial(self.results.record_upload, accepted))
+        if busy is not None:
+            self.results.upload_ended(accepted)
+        return busy
 
     def _checkpoint_request(self, msg: CheckpointRequest, peer: Any = None) -> Message | None:
         """CheckpointRequest: the blob read and re-hashed on the blob thread, then sent by the loop (here

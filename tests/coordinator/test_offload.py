@@ -195,7 +195,8 @@ def test_an_upload_whose_lease_ends_while_its_blob_is_written_records_nothing(se
     gate = gate_blob_work(monkeypatch, served.coord.results, "store_upload")
     dealer = served.dealer()
     try:
-        dealer.send_multipart(encode(upload(lease, b"late weights", 20000)))
+        late = upload(lease, b"late weights", 20000)
+        dealer.send_multipart(encode(late))
         time.sleep(0.3)  # accepted: the lease was held when it was checked
         assert served.request(TaskFailed(*lease, "gone", False)) == Ack("failed")
         gate.set()
@@ -203,6 +204,8 @@ def test_an_upload_whose_lease_ends_while_its_blob_is_written_records_nothing(se
         reply = decode(dealer.recv_multipart())
         assert isinstance(reply, Error) and reply.code == ErrorCode.STALE_LEASE, reply
         assert served.checkpoints() == 0
+        # Its blob was written, then the record refused: the blob is deleted with it.
+        assert not served.coord.store.has(late.sha256) and not served.coord.results._unrecorded
     finally:
         gate.set()
         dealer.close()

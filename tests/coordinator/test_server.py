@@ -250,6 +250,20 @@ def test_a_checkpoint_whose_hash_does_not_match_is_rejected(coord):
     assert reply.code == "bad_hash"
 
 
+def test_a_refused_upload_leaves_no_blob_and_the_quota_counts_recorded_checkpoints(coord):
+    submit(coord, kind="selfplay", env="laser_tag", game=LASER, timesteps=20000)
+    join(coord)
+    (task,) = heartbeat(coord).tasks
+    reply, sha = upload(coord, task, "shared", 20000, 1, content=b"recorded")
+    assert reply == Ack("leased")
+    used = coord.store.used_bytes
+    for _ in range(3):  # another checkpoint at the same timesteps: refused after its blob was stored
+        reply, other = upload(coord, task, "shared", 20000, 1, content=b"in conflict")
+        assert reply.code == ErrorCode.CHECKPOINT_CONFLICT and "was not recorded" in reply.message
+        assert not coord.store.has(other) and coord.store.used_bytes == used
+    assert coord.store.has(sha) and count(coord, Checkpoint) == 1
+
+
 def test_checkpoints_are_served_from_the_store(coord):
     submit(coord, kind="selfplay", env="laser_tag", game=LASER, timesteps=20000)
     join(coord)
