@@ -65,6 +65,9 @@ MAX_PARKED_PER_PEER = 16
 """requests held for one connection (a learner asks for one version at a time)"""
 STALE_AFTER_S = 60.0
 """how long a job may wait for one version before the learner that owes it is reported stale"""
+FORGET_AFTER_S = 4 * VERSION_WAIT_S
+"""a version nobody has asked for this long is forgotten (when it was first waited for): a learner
+that waits asks again as soon as it is answered VersionPending, every `VERSION_WAIT_S`"""
 
 
 @dataclasses.dataclass
@@ -86,7 +89,11 @@ class Phases:
         """(database policy id, version) -> the requests waiting for it"""
         self._per_peer: collections.Counter[bytes] = collections.Counter()
         self._waiting_since: dict[tuple[str, int], float] = {}
-        """(policy id, version) -> when a learner first asked for it (clock time), until it is published"""
+        """(policy id, version) -> when a learner first asked for it (clock time), until it is published
+        or nobody asked for it for `FORGET_AFTER_S`"""
+        self._asked_at: dict[tuple[str, int], float] = {}
+        """(policy id, version) -> when a learner last asked for it (clock time)"""
+        self._next_forget = -float("inf")
         self._reported_stale: set[tuple[str, int]] = set()
         self._next_deadline = float("inf")
         """the earliest deadline of a held request (monotonic): `expire` looks at none before it"""
@@ -123,7 +130,9 @@ class Phases:
                 return Error(ErrorCode.BAD_VERSION_REQUEST, f"{policy_id} version {msg.iteration} was pruned: every policy "
                                                     f"of job {task.job_id} is past it (the newest is {latest})")
             key = (policy_id, msg.iteration)
+            self._forget_unasked()
             since = self._waiting_since.setdefault(key, self.clock())
+            self._asked_at[key] = self.clock()
             if reply_to is None or self.send is None or len(self) >= MAX_PARKED or self._per_peer[reply_to[0]] >= MAX_PARKED_PER_PEER:
                 return VersionPending(msg.policy_id, msg.iteration, self._waiting(session, key, since))
         deadline = time.monotonic() + VERSION_WAIT_S
@@ -136,6 +145,7 @@ class Phases:
         """A version was recorded (and committed): the requests that waited for it are answered."""
         key = (policy_id, iteration)
         self._waiting_since.pop(key, None)
+        self._asked_at.pop(key, None)
         self._reported_stale.discard(key)
         for parked in self._parked.pop(key, []):
             self._release(parked)
@@ -164,6 +174,20 @@ class Phases:
                     replies.append((parked.reply_to, VersionPending(parked.request.policy_id, key[1], waiting)))
         for reply_to, reply in replies:
             self.send(reply_to, reply)
+
+    def _forget_unasked(self) -> None:
+        """Drop what is kept of the versions nobody asked for within `FORGET_AFTER_S` (a learner that
+        stopped waiting, or asked for a version that never came): at most once per that time, so that
+        a request costs nothing once it is answered and not asked again."""
+        now = self.clock()
+        if now < self._next_forget:
+            return
+        self._next_forget = now + FORGET_AFTER_S
+        for key in [key for key, asked in self._asked_at.items()
+                    if now - asked >= FORGET_AFTER_S and key not in self._parked]:
+            del self._asked_at[key]
+            self._waiting_since.pop(key, None)
+            self._reported_stale.discard(key)
 
     def forget(self) -> None:
         """Drop every held request (the loop stops: their peers ask again of the next coordinator)."""

@@ -8,6 +8,7 @@ from sqlalchemy import select
 from coordinator.models import Checkpoint, Task
 from contract.protocol import (Ack, CheckpointUpload, ErrorCode, MetricsReport, VersionPending, VersionReady,
                                VersionRequest)
+from coordinator.phases import FORGET_AFTER_S
 from handling import TIMEOUT_S, meta, ok, record, refused
 from test_server import PUSH, heartbeat, join, submit
 from contract.store import sha256_hex
@@ -80,6 +81,24 @@ def test_a_version_is_answered_once_recorded_and_pending_before(coord):
     publish(coord, opponent, "opponent_0", 1, ret=-1.5)
     assert ok(ask(coord, protagonist, "opponent_0", 1), VersionReady).episode_return_mean == -1.5
     ok(ask(coord, protagonist, "opponent_1", 1), VersionPending)
+
+
+def test_requests_for_versions_that_never_come_cost_nothing_once_answered(coord, clock):
+    """1,000 requests for new versions, each answered VersionPending: what the coordinator keeps of
+    them is forgotten once nobody has asked for them for FORGET_AFTER_S (a waiting learner asks again
+    within VERSION_WAIT_S, and keeps its wait's start)."""
+    learners = claim_all(coord)
+    opponent = learners["opponent_0"]
+    for version in range(1, 1001):
+        ok(ask(coord, opponent, "protagonist", version), VersionPending)
+    phases = coord.results.phases
+    assert len(phases._waiting_since) == len(phases._asked_at) == 1000
+    clock.now += FORGET_AFTER_S / 2
+    ok(ask(coord, opponent, "protagonist", 5), VersionPending)  # still waited for
+    clock.now += FORGET_AFTER_S / 2 + 1
+    ok(ask(coord, opponent, "protagonist", 5), VersionPending)
+    assert set(phases._waiting_since) == set(phases._asked_at) == {(f"{opponent.job_id}:protagonist", 5)}
+    assert f"waited {FORGET_AFTER_S + 1:.0f} s" in ok(ask(coord, opponent, "protagonist", 5), VersionPending).waiting
 
 
 def test_only_a_spread_jobs_learners_ask_and_only_for_their_own_jobs_policies(coord):
