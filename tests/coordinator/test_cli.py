@@ -13,6 +13,7 @@ import pytest
 from contract.client import CoordinatorClient
 from contract.protocol import Error, Submit, Submitted
 from helpers import free_port
+from pbrl.cli import pbrl_main
 
 
 BIN = Path(sys.executable).parent
@@ -165,17 +166,20 @@ MISTAKES = {
 
 
 @pytest.mark.parametrize("mistake", sorted(MISTAKES))
-def test_submit_and_train_refuse_a_bad_spec_with_the_same_errors(server, tmp_path, mistake):
+def test_submit_and_train_refuse_a_bad_spec_with_the_same_errors(server, tmp_path, capsys, mistake):
     """One validation (`contract.jobs.validate_spec`): the coordinator's for `pbrl submit`, this
-    process's for `pbrl train`, and the same errors from both, each on its own line."""
-    submitted = pbrl("submit", *MISTAKES[mistake], address=server)
-    trained = subprocess.run([BIN / "pbrl", "train", *MISTAKES[mistake], "--out", str(tmp_path / "run"),
-                              "--no-progress"], capture_output=True, text=True, timeout=120)
-    assert submitted.returncode == trained.returncode == 2, (submitted.stderr, trained.stderr)
-    assert submitted.stderr.startswith("pbrl submit: invalid job spec:\n"), submitted.stderr
-    assert trained.stderr.startswith("pbrl train: invalid job spec:\n"), trained.stderr
-    errors = submitted.stderr.splitlines()[1:]
-    assert errors and errors == trained.stderr.splitlines()[1:]
+    process's for `pbrl train`, and the same errors from both, each on its own line. (The commands
+    run in this process, `pbrl_main` as the `pbrl` script calls it: the same code without the start
+    of a Python.)"""
+    submitted = pbrl_main(["submit", *MISTAKES[mistake], "--host", server, "--insecure"])
+    submit_err = capsys.readouterr().err
+    trained = pbrl_main(["train", *MISTAKES[mistake], "--out", str(tmp_path / "run"), "--no-progress"])
+    train_err = capsys.readouterr().err
+    assert submitted == trained == 2, (submit_err, train_err)
+    assert submit_err.startswith("pbrl submit: invalid job spec:\n"), submit_err
+    assert train_err.startswith("pbrl train: invalid job spec:\n"), train_err
+    errors = submit_err.splitlines()[1:]
+    assert errors and errors == train_err.splitlines()[1:]
     assert len(errors) >= (3 if mistake == "several at once" else 1)
     assert not (tmp_path / "run").exists()  # refused before anything was written
 
