@@ -138,6 +138,9 @@ MAX_ID_CHARS = 256
 MAX_STR_CHARS = 64 * 1024
 """The longest `str` field unless `FIELD_LIMITS` says otherwise."""
 
+MAX_ERROR_CHARS = 4000
+"""the most characters of a task's error (`TaskFailed.error`): enough to see where a traceback ends,
+short enough for a table"""
 MAX_TEXT_CHARS = 1024**2
 """The longest free text: a failure's traceback, an error message, a string inside a `JsonValue`."""
 
@@ -840,7 +843,7 @@ FIELD_LIMITS: dict[str, int] = {
     "Heartbeat.worker_id": MAX_ID_CHARS, "Heartbeat.leases": MAX_LEASES_PER_WORKER,
     "Heartbeat.rollouts": MAX_LEASES_PER_WORKER,
     "Disconnect.reason": MAX_STR_CHARS,
-    "TaskFailed.error": MAX_TEXT_CHARS,
+    "TaskFailed.error": MAX_ERROR_CHARS,
     "MetricsReport.records": MAX_METRICS_RECORDS,
     "CheckpointUpload.sha256": MAX_ID_CHARS,
     "CheckpointRequest.sha256": MAX_ID_CHARS, "CheckpointData.sha256": MAX_ID_CHARS,

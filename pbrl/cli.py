@@ -392,6 +392,16 @@ class _Failure(Exception):
         self.code = code
 
 
+def terminal_safe(text: str) -> str:
+    """`text` with its control characters escaped (a newline kept): what a worker reported (an
+    error, say) cannot move the cursor, recolour or clear the terminal of whoever reads it."""
+    return "".join(c if c.isprintable() or c == "\n" else repr(c)[1:-1] for c in text)
+
+
+def terminal_safe_print(text: str) -> None:
+    print(terminal_safe(text))
+
+
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_UNREACHABLE, EXIT_TIMEOUT = range(5)
 """the exit codes of the `pbrl` commands (module docstring)"""
 
@@ -597,51 +607,52 @@ def _watch_jobs(args: argparse.Namespace, request, bars: bool) -> None:
 @_client_command
 def _show(args: argparse.Namespace, request) -> int:
     job_id = int(args.job_id)
+    out = terminal_safe_print  # errors, names and workers come from other clients
     details = job_details(lambda sql: _rows(request, sql), job_id)
     if details is None:
         raise _Failure(f"job {job_id} does not exist", 2)
     if args.format == "json":
-        print(json.dumps(details, indent=2))
+        out(json.dumps(details, indent=2))
         return 0
     job = details["job"]
-    print(f"job {job_id}: {job['kind']} {job['name'] or ''}".rstrip())
-    print(f"  state        {job['state']}" + (f" ({job['error']})" if job["error"] else ""))
+    out(f"job {job_id}: {job['kind']} {job['name'] or ''}".rstrip())
+    out(f"  state        {job['state']}" + (f" ({job['error']})" if job["error"] else ""))
     if job["timesteps_total"]:
-        print(f"  timesteps    {job['timesteps_done']:,} / {job['timesteps_total']:,}")
+        out(f"  timesteps    {job['timesteps_done']:,} / {job['timesteps_total']:,}")
     for key in ("depends_on", "children"):
         if details[key]:
-            print(f"  {key:<12} {', '.join(map(str, details[key]))}")
-    print(f"  spec         {json.dumps({k: v for k, v in job['spec'].items() if k not in ('game', 'refs')})}")
+            out(f"  {key:<12} {', '.join(map(str, details[key]))}")
+    out(f"  spec         {json.dumps({k: v for k, v in job['spec'].items() if k not in ('game', 'refs')})}")
     for policy in details["policies"]:
-        print(f"  policy {policy['id']}: {policy['side']}, seed {policy['seed']}, {policy['timesteps']:,} timesteps, "
+        out(f"  policy {policy['id']}: {policy['side']}, seed {policy['seed']}, {policy['timesteps']:,} timesteps, "
               f"checkpoint {policy['latest_checkpoint'] or '-'}")
     tasks = details["tasks"]
     if details["learners"]:  # a spread job: a task per policy, in the learners table (those with an error below)
-        print(f"  phase        {details['phase']['text']}")
-        print("  learners")
-        print(_learners_table(details))
+        out(f"  phase        {details['phase']['text']}")
+        out("  learners")
+        out(_learners_table(details))
         tasks = [task for task in tasks if task["last_error"]]
     if job["kind"] == "crossplay":  # a task per pair, up to thousands: their count, and those with an error
         states = {state: sum(task["state"] == state for task in tasks) for state in dict.fromkeys(
             task["state"] for task in tasks)}
-        print(f"  pairs        {states.get('succeeded', 0):,} / {len(tasks):,} played ("
+        out(f"  pairs        {states.get('succeeded', 0):,} / {len(tasks):,} played ("
               + ", ".join(f"{count:,} {state}" for state, count in states.items()) + ")")
         tasks = [task for task in tasks if task["last_error"]]
     for task in tasks:
-        print(f"  task {task['id']} ({task['kind']}): {task['state']}, attempt {task['attempts']}/"
+        out(f"  task {task['id']} ({task['kind']}): {task['state']}, attempt {task['attempts']}/"
               f"{task['max_attempts']}" + (f", {task['lease_owner']}" if task["lease_owner"] else "")
               + (f"; last error: {task['last_error']}" if task["last_error"] else ""))
     for lease in details["leases"]:
         recorded = (f"iterations {lease['first_iteration']}-{lease['last_iteration']} to {lease['timesteps']:,} "
                     f"timesteps" if lease["first_iteration"] else "no metrics")
-        print(f"  lease        task {lease['task_id']} epoch {lease['lease_epoch']}: {recorded}, "
+        out(f"  lease        task {lease['task_id']} epoch {lease['lease_epoch']}: {recorded}, "
               f"{lease['checkpoints']} checkpoints" + (", resumed" if lease["resumed"] else "")
               + (f", {lease['worker']}" if lease["worker"] else ""))
     for row in details["exploitability"]:
-        print(f"  exploitability: threshold {row['threshold']:g}, timesteps to exploit "
+        out(f"  exploitability: threshold {row['threshold']:g}, timesteps to exploit "
               f"{row['timesteps_to_exploit'] if row['timesteps_to_exploit'] is not None else 'never'}")
     for row in details["evaluations"]:
-        print(f"  evaluation   A {row['a_ref']} {_mean_return(row, 'a')} vs B {row['b_ref']} {_mean_return(row, 'b')}, "
+        out(f"  evaluation   A {row['a_ref']} {_mean_return(row, 'a')} vs B {row['b_ref']} {_mean_return(row, 'b')}, "
               f"{row['episodes']:,} episodes")
     return 0
 
@@ -686,7 +697,7 @@ def _wait(args: argparse.Namespace, request) -> int:
             unreachable = False
             state, error = found[0]["state"], found[0]["error"]
             if state in TERMINAL_JOB_STATES:
-                print(f"job {args.job_id} {state}" + (f": {error}" if error else ""))
+                terminal_safe_print(f"job {args.job_id} {state}" + (f": {error}" if error else ""))
                 return EXIT_OK if state == "succeeded" else EXIT_FAILED
         if deadline is not None and time.monotonic() >= deadline:
             if unreachable:

@@ -25,9 +25,9 @@ import time
 from contract import protocol
 from contract.client import CoordinatorClient, CoordinatorUnavailable
 from contract.protocol import (
-    VERSION_WAIT_S, CheckpointData, CheckpointMetadata, CheckpointRequest, CheckpointUpload, Error, ErrorCode,
-    EvaluationResult, Message, MetricsRecord, MetricsReport, RolloutOffer, TaskDone, TaskFailed, TrainResult,
-    VersionPending, VersionReady, VersionRequest,
+    MAX_ERROR_CHARS, VERSION_WAIT_S, CheckpointData, CheckpointMetadata, CheckpointRequest, CheckpointUpload, Error,
+    ErrorCode, EvaluationResult, Message, MetricsRecord, MetricsReport, RolloutOffer, TaskDone, TaskFailed,
+    TrainResult, VersionPending, VersionReady, VersionRequest,
 )
 from contract.store import BlobCache, StoreError, sha256_hex
 
@@ -176,6 +176,9 @@ class Lease:
         self.request(TaskDone(self.task_id, self.lease_epoch, result))
 
     def failed(self, error: str, retryable: bool) -> None:
+        """Report the task failed; an error over `MAX_ERROR_CHARS` is cut to its beginning."""
+        if len(error) > MAX_ERROR_CHARS:
+            error = error[:MAX_ERROR_CHARS - 9] + " ... (cut)"
         self.request(TaskFailed(self.task_id, self.lease_epoch, error, retryable))
 
 

@@ -36,8 +36,8 @@ from pathlib import Path
 
 from contract import metrics
 from contract.client import WORKER, CoordinatorClient
-from contract.protocol import (CheckpointMetadata, CurveKeys, EvaluateTask, EvaluationResult, PolicyResult, RolloutAssigned,
-                               TaskAssigned, TrainResult, TrainTask)
+from contract.protocol import (MAX_ERROR_CHARS, CheckpointMetadata, CurveKeys, EvaluateTask, EvaluationResult,
+                               PolicyResult, RolloutAssigned, TaskAssigned, TrainResult, TrainTask)
 from contract.store import BlobCache
 from worker import failpoints
 from worker.lease import Lease, Orphaned, StaleLease, TaskError, fetch_blob
@@ -45,8 +45,6 @@ from worker.processes import LOG_FORMAT
 
 log = logging.getLogger(__name__)
 
-ERROR_SUMMARY_CHARS = 4000
-"""How much of a traceback a `TaskFailed` carries: enough to see where, short enough for a table."""
 
 
 # --- the tasks -------------------------------------------------------------------------------------
@@ -259,7 +257,7 @@ def run_task(task: TaskAssigned, options: TaskOptions) -> None:
             lease.failed(f"{type(error).__name__}: {error}", retryable=False)
             return
         except Exception:
-            lease.failed(traceback.format_exc()[-ERROR_SUMMARY_CHARS:], retryable=True)
+            lease.failed(traceback.format_exc()[-MAX_ERROR_CHARS:], retryable=True)  # where it ended
             return
         lease.done(result)
     except StaleLease as error:

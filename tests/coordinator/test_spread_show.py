@@ -15,8 +15,9 @@ import threading
 import pytest
 
 from contract.jobs import MAX_POPULATION
-from contract.protocol import (Ack, Cancel, Cancelled, CheckpointUpload, Heartbeat, HeartbeatReply, MetricsReport,
-                               Query, QueryResult, Ready, Registered, Submit, Submitted, TaskDone)
+from contract.protocol import (MAX_ERROR_CHARS, Ack, Cancel, Cancelled, CheckpointUpload, Heartbeat, HeartbeatReply,
+                               MetricsReport, ProtocolError, Query, QueryResult, Ready, Registered, Submit, Submitted,
+                               TaskDone, TaskFailed, encode)
 from coordinator.queries import MAX_QUERY_ROWS
 from coordinator.server import Coordinator
 from handling import TIMEOUT_S, meta, ok, record, trained
@@ -275,6 +276,20 @@ def test_a_job_of_placement_one_has_no_learners(coord, capsys):
     assert "SPREAD" not in alone
     header, first, second = both.splitlines()
     assert header.split()[-1] == "SPREAD" and first.endswith("  -") and second.endswith("3 learners, starting")
+
+
+def test_a_task_error_is_bounded_and_shown_with_its_control_characters_escaped(coord, capsys):
+    job = submit(coord, kind="selfplay")
+    ok(coord.handle(Ready("w1", "host", 2, "cpu", 1)), Registered)
+    (task,) = ok(coord.handle(Heartbeat("w1", [], [])), HeartbeatReply).tasks
+    with pytest.raises(ProtocolError, match="TaskFailed.error"):  # the bound: refused on the wire
+        encode(TaskFailed(task.task_id, task.lease_epoch, "x" * (MAX_ERROR_CHARS + 1), True))
+    ansi = "boom \x1b[2J\x1b[31mred\x07 at line 3\nnext line"
+    ok(coord.handle(TaskFailed(task.task_id, task.lease_epoch, ansi, True)), Ack)
+    with serving(coord):
+        shown = pbrl(coord, capsys, "show", str(job))
+    assert "\x1b" not in shown and "\x07" not in shown
+    assert "last error: boom \\x1b[2J\\x1b[31mred\\x07 at line 3\nnext line" in shown
 
 
 def test_a_job_whose_learners_a_query_reply_cut_short_gets_no_phase(coord):
