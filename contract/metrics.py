@@ -15,6 +15,7 @@ import math
 import typing
 from typing import Any
 
+from contract.jobs import MAX_TIMESTEPS
 from contract.protocol import MetricsRecord
 
 _HINTS = typing.get_type_hints(MetricsRecord)
@@ -42,3 +43,23 @@ def record_of(record: dict[str, Any]) -> MetricsRecord:
         value = record.get(name)
         floats[name] = float(value) if value is not None and math.isfinite(value) else None
     return MetricsRecord(**{name: record[name] for name in KEYS}, **floats)
+
+
+def problems(records: list[MetricsRecord]) -> list[str]:
+    """What is out of range in a report's records, as the coordinator refuses it: a record's
+    iteration from 1 to its timesteps, its timesteps and episode count at most `MAX_TIMESTEPS`, and
+    each policy's records in training order (iterations and timesteps rising)."""
+    found, last = [], {}
+    for index, record in enumerate(records):
+        where = f"record {index} ({record.policy_id!r}, iteration {record.iteration})"
+        if not 1 <= record.iteration <= record.timesteps <= MAX_TIMESTEPS:
+            found.append(f"{where}: needs 1 <= iteration <= timesteps <= {MAX_TIMESTEPS:,}, "
+                         f"got timesteps {record.timesteps}")
+        if not 0 <= record.episode_count <= MAX_TIMESTEPS:
+            found.append(f"{where}: episode_count {record.episode_count} is out of range")
+        before = last.get(record.policy_id)
+        if before is not None and not (record.iteration > before.iteration and record.timesteps > before.timesteps):
+            found.append(f"{where}: after iteration {before.iteration} at {before.timesteps} timesteps; a policy's "
+                         "records come in training order")
+        last[record.policy_id] = record
+    return found

@@ -47,7 +47,7 @@ from typing import Callable
 from sqlalchemy import delete, exists, select
 from sqlalchemy.orm import Session, sessionmaker
 
-from contract import jobs, refs
+from contract import jobs, metrics, refs
 from contract.crossings import crossings
 from contract.protocol import (
     Ack, CheckpointData, CheckpointMetadata, CheckpointRequest, CheckpointUpload, Error, ErrorCode, EvaluationResult,
@@ -99,6 +99,9 @@ class Results:
             task = held_task(session, msg.task_id, msg.lease_epoch)
             if task is None:
                 return stale_lease(msg.task_id, msg.lease_epoch)
+            wrong = metrics.problems(msg.records)
+            if wrong:
+                return Error(ErrorCode.BAD_RECORD, "; ".join(wrong)[:1000] + "; nothing was recorded")
             try:
                 records = [replace(record, policy_id=refs.policy_id(task.job_id, record.policy_id))
                            for record in msg.records]

@@ -250,6 +250,17 @@ def test_a_checkpoint_whose_hash_does_not_match_is_rejected(coord):
     assert reply.code == "bad_hash"
 
 
+def test_metrics_out_of_range_are_refused_and_nothing_of_the_report_is_recorded(coord):
+    submit(coord, kind="selfplay", env="laser_tag", game=LASER, timesteps=20000)
+    join(coord)
+    (task,) = heartbeat(coord).tasks
+    for records in ([record("shared", 1, 10_000), record("shared", 2, int(9e18))],
+                    [record("shared", -5, 10_000)], [record("shared", 2, 20_000), record("shared", 1, 10_000)]):
+        reply = coord.handle(MetricsReport(task.task_id, task.lease_epoch, records))
+        assert reply.code == ErrorCode.BAD_RECORD and "nothing was recorded" in reply.message, reply
+    assert count(coord, Metric) == 0
+
+
 def test_a_refused_upload_leaves_no_blob_and_the_quota_counts_recorded_checkpoints(coord):
     submit(coord, kind="selfplay", env="laser_tag", game=LASER, timesteps=20000)
     join(coord)

@@ -4,6 +4,7 @@
 import pytest
 
 from contract import metrics
+from contract.protocol import MetricsRecord
 from coordinator.models import Metric
 from worker.procedures import make_procedure, make_run
 
@@ -34,3 +35,20 @@ def test_a_record_travels_with_its_stored_keys_and_finite_floats_only():
     assert (sent.pg_loss, sent.entropy, sent.v_loss, sent.episode_return_mean) == (None, None, 0.5, None)
     with pytest.raises(KeyError, match="timesteps"):
         metrics.record_of({"policy_id": "shared", "iteration": 1})
+
+
+@pytest.mark.parametrize("records, words", [
+    ([MetricsRecord("shared", 1, int(9e18), 4)], "needs 1 <= iteration <= timesteps <= 1,000,000,000,000"),
+    ([MetricsRecord("shared", -5, 200, 4)], "iteration -5"),
+    ([MetricsRecord("shared", 3, 2, 4)], "needs 1 <= iteration <= timesteps"),
+    ([MetricsRecord("shared", 1, 200, -1)], "episode_count -1 is out of range"),
+    ([MetricsRecord("shared", 2, 400, 4), MetricsRecord("shared", 1, 200, 4)], "after iteration 2 at 400 timesteps"),
+    ([MetricsRecord("shared", 1, 200, 4), MetricsRecord("shared", 2, 200, 4)], "after iteration 1 at 200 timesteps"),
+])
+def test_records_out_of_range_or_out_of_order_are_named(records, words):
+    assert any(words in problem for problem in metrics.problems(records)), metrics.problems(records)
+
+
+def test_records_in_training_order_have_no_problem():
+    assert metrics.problems([MetricsRecord("protagonist", 1, 200, 4), MetricsRecord("opponent_0", 1, 200, 0),
+                             MetricsRecord("protagonist", 2, 400, 4)]) == []
