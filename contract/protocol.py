@@ -1478,6 +1478,19 @@ def read_certificate(path: str | os.PathLike) -> tuple[bytes, bytes | None]:
     return keys[b"public-key"], keys.get(b"secret-key")
 
 
+def tcp_address(endpoint: str) -> tuple[str, int]:
+    """(host, port) of a `tcp://HOST:PORT` address that a peer can connect to (an IP address or a
+    host name, a port from 1 to 65535); ValueError for anything else: another transport (ipc://,
+    inproc://), a wildcard, a source address, no port."""
+    rest = endpoint.removeprefix("tcp://") if endpoint.startswith("tcp://") else None
+    host, sep, port = (rest or "").rpartition(":")
+    host = host[1:-1] if host.startswith("[") and host.endswith("]") else host
+    valid_host = bool(host) and host not in ("*", "0.0.0.0", "::") and not set(host) & set(";/ @")
+    if rest is None or not sep or not valid_host or not port.isdigit() or not 1 <= int(port) <= 65535:
+        raise ValueError(f"{endpoint!r} is not a tcp://HOST:PORT address to connect to")
+    return host, int(port)
+
+
 def is_loopback_endpoint(endpoint: str) -> bool:
     """Whether a ZeroMQ endpoint (to bind or to connect to) stays on this machine: ipc:// and
     inproc://, or tcp:// on localhost, 127.0.0.0/8 or ::1. Anything else is not, `*`, 0.0.0.0,

@@ -77,7 +77,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from contract import jobs, refs
 from contract.protocol import (
     MAX_LEASES_PER_WORKER, Error, ErrorCode, Heartbeat, HeartbeatReply, Message, OfferTaken, Ready, Registered,
-    RolloutAssigned, RolloutOffer, TaskAssigned,
+    RolloutAssigned, RolloutOffer, TaskAssigned, tcp_address,
 )
 from coordinator import leases
 from coordinator.access import LOCAL, Peer
@@ -269,6 +269,10 @@ class Scheduler:
     def rollout_offer(self, msg: RolloutOffer) -> Message:
         if not 0 <= msg.helpers <= jobs.MAX_ROLLOUT_HELPERS:
             return Error(ErrorCode.BAD_OFFER, f"helpers must be 0 to {jobs.MAX_ROLLOUT_HELPERS}, got {msg.helpers}")
+        try:  # helpers on other hosts connect to it: nothing but a tcp:// address is handed to them
+            tcp_address(msg.endpoint)
+        except ValueError as error:
+            return Error(ErrorCode.BAD_OFFER, f"endpoint: {error}")
         with self.sessions() as session:
             task = held_task(session, msg.task_id, msg.lease_epoch)
             if task is None:

@@ -837,6 +837,19 @@ def test_an_offer_beyond_the_limit_is_refused(coord):
     assert isinstance(reply, Error) and reply.code == "bad_offer" and "0 to 64" in reply.message
 
 
+
+@pytest.mark.parametrize("endpoint", ["ipc:///tmp/learner.sock", "inproc://x", "tcp://*:6000", "tcp://0.0.0.0:6000",
+                                      "tcp://10.0.0.1", "tcp://10.0.0.1:0", "tcp://10.0.0.1:x", "tcp://a;10.0.0.1:6000",
+                                      "tcp://:6000", "udp://10.0.0.1:6000"])
+def test_an_offer_whose_endpoint_is_no_tcp_address_to_connect_to_is_refused(coord, endpoint):
+    submit(coord, kind="selfplay", env="laser_tag", game=LASER, timesteps=20000)
+    join(coord)
+    (task,) = heartbeat(coord).tasks
+    reply = coord.handle(RolloutOffer(task.task_id, task.lease_epoch, endpoint, "s" * 40, "p" * 40, "c" * 40, 1))
+    assert isinstance(reply, Error) and reply.code == "bad_offer" and "tcp://HOST:PORT" in reply.message, reply
+    assert offer(coord, task, helpers=1) == OfferTaken(0)  # a tcp:// address is taken
+
+
 def test_a_silent_workers_helper_place_goes_to_another_worker(coord, clock):
     submit(coord, kind="selfplay", env="laser_tag", game=LASER, timesteps=20000, rollout_helpers=1)
     for worker_id in ("w1", "w2", "w3"):
