@@ -374,7 +374,7 @@ def _dashboard(args: argparse.Namespace) -> int:
         print(f"pbrl dashboard: {error}", file=sys.stderr)
         return 1
     app = dashboard.create_app(reader, token=token,
-                               allowed_hosts=dashboard.LOOPBACK_HOSTS if dashboard.is_loopback(host) else None)
+                               allowed_hosts=dashboard.loopback_hosts(host) if dashboard.is_loopback(host) else None)
     print(f"pbrl dashboard: serving {dashboard.url_of(sock)} (read-only, from {args.db}"
           + ("; open it once with ?token=TOKEN" if token else "") + "); Ctrl-C stops", flush=True)
     try:

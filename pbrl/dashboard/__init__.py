@@ -58,6 +58,7 @@ import numpy as np
 import uvicorn
 from sqlalchemy import Engine, inspect
 from starlette.applications import Starlette
+from starlette.convertors import Convertor, register_url_convertor
 from starlette.datastructures import MutableHeaders
 from starlette.exceptions import HTTPException
 from starlette.middleware import Middleware
@@ -89,6 +90,29 @@ MAX_CURVE_POINTS = 100_000
 EPISODES_KEPT = 16
 """rendered episodes kept in memory (each a GIF of tens of kilobytes); the oldest goes first"""
 LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "[::1]")
+
+
+def loopback_hosts(host: str) -> tuple[str, ...]:
+    """The Host headers a dashboard bound to the loopback address `host` answers: the usual names of
+    this machine, and `host` itself (127.0.0.2, say), as a browser pointed at it sends."""
+    named = f"[{host}]" if ":" in host and not host.startswith("[") else host
+    return LOOPBACK_HOSTS + (() if named in LOOPBACK_HOSTS else (named,))
+
+
+class IdConvertor(Convertor):
+    """A job's or experiment's id in a path: at most 18 digits, so that any longer is no page (404)
+    rather than an integer no database column holds."""
+
+    regex = "[0-9]{1,18}"
+
+    def convert(self, value: str) -> int:
+        return int(value)
+
+    def to_string(self, value: int) -> str:
+        return str(value)
+
+
+register_url_convertor("id", IdConvertor())
 """the Host headers a loopback dashboard answers (an SSH tunnel's `localhost:8765` among them)"""
 
 STATIC = Path(__file__).parent / "static"
@@ -356,13 +380,13 @@ def create_app(reader: Reader, token: str | None = None, allowed_hosts: tuple[st
         middleware.insert(0, Middleware(TokenGate, token=token))
     routes = [
         Route("/", page("jobs")),
-        Route("/jobs/{item_id:int}", page("job")),
-        Route("/experiments/{item_id:int}", page("experiment")),
+        Route("/jobs/{item_id:id}", page("job")),
+        Route("/experiments/{item_id:id}", page("experiment")),
         Route("/workers", page("workers")),
         Route("/api/jobs", api_jobs),
-        Route("/api/jobs/{item_id:int}", api_job),
-        Route("/api/experiments/{item_id:int}", api_experiment),
-        Route("/api/experiments/{item_id:int}/episodes/{name}", api_episode),
+        Route("/api/jobs/{item_id:id}", api_job),
+        Route("/api/experiments/{item_id:id}", api_experiment),
+        Route("/api/experiments/{item_id:id}/episodes/{name}", api_episode),
         Route("/api/workers", api_workers),
         Route(f"/static/{plotly_name}", plotly),
         Mount("/static", StaticFiles(directory=STATIC)),

@@ -152,6 +152,8 @@ def test_a_jobs_json_holds_its_curves_checkpoints_and_leases(served):
     assert page["progress"]["steps_per_s"] == pytest.approx(8, rel=1e-3)
     assert page["job"]["spec"] == {"kind": "attack"} and page["depends_on"] == [ids["victim"]]
     assert client.get("/api/jobs/999999").status_code == 404
+    for path in ("/api/jobs/", "/jobs/", "/api/experiments/"):  # an id no column holds is no page
+        assert client.get(path + "9" * 5000).status_code == 404, path
 
 
 def test_an_experiments_json_is_the_reports_numbers(served):
@@ -270,6 +272,18 @@ def test_the_token_is_required_on_every_request(sqlite_database):
         assert f"{dashboard.TOKEN_COOKIE}={TOKEN}" in opened.headers["set-cookie"]
         assert "HttpOnly" in opened.headers["set-cookie"]
         assert client.get("/api/workers").status_code == 200  # the client kept the cookie
+    finally:
+        reader.close()
+
+
+def test_a_dashboard_bound_to_another_loopback_address_answers_it(sqlite_database):
+    path, _ = sqlite_database
+    reader = dashboard.Reader(report.open_database(str(path)))
+    try:
+        app = dashboard.create_app(reader, allowed_hosts=dashboard.loopback_hosts("127.0.0.2"))
+        for host, status in (("127.0.0.2:8765", 200), ("127.0.0.1:8765", 200), ("127.0.0.3:8765", 400)):
+            assert TestClient(app, base_url=f"http://{host}").get("/api/jobs").status_code == status, host
+        assert dashboard.loopback_hosts("::1") == dashboard.LOOPBACK_HOSTS
     finally:
         reader.close()
 
