@@ -120,7 +120,11 @@ class BlobStore:
                     f"cannot create the checkpoint store {self.root}: {existing} is not writable")
             raise StoreError(f"{what} (a read-only file system or permissions): give a writable directory")
         if create:
-            self.root.mkdir(parents=True, exist_ok=True)
+            try:
+                self.root.mkdir(parents=True, exist_ok=True)
+            except OSError as error:  # a file system that refuses it (/proc, a full disk, ...)
+                raise StoreError(f"cannot create the checkpoint store {self.root}: {error.strerror}; give a writable "
+                                 "directory") from None
 
     def path(self, sha256: str) -> Path:
         """Where the blob named `sha256` is (or would be) kept."""

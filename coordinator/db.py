@@ -351,8 +351,10 @@ def check_database_location(url: str) -> Path | None:
         raise DatabaseSetupError(f"{url!r} is not a database URL: give a SQLite file path (pbrl.db) or a SQLAlchemy "
                                  "URL such as postgresql+psycopg://user@host/db") from None
     database = parsed.database
-    if (parsed.get_backend_name() != "sqlite" or database in (None, "", ":memory:") or database.startswith("file:")
-            or parsed.query.get("uri")):
+    if parsed.get_backend_name() == "sqlite" and database in (None, "", ":memory:"):
+        raise DatabaseSetupError(f"{url!r} is an in-memory SQLite database, which loses every job when the "
+                                 "coordinator stops: give a file path (pbrl.db)")
+    if parsed.get_backend_name() != "sqlite" or database.startswith("file:") or parsed.query.get("uri"):
         return None
     path = Path(database)
     if path.is_dir():

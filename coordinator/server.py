@@ -172,6 +172,11 @@ class Coordinator:
         self.lease_s = heartbeat_timeout_s
         self.clock = clock
         # Everything is checked before anything is created: a bad --db or --store leaves no file behind.
+        for name, value in (("query timeout", query_timeout_s), ("heartbeat timeout", heartbeat_timeout_s)):
+            if not value > 0:
+                raise ValueError(f"the {name} must be > 0 seconds, got {value:g}")
+        if store_quota_bytes is not None and not store_quota_bytes > 0:
+            raise ValueError(f"the store quota must be > 0 bytes, got {store_quota_bytes}")
         new_database = check_database_location(db_url)
         BlobStore(store_dir, create=False)
         self.engine = open_engine(db_url)

@@ -32,9 +32,9 @@ def serve_args(db, store, address=None) -> list[str]:
             "--insecure"]
 
 
-def refused(db, store, cwd) -> str:
+def refused(db, store, cwd, *flags) -> str:
     """Run `coordinator serve`, which must refuse to start: its one line on stderr (after the prefix)."""
-    done = subprocess.run(serve_args(db, store), capture_output=True, text=True, timeout=60, cwd=cwd)
+    done = subprocess.run([*serve_args(db, store), *flags], capture_output=True, text=True, timeout=60, cwd=cwd)
     assert done.returncode == 2, (done.returncode, done.stderr)
     lines = done.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("coordinator serve: "), done.stderr
@@ -141,6 +141,21 @@ def test_a_database_server_that_does_not_answer_is_one_line(tmp_path):
     message = refused(f"postgresql+psycopg://pbrl:secret@127.0.0.1:{port}/pbrl", tmp_path / "store", tmp_path)
     assert message.startswith(f"cannot open the database postgresql+psycopg://pbrl:***@127.0.0.1:{port}/pbrl: ")
     assert "secret" not in message and "Connection refused" in message
+    assert tree(tmp_path) == set()
+
+
+@pytest.mark.parametrize("db, store, flags, message", [
+    ("pbrl.db", "store", ["--query-timeout", "0"], "the query timeout must be > 0 seconds, got 0"),
+    ("pbrl.db", "store", ["--heartbeat-timeout", "-1"], "must exceed the heartbeat interval"),
+    ("pbrl.db", "store", ["--store-quota", "0"], "the store quota must be > 0 bytes, got 0"),
+    ("sqlite://", "store", [], "'sqlite://' is an in-memory SQLite database, which loses every job"),
+    ("pbrl.db", "/proc/pbrl-store", [], "cannot create the checkpoint store /proc/pbrl-store: "),
+])
+def test_a_bad_setting_is_one_line_and_creates_nothing(tmp_path, db, store, flags, message):
+    def given(path: str):
+        return path if path.startswith(("/", "sqlite:")) else tmp_path / path
+
+    assert message in refused(given(db), given(store), tmp_path, *flags)
     assert tree(tmp_path) == set()
 
 
