@@ -37,7 +37,7 @@ from safetensors.torch import load as _safetensors_load
 from safetensors.torch import save as _safetensors_save
 from torch import Tensor
 
-from policies.models import ActorCritic
+from policies.models import ActorCritic, architecture_problems, state_shapes
 from policies.ppo import PPOConfig, PPOLearner
 
 FORMAT_VERSION = 1
@@ -179,21 +179,23 @@ def load_checkpoint(data: bytes) -> Checkpoint:
     except (SafetensorError, ValueError, TypeError, RuntimeError) as e:
         raise CheckpointError(f"not a valid safetensors blob: {e}") from None
 
-    # Every tensor must be one this architecture has, with its shape and dtype: build the
-    # declared network and compare, so a blob cannot smuggle in shapes the model would reject
-    # late (or silently broadcast).
-    expected = ActorCritic.from_architecture(metadata["architecture"]).state_dict()
+    # Every tensor must be one this architecture has, with its shape and dtype: compared with the
+    # declared network's shapes (computed, not built: the architecture is bounded, and nothing is
+    # allocated for it before its tensors match), so a blob cannot smuggle in shapes the model
+    # would reject late (or silently broadcast).
+    shapes = state_shapes(metadata["architecture"])
+    expected = {name: (torch.Size(shape), torch.float32) for name, shape in shapes.items()}
     model_state = {k[len("model/") :]: v for k, v in tensors.items() if k.startswith("model/")}
-    _check_tensors("model", model_state, {k: (v.shape, v.dtype) for k, v in expected.items()})
+    _check_tensors("model", model_state, expected)
 
     optim = {k[len("optim/") :]: v for k, v in tensors.items() if k.startswith("optim/")}
     optimizer_state: dict[str, dict[str, Tensor]] = {}
     if optim:
         # Adam's state is all or nothing: a learner that has stepped has it for every parameter.
         expected_optim = {}
-        for name, param in expected.items():
-            expected_optim[f"{name}/exp_avg"] = (param.shape, param.dtype)
-            expected_optim[f"{name}/exp_avg_sq"] = (param.shape, param.dtype)
+        for name, (shape, dtype) in expected.items():
+            expected_optim[f"{name}/exp_avg"] = (shape, dtype)
+            expected_optim[f"{name}/exp_avg_sq"] = (shape, dtype)
             expected_optim[f"{name}/step"] = (torch.Size([]), torch.float32)
         _check_tensors("optim", optim, expected_optim)
         for name in expected:
@@ -306,10 +308,7 @@ def _check_metadata(metadata: Mapping[str, Any]) -> list[str]:
     parents = metadata["parents"]
     if not isinstance(parents, list) or not all(isinstance(p, (str, int)) and not isinstance(p, bool) for p in parents):
         errors.append(f"parents must be a list of checkpoint ids (strings or integers), got {parents!r}")
-    try:
-        ActorCritic.from_architecture(metadata["architecture"])
-    except (ValueError, TypeError) as e:
-        errors.append(f"bad architecture: {e}")
+    errors += [f"bad architecture: {problem}" for problem in architecture_problems(metadata["architecture"])]
     ppo_config = metadata["ppo_config"]
     if not isinstance(ppo_config, dict):
         errors.append(f"ppo_config must be an object, got {ppo_config!r}")

@@ -17,12 +17,15 @@ databases.
 
 from __future__ import annotations
 
+import math
 from typing import Any, Callable, Mapping
 
 import numpy as np
 import torch
 from gymnasium import spaces
 from torch import Tensor, nn
+
+from policies.settings import MAX_HIDDEN_LAYERS, MAX_HIDDEN_SIZE
 
 # Hidden-layer nonlinearities an architecture may name. Keep the names stable: they are stored
 # in checkpoint metadata.
@@ -32,6 +35,15 @@ ACTIVATIONS: dict[str, Callable[[], nn.Module]] = {
 }
 
 _ARCHITECTURE_KEYS = ("obs_dim", "action_nvec", "hidden_sizes", "activation")
+
+# Bounds on an architecture, checked before any module is allocated: a checkpoint's metadata
+# declares one, and a blob of a few bytes must not make its reader build a network of gigabytes.
+MAX_OBS_DIM = 1 << 16
+"""the widest observation (a fully observed 32 x 32 Laser Tag map has 4,096 inputs)"""
+MAX_ACTIONS = 1 << 16
+"""the most logits in all the action factors"""
+MAX_PARAMETERS = 50_000_000
+"""the most parameters of the actor and the critic together (200 MB of float32)"""
 
 
 def layer_init(layer: nn.Linear, std: float = np.sqrt(2), bias_const: float = 0.0) -> nn.Linear:
@@ -55,21 +67,65 @@ def _is_int(x: Any) -> bool:
 
 
 def _check_architecture(obs_dim: Any, action_nvec: Any, hidden_sizes: Any, activation: Any) -> list[str]:
-    """Every problem with an architecture, as messages (empty when it is valid)."""
+    """Every problem with an architecture, as messages (empty when it is valid), its bounds included;
+    nothing is allocated."""
     errors = []
-    if not _is_int(obs_dim) or obs_dim < 1:
-        errors.append(f"obs_dim must be a positive integer, got {obs_dim!r}")
+    if not _is_int(obs_dim) or not 1 <= obs_dim <= MAX_OBS_DIM:
+        errors.append(f"obs_dim must be an integer from 1 to {MAX_OBS_DIM:,}, got {obs_dim!r}")
     if (
         not isinstance(action_nvec, (tuple, list))
-        or len(action_nvec) == 0
+        or not 1 <= len(action_nvec) <= MAX_ACTIONS
         or not all(_is_int(n) and n >= 1 for n in action_nvec)
+        or sum(action_nvec) > MAX_ACTIONS
     ):
-        errors.append(f"action_nvec must be a non-empty sequence of positive integers, got {action_nvec!r}")
-    if not isinstance(hidden_sizes, (tuple, list)) or not all(_is_int(h) and h >= 1 for h in hidden_sizes):
-        errors.append(f"hidden_sizes must be a sequence of positive integers, got {hidden_sizes!r}")
+        errors.append(f"action_nvec must be a non-empty sequence of positive integers summing to at most "
+                      f"{MAX_ACTIONS:,}, got {str(action_nvec)[:100]}")
+    if (not isinstance(hidden_sizes, (tuple, list)) or len(hidden_sizes) > MAX_HIDDEN_LAYERS
+            or not all(_is_int(h) and 1 <= h <= MAX_HIDDEN_SIZE for h in hidden_sizes)):
+        errors.append(f"hidden_sizes must be at most {MAX_HIDDEN_LAYERS} integers from 1 to {MAX_HIDDEN_SIZE:,}, "
+                      f"got {str(hidden_sizes)[:100]}")
     if activation not in ACTIVATIONS:
         errors.append(f"activation must be one of {sorted(ACTIVATIONS)}, got {activation!r}")
+    if not errors:
+        count = sum(math.prod(shape) for shape in _shapes(int(obs_dim), [int(n) for n in action_nvec],
+                                                          [int(h) for h in hidden_sizes]).values())
+        if count > MAX_PARAMETERS:
+            errors.append(f"the network would have {count:,} parameters, over the limit of {MAX_PARAMETERS:,}")
     return errors
+
+
+def _shapes(obs_dim: int, action_nvec: list[int], hidden_sizes: list[int]) -> dict[str, tuple[int, ...]]:
+    """The state_dict shapes of `ActorCritic(obs_dim, action_nvec, hidden_sizes)`, by arithmetic:
+    each net a `_mlp`, its Linear layers at the even indexes of its Sequential."""
+    shapes = {}
+    for net, out_dim in (("critic", 1), ("actor", sum(action_nvec))):
+        widths = [obs_dim, *hidden_sizes, out_dim]
+        for layer, (fan_in, fan_out) in enumerate(zip(widths, widths[1:])):
+            shapes[f"{net}.{2 * layer}.weight"] = (fan_out, fan_in)
+            shapes[f"{net}.{2 * layer}.bias"] = (fan_out,)
+    return shapes
+
+
+def architecture_problems(architecture: Any) -> list[str]:
+    """Every problem with an `architecture` dict (`ActorCritic.architecture`), bounds included, as
+    messages; nothing is built."""
+    if not isinstance(architecture, Mapping):
+        return [f"architecture must be a dict, got {type(architecture).__name__}"]
+    missing = [k for k in _ARCHITECTURE_KEYS if k not in architecture]
+    unknown = sorted(map(str, set(architecture) - set(_ARCHITECTURE_KEYS)))
+    if missing or unknown:
+        return [f"architecture has missing keys {missing} and unknown keys {unknown[:10]}"]
+    return _check_architecture(*(architecture[key] for key in _ARCHITECTURE_KEYS))
+
+
+def state_shapes(architecture: Mapping[str, Any]) -> dict[str, tuple[int, ...]]:
+    """Parameter name -> shape of the network `architecture` declares, without building it
+    (ValueError for an architecture `architecture_problems` refuses)."""
+    errors = architecture_problems(architecture)
+    if errors:
+        raise ValueError("invalid ActorCritic architecture: " + "; ".join(errors))
+    return _shapes(int(architecture["obs_dim"]), [int(n) for n in architecture["action_nvec"]],
+                   [int(h) for h in architecture["hidden_sizes"]])
 
 
 class ActorCritic(nn.Module):
@@ -149,12 +205,9 @@ class ActorCritic(nn.Module):
     @classmethod
     def from_architecture(cls, architecture: Mapping[str, Any]) -> "ActorCritic":
         """Rebuild a (freshly initialized) network from an `architecture` dict; ValueError if malformed."""
-        if not isinstance(architecture, Mapping):
-            raise ValueError(f"architecture must be a dict, got {type(architecture).__name__}")
-        missing = [k for k in _ARCHITECTURE_KEYS if k not in architecture]
-        unknown = sorted(set(architecture) - set(_ARCHITECTURE_KEYS))
-        if missing or unknown:
-            raise ValueError(f"architecture has missing keys {missing} and unknown keys {unknown}")
+        errors = architecture_problems(architecture)
+        if errors:
+            raise ValueError("invalid ActorCritic architecture: " + "; ".join(errors))
         return cls(
             architecture["obs_dim"],
             architecture["action_nvec"],

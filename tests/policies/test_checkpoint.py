@@ -2,6 +2,7 @@
 
 import io
 import json
+import resource
 import pickle
 
 import pytest
@@ -210,6 +211,25 @@ def test_refuses_weights_of_another_architecture(blob):
     metadata = read_metadata(blob)
     metadata["architecture"]["hidden_sizes"] = [32, 32]
     refuse(resave(blob, metadata={"pbrl": json.dumps(metadata)}), "declared architecture")
+
+
+@pytest.mark.parametrize("architecture, match", [
+    ({"obs_dim": 20_000, "hidden_sizes": [4096] * 8}, "over the limit of 50,000,000"),
+    ({"hidden_sizes": [4096] * 9}, "at most 8 integers"),
+    ({"hidden_sizes": [100_000]}, "from 1 to 4,096"),
+    ({"obs_dim": 10**9}, "obs_dim must be an integer from 1 to 65,536"),
+    ({"action_nvec": [40_000, 40_000]}, "summing to at most 65,536"),
+])
+def test_a_huge_declared_network_is_refused_before_anything_is_allocated(blob, architecture, match):
+    """A few bytes of metadata must not make the reader build gigabytes: the declared architecture is
+    bounded, and the tensors are compared with its computed shapes before any module exists."""
+    metadata = read_metadata(blob)
+    metadata["architecture"] = {**metadata["architecture"], **architecture}
+    forged = resave(blob, tensors={}, metadata={"pbrl": json.dumps(metadata)})
+    assert len(forged) < 2000
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    refuse(forged, match)
+    assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before < 50 * 1024  # KiB: nothing was built
 
 
 @pytest.mark.parametrize(
