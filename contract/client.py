@@ -67,8 +67,9 @@ class HandshakeRefused(CoordinatorUnavailable):
 
 
 @dataclasses.dataclass(frozen=True)
-class Peer:
-    """Who connects, for the advice in the errors: the parts of the texts that differ."""
+class Advice:
+    """Who connects, for the advice in the errors: the parts of the texts that differ (a person's
+    `pbrl` command or a worker). Not who sent a message: that is the coordinator's `access.Peer`."""
 
     noun: str
     """what the connecting end is called ("client", "worker")"""
@@ -82,7 +83,7 @@ class Peer:
     """a hint after "no reply", or ""."""
 
 
-USER = Peer(
+USER = Advice(
     noun="client",
     give_keys=(f"it requires CURVE keys. Give --server-key (its server.key) and --client-key (a NAME.key_secret "
                f"from `coordinator keys add-client NAME`), or ${SERVER_KEY_ENV} and ${CLIENT_KEY_ENV}"),
@@ -93,7 +94,7 @@ USER = Peer(
 )
 """A person with the `pbrl` commands."""
 
-WORKER = Peer(
+WORKER = Advice(
     noun="worker",
     give_keys="join it with --server-key and --client-key",
     get_key_authorized=("its operator must authorize it (`coordinator keys add-client NAME` issues a key "
@@ -117,15 +118,15 @@ def coordinator_address(host: str | None = None) -> str:
     return f"tcp://{host}:{DEFAULT_PORT}"
 
 
-def explain(refusal: transport.Refusal, address: str, keys: CurveKeys | None, peer: Peer) -> str:
-    """What a refused handshake means for `peer`, and what to do."""
+def explain(refusal: transport.Refusal, address: str, keys: CurveKeys | None, advice: Advice) -> str:
+    """What a refused handshake means for the client `advice` speaks of, and what to do."""
     where = f"the coordinator at {address}"
     if refusal is transport.Refusal.PLAINTEXT_REFUSED:
-        return f"{where} refused this plaintext (--insecure) {peer.noun}: {peer.give_keys}"
+        return f"{where} refused this plaintext (--insecure) {advice.noun}: {advice.give_keys}"
     if refusal is transport.Refusal.KEY_REFUSED:
-        return f"{where} refused this {peer.noun}'s key ({keys.client_public.decode()}): {peer.get_key_authorized}"
+        return f"{where} refused this {advice.noun}'s key ({keys.client_public.decode()}): {advice.get_key_authorized}"
     if refusal is transport.Refusal.SERVER_IS_PLAINTEXT:
-        return f"{where} serves plaintext (`coordinator serve --insecure`): {peer.give_insecure}"
+        return f"{where} serves plaintext (`coordinator serve --insecure`): {advice.give_insecure}"
     return (f"the server key does not match {where}: --server-key must be the server.key of its "
             "`coordinator keys init` (or, if it serves plaintext, give --insecure)")
 
@@ -134,16 +135,16 @@ class CoordinatorClient:
     """Requests to one coordinator: `request(msg)` returns its reply message.
 
     `keys` makes the connection CURVE; None is plaintext, which a coordinator serves on loopback
-    only. `peer` says who connects, for the advice in errors. `context` is used as given and left
+    only. `advice` says who connects, for the advice in errors. `context` is used as given and left
     running by `close`; without one, the client makes its own and terminates it on `close`.
     Usable as a context manager (closed on exit), or kept for many requests.
     """
 
-    def __init__(self, address: str, keys: CurveKeys | None = None, *, peer: Peer = USER,
+    def __init__(self, address: str, keys: CurveKeys | None = None, *, advice: Advice = USER,
                  context: zmq.Context | None = None):
         self.address = address
         self._keys = keys
-        self._peer = peer
+        self._advice = advice
         self._own_context = context is None
         self._context = zmq.Context() if context is None else context
         self._socket: zmq.Socket | None = None
@@ -169,11 +170,11 @@ class CoordinatorClient:
         if self._socket not in ready:
             if self._handshakes in ready:
                 refusal = explain(transport.refusal(self._handshakes, self._keys), self.address, self._keys,
-                                  self._peer)
+                                  self._advice)
                 self.disconnect()
                 raise HandshakeRefused(refusal)
             self.disconnect()
-            raise NoReply(f"no coordinator answered at {self.address} within {timeout_s:g} s{self._peer.absent}")
+            raise NoReply(f"no coordinator answered at {self.address} within {timeout_s:g} s{self._advice.absent}")
         try:
             return decode(self._socket.recv_multipart(copy=False))
         except ProtocolError as error:
@@ -194,7 +195,7 @@ class CoordinatorClient:
             self._socket.send_multipart(encode(message), flags=zmq.NOBLOCK, copy=False)
         except zmq.Again:  # the queue to an absent coordinator is full
             self.disconnect()
-            raise NoReply(f"cannot send to the coordinator at {self.address}{self._peer.absent}") from None
+            raise NoReply(f"cannot send to the coordinator at {self.address}{self._advice.absent}") from None
 
     def disconnect(self, linger_s: float = 0.0) -> None:
         """Close the socket (the next request connects a new one); queued messages get `linger_s`

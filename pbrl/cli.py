@@ -412,7 +412,7 @@ def _client_command(func):
     def run(args: argparse.Namespace) -> int:
         try:
             address = coordinator_address(args.host)
-            with CoordinatorClient(address, _client_keys(args, address), peer=USER) as client:
+            with CoordinatorClient(address, _client_keys(args, address), advice=USER) as client:
                 return func(args, lambda msg: client.request(msg, args.request_timeout))
         except ValueError as error:  # a bad --host
             print(f"pbrl {args.command}: {error}", file=sys.stderr)
@@ -791,7 +791,7 @@ def _checkpoint_blobs(args: argparse.Namespace, refs: dict[str, str]) -> dict[st
     if not remote:
         return blobs
     address = coordinator_address(args.host)
-    with CoordinatorClient(address, _client_keys(args, address), peer=USER) as client:
+    with CoordinatorClient(address, _client_keys(args, address), advice=USER) as client:
         def request(message):
             return client.request(message, args.request_timeout)
 

@@ -152,7 +152,7 @@ class Agent:
 
     def __init__(self, config: WorkerConfig, context: zmq.Context | None = None):
         self.config = config
-        self._client = CoordinatorClient(config.endpoint, config.keys, peer=WORKER, context=context)
+        self._client = CoordinatorClient(config.endpoint, config.keys, advice=WORKER, context=context)
         self._mp = multiprocessing.get_context("spawn")
         self._tasks: dict[int, _TaskProcess] = {}
         self._helpers: dict[tuple[int, int], _HelperProcess] = {}

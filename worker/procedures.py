@@ -82,7 +82,7 @@ class TrainingError(ValueError):
 
 
 @dataclasses.dataclass
-class Policy:
+class TrainedPolicy:
     """One policy being trained, and its counters."""
 
     policy_id: str
@@ -160,7 +160,7 @@ def policy_number(policy_id: str) -> int:
 # --- building a run -----------------------------------------------------------------------------
 
 
-def new_policy(run: Run, policy_id: str, role: str, side: str) -> Policy:
+def new_policy(run: Run, policy_id: str, role: str, side: str) -> TrainedPolicy:
     """A freshly initialised policy whose weights depend only on the run's seed and its id."""
     env = envs.make_vec(run.env_name, num_envs=1, **run.env_options)
     with torch.random.fork_rng(devices=[]):
@@ -169,7 +169,7 @@ def new_policy(run: Run, policy_id: str, role: str, side: str) -> Policy:
             env.observation_space(side), env.action_space(side), run.config.hidden_sizes, run.config.activation
         )
     learner = PPOLearner(model, run.config, seed=seed_for(run.seed, policy_number(policy_id)), device=run.device)
-    return Policy(policy_id=policy_id, role=role, side=side, learner=learner)
+    return TrainedPolicy(policy_id=policy_id, role=role, side=side, learner=learner)
 
 
 def load_victim(run: Run, victim_side: str) -> tuple[ActorCritic, dict]:
@@ -194,7 +194,7 @@ def load_victim(run: Run, victim_side: str) -> tuple[ActorCritic, dict]:
 # --- iterations ---------------------------------------------------------------------------------
 
 
-def update(policy: Policy, trajectories: list[Trajectory], run: Run, phase: int, rollout_s: float) -> dict:
+def update(policy: TrainedPolicy, trajectories: list[Trajectory], run: Run, phase: int, rollout_s: float) -> dict:
     """One PPO update of `policy` on its trajectories; returns its metrics record.
 
     `rollout_s` is the time charged to collecting this policy's samples; it and the update's own
@@ -266,7 +266,7 @@ class Procedure:
         self.run = run
         self._in_process = InProcessCollector(run.env_name, run.env_options, run.device)
         self.collector: Collector = collector or self._in_process
-        self.policies: list[Policy] = []
+        self.policies: list[TrainedPolicy] = []
         self._env_steps = 0
         """env steps played by the rollouts of the current iteration (`_collect` counts them)"""
 
@@ -295,7 +295,7 @@ class Procedure:
         raise NotImplementedError
 
     @property
-    def reported(self) -> Policy:
+    def reported(self) -> TrainedPolicy:
         """The policy whose timesteps the run reports (protagonist, adversary, or the first)."""
         return self.policies[0]
 
@@ -319,26 +319,26 @@ class Procedure:
         return trajectories, time.perf_counter() - start
 
     @staticmethod
-    def _seat(players: list[Policy | Frozen], trained: bool, per_episode: bool = False) -> SeatPlan:
+    def _seat(players: list[TrainedPolicy | Frozen], trained: bool, per_episode: bool = False) -> SeatPlan:
         return SeatPlan([p.model for p in players], trained=trained, per_episode=per_episode,
                         versions=[(p.policy_id, p.iteration) for p in players])
 
     # --- the steps of the phases: one definition each, for the whole procedure and a `Learner` ---
 
-    def _seat_plans(self, players: list[Policy | Frozen]) -> dict[str, SeatPlan]:
+    def _seat_plans(self, players: list[TrainedPolicy | Frozen]) -> dict[str, SeatPlan]:
         """Both seats of asymmetric self-play as trained seats, in the game's seat order: the order in
         which a rollout samples their actions from its one generator."""
         by_side = {p.side: p for p in players}
         return {agent: self._seat([by_side[agent]], trained=True) for agent in self.run.env_spec.agents}
 
-    def _train_seat(self, policy: Policy, other: Policy | Frozen, rollout_share: float = 1.0) -> dict:
+    def _train_seat(self, policy: TrainedPolicy, other: TrainedPolicy | Frozen, rollout_share: float = 1.0) -> dict:
         """Asymmetric self-play: `policy` one iteration, from the rollout in which it and `other` (at
         the same iteration) both play as trained seats; `rollout_share` of its time is charged to it."""
         traj, rollout_s = self._collect(self._seat_plans([policy, other]), self.run.config.num_envs, phase=0,
                                         it=policy.iteration)
         return update(policy, [traj[(policy.side, 0)]], self.run, 0, rollout_s * rollout_share)
 
-    def _train_opponent(self, opponent: Policy, index: int, protagonist: Policy | Frozen) -> dict:
+    def _train_opponent(self, opponent: TrainedPolicy, index: int, protagonist: TrainedPolicy | Frozen) -> dict:
         """PBRL phase 1 for opponent `index`: one iteration against the frozen protagonist, in a rollout
         of its own (`rollout_phase`)."""
         plans = {protagonist.side: self._seat([protagonist], trained=False),
@@ -347,7 +347,7 @@ class Procedure:
                                         it=opponent.iteration)
         return update(opponent, [traj[(opponent.side, 0)]], self.run, 1, rollout_s)
 
-    def _train_protagonist(self, protagonist: Policy, population: list[Policy | Frozen],
+    def _train_protagonist(self, protagonist: TrainedPolicy, population: list[TrainedPolicy | Frozen],
                            opponent_means: list[float | None]) -> dict:
         """PBRL phase 2: the protagonist one iteration against the frozen population (each copy samples
         its opponent per episode). `opponent_means` are the population's mean returns in phase 1,
@@ -363,7 +363,7 @@ class Procedure:
 
     # --- checkpoints ----------------------------------------------------------------------------
 
-    def checkpoint(self, policy: Policy) -> bytes:
+    def checkpoint(self, policy: TrainedPolicy) -> bytes:
         run = self.run
         meta = {
             "env": run.env_name,

@@ -234,7 +234,7 @@ def run_task(task: TaskAssigned, options: TaskOptions) -> None:
     # lines differ may train the same job differently.
     log.info("task %d: torch %s, CPU kernels %s, torch threads %d, MKL_CBWR %s", task.task_id, torch.__version__,
              torch.backends.cpu.get_cpu_capability(), torch.get_num_threads(), os.environ.get("MKL_CBWR", "unset"))
-    client = CoordinatorClient(options.endpoint, options.keys, peer=WORKER)
+    client = CoordinatorClient(options.endpoint, options.keys, advice=WORKER)
     lease = Lease(client, task.task_id, task.lease_epoch, parent_pid=options.parent_pid)
     cache = BlobCache(Path(options.cache_dir))
     try:

@@ -28,7 +28,7 @@ from contract.crossings import crossings
 from contract.jobs import default_checkpoint_every
 from contract.store import sha256_hex
 from policies.checkpoint import CheckpointError, read_metadata
-from worker.procedures import Policy, Procedure, TrainingError, make_procedure, make_run
+from worker.procedures import Procedure, TrainedPolicy, TrainingError, make_procedure, make_run
 
 
 class Sink(Protocol):
@@ -152,7 +152,7 @@ class FileSink:
         """(timesteps, mean return) of every stored record of `policy_id`, in training order."""
         return [(r["timesteps"], r["episode_return_mean"]) for r in self._records() if r["policy_id"] == policy_id]
 
-    def _path(self, policy: Policy) -> Path:
+    def _path(self, policy: TrainedPolicy) -> Path:
         return self.checkpoint_dir / f"{policy.policy_id}-{policy.timesteps:012d}.safetensors"
 
     def _records(self) -> list[dict]:

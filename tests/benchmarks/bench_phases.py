@@ -142,7 +142,7 @@ class TimedClient(CoordinatorClient):
     """The coordinator client of a task process or worker, stamping every request and its reply."""
 
     def __init__(self, address: str, who: str, stamps: list[Stamp], context):
-        super().__init__(address, None, peer=WORKER, context=context)
+        super().__init__(address, None, advice=WORKER, context=context)
         self.who, self.stamps = who, stamps
         self._last_ready: tuple | None = None
 
