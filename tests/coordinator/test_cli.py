@@ -173,8 +173,13 @@ def test_submit_and_train_refuse_a_bad_spec_with_the_same_errors(server, tmp_pat
     of a Python.)"""
     submitted = pbrl_main(["submit", *MISTAKES[mistake], "--host", server, "--insecure"])
     submit_err = capsys.readouterr().err
-    trained = pbrl_main(["train", *MISTAKES[mistake], "--out", str(tmp_path / "run"), "--no-progress"])
-    train_err = capsys.readouterr().err
+    train = ["train", *MISTAKES[mistake], "--out", str(tmp_path / "run"), "--no-progress"]
+    if mistake == "unknown env":  # its error lists the registry, which in this process holds the tests' games too
+        done = subprocess.run([BIN / "pbrl", *train], capture_output=True, text=True, timeout=120)
+        trained, train_err = done.returncode, done.stderr
+    else:
+        trained = pbrl_main(train)
+        train_err = capsys.readouterr().err
     assert submitted == trained == 2, (submit_err, train_err)
     assert submit_err.startswith("pbrl submit: invalid job spec:\n"), submit_err
     assert train_err.startswith("pbrl train: invalid job spec:\n"), train_err
