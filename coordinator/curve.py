@@ -57,6 +57,7 @@ class TransportSecurity:
         self.keypair = check_transport(bind, keys_dir, insecure)
         """the server's (public, secret) keys; None when it serves plaintext"""
         self._authenticator: keys.Authenticator | None = None
+        self._refusals = keys.RefusalLog(log)
         self._monitor: zmq.Socket | None = None
 
     def watch(self, socket: zmq.Socket) -> zmq.Socket:
@@ -112,11 +113,12 @@ class TransportSecurity:
 
     def log_handshake(self, monitor: zmq.Socket) -> None:
         """Log the failed handshake waiting on `monitor` (refused keys are the authenticator's to log)."""
-        log_failed_handshake(recv_monitor_message(monitor), curve=self.keypair is not None)
+        log_failed_handshake(recv_monitor_message(monitor), curve=self.keypair is not None, refusals=self._refusals)
 
 
-def log_failed_handshake(event: dict[str, Any], curve: bool) -> None:
-    """Log a handshake that failed before any key was checked (refused keys are the authenticator's to log)."""
+def log_failed_handshake(event: dict[str, Any], curve: bool, refusals: keys.RefusalLog | None = None) -> None:
+    """Log a handshake that failed before any key was checked (refused keys are the authenticator's to
+    log), through `refusals` (a flood of them costs a few lines)."""
     endpoint = event["endpoint"].decode(errors="replace")
     if event["event"] == zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL:
         # A peer that hung up mid-handshake: a port scanner or a TCP health check, nothing refused.
@@ -129,4 +131,4 @@ def log_failed_handshake(event: dict[str, Any], curve: bool) -> None:
         why = "its --server-key is not this coordinator's server.key"
     else:
         why = f"libzmq protocol error {event['value']:#x}"
-    log.warning("refused a connection to %s in the handshake: %s", endpoint, why)
+    (refusals or keys.RefusalLog(log)).warning("refused a connection to %s in the handshake: %s", endpoint, why)

@@ -47,6 +47,7 @@ import re
 import tempfile
 import time
 from pathlib import Path
+from typing import Callable
 
 import zmq
 import zmq.auth
@@ -239,6 +240,29 @@ def authorized_clients(keys_dir: str | os.PathLike) -> dict[bytes, tuple[str, Pe
     return keys
 
 
+class RefusalLog:
+    """Warnings about refused connections, at most `per_window` lines every `window_s`: a flood of
+    refused handshakes costs a few lines, then one saying how many more were not logged."""
+
+    def __init__(self, logger: logging.Logger, per_window: int = 20, window_s: float = 10.0,
+                 clock: Callable[[], float] = time.monotonic):
+        self.logger, self.per_window, self.window_s, self.clock = logger, per_window, window_s, clock
+        self._started, self._logged, self._dropped = -math.inf, 0, 0
+
+    def warning(self, message: str, *args: object) -> None:
+        now = self.clock()
+        if now - self._started >= self.window_s:
+            if self._dropped:
+                self.logger.warning("%d more refused connections in %g s were not logged", self._dropped,
+                                    self.window_s)
+            self._started, self._logged, self._dropped = now, 0, 0
+        if self._logged < self.per_window:
+            self._logged += 1
+            self.logger.warning(message, *args)
+        else:
+            self._dropped += 1
+
+
 RECHECK_S = 0.5
 """how often, at most, the coordinator looks whether DIR/authorized/ changed (a revoked key loses
 its permission on its open connections within this long)"""
@@ -264,6 +288,7 @@ class Authenticator(ThreadAuthenticator):
         self._checked_at = -math.inf
         self._admitted: tuple[bytes, str] | None = None
         """(Z85 key, name) of the client the callback just admitted, for `curve_user_id`"""
+        self._refusals = RefusalLog(log)
         # pyzmq asks a credentials provider `callback(domain, key)`; this object is its own.
         self.configure_curve_callback("*", credentials_provider=self)
 
@@ -287,9 +312,9 @@ class Authenticator(ThreadAuthenticator):
                           self._peer_address)
             return False
         if name is None:
-            log.warning("refused a connection from %s: its client key %s is not in %s (`coordinator keys "
-                        "add-client NAME` issues and authorizes a key)", self._peer_address, client_key.decode(),
-                        self.keys_dir / AUTHORIZED)
+            self._refusals.warning("refused a connection from %s: its client key %s is not in %s (`coordinator "
+                                   "keys add-client NAME` issues and authorizes a key)", self._peer_address,
+                                   client_key.decode(), self.keys_dir / AUTHORIZED)
             return False
         self._names[client_key.decode()] = name
         self._admitted = (client_key, name)
@@ -365,7 +390,8 @@ def _write_authorized(path: Path, public: bytes, permission: Permission) -> None
     partial = path.with_name(f".{path.name}.partial")
     partial.write_text(
         "#   ZeroMQ CURVE Public Certificate, authorized by `coordinator keys`\n"
-        "#   permission: what this client may do (worker, user or admin); `coordinator keys set-permission` changes it\n"
+        "#   permission: what this client may do (worker, user or admin);\n"
+        "#   `coordinator keys set-permission` changes it\n"
         "\n"
         "metadata\n"
         f'    permission = "{permission}"\n'

@@ -2,6 +2,8 @@
 written by `coordinator.keys`, a real ROUTER secured by `TransportSecurity` on a loopback port, and
 real clients (`contract.transport.dealer`). (test_security.py runs `coordinator serve` itself.)"""
 
+import logging
+
 import pytest
 import zmq
 
@@ -10,7 +12,7 @@ from contract.transport import dealer
 from coordinator import access
 from coordinator.access import Permission
 from coordinator.curve import TransportSecurity, check_transport, log_failed_handshake
-from coordinator.keys import add_client, init_keys, revoke_client, set_permission
+from coordinator.keys import RefusalLog, add_client, init_keys, revoke_client, set_permission
 from helpers import free_address
 
 WAIT_MS = 10_000
@@ -146,3 +148,16 @@ def test_each_failed_handshake_is_logged_with_why(event, value, curve, said, cap
     with caplog.at_level("DEBUG", logger="coordinator.server"):
         log_failed_handshake({"event": event, "value": value, "endpoint": b"tcp://127.0.0.1:1"}, curve)
     assert [f"{record.levelname} {record.getMessage()}" for record in caplog.records] == [said]
+
+
+def test_a_flood_of_refusals_costs_a_few_log_lines_then_their_count(caplog):
+    now = [0.0]
+    refusals = RefusalLog(logging.getLogger("coordinator.keys"), per_window=3, window_s=10.0, clock=lambda: now[0])
+    with caplog.at_level("WARNING", logger="coordinator.keys"):
+        for i in range(3000):
+            refusals.warning("refused a connection from %s", i)
+        now[0] = 10.0
+        refusals.warning("refused a connection from %s", "after")
+    assert [record.getMessage() for record in caplog.records] == [
+        "refused a connection from 0", "refused a connection from 1", "refused a connection from 2",
+        "2997 more refused connections in 10 s were not logged", "refused a connection from after"]
