@@ -97,13 +97,18 @@ native pointer, `load_extension` loads code, `sqlite_log` writes the log), the f
 internals, and any an extension adds"""
 
 
+def check_query_timeout(timeout_s: float) -> None:
+    """ValueError unless a query's time budget is a positive number of seconds."""
+    if not timeout_s > 0:
+        raise ValueError(f"the query timeout must be > 0 seconds, got {timeout_s:g}")
+
+
 class QueryEngine:
     """Answers `Query` messages on a read-only engine of the database that `engine` writes."""
 
     def __init__(self, engine: Engine, timeout_s: float = QUERY_TIMEOUT_S, threads: int = QUERY_THREADS,
                  max_in_flight: int = MAX_QUERIES_IN_FLIGHT, max_per_peer: int = MAX_QUERIES_PER_PEER):
-        if not timeout_s > 0:
-            raise ValueError(f"the query timeout must be > 0 seconds, got {timeout_s:g}")
+        check_query_timeout(timeout_s)
         self.timeout_s = timeout_s
         self.engine = _read_only_engine(engine, timeout_s)
         self._offload = Offload("query", threads, max_in_flight, max_per_peer, what="queries")

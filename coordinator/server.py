@@ -129,7 +129,7 @@ from coordinator.db import (DatabaseLock, TurnSessions, check_database_location,
 from coordinator.fairness import HeavyLast
 from coordinator.flow import CheckpointFlow, blob_offload
 from coordinator.phases import Phases
-from coordinator.queries import QUERY_TIMEOUT_S, QueryEngine
+from coordinator.queries import QUERY_TIMEOUT_S, QueryEngine, check_query_timeout
 from coordinator.replies import LaterReplies, encoded, guarded
 from coordinator.results import Results, fill_held_crossings
 from coordinator.scheduler import Scheduler
@@ -172,9 +172,7 @@ class Coordinator:
         self.lease_s = heartbeat_timeout_s
         self.clock = clock
         # Everything is checked before anything is created: a bad --db or --store leaves no file behind.
-        for name, value in (("query timeout", query_timeout_s), ("heartbeat timeout", heartbeat_timeout_s)):
-            if not value > 0:
-                raise ValueError(f"the {name} must be > 0 seconds, got {value:g}")
+        check_query_timeout(query_timeout_s)
         if store_quota_bytes is not None and not store_quota_bytes > 0:
             raise ValueError(f"the store quota must be > 0 bytes, got {store_quota_bytes}")
         new_database = check_database_location(db_url)
